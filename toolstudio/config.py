@@ -1,0 +1,206 @@
+"""The rig: one frozen dataclass tree, saved into every dataset and checkpoint.
+
+A model trained on one rig predicts nonsense on another (other link lengths, another crop), so the
+whole rig travels with the data and is compared on load. All image geometry (metres ↔ pixels) is
+derived from these numbers in `toolstudio.geometry`; nothing else hard-codes a crop or a scale.
+
+Frames: metres and radians; x right, y forward from the arm base, counter-clockwise positive;
+θ = 0 points both links straight along +y (the paper's initial posture).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from toolstudio import paper
+
+
+class ConfigError(ValueError):
+    """A config or layout file that cannot be used as it is; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """The 2-DOF planar arm (two Dynamixel XM430-W350-R in the paper)."""
+
+    base: tuple[float, float] = (0.0, 0.0)
+    link_lengths: tuple[float, ...] = (0.15, 0.10)
+    theta_min: tuple[float, ...] = (paper.theta_min, paper.theta_min)
+    theta_max: tuple[float, ...] = (paper.theta_max, paper.theta_max)
+    link_radius: float = 0.012  # half the width of the physical links (collision + drawing)
+    joint_speed: float = 0.5  # rad/s of the joint with the larger change (constant-velocity move)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.link_lengths)
+
+
+@dataclass(frozen=True)
+class WorkspaceConfig:
+    """The task image: a top-down crop of the table, resized to `image_size`² (≈7.8 mm/px)."""
+
+    x_range: tuple[float, float] = (-0.25, 0.25)
+    y_range: tuple[float, float] = (0.0, 0.5)
+    image_size: int = paper.image_size
+
+
+@dataclass(frozen=True)
+class ToolConfig:
+    """The wire tool, its image frame and the rules a bent wire must obey.
+
+    The tool image is the raster of the wire in the link-2 tip frame (y_t along link 2, x_t to its
+    right) over `x_range` × `y_range`, mount at the bottom centre. Mirroring the image left↔right
+    mirrors the wire.
+    """
+
+    wire_diameter: float = 0.003
+    x_range: tuple[float, float] = (-0.15, 0.15)
+    y_range: tuple[float, float] = (0.0, 0.30)
+    image_size: int = paper.image_size
+    random_length: tuple[float, float] = (0.12, 0.25)  # random tools are rescaled into this range
+    max_length: float = 0.30
+    min_bend_radius: float = 0.004  # inner radius a hand bender or a guide peg can make
+    min_straight: float = 0.010  # straight wire between two bends
+    max_bend_angle: float = math.radians(135.0)
+    mount_radius: float = 0.008  # a wire must start within this distance of the mount
+
+
+@dataclass(frozen=True)
+class ObjectConfig:
+    """The red cylinder pushed around the table."""
+
+    diameter: float = 0.04
+    mass: float = 0.03
+    table_mu: float = 0.4  # Coulomb friction object ↔ table
+    contact_mu: float = 0.3  # friction object ↔ arm / wire
+    gravity: float = 9.81
+
+    @property
+    def radius(self) -> float:
+        return self.diameter / 2
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The top-down colour camera (D435 colour stream in the paper).
+
+    The simulated camera is an ideal orthographic view of `view_x` × `view_y`; the real one gets a
+    homography from calibration. Both feed the same segmentation.
+    """
+
+    width: int = 640
+    height: int = 480
+    view_x: tuple[float, float] = (-0.40, 0.40)
+    view_y: tuple[float, float] = (-0.03, 0.57)
+    noise_sigma: float = 0.0  # additive Gaussian pixel noise of the simulated camera (0..255)
+    # Crops are segmented at `supersample` × the image size before INTER_AREA down-sampling.
+    supersample: int = 4
+    task_coverage: float = 0.5  # fraction of a 64×64 pixel the object must cover to be white
+    tool_coverage: float = 0.15  # a 3 mm wire covers ≈ 0.6 of a 4.7 mm pixel: keep thin wires
+    morph_kernel: int = 3  # elliptic kernel (supersampled px) of the closing and the opening
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The pymunk world; `shared/notes/pymunk.md` has why these numbers."""
+
+    dt: float = 1 / 120  # upper bound of the physics step [s]
+    frames_per_move: int = 25  # camera frames of a move (plus the start frame)
+    iterations: int = 10
+    collision_slop: float = 2e-4
+    pinch_speed: float = 1.0  # an object faster than this [m/s] was squeezed out: reported
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """Everything about the rig a dataset or a model depends on."""
+
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
+    tool: ToolConfig = field(default_factory=ToolConfig)
+    object: ObjectConfig = field(default_factory=ObjectConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    # -- serialisation ---------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RigConfig:
+        return _build(cls, data, "rig")
+
+    @classmethod
+    def load(cls, path: str | Path) -> RigConfig:
+        """Read a rig from a TOML file (sections [arm], [tool], ...), defaults for what is absent."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"cannot read rig config {path}: {exc}") from exc
+        return cls.from_dict(data.get("rig", data))
+
+    def fingerprint(self) -> str:
+        """Short hash of what a trained model depends on (sim and camera noise excluded)."""
+        relevant = {k: v for k, v in self.to_dict().items() if k not in ("sim",)}
+        relevant["camera"] = {
+            k: v
+            for k, v in relevant["camera"].items()
+            if k not in ("noise_sigma", "width", "height")
+        }
+        blob = json.dumps(relevant, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def differences(self, other: RigConfig) -> list[str]:
+        """Human-readable list of the fields in which two rigs differ (for refusal messages)."""
+        return _diff(self.to_dict(), other.to_dict(), "")
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(fields))}"
+        )
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        f = fields[name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(float(v) for v in value)
+        elif isinstance(default, bool):
+            kwargs[name] = bool(value)
+        elif isinstance(default, int):
+            kwargs[name] = int(value)
+        else:
+            kwargs[name] = float(value)
+    return cls(**kwargs)
+
+
+def _diff(a: Any, b: Any, prefix: str) -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for key in sorted(set(a) | set(b)):
+            out += _diff(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
+        return out
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        a, b = list(a), list(b)
+    return [] if a == b else [f"{prefix}: {a} != {b}"]
+
+
+DEFAULT_RIG = RigConfig()

@@ -1,0 +1,177 @@
+"""Binary task / tool images: segmentation of camera frames, distances, blur, mirror.
+
+One implementation of each measurement, used by collection, training, optimisation, evaluation
+and the studio alike, so a number in a report means the same everywhere.
+
+The paper writes DT in two senses that are the same function: in the chamfer distance DT(s) is
+each pixel's distance to the nearest white pixel of s; in the blur, DT(1 − s) is OpenCV's
+`distanceTransform` of 1 − s, i.e. again the distance to the nearest white pixel of s (zero on
+it). `distance_to_white` is that function; an image with no white pixel has no nearest white
+pixel, and is given the image diagonal everywhere (the farthest any pixel can be), so distances
+stay finite and grow with how much is missing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from toolstudio import paper
+from toolstudio.config import CameraConfig
+from toolstudio.geometry import ImageFrame, apply_homography
+
+Image = NDArray[np.uint8]  # H×W, values 0/1
+
+
+# --- distances ----------------------------------------------------------------------------------
+def distance_to_white(s: NDArray) -> NDArray[np.float32]:
+    """Euclidean distance of every pixel to the nearest white (non-zero) pixel of s, in px."""
+    s = np.asarray(s)
+    if not s.any():
+        return np.full(s.shape, float(np.hypot(*s.shape)), dtype=np.float32)
+    zero_at_white = (s == 0).astype(np.uint8)
+    return cv2.distanceTransform(zero_at_white, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+def chamfer(s1: NDArray, s2: NDArray) -> float:
+    """Symmetric chamfer distance Σ(s1·DT(s2) + s2·DT(s1)) in px (paper eq. chamfer-distance).
+
+    Two empty images are 0 apart; an empty against a non-empty one costs the image diagonal for
+    each white pixel (see module docstring).
+    """
+    b1, b2 = np.asarray(s1) > 0, np.asarray(s2) > 0
+    if b1.shape != b2.shape:
+        raise ValueError(f"chamfer: images differ in shape {b1.shape} vs {b2.shape}")
+    return float(
+        (b1 * distance_to_white(b2)).sum(dtype=np.float64)
+        + (b2 * distance_to_white(b1)).sum(dtype=np.float64)
+    )
+
+
+def chamfer_batch(s1: NDArray, s2: NDArray) -> NDArray[np.float64]:
+    """`chamfer` over leading batch dimensions (..., H, W)."""
+    a, b = np.asarray(s1), np.asarray(s2)
+    a, b = np.broadcast_arrays(a, b)
+    flat_a, flat_b = a.reshape(-1, *a.shape[-2:]), b.reshape(-1, *b.shape[-2:])
+    out = np.array([chamfer(x, y) for x, y in zip(flat_a, flat_b, strict=True)])
+    return out.reshape(a.shape[:-2])
+
+
+def blur(s: NDArray, c_blur: float = paper.C_blur) -> NDArray[np.float32]:
+    """Paper eq. (blur): s' = 1 − tanh(C_blur · DT(1 − s)): 1 on the object, decaying away."""
+    s = np.asarray(s)
+    if not s.any():
+        return np.zeros(s.shape, dtype=np.float32)
+    return (1.0 - np.tanh(c_blur * distance_to_white(s))).astype(np.float32)
+
+
+def blur_batch(s: NDArray, c_blur: float = paper.C_blur) -> NDArray[np.float32]:
+    s = np.asarray(s)
+    flat = s.reshape(-1, *s.shape[-2:])
+    return np.stack([blur(x, c_blur) for x in flat]).reshape(s.shape).astype(np.float32)
+
+
+def mirror(img: NDArray) -> NDArray:
+    """Mirror left↔right (x → −x); pair it with θ → −θ (see `toolstudio.geometry`)."""
+    return np.ascontiguousarray(np.asarray(img)[..., ::-1])
+
+
+def centroid_px(s: NDArray) -> tuple[float, float] | None:
+    """(col, row) centre of the white pixels in continuous pixel coordinates, None if empty."""
+    rows, cols = np.nonzero(np.asarray(s))
+    if rows.size == 0:
+        return None
+    return float(cols.mean() + 0.5), float(rows.mean() + 0.5)
+
+
+# --- segmentation -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ColorThresholds:
+    """HSV thresholds (OpenCV ranges: H 0..179) of the colour extraction; calibrated on a real rig.
+
+    Red wraps around hue 0, hence two hue bands. The wire is silver: low saturation, high value.
+    """
+
+    red_low_1: tuple[int, int, int] = (0, 100, 60)
+    red_high_1: tuple[int, int, int] = (10, 255, 255)
+    red_low_2: tuple[int, int, int] = (170, 100, 60)
+    red_high_2: tuple[int, int, int] = (179, 255, 255)
+    wire_max_saturation: int = 60
+    wire_min_value: int = 140
+
+    def object_mask(self, hsv: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        a = cv2.inRange(hsv, self.red_low_1, self.red_high_1)
+        b = cv2.inRange(hsv, self.red_low_2, self.red_high_2)
+        return cv2.bitwise_or(a, b)
+
+    def wire_mask(self, hsv: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        low = (0, 0, self.wire_min_value)
+        high = (179, self.wire_max_saturation, 255)
+        return cv2.bitwise_and(cv2.inRange(hsv, low, high), cv2.bitwise_not(self.object_mask(hsv)))
+
+
+DEFAULT_THRESHOLDS = ColorThresholds()
+
+
+def crop_transform(camera_from_world: NDArray, region: ImageFrame) -> NDArray[np.float64]:
+    """Homography taking a camera pixel to a pixel of `region` (OpenCV: integer = pixel centre)."""
+    (x0, x1), (y0, y1) = region.x_range, region.y_range
+    px, py = (x1 - x0) / region.size, (y1 - y0) / region.size
+    world_from_crop = np.array([[px, 0, x0 + px / 2], [0, -py, y1 - py / 2], [0, 0, 1.0]])
+    camera_from_crop = np.asarray(camera_from_world) @ world_from_crop
+    return np.linalg.inv(camera_from_crop)
+
+
+def crop(frame_rgb: NDArray[np.uint8], camera_from_world: NDArray, region: ImageFrame) -> NDArray:
+    """Step "Crop": the metric `region` of the table, rectified, at region.size² pixels."""
+    m = crop_transform(camera_from_world, region)
+    return cv2.warpPerspective(
+        frame_rgb, m, (region.size, region.size), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0)
+    )
+
+
+def clean_and_resize(mask: NDArray[np.uint8], size: int, coverage: float, kernel: int) -> Image:
+    """Steps "Closing", "Opening" and "Resize": a supersampled 0/255 mask → size² 0/1 image.
+
+    INTER_AREA averages, then a coverage threshold decides: thin wires survive where
+    nearest-neighbour resizing would drop them.
+    """
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
+    small = cv2.resize(mask, (size, size), interpolation=cv2.INTER_AREA)
+    return (small >= coverage * 255).astype(np.uint8)
+
+
+def segment(
+    frame_rgb: NDArray[np.uint8],
+    camera_from_world: NDArray,
+    region: ImageFrame,
+    kind: str,
+    cam: CameraConfig,
+    thresholds: ColorThresholds = DEFAULT_THRESHOLDS,
+) -> Image:
+    """Crop → colour extraction → closing → opening → resize (paper, "Detailed Implementation").
+
+    `kind` is "object" (the task image s) or "wire" (the tool image t). The simulated and the
+    real camera both end here; only where the frame comes from differs.
+    """
+    if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
+        raise ValueError(f"segment: expected an H×W×3 uint8 RGB frame, got {frame_rgb.shape}")
+    big = region.scaled(cam.supersample)
+    rgb = crop(frame_rgb, camera_from_world, big)
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    if kind == "object":
+        mask, coverage = thresholds.object_mask(hsv), cam.task_coverage
+    elif kind == "wire":
+        mask, coverage = thresholds.wire_mask(hsv), cam.tool_coverage
+    else:
+        raise ValueError(f"segment: kind must be 'object' or 'wire', not {kind!r}")
+    return clean_and_resize(mask, region.size, coverage, cam.morph_kernel)
+
+
+def project_points(camera_from_world: NDArray, xy: NDArray) -> NDArray[np.float64]:
+    return apply_homography(camera_from_world, xy)

@@ -1,0 +1,157 @@
+"""Task layouts (TOML files in `layouts/`): where the object is and where it should go.
+
+```toml
+name = "reach-far"
+[[task]]
+name = "a"
+start  = [0.10, 0.40]   # object centre, metres, arm base frame
+target = [0.00, 0.28]
+```
+Several `[[task]]` make a multi-task layout (one shared tool, one trajectory per task). An
+optional `[rig]` table overrides the default rig. Mistakes are refused with a message naming the
+key and the fix, before anything expensive runs.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toolstudio.collision import clearance
+from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
+from toolstudio.geometry import task_frame
+
+
+class LayoutError(ConfigError):
+    """A layout that cannot be optimised as written."""
+
+
+_TASK_KEYS = {"name", "start", "target"}
+_LAYOUT_KEYS = {"name", "task", "rig", "description"}
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    start: tuple[float, float]
+    target: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Layout:
+    name: str
+    tasks: tuple[Task, ...]
+    rig: RigConfig = field(default_factory=RigConfig)
+    description: str = ""
+
+    @classmethod
+    def load(cls, path: str | Path, rig: RigConfig | None = None) -> Layout:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError as exc:
+            raise LayoutError(
+                f"layout {path} does not exist (shipped ones are in layouts/)"
+            ) from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise LayoutError(f"layout {path} is not valid TOML: {exc}") from exc
+        return cls.from_dict(data, rig, where=str(path))
+
+    @classmethod
+    def from_dict(
+        cls, data: dict[str, Any], rig: RigConfig | None = None, where: str = "layout"
+    ) -> Layout:
+        unknown = sorted(set(data) - _LAYOUT_KEYS)
+        if unknown:
+            raise LayoutError(
+                f"{where}: unknown key(s) {', '.join(unknown)}; a layout has "
+                f"{', '.join(sorted(_LAYOUT_KEYS))}"
+            )
+        if "rig" in data:
+            rig = RigConfig.from_dict(data["rig"])
+        rig = rig or DEFAULT_RIG
+        raw_tasks = data.get("task", [])
+        if not raw_tasks:
+            raise LayoutError(
+                f"{where}: no [[task]]; add one with name, start = [x, y], target = [x, y]"
+            )
+        tasks = []
+        for i, t in enumerate(raw_tasks):
+            tw = f"{where}: task {i + 1}"
+            unknown = sorted(set(t) - _TASK_KEYS)
+            if unknown:
+                raise LayoutError(
+                    f"{tw}: unknown key(s) {', '.join(unknown)}; a task has name, start, target"
+                )
+            for key in ("start", "target"):
+                if key not in t:
+                    raise LayoutError(f"{tw}: missing '{key} = [x, y]' (object centre in metres)")
+                if not (isinstance(t[key], list) and len(t[key]) == 2):
+                    raise LayoutError(f"{tw}: '{key}' must be [x, y] in metres, got {t[key]!r}")
+            tasks.append(
+                Task(
+                    str(t.get("name", chr(ord("a") + i))),
+                    (float(t["start"][0]), float(t["start"][1])),
+                    (float(t["target"][0]), float(t["target"][1])),
+                )
+            )
+        layout = cls(
+            str(data.get("name", Path(where).stem)),
+            tuple(tasks),
+            rig,
+            str(data.get("description", "")),
+        )
+        layout.validate(where)
+        return layout
+
+    def validate(self, where: str = "layout") -> None:
+        names = [t.name for t in self.tasks]
+        if len(set(names)) != len(names):
+            raise LayoutError(f"{where}: task names must be unique, got {names}")
+        frame = task_frame(self.rig)
+        r = self.rig.object.radius
+        zero = np.zeros(self.rig.arm.n_joints)
+        for t in self.tasks:
+            for key in ("start", "target"):
+                xy = getattr(t, key)
+                if not frame.contains(xy, margin=r):
+                    raise LayoutError(
+                        f"{where}: task '{t.name}' {key} {list(xy)} is outside the workspace "
+                        f"x {list(frame.x_range)}, y {list(frame.y_range)} (keep the object "
+                        f"{r * 1000:.0f} mm inside the edges)"
+                    )
+                if clearance(self.rig, None, zero, xy) < 0:
+                    raise LayoutError(
+                        f"{where}: task '{t.name}' {key} {list(xy)} overlaps the arm at θ = 0; "
+                        "move it away from the arm's links"
+                    )
+
+    def to_toml(self) -> str:
+        lines = [f'name = "{self.name}"']
+        if self.description:
+            lines.append(f'description = "{self.description}"')
+        for t in self.tasks:
+            lines += [
+                "",
+                "[[task]]",
+                f'name = "{t.name}"',
+                f"start = [{t.start[0]:.4f}, {t.start[1]:.4f}]",
+                f"target = [{t.target[0]:.4f}, {t.target[1]:.4f}]",
+            ]
+        return "\n".join(lines) + "\n"
+
+
+def layout_to_dict(layout: Layout) -> dict[str, Any]:
+    """The TOML structure of a layout (rig included), as stored inside result.json."""
+    return {
+        "name": layout.name,
+        "description": layout.description,
+        "task": [
+            {"name": t.name, "start": list(t.start), "target": list(t.target)} for t in layout.tasks
+        ],
+        "rig": layout.rig.to_dict(),
+    }

@@ -1,0 +1,42 @@
+"""What the optimiser hands to its per-iteration callback (studio, Rerun recording, tests).
+
+The callback receives the whole batch so a viewer can show candidates, not only the best; the
+arrays are the optimiser's own (no copies are made for a callback nobody registered), so a
+callback that keeps them must copy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass
+class Best:
+    """The candidate with the lowest L seen so far (over all iterations and batch members)."""
+
+    loss: float
+    iteration: int
+    index: int  # batch member
+    tool: NDArray[np.uint8]  # (64, 64)
+    u: NDArray[np.float64]  # (n_tasks, 2n): θ_start then θ_end per task [rad]
+    prediction: NDArray[np.float32]  # (n_tasks, 64, 64) predicted task images
+
+
+@dataclass
+class IterationState:
+    iteration: int  # 0 = the initial values, then 1..C_iter
+    iterations: int  # C_iter of this run
+    tools: NDArray[np.uint8]  # (B, 64, 64) candidate tool images
+    u: NDArray[np.float64]  # (B, n_tasks, 2n) candidate trajectories [rad]
+    losses: NDArray[np.float64]  # (B,) L summed over tasks (plus any penalty of the variant)
+    predictions: NDArray[np.float32]  # (B, n_tasks, 64, 64)
+    best: Best
+    task_names: tuple[str, ...] = ()
+
+
+# Returning True from the callback asks the optimiser to stop after this iteration.
+IterationCallback = Callable[[IterationState], bool | None]

@@ -1,0 +1,162 @@
+"""What every rig offers, simulated or real: an arm, a camera, and the paper's images.
+
+Collection, optimisation, execution and the studio talk only to these interfaces, so the pymunk
+simulator and the Dynamixel + RealSense rig are interchangeable. The images themselves are always
+made by `toolstudio.imaging.segment` from a camera frame: only where the frame comes from differs.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from toolstudio.config import RigConfig
+from toolstudio.geometry import task_frame, tool_frame_in_world_at_zero, within_limits
+from toolstudio.imaging import DEFAULT_THRESHOLDS, ColorThresholds, Image, segment
+from toolstudio.wire import Wire
+
+FrameCallback = Callable[[NDArray[np.float64]], None]
+
+
+class JointLimitError(ValueError):
+    """A joint command outside the limits; it is refused before it reaches any motor."""
+
+
+class Arm(ABC):
+    """A planar arm that moves at constant joint velocity (the paper's trajectory model)."""
+
+    rig: RigConfig
+
+    @abstractmethod
+    def angles(self) -> NDArray[np.float64]:
+        """Present joint angles [rad]."""
+
+    @abstractmethod
+    def _move(self, theta_end: NDArray[np.float64], on_frame: FrameCallback | None) -> None:
+        """Move from the present angles to θ_end; call on_frame(θ) at every camera frame."""
+
+    def move(self, theta_end: ArrayLike, on_frame: FrameCallback | None = None) -> None:
+        """Both joints start together and arrive together, at constant velocity.
+
+        A goal outside the joint limits raises JointLimitError: never clamped, never sent.
+        """
+        theta_end = np.asarray(theta_end, dtype=float)
+        check_limits(self.rig, theta_end)
+        self._move(theta_end, on_frame)
+
+    def close(self) -> None:  # noqa: B027 - optional hook for arms with resources
+        """Release the hardware (torque off, port closed)."""
+
+
+class Camera(ABC):
+    """A top-down colour camera; `camera_from_world` maps table metres to its pixels."""
+
+    camera_from_world: NDArray[np.float64]
+    thresholds: ColorThresholds = DEFAULT_THRESHOLDS
+
+    @abstractmethod
+    def read(self) -> NDArray[np.uint8]:
+        """The latest H×W×3 RGB frame."""
+
+    def close(self) -> None:  # noqa: B027
+        """Stop streaming."""
+
+
+def check_limits(rig: RigConfig, theta: ArrayLike) -> None:
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape != (rig.arm.n_joints,):
+        raise JointLimitError(f"expected {rig.arm.n_joints} joint angles, got shape {theta.shape}")
+    if not np.all(np.isfinite(theta)) or not within_limits(rig, theta):
+        lo, hi = np.degrees(rig.arm.theta_min), np.degrees(rig.arm.theta_max)
+        raise JointLimitError(
+            f"joint command {np.degrees(theta).round(2).tolist()}° is outside the limits "
+            f"{lo.round(1).tolist()}°..{hi.round(1).tolist()}°; it was refused and not sent"
+        )
+
+
+@dataclass
+class MoveRecord:
+    """Joint angles and task images at every frame of one move (the paper keeps all frames)."""
+
+    thetas: list[NDArray[np.float64]] = field(default_factory=list)
+    images: list[Image] = field(default_factory=list)
+    events: list[str] = field(default_factory=list)
+
+
+class Rig(ABC):
+    """An arm + camera + the person (or simulator) who attaches tools and places objects."""
+
+    config: RigConfig
+    arm: Arm
+    camera: Camera
+
+    @abstractmethod
+    def attach_tool(self, wire: Wire | None) -> None:
+        """(a) Attach a tool (the simulator builds it; on a real rig a person is asked to)."""
+
+    @abstractmethod
+    def place_object(self, xy: ArrayLike) -> list[str]:
+        """(d) Put the object at xy; returns events (e.g. 'overlap') instead of hiding them."""
+
+    @abstractmethod
+    def object_position(self) -> NDArray[np.float64] | None:
+        """Where the object is, if this rig knows (the simulator does; a real one estimates)."""
+
+    def move(self, theta_end: ArrayLike, record: bool = False) -> MoveRecord:
+        """Move at constant joint velocity; with `record`, keep θ and s at every frame."""
+        rec = MoveRecord()
+        if record:
+            rec.thetas.append(self.arm.angles())
+            rec.images.append(self.task_image())
+
+            def on_frame(theta: NDArray[np.float64]) -> None:
+                rec.thetas.append(np.array(theta, dtype=float))
+                rec.images.append(self.task_image())
+
+            self.arm.move(theta_end, on_frame)
+        else:
+            self.arm.move(theta_end)
+        rec.events.extend(self.take_events())
+        return rec
+
+    def take_events(self) -> list[str]:
+        """Pathological events since the last call (pinched or ejected objects, ...)."""
+        return []
+
+    def task_image(self) -> Image:
+        """s: the object's binary image (the arm and the wire are background)."""
+        return segment(
+            self.camera.read(),
+            self.camera.camera_from_world,
+            task_frame(self.config),
+            "object",
+            self.config.camera,
+            self.camera.thresholds,
+        )
+
+    def tool_image(self) -> Image:
+        """(b) t: the wire's binary image, taken at θ = 0 where the tool frame is axis-aligned."""
+        if not np.allclose(self.arm.angles(), 0.0, atol=np.radians(0.5)):
+            raise RuntimeError("tool_image needs the arm at θ = 0; call rig.move(0) first")
+        return segment(
+            self.camera.read(),
+            self.camera.camera_from_world,
+            tool_frame_in_world_at_zero(self.config),
+            "wire",
+            self.config.camera,
+            self.camera.thresholds,
+        )
+
+    def close(self) -> None:
+        self.arm.close()
+        self.camera.close()
+
+    def __enter__(self) -> Rig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

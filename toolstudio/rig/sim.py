@@ -1,0 +1,295 @@
+"""The simulated rig: a pymunk world that looks to the rest of the code like the real arm + camera.
+
+Physics choices and their reasons are in `shared/notes/pymunk.md`: no gravity (top-down), a tiny
+collision slop (the default is 10 cm in SI units), kinematic links moved by setting velocities so
+they reach the interpolated pose at the end of each sub-step, and Coulomb table friction as a
+pivot + gear joint with `max_bias = 0`. The object is rebuilt on every placement so cached
+contacts never leak from one sample into the next, which keeps runs bit-identical for a seed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import cv2
+import numpy as np
+import pymunk
+from numpy.typing import ArrayLike, NDArray
+
+from toolstudio.collision import clearance
+from toolstudio.config import RigConfig
+from toolstudio.geometry import camera_homography, joint_positions, tool_to_world, within_limits
+from toolstudio.imaging import Image
+from toolstudio.rig.base import Arm, Camera, FrameCallback, Rig
+from toolstudio.wire import Wire
+
+# Colours of the simulated camera (RGB): a black sheet, a dark arm (background for the
+# segmentation), a silver wire and a red object, as on the paper's rig.
+BACKGROUND_RGB = (12, 12, 14)
+ARM_RGB = (45, 55, 95)
+WIRE_RGB = (205, 205, 210)
+OBJECT_RGB = (205, 35, 30)
+
+_LINK1, _LINK2, _OBJECT = 1, 2, 3
+
+
+class SimWorld:
+    """The pymunk space with two kinematic arm bodies and one dynamic object."""
+
+    def __init__(self, rig: RigConfig) -> None:
+        self.rig = rig
+        if rig.arm.n_joints != 2:
+            raise ValueError("the pymunk rig simulates a 2-joint arm (rig.arm.link_lengths)")
+        self.space = pymunk.Space()
+        self.space.gravity = (0.0, 0.0)
+        self.space.iterations = rig.sim.iterations
+        self.space.collision_slop = rig.sim.collision_slop
+        self.theta = np.zeros(2)
+        self.bodies = [pymunk.Body(body_type=pymunk.Body.KINEMATIC) for _ in range(2)]
+        l1, l2 = rig.arm.link_lengths
+        self._link_shapes = [
+            pymunk.Segment(self.bodies[0], (0, 0), (0, l1), rig.arm.link_radius),
+            pymunk.Segment(self.bodies[1], (0, 0), (0, l2), rig.arm.link_radius),
+        ]
+        for body, shape, kind in zip(self.bodies, self._link_shapes, (_LINK1, _LINK2), strict=True):
+            shape.friction, shape.elasticity = 1.0, 0.0
+            shape.collision_type = kind
+            self.space.add(body, shape)
+        self.wire: Wire | None = None
+        self._wire_shapes: list[pymunk.Segment] = []
+        self.object: pymunk.Body | None = None
+        self._object_parts: list = []
+        self.events: list[str] = []
+        self._set_pose(self.theta)
+
+    # -- arm -------------------------------------------------------------------------------------
+    def _body_poses(self, theta: NDArray) -> list[tuple[tuple[float, float], float]]:
+        joints = joint_positions(self.rig, theta)
+        return [
+            ((float(joints[0, 0]), float(joints[0, 1])), float(theta[0])),
+            ((float(joints[1, 0]), float(joints[1, 1])), float(theta[0] + theta[1])),
+        ]
+
+    def _set_pose(self, theta: NDArray) -> None:
+        for body, (pos, angle) in zip(self.bodies, self._body_poses(theta), strict=True):
+            body.position, body.angle = pos, angle
+            body.velocity, body.angular_velocity = (0.0, 0.0), 0.0
+            self.space.reindex_shapes_for_body(body)
+        self.theta = np.array(theta, dtype=float)
+
+    def attach_wire(self, wire: Wire | None) -> None:
+        for shape in self._wire_shapes:
+            self.space.remove(shape)
+        self._wire_shapes = []
+        self.wire = wire
+        if wire is None:
+            return
+        wire.check_fits(self.rig)
+        l2 = self.rig.arm.link_lengths[1]
+        pts = wire.points + np.array([0.0, l2])
+        r = self.rig.tool.wire_diameter / 2
+        for a, b in itertools.pairwise(pts):
+            seg = pymunk.Segment(self.bodies[1], tuple(a), tuple(b), r)
+            seg.friction, seg.elasticity = 1.0, 0.0
+            seg.collision_type = _LINK2
+            self._wire_shapes.append(seg)
+        self.space.add(*self._wire_shapes)
+
+    def move(self, theta_end: NDArray, on_frame: FrameCallback | None = None) -> None:
+        """Constant joint velocity θ → θ_end in `frames_per_move` frames of exact poses."""
+        cfg = self.rig.sim
+        start = self.theta.copy()
+        delta = np.asarray(theta_end, dtype=float) - start
+        duration = float(np.max(np.abs(delta))) / self.rig.arm.joint_speed
+        if duration <= 0:
+            return
+        n_frames = cfg.frames_per_move
+        frame_dt = duration / n_frames
+        substeps = max(1, math.ceil(frame_dt / cfg.dt))
+        dt = frame_dt / substeps
+        total = n_frames * substeps
+        ks = np.arange(total + 1)
+        thetas = start + delta * (ks / total)[:, None]
+        joints = joint_positions(self.rig, thetas)  # all sub-step poses at once: cheap per step
+        pos = [joints[:, 0, :].tolist(), joints[:, 1, :].tolist()]
+        ang = [thetas[:, 0].tolist(), thetas.sum(axis=1).tolist()]
+        bodies = self.bodies
+        step = self.space.step
+        for k in range(1, total + 1):
+            for i in (0, 1):
+                p0, p1 = pos[i][k - 1], pos[i][k]
+                bodies[i].velocity = ((p1[0] - p0[0]) / dt, (p1[1] - p0[1]) / dt)
+                bodies[i].angular_velocity = (ang[i][k] - ang[i][k - 1]) / dt
+            step(dt)
+            if k % substeps == 0:
+                self._set_pose(thetas[k])
+                self._check_object()
+                if on_frame is not None:
+                    on_frame(thetas[k].copy())
+        self._set_pose(np.asarray(theta_end, dtype=float))
+
+    # -- object ----------------------------------------------------------------------------------
+    def remove_object(self) -> None:
+        if self._object_parts:
+            self.space.remove(*self._object_parts)
+        self._object_parts, self.object = [], None
+
+    def place_object(self, xy: ArrayLike, mu_scale: float = 1.0) -> list[str]:
+        """Rebuild the object at xy; reports 'overlap' when the arm or wire is already there."""
+        self.remove_object()
+        oc = self.rig.object
+        events = []
+        if clearance(self.rig, self.wire, self.theta, xy) < 0:
+            events.append("overlap")
+        moment = pymunk.moment_for_circle(oc.mass, 0, oc.radius)
+        body = pymunk.Body(oc.mass, moment)
+        body.position = (float(xy[0]), float(xy[1]))
+        shape = pymunk.Circle(body, oc.radius)
+        shape.friction, shape.elasticity = oc.contact_mu * mu_scale, 0.0
+        shape.collision_type = _OBJECT
+        normal = oc.table_mu * mu_scale * oc.mass * oc.gravity
+        pivot = pymunk.PivotJoint(self.space.static_body, body, (0, 0), (0, 0))
+        pivot.max_bias, pivot.max_force = 0.0, normal
+        gear = pymunk.GearJoint(self.space.static_body, body, 0.0, 1.0)
+        gear.max_bias, gear.max_force = 0.0, 2.0 / 3.0 * normal * oc.radius
+        self._object_parts = [body, shape, pivot, gear]
+        self.space.add(*self._object_parts)
+        self.object = body
+        self.events.extend(events)
+        return events
+
+    def object_position(self) -> NDArray[np.float64] | None:
+        if self.object is None:
+            return None
+        return np.array([self.object.position.x, self.object.position.y])
+
+    def _check_object(self) -> None:
+        if self.object is None:
+            return
+        if self.object.velocity.length > self.rig.sim.pinch_speed:
+            self._event("ejected")
+        touching: set[int] = set()
+
+        def collect(arbiter: pymunk.Arbiter) -> None:
+            for s in arbiter.shapes:
+                touching.add(s.collision_type)
+
+        self.object.each_arbiter(collect)
+        if _LINK1 in touching and _LINK2 in touching:
+            self._event("pinched")
+
+    def _event(self, name: str) -> None:
+        if name not in self.events:
+            self.events.append(name)
+
+
+class SimArm(Arm):
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+        self.rig = world.rig
+
+    def angles(self) -> NDArray[np.float64]:
+        return self.world.theta.copy()
+
+    def _move(self, theta_end: NDArray[np.float64], on_frame: FrameCallback | None) -> None:
+        self.world.move(theta_end, on_frame)
+
+
+class SimCamera(Camera):
+    """Renders the world top-down like the D435 view: black sheet, dark arm, silver wire, red object."""
+
+    def __init__(self, world: SimWorld, seed: int | None = None) -> None:
+        self.world = world
+        self.rig = world.rig
+        self.camera_from_world = camera_homography(world.rig)
+        self._rng = np.random.default_rng(seed)
+        cam = world.rig.camera
+        self._px_per_m = cam.width / (cam.view_x[1] - cam.view_x[0])
+        self._blank = np.empty((cam.height, cam.width, 3), np.uint8)
+        self._blank[:] = BACKGROUND_RGB
+
+    def _to_px(self, xy: NDArray) -> NDArray[np.int32]:
+        uv = xy @ self.camera_from_world[:2, :2].T + self.camera_from_world[:2, 2]
+        return np.round(uv * 16).astype(np.int32)  # 4 bits of sub-pixel precision
+
+    def read(self) -> NDArray[np.uint8]:
+        w, rig = self.world, self.rig
+        frame = self._blank.copy()
+        joints = joint_positions(rig, w.theta)
+        link_px = max(1, round(2 * rig.arm.link_radius * self._px_per_m))
+        cv2.polylines(frame, [self._to_px(joints)], False, ARM_RGB, link_px, cv2.LINE_AA, 4)
+        if w.wire is not None:
+            pts = tool_to_world(rig, w.theta, w.wire.points)
+            wire_px = max(1, round(rig.tool.wire_diameter * self._px_per_m))
+            cv2.polylines(frame, [self._to_px(pts)], False, WIRE_RGB, wire_px, cv2.LINE_AA, 4)
+        pos = w.object_position()
+        if pos is not None:
+            centre = tuple(int(v) for v in self._to_px(pos))
+            radius = round(rig.object.radius * self._px_per_m * 16)
+            cv2.circle(frame, centre, radius, OBJECT_RGB, -1, cv2.LINE_AA, 4)
+        sigma = rig.camera.noise_sigma
+        if sigma > 0:
+            noise = self._rng.normal(0.0, sigma, frame.shape)
+            frame = np.clip(frame + noise, 0, 255).astype(np.uint8)
+        return frame
+
+
+class SimRig(Rig):
+    """The default backend: no hardware, same interfaces, deterministic for a seed."""
+
+    def __init__(self, config: RigConfig, seed: int | None = None) -> None:
+        self.config = config
+        self.world = SimWorld(config)
+        self.arm = SimArm(self.world)
+        self.camera = SimCamera(self.world, seed)
+        self._cache_key: tuple[float, float] | None = None
+        self._cache_image: Image | None = None
+
+    def attach_tool(self, wire: Wire | None) -> None:
+        self.world.attach_wire(wire)
+
+    def place_object(self, xy: ArrayLike, mu_scale: float = 1.0) -> list[str]:
+        return self.world.place_object(np.asarray(xy, dtype=float), mu_scale)
+
+    def remove_object(self) -> None:
+        self.world.remove_object()
+
+    def object_position(self) -> NDArray[np.float64] | None:
+        return self.world.object_position()
+
+    def teleport(self, theta: ArrayLike) -> None:
+        """Set the arm pose without sweeping through the world (a move with no object present)."""
+        theta = np.asarray(theta, dtype=float)
+        if not within_limits(self.config, theta):
+            raise ValueError(f"teleport outside joint limits: {np.degrees(theta)}")
+        self.world._set_pose(theta)
+
+    def take_events(self) -> list[str]:
+        events, self.world.events = self.world.events, []
+        return events
+
+    def task_image(self) -> Image:
+        """As on any rig (render + segment), memoised on the object pose when there is no noise.
+
+        The arm and wire are background in s, so with a noiseless camera the image is a pure
+        function of where the object is; a stationary object (most frames) costs nothing.
+        """
+        if self.config.camera.noise_sigma > 0:
+            return super().task_image()
+        pos = self.world.object_position()
+        key = None if pos is None else (float(pos[0]), float(pos[1]))
+        if self._cache_key != key or self._cache_image is None:
+            self._cache_image = super().task_image()
+            self._cache_key = key
+        return self._cache_image.copy()
+
+
+def render_object_image(rig: RigConfig, xy: ArrayLike) -> Image:
+    """The task image s of the object alone at xy, through the simulated camera and segmentation.
+
+    Layout poses become s_current / s_target this way, so they look exactly like collected data.
+    """
+    sim = SimRig(rig)
+    sim.place_object(np.asarray(xy, dtype=float))
+    return sim.task_image()

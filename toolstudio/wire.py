@@ -1,0 +1,237 @@
+"""Wire tools: one-stroke polylines in the tool frame, their raster, and random tool families.
+
+A tool is a bent steel wire starting at the mount (tool-frame origin, link-2 tip). The polyline is
+the source of truth: the simulator collides with it, fabrication bends it, and the tool image is
+its raster through the same cleaning and resizing as a camera frame, so a 3 mm wire never
+vanishes at 64×64.
+
+Random tools decide what Tool-Net can learn. The paper used smooth cubic B-splines; with
+θ₂ ∈ ±45° the tip moves only ≈2 cm radially, so pushing outwards or pulling inwards needs hooks
+and angled blades that smooth splines rarely make. `FAMILY_MIX` therefore draws from families
+(straight, L, hook, S, zig-zag, free spline); its weights are the documented default mix.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import BSpline
+
+from toolstudio.config import RigConfig
+from toolstudio.geometry import mirror_points, tool_frame
+from toolstudio.imaging import Image, clean_and_resize
+
+
+class WireError(ValueError):
+    """A wire that cannot be a tool (empty, not at the mount, outside the tool frame, ...)."""
+
+
+@dataclass(frozen=True)
+class Wire:
+    """A one-stroke wire: points (N, 2) in the tool frame [m], points[0] at the mount."""
+
+    points: NDArray[np.float64]
+    family: str = "custom"
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+            raise WireError(f"a wire needs at least 2 points of (x, y); got shape {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise WireError("a wire has non-finite coordinates")
+        object.__setattr__(self, "points", pts)
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
+
+    def mirrored(self) -> Wire:
+        return Wire(mirror_points(self.points), self.family)
+
+    def resampled(self, spacing: float) -> Wire:
+        """Evenly spaced points (≤ `spacing` apart) along the same path."""
+        return Wire(resample_polyline(self.points, spacing), self.family)
+
+    def to_json(self) -> dict:
+        return {
+            "points": self.points.round(6).tolist(),
+            "length_m": self.length,
+            "family": self.family,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict) -> Wire:
+        if "points" not in data:
+            raise WireError("wire JSON has no 'points' (a list of [x, y] in metres, tool frame)")
+        return cls(np.asarray(data["points"], dtype=float), str(data.get("family", "custom")))
+
+    @classmethod
+    def load(cls, path: str | Path) -> Wire:
+        try:
+            return cls.from_json(json.loads(Path(path).read_text()))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise WireError(f"cannot read wire file {path}: {exc}") from exc
+
+    def check_fits(self, rig: RigConfig) -> None:
+        """Raise WireError unless the wire starts at the mount and stays in the tool frame."""
+        tc = rig.tool
+        if np.linalg.norm(self.points[0]) > tc.mount_radius:
+            raise WireError(
+                f"wire starts {np.linalg.norm(self.points[0]) * 1000:.1f} mm from the mount; "
+                f"it must start within {tc.mount_radius * 1000:.0f} mm of the tool-frame origin"
+            )
+        x, y = self.points[:, 0], self.points[:, 1]
+        if x.min() < tc.x_range[0] or x.max() > tc.x_range[1] or y.min() < tc.y_range[0] - 1e-9:
+            raise WireError("wire leaves the tool frame (x_t, y_t ranges of the rig's [tool])")
+        if y.max() > tc.y_range[1]:
+            raise WireError("wire leaves the tool frame beyond y_t max")
+
+
+def resample_polyline(points: ArrayLike, spacing: float) -> NDArray[np.float64]:
+    pts = np.asarray(points, dtype=float)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-12])
+    pts, seg = pts[keep], seg[seg > 1e-12]
+    if len(pts) < 2:
+        return np.repeat(pts[:1], 2, axis=0)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(1, math.ceil(s[-1] / spacing))
+    t = np.linspace(0.0, s[-1], n + 1)
+    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
+
+
+def rasterize(wire: Wire, rig: RigConfig) -> Image:
+    """The tool image t of a wire: drawn supersampled, then cleaned and resized as a camera crop."""
+    cam = rig.camera
+    frame = tool_frame(rig).scaled(cam.supersample)
+    px = frame.pixel_size[0]
+    thickness = max(1, round(rig.tool.wire_diameter / px))
+    colrow = frame.to_pixel(wire.points)
+    shift = 4  # sub-pixel precision of cv2 drawing
+    pts = np.round((colrow - 0.5) * (1 << shift)).astype(np.int32)
+    mask = np.zeros((frame.size, frame.size), np.uint8)
+    cv2.polylines(mask, [pts], False, 255, thickness, cv2.LINE_8, shift)
+    return clean_and_resize(mask, rig.tool.image_size, cam.tool_coverage, cam.morph_kernel)
+
+
+# --- random tool families -----------------------------------------------------------------------
+FAMILY_MIX: dict[str, float] = {
+    "spline": 0.30,  # the paper's: cubic B-spline through random control points
+    "straight": 0.10,
+    "L": 0.15,
+    "hook": 0.20,
+    "S": 0.15,
+    "zigzag": 0.10,
+}
+
+
+def _turtle(lengths: ArrayLike, turns: ArrayLike, heading: float) -> NDArray[np.float64]:
+    """Polyline from the mount: straight pieces with signed turns (rad, CCW) between them."""
+    pts = [np.zeros(2)]
+    h = heading
+    for i, seg in enumerate(np.asarray(lengths, dtype=float)):
+        if i > 0:
+            h += float(np.asarray(turns)[i - 1])
+        pts.append(pts[-1] + seg * np.array([-math.sin(h), math.cos(h)]))
+    return np.array(pts)
+
+
+def _split(rng: np.random.Generator, total: float, n: int, min_piece: float) -> NDArray:
+    w = rng.dirichlet(np.full(n, 2.0))
+    pieces = min_piece + w * max(total - n * min_piece, 0.0)
+    return pieces * total / pieces.sum()
+
+
+def _family_points(family: str, rng: np.random.Generator, length: float, rig: RigConfig) -> NDArray:
+    tc = rig.tool
+    max_turn = tc.max_bend_angle
+    sign = rng.choice([-1.0, 1.0])
+    heading = rng.uniform(-0.6, 0.6)
+    if family == "straight":
+        return _turtle([length], [], rng.uniform(-0.5, 0.5))
+    if family == "L":
+        lengths = _split(rng, length, 2, tc.min_straight)
+        return _turtle(lengths, [sign * rng.uniform(math.radians(50), math.radians(110))], heading)
+    if family == "hook":
+        shaft = rng.uniform(0.5, 0.8) * length
+        rest = length - shaft
+        if rng.random() < 0.5:  # J hook: one sharp bend back
+            return _turtle(
+                [shaft, rest], [sign * rng.uniform(math.radians(100), max_turn)], heading
+            )
+        a, b = _split(rng, rest, 2, tc.min_straight)  # square hook: two bends of ≈ 90°
+        turns = sign * rng.uniform(math.radians(70), math.radians(100), size=2)
+        return _turtle([shaft, a, b], turns, heading)
+    if family == "S":
+        lengths = _split(rng, length, 3, tc.min_straight)
+        t1 = rng.uniform(math.radians(40), math.radians(110))
+        return _turtle(lengths, [sign * t1, -sign * rng.uniform(0.7, 1.3) * t1], heading)
+    if family == "zigzag":
+        n = int(rng.integers(3, 6))
+        lengths = _split(rng, length, n, tc.min_straight)
+        turns = [
+            sign * (-1) ** i * rng.uniform(math.radians(40), math.radians(110))
+            for i in range(n - 1)
+        ]
+        return _turtle(lengths, turns, heading)
+    if family == "spline":
+        k = int(rng.integers(4, 7))
+        ctrl = np.zeros((k, 2))
+        ctrl[1:, 0] = rng.uniform(tc.x_range[0], tc.x_range[1], k - 1) * 0.6
+        ctrl[1:, 1] = rng.uniform(tc.y_range[0] + 0.02, tc.y_range[1], k - 1)
+        degree = 3
+        knots = np.concatenate(
+            [np.zeros(degree), np.linspace(0, 1, k - degree + 1), np.ones(degree)]
+        )
+        curve = BSpline(knots, ctrl, degree)(np.linspace(0, 1, 200))
+        curve -= curve[0]
+        seglen = np.linalg.norm(np.diff(curve, axis=0), axis=1).sum()
+        return curve * (length / max(seglen, 1e-9))
+    raise WireError(f"unknown tool family {family!r}; known: {', '.join(FAMILY_MIX)}")
+
+
+def random_wire(
+    rng: np.random.Generator,
+    rig: RigConfig,
+    family: str | None = None,
+    mix: dict[str, float] | None = None,
+    max_tries: int = 200,
+) -> Wire:
+    """A random tool of `family` (or drawn from `mix`), rescaled to a length in random_length.
+
+    Draws again until the wire fits the tool frame and stays ahead of the mount (y_t ≥ 0).
+    """
+    mix = mix or FAMILY_MIX
+    names = list(mix)
+    probs = np.array([mix[n] for n in names], dtype=float)
+    fam = family or str(rng.choice(names, p=probs / probs.sum()))
+    lo, hi = rig.tool.random_length
+    for _ in range(max_tries):
+        length = rng.uniform(lo, hi)
+        pts = _family_points(fam, rng, length, rig)
+        wire = Wire(resample_polyline(pts, 0.005) if fam != "spline" else pts, fam)
+        try:
+            wire.check_fits(rig)
+        except WireError:
+            continue
+        return Wire(_simplify_collinear(wire.points), fam)
+    raise WireError(f"could not draw a {fam!r} tool that fits the tool frame in {max_tries} tries")
+
+
+def _simplify_collinear(points: NDArray, tol: float = 1e-4) -> NDArray:
+    """Drop points that lie on the straight line of their neighbours (keeps bends exact)."""
+    keep = [0]
+    for i in range(1, len(points) - 1):
+        a, b, c = points[keep[-1]], points[i], points[i + 1]
+        ab, ac = b - a, c - a
+        cross = abs(ab[0] * ac[1] - ab[1] * ac[0]) / max(np.linalg.norm(ac), 1e-12)
+        if cross > tol:
+            keep.append(i)
+    keep.append(len(points) - 1)
+    return points[keep]
