@@ -116,6 +116,8 @@ class SimConfig:
     iterations: int = 10
     collision_slop: float = 2e-4
     pinch_speed: float = 1.0  # an object faster than this [m/s] was squeezed out: reported
+    max_step_travel: float = 0.002  # no arm or wire point moves more per physics step [m]
+    settle_time: float = 1.0  # after a move, at most this long [s] for the object to come to rest
 
 
 @dataclass(frozen=True)

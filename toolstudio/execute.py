@@ -103,7 +103,7 @@ def _trial(rig: SimRig, theta_start, theta_end, start, mu_scale, target) -> Tria
         s = rig.task_image()
         rig.take_events()
         return Trial(list(map(float, start)), chamfer(s, target), True, ["overlap"])
-    rig.move(theta_end)
+    events = rig.move(theta_end).events
     final = rig.object_position()
     s = rig.task_image()
-    return Trial(list(map(float, final)), chamfer(s, target), False, rig.take_events())
+    return Trial(list(map(float, final)), chamfer(s, target), False, events)

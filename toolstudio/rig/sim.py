@@ -61,7 +61,23 @@ class SimWorld:
         self.object: pymunk.Body | None = None
         self._object_parts: list = []
         self.events: list[str] = []
+        self._touching = {_LINK1: 0, _LINK2: 0}
+        for kind in (_LINK1, _LINK2):
+            self.space.on_collision(
+                _OBJECT, kind, begin=self._contact_begin, separate=self._contact_end
+            )
         self._set_pose(self.theta)
+
+    # Contacts with both arm bodies at once mean the object is squeezed between two infinitely
+    # heavy bodies: the solver then ejects it violently, which is no push worth learning from.
+    def _contact_begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: dict) -> None:
+        self._touching[arbiter.shapes[1].collision_type] += 1
+        if self._touching[_LINK1] and self._touching[_LINK2]:
+            self._event("pinched")
+
+    def _contact_end(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: dict) -> None:
+        kind = arbiter.shapes[1].collision_type
+        self._touching[kind] = max(0, self._touching[kind] - 1)
 
     # -- arm -------------------------------------------------------------------------------------
     def _body_poses(self, theta: NDArray) -> list[tuple[tuple[float, float], float]]:
@@ -106,7 +122,12 @@ class SimWorld:
             return
         n_frames = cfg.frames_per_move
         frame_dt = duration / n_frames
-        substeps = max(1, math.ceil(frame_dt / cfg.dt))
+        # Small enough that no point of the arm or wire travels more than max_step_travel per
+        # step: fast sweeps of long tools would otherwise tunnel through the object.
+        dt_max = min(
+            cfg.dt, cfg.max_step_travel / max(self._max_point_speed(delta / duration), 1e-9)
+        )
+        substeps = max(1, math.ceil(frame_dt / dt_max))
         dt = frame_dt / substeps
         total = n_frames * substeps
         ks = np.arange(total + 1)
@@ -128,12 +149,33 @@ class SimWorld:
                 if on_frame is not None:
                     on_frame(thetas[k].copy())
         self._set_pose(np.asarray(theta_end, dtype=float))
+        self.settle()
+
+    def _max_point_speed(self, omega: NDArray) -> float:
+        """Upper bound of the speed of any arm or wire point for joint velocities ω."""
+        l1, l2 = self.rig.arm.link_lengths
+        reach2 = l2 + (
+            float(np.max(np.linalg.norm(self.wire.points, axis=1))) if self.wire else 0.0
+        )
+        return abs(omega[0]) * (l1 + reach2) + abs(omega[1]) * reach2
+
+    def settle(self) -> None:
+        """Let the object come to rest after a move (quasi-static: s_end is taken at rest)."""
+        if self.object is None:
+            return
+        dt = self.rig.sim.dt
+        for _ in range(math.ceil(self.rig.sim.settle_time / dt)):
+            if self.object.velocity.length < 1e-4 and abs(self.object.angular_velocity) < 1e-3:
+                break
+            self.space.step(dt)
+            self._check_object()
 
     # -- object ----------------------------------------------------------------------------------
     def remove_object(self) -> None:
         if self._object_parts:
             self.space.remove(*self._object_parts)
         self._object_parts, self.object = [], None
+        self._touching = {_LINK1: 0, _LINK2: 0}
 
     def place_object(self, xy: ArrayLike, mu_scale: float = 1.0) -> list[str]:
         """Rebuild the object at xy; reports 'overlap' when the arm or wire is already there."""
@@ -169,15 +211,6 @@ class SimWorld:
             return
         if self.object.velocity.length > self.rig.sim.pinch_speed:
             self._event("ejected")
-        touching: set[int] = set()
-
-        def collect(arbiter: pymunk.Arbiter) -> None:
-            for s in arbiter.shapes:
-                touching.add(s.collision_type)
-
-        self.object.each_arbiter(collect)
-        if _LINK1 in touching and _LINK2 in touching:
-            self._event("pinched")
 
     def _event(self, name: str) -> None:
         if name not in self.events:

@@ -1,0 +1,102 @@
+"""Distances, blur, mirror and segmentation: the measurements everything else is judged by."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from toolstudio import paper
+from toolstudio.config import DEFAULT_RIG
+from toolstudio.geometry import task_frame
+from toolstudio.imaging import blur, centroid_px, chamfer, distance_to_white, mirror
+from toolstudio.rig.sim import SimRig
+
+
+def brute_distance_to_white(s: np.ndarray) -> np.ndarray:
+    rows, cols = np.nonzero(s)
+    r, c = np.mgrid[: s.shape[0], : s.shape[1]]
+    d = np.hypot(r[..., None] - rows, c[..., None] - cols)
+    return d.min(axis=-1)
+
+
+def brute_chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a * brute_distance_to_white(b)).sum() + (b * brute_distance_to_white(a)).sum())
+
+
+def test_two_single_pixels_five_apart_give_ten() -> None:
+    a = np.zeros((64, 64), np.uint8)
+    b = np.zeros((64, 64), np.uint8)
+    a[10, 10] = 1
+    b[10, 15] = 1
+    assert chamfer(a, b) == pytest.approx(10.0)
+    b[10, 15], b[13, 14] = 0, 1  # a 3-4-5 triangle
+    assert chamfer(a, b) == pytest.approx(10.0)
+
+
+def test_chamfer_matches_brute_force_on_random_images() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        a = (rng.random((32, 32)) < rng.uniform(0.005, 0.1)).astype(np.uint8)
+        b = (rng.random((32, 32)) < rng.uniform(0.005, 0.1)).astype(np.uint8)
+        a[rng.integers(32), rng.integers(32)] = 1
+        b[rng.integers(32), rng.integers(32)] = 1
+        assert chamfer(a, b) == pytest.approx(brute_chamfer(a, b), rel=1e-5)
+    assert chamfer(a, a) == 0.0
+
+
+def test_blur_matches_brute_force_and_is_one_on_the_object() -> None:
+    rng = np.random.default_rng(1)
+    s = (rng.random((32, 32)) < 0.02).astype(np.uint8)
+    s[5, 5] = 1
+    expected = 1.0 - np.tanh(paper.C_blur * brute_distance_to_white(s))
+    np.testing.assert_allclose(blur(s), expected, atol=1e-5)
+    assert np.all(blur(s)[s > 0] == 1.0)
+    assert blur(s, c_blur=1.0)[0, 31] < blur(s)[0, 31]  # larger C_blur blurs less
+
+
+def test_empty_images_have_defined_finite_results() -> None:
+    empty = np.zeros((64, 64), np.uint8)
+    one = empty.copy()
+    one[3, 4] = 1
+    assert chamfer(empty, empty) == 0.0
+    diag = np.hypot(64, 64)
+    assert chamfer(empty, one) == pytest.approx(diag)
+    assert np.all(np.isfinite(distance_to_white(empty)))
+    assert np.all(blur(empty) == 0.0)
+
+
+def test_mirror_flips_left_right() -> None:
+    s = np.zeros((4, 6), np.uint8)
+    s[1, 0] = 1
+    m = mirror(s)
+    assert m[1, 5] == 1 and m.sum() == 1
+    np.testing.assert_array_equal(mirror(m), s)
+
+
+@pytest.mark.parametrize("xy", [(0.0, 0.40), (-0.17, 0.31), (0.2, 0.12), (0.083, 0.452)])
+def test_segmented_object_lies_within_one_pixel_of_its_true_position(xy) -> None:
+    rig = SimRig(DEFAULT_RIG)
+    rig.teleport(np.radians([40.0, 40.0]) * (1 if xy[0] > 0 else -1))  # arm out of the way
+    assert rig.place_object(xy) == []
+    s = rig.task_image()
+    col, row = centroid_px(s)
+    true_col, true_row = task_frame(DEFAULT_RIG).to_pixel(xy)
+    assert abs(col - true_col) <= 1.0 and abs(row - true_row) <= 1.0
+    # the object is about its true size: π r² in pixels
+    r_px = DEFAULT_RIG.object.radius / task_frame(DEFAULT_RIG).pixel_size[0]
+    assert abs(s.sum() - np.pi * r_px**2) < 0.35 * np.pi * r_px**2
+
+
+def test_segmentation_ignores_arm_and_wire_and_survives_camera_noise() -> None:
+    from dataclasses import replace
+
+    from toolstudio.wire import Wire
+
+    noisy = replace(DEFAULT_RIG, camera=replace(DEFAULT_RIG.camera, noise_sigma=8.0))
+    rig = SimRig(noisy, seed=3)
+    rig.attach_tool(Wire(np.array([[0.0, 0.0], [0.0, 0.2]])))
+    assert rig.task_image().sum() == 0  # no object: arm and wire are background
+    rig.place_object((0.15, 0.45))
+    col, row = centroid_px(rig.task_image())
+    true_col, true_row = task_frame(noisy).to_pixel((0.15, 0.45))
+    assert abs(col - true_col) <= 1.0 and abs(row - true_row) <= 1.0

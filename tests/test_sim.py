@@ -1,0 +1,131 @@
+"""The pymunk rig: pushes, friction, tunnelling, determinism and reported pathologies."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from toolstudio.collision import clearance
+from toolstudio.config import DEFAULT_RIG, RigConfig
+from toolstudio.geometry import joint_positions
+from toolstudio.rig.base import JointLimitError
+from toolstudio.rig.sim import SimRig
+from toolstudio.wire import Wire
+
+STRAIGHT = Wire(np.array([[0.0, 0.0], [0.0, 0.2]]), "straight")
+
+
+def pushing_rig(rig_config: RigConfig = DEFAULT_RIG) -> SimRig:
+    rig = SimRig(rig_config)
+    rig.attach_tool(STRAIGHT)
+    rig.teleport(np.radians([-30.0, 0.0]))
+    return rig
+
+
+def test_a_sweep_pushes_the_object_and_it_stops_when_contact_ends() -> None:
+    rig = pushing_rig()
+    assert rig.place_object((0.0, 0.40)) == []
+    positions = []
+    rig.arm.move(
+        np.radians([10.0, 0.0]), on_frame=lambda th: positions.append(rig.object_position())
+    )
+    moved = np.linalg.norm(rig.object_position() - np.array([0.0, 0.40]))
+    assert moved > 0.05  # pushed along by the wire
+    # the move ends with the object at rest (table friction), and it stays there
+    assert rig.world.object.velocity.length < 1e-3
+    rest = rig.object_position()
+    for _ in range(60):
+        rig.world.space.step(1 / 120)
+    np.testing.assert_allclose(rig.object_position(), rest, atol=1e-4)
+    # it slid only a little after the last contact: v²/(2 μ g) for the last pusher speed
+    assert np.linalg.norm(rest - positions[-1]) < 0.01
+    assert rig.take_events() == []
+
+
+def test_an_untouched_object_does_not_move() -> None:
+    rig = pushing_rig()
+    rig.place_object((0.2, 0.1))
+    assert rig.move(np.radians([-45.0, -20.0])).events == []
+    np.testing.assert_allclose(rig.object_position(), [0.2, 0.1], atol=1e-9)
+
+
+@pytest.mark.parametrize("speed_factor", [1.0, 4.0])
+def test_no_tunnelling_at_the_fastest_joint_speed(speed_factor: float) -> None:
+    """The far end of the longest tool moves fastest: the object there must be pushed, never crossed."""
+    fast = replace(DEFAULT_RIG, arm=replace(DEFAULT_RIG.arm, joint_speed=0.5 * speed_factor))
+    rig = SimRig(fast)
+    long_wire = Wire(np.array([[0.0, 0.0], [0.0, 0.28]]))
+    rig.attach_tool(long_wire)
+    rig.teleport(np.radians([45.0, 45.0]))
+    # on the arc of the wire's far end, ahead of the sweep
+    theta_mid = np.radians([10.0, 10.0])
+    tip = joint_positions(fast, theta_mid)[-1]
+    direction = -np.array([-np.sin(theta_mid.sum()), np.cos(theta_mid.sum())])
+    xy = tip - 0.24 * direction
+    assert rig.place_object(xy) == []
+    worst = []
+
+    def check(theta: np.ndarray) -> None:
+        worst.append(clearance(fast, long_wire, theta, rig.object_position()))
+
+    rig.arm.move(np.radians([-45.0, -45.0]), on_frame=check)
+    assert np.linalg.norm(rig.object_position() - xy) > 0.05
+    assert min(worst) > -0.004  # never deeper than a few mm into the wire
+
+
+def run_once(seed_xy: tuple[float, float]) -> np.ndarray:
+    rig = pushing_rig()
+    rig.place_object(seed_xy)
+    rig.move(np.radians([20.0, 15.0]))
+    return rig.object_position()
+
+
+def test_runs_are_bit_identical() -> None:
+    a = run_once((0.02, 0.41))
+    b = run_once((0.02, 0.41))
+    assert np.array_equal(a, b)
+    # and a rig reused after other work gives the same answer (object rebuilt on placement)
+    rig = pushing_rig()
+    rig.place_object((0.1, 0.3))
+    rig.move(np.radians([-45.0, 30.0]))
+    rig.teleport(np.radians([-30.0, 0.0]))
+    rig.place_object((0.02, 0.41))
+    rig.move(np.radians([20.0, 15.0]))
+    assert np.array_equal(rig.object_position(), a)
+
+
+def test_overlap_at_placement_is_reported() -> None:
+    rig = pushing_rig()
+    on_wire = joint_positions(DEFAULT_RIG, np.radians([-30.0, 0.0]))[-1] + np.array([0.05, 0.09])
+    assert rig.place_object(on_wire) == ["overlap"]
+    assert rig.place_object((0.2, 0.1)) == []
+
+
+def test_an_object_pinched_in_a_closing_elbow_is_reported() -> None:
+    """With ±45° the elbow never closes below 135°; a rig that lets it close must not hide a pinch."""
+    wide = replace(
+        DEFAULT_RIG, arm=replace(DEFAULT_RIG.arm, theta_min=(-0.8, -2.8), theta_max=(0.8, 2.8))
+    )
+    rig = SimRig(wide)
+    theta = np.radians([0.0, 100.0])
+    rig.teleport(theta)
+    base, elbow, tip = joint_positions(wide, theta)
+    bisector = (base - elbow) / np.linalg.norm(base - elbow) + (tip - elbow) / np.linalg.norm(
+        tip - elbow
+    )
+    inner = elbow + 0.06 * bisector / np.linalg.norm(
+        bisector
+    )  # in the crook, touching neither link
+    assert rig.place_object(inner) == []
+    assert "pinched" in rig.move(np.radians([0.0, 155.0])).events
+
+
+def test_joint_commands_outside_the_limits_are_refused() -> None:
+    rig = SimRig(DEFAULT_RIG)
+    with pytest.raises(JointLimitError, match="outside the limits"):
+        rig.arm.move(np.radians([50.0, 0.0]))
+    with pytest.raises(JointLimitError):
+        rig.arm.move([np.nan, 0.0])
+    np.testing.assert_array_equal(rig.arm.angles(), [0.0, 0.0])
