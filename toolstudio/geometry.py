@@ -160,8 +160,13 @@ def camera_homography(rig: RigConfig) -> FloatArray:
     cam = rig.camera
     sx = cam.width / (cam.view_x[1] - cam.view_x[0])
     sy = cam.height / (cam.view_y[1] - cam.view_y[0])
+    # OpenCV pixel coordinates: integer values are pixel centres, so the left edge is u = −0.5.
     return np.array(
-        [[sx, 0.0, -cam.view_x[0] * sx], [0.0, -sy, cam.view_y[1] * sy], [0.0, 0.0, 1.0]]
+        [
+            [sx, 0.0, -cam.view_x[0] * sx - 0.5],
+            [0.0, -sy, cam.view_y[1] * sy - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
     )
 
 

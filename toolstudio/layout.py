@@ -124,9 +124,11 @@ class Layout:
                         f"x {list(frame.x_range)}, y {list(frame.y_range)} (keep the object "
                         f"{r * 1000:.0f} mm inside the edges)"
                     )
-                if clearance(self.rig, None, zero, xy) < 0:
+                # The object is placed at `start` with the arm at rest (θ = 0) as in the paper's
+                # procedure; a target under the resting arm is fine, the arm is elsewhere then.
+                if key == "start" and clearance(self.rig, None, zero, xy) < 0:
                     raise LayoutError(
-                        f"{where}: task '{t.name}' {key} {list(xy)} overlaps the arm at θ = 0; "
+                        f"{where}: task '{t.name}' start {list(xy)} overlaps the arm at θ = 0; "
                         "move it away from the arm's links"
                     )
 

@@ -215,23 +215,13 @@ def random_wire(
     for _ in range(max_tries):
         length = rng.uniform(lo, hi)
         pts = _family_points(fam, rng, length, rig)
-        wire = Wire(resample_polyline(pts, 0.005) if fam != "spline" else pts, fam)
+        if fam == "spline":  # 4 mm chords, then back to the exact length
+            pts = resample_polyline(pts, 0.004)
+            pts = pts * (length / np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        wire = Wire(pts, fam)
         try:
             wire.check_fits(rig)
         except WireError:
             continue
-        return Wire(_simplify_collinear(wire.points), fam)
+        return wire
     raise WireError(f"could not draw a {fam!r} tool that fits the tool frame in {max_tries} tries")
-
-
-def _simplify_collinear(points: NDArray, tol: float = 1e-4) -> NDArray:
-    """Drop points that lie on the straight line of their neighbours (keeps bends exact)."""
-    keep = [0]
-    for i in range(1, len(points) - 1):
-        a, b, c = points[keep[-1]], points[i], points[i + 1]
-        ab, ac = b - a, c - a
-        cross = abs(ab[0] * ac[1] - ab[1] * ac[0]) / max(np.linalg.norm(ac), 1e-12)
-        if cross > tol:
-            keep.append(i)
-    keep.append(len(points) - 1)
-    return points[keep]
