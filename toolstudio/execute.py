@@ -9,6 +9,7 @@ perturbations (object start pose, friction), because one lucky execution proves 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -16,8 +17,9 @@ from numpy.typing import ArrayLike
 from toolstudio.config import RigConfig
 from toolstudio.imaging import chamfer
 from toolstudio.layout import Task
+from toolstudio.rig.base import JointLimitError, Rig, check_limits
 from toolstudio.rig.sim import SimRig, render_object_image
-from toolstudio.wire import Wire
+from toolstudio.wire import Wire, rasterize
 
 SUCCESS_CHAMFER = 100.0  # [px] executed d_chamfer below this is a success (≈ 2 cm for Ø 40 mm)
 
@@ -76,9 +78,14 @@ def execute_task(
     trials: int = 5,
     seed: int = 0,
     perturbation: Perturbation | None = None,
-    rig: SimRig | None = None,
+    rig: Rig | None = None,
 ) -> TaskExecution:
-    """Run one task `trials` times; trial k uses seed (seed, k), so results are reproducible."""
+    """Run one task `trials` times; trial k uses seed (seed, k), so results are reproducible.
+
+    On a physical rig (`rig` not a SimRig) the arm moves to θ_start instead of jumping there, the
+    object is placed at the perturbed start by whoever places objects, and friction cannot be
+    scaled: its trials differ by what really varies.
+    """
     perturbation = perturbation or Perturbation()
     rig = rig or SimRig(rig_config)
     rig.attach_tool(wire)
@@ -94,11 +101,17 @@ def execute_task(
     return TaskExecution(task.name, out)
 
 
-def _trial(rig: SimRig, theta_start, theta_end, start, mu_scale, target) -> Trial:
-    rig.remove_object()
-    rig.teleport(theta_start)  # no object on the table yet: nothing to sweep
+def _trial(rig: Rig, theta_start, theta_end, start, mu_scale, target) -> Trial:
+    rig.remove_object()  # type: ignore[attr-defined]
+    if isinstance(rig, SimRig):
+        rig.teleport(theta_start)  # no object on the table yet: nothing to sweep
+    else:
+        rig.move(theta_start)
     rig.take_events()
-    events = rig.place_object(start, mu_scale)
+    if isinstance(rig, SimRig):
+        events = rig.place_object(start, mu_scale)
+    else:
+        events = rig.place_object(start)
     if "overlap" in events:
         s = rig.task_image()
         rig.take_events()
@@ -106,4 +119,108 @@ def _trial(rig: SimRig, theta_start, theta_end, start, mu_scale, target) -> Tria
     events = rig.move(theta_end).events
     final = rig.object_position()
     s = rig.task_image()
-    return Trial(list(map(float, final)), chamfer(s, target), False, events)
+    final_xy = [float("nan")] * 2 if final is None else list(map(float, final))
+    return Trial(final_xy, chamfer(s, target), False, events)
+
+
+def execute_result(
+    result_dir: str | Path,
+    trials: int = 5,
+    seed: int = 0,
+    wire_path: str | Path | None = None,
+    as_given: bool = False,
+    perturbation: Perturbation | None = None,
+    rig: Rig | None = None,
+) -> dict:
+    """Every task of an optimisation result, executed with its fabricated wire (execute.json).
+
+    `rig` is the rig to execute on (default: a SimRig of the result's rig); its config must be
+    the result's. The caller owns it (and closes it).
+
+    The wire is what a person would bend: `wire_path` (a fabricated wire.json), else the
+    result's own wire made bendable, else the wire traced from the tool image; `as_given` runs
+    the result's wire polyline unchanged instead (simulator studies). Fidelity of the wire to
+    the optimised image is reported with it, so an execution is never read without it.
+    """
+    from toolstudio.fabricate.pipeline import fabricate_plan, wire_file_to_plan, wire_for_result
+    from toolstudio.results import OptimizeResult, ResultError
+
+    result_dir = Path(result_dir)
+    result = OptimizeResult.load(result_dir)
+    config = result.rig_config()
+    image = result.tool(result_dir)
+    if as_given:
+        if not result.wire:
+            raise ResultError(
+                f"{result_dir} has no wire of its own to run as given; drop --as-given to "
+                "fabricate one from its tool image"
+            )
+        wire = Wire.load(result_dir / result.wire)
+        info = {
+            "source": "as-given",
+            "length_m": wire.length,
+            "bends": None,
+            "fidelity_chamfer": chamfer(rasterize(wire, config), image),
+            "warnings": ["executed the stored polyline unchanged: it may not be bendable"],
+        }
+    else:
+        if wire_path is not None:
+            plan, notes, given = wire_file_to_plan(Path(wire_path), config)
+            report = fabricate_plan(
+                plan, image, config, "given+repaired" if notes else "given", notes, given.points
+            )
+        else:
+            report = wire_for_result(result_dir)[0]
+        wire = report.wire
+        info = {
+            k: v
+            for k, v in report.to_json().items()
+            if k in ("source", "length_m", "bends", "fidelity_chamfer", "accepted", "warnings")
+        }
+    info["points"] = wire.points.round(6).tolist()
+    for t in result.tasks:  # refuse before running anything, naming the task
+        for key in ("theta_start", "theta_end"):
+            try:
+                check_limits(config, getattr(t, key))
+            except JointLimitError as exc:
+                raise JointLimitError(f"task '{t.name}' {key}: {exc}") from None
+    if rig is None:
+        rig = SimRig(config)
+    elif rig.config != config:
+        raise ResultError(
+            f"{result_dir} was optimised for another rig than the one to execute on: "
+            + "; ".join(config.differences(rig.config))
+        )
+    tasks = []
+    for t in result.tasks:
+        task = Task(t.name, (float(t.start[0]), float(t.start[1])), tuple(map(float, t.target)))
+        run = execute_task(
+            config, wire, t.theta_start, t.theta_end, task, trials, seed, perturbation, rig
+        )
+        summary = run.summary()
+        tasks.append(
+            {
+                "name": t.name,
+                "theta_start": list(t.theta_start),
+                "theta_end": list(t.theta_end),
+                "final_chamfer": summary,
+                "infeasible": summary["infeasible"],
+                "success_rate": summary["success"],
+                "details": run.to_json()["details"],
+            }
+        )
+    every = [c for t in tasks for c in t["final_chamfer"]["trials"]]
+    return {
+        "result": str(result_dir),
+        "mode": result.mode,
+        "variant": result.variant,
+        "wire": info,
+        "trials": trials,
+        "seed": seed,
+        "success_chamfer": SUCCESS_CHAMFER,
+        "tasks": tasks,
+        "runs": len(every),
+        "infeasible": sum(t["infeasible"] for t in tasks),
+        "success_rate": float(np.mean([c < SUCCESS_CHAMFER for c in every])) if every else 0.0,
+        "mean_chamfer": float(np.mean(every)) if every else float("nan"),
+    }

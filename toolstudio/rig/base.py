@@ -93,6 +93,9 @@ class Rig(ABC):
     config: RigConfig
     arm: Arm
     camera: Camera
+    # How close to θ = 0 the arm must stand for the tool image; a servo arm stops within its
+    # position tolerance of the goal, so the real rig widens this to match its driver.
+    tool_pose_tolerance: float = float(np.radians(0.5))
 
     @abstractmethod
     def attach_tool(self, wire: Wire | None) -> None:
@@ -140,7 +143,7 @@ class Rig(ABC):
 
     def tool_image(self) -> Image:
         """(b) t: the wire's binary image, taken at θ = 0 where the tool frame is axis-aligned."""
-        if not np.allclose(self.arm.angles(), 0.0, atol=np.radians(0.5)):
+        if not np.allclose(self.arm.angles(), 0.0, atol=self.tool_pose_tolerance):
             raise RuntimeError("tool_image needs the arm at θ = 0; call rig.move(0) first")
         return segment(
             self.camera.read(),

@@ -1,0 +1,63 @@
+"""Known wires and an independent check of the bending rules, shared by the fabricate tests.
+
+Kept out of conftest.py (shared by every area); `tests/test_fabricate*.py` import them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from toolstudio.config import DEFAULT_RIG
+from toolstudio.fabricate import BendPlan, BendRules
+from toolstudio.wire import Wire
+
+RIG = DEFAULT_RIG
+RULES = BendRules.from_rig(RIG)
+
+
+def turtle(lengths: list[float], turns_deg: list[float], heading_deg: float = 0.0) -> np.ndarray:
+    """Corners of a wire from the mount: straight pieces [m] with signed turns (CCW +) between."""
+    pts, h = [np.zeros(2)], math.radians(heading_deg)
+    for i, seg in enumerate(lengths):
+        if i:
+            h += math.radians(turns_deg[i - 1])
+        pts.append(pts[-1] + seg * np.array([-math.sin(h), math.cos(h)]))
+    return np.array(pts)
+
+
+KNOWN = {
+    "straight": (turtle([0.20], [], 8.0), []),
+    "L": (turtle([0.12, 0.06], [90.0]), [90.0]),
+    "hook": (turtle([0.15, 0.045, 0.04], [-90.0, -90.0], 5.0), [-90.0, -90.0]),
+    "S": (turtle([0.08, 0.06, 0.07], [60.0, -60.0], -5.0), [60.0, -60.0]),
+}
+
+
+def check_rules(wire: Wire, plan: BendPlan) -> None:
+    """The bending rules, checked from the geometry itself (not through BendPlan.violations)."""
+    r = RULES
+    wire.check_fits(RIG)  # starts at the mount, stays in the tool frame
+    assert np.linalg.norm(wire.points[0]) < 1e-9  # at the mount itself
+    assert wire.length <= r.max_length + 1e-6
+    corners = plan.points
+    np.testing.assert_allclose(wire.points[0], corners[0])
+    np.testing.assert_allclose(wire.points[-1], corners[-1], atol=1e-9)
+    d = np.diff(corners, axis=0)
+    turns = np.arctan2(d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0], np.sum(d[:-1] * d[1:], axis=1))
+    assert np.all(np.abs(turns) <= r.max_bend_angle + 1e-6)
+    assert np.all(np.abs(turns) >= r.min_bend_angle - 1e-6)
+    tangent = np.concatenate([[0.0], r.centre_radius * np.tan(np.abs(turns) / 2), [0.0]])
+    straight = np.linalg.norm(d, axis=1) - tangent[:-1] - tangent[1:]
+    assert np.all(straight >= r.min_straight - 1e-6), straight
+    # The executed wire bends nowhere tighter than the bend radius.
+    seg = np.linalg.norm(np.diff(wire.points, axis=0), axis=1)
+    e = np.diff(wire.points, axis=0)
+    turn = np.abs(
+        np.arctan2(e[:-1, 0] * e[1:, 1] - e[:-1, 1] * e[1:, 0], np.sum(e[:-1] * e[1:], axis=1))
+    )
+    chord = (seg[:-1] + seg[1:]) / 2
+    bent = turn > 1e-6
+    radius = chord[bent] / (2 * np.sin(turn[bent] / 2))
+    assert np.all(radius >= r.centre_radius * 0.97), radius.min()

@@ -1,0 +1,118 @@
+"""Run an optimised tool and trajectory in the simulator, as it would run on the rig.
+
+The tool is the *fabricated* wire: the result's own wire if it has one (made bendable if it is
+not), else the wire traced from the optimised image, or --wire (a wire.json of `fabricate`).
+Each task: the arm goes to θ_start, the object is placed at the task's start (a trial where the
+arm or wire already covers it is infeasible and counts as "object not moved"), then the arm
+moves to θ_end. --trials executions per task differ by small seeded perturbations (object start
+a few mm, friction ±20 %). Writes execute.json (default RESULT_DIR/execute.json) with per task
+final_chamfer {mean, var, trials}, infeasible and success rate, and prints a table.
+--as-given runs the result's wire exactly as stored (no fabrication), for simulator studies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from toolstudio.cli import UserError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("result", metavar="RESULT_DIR", help="result directory of `optimize`")
+    parser.add_argument("--trials", type=int, default=None, help="executions per task (default 5)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the trial perturbations")
+    parser.add_argument("--out", metavar="FILE", help="where to write execute.json")
+    parser.add_argument("--wire", metavar="WIRE.json", help="execute this fabricated wire instead")
+    parser.add_argument(
+        "--as-given", action="store_true", help="run the result's wire unchanged (no fabrication)"
+    )
+    parser.add_argument(
+        "--backend",
+        choices=("sim", "real", "twin"),
+        default="sim",
+        help="the rig: sim (default), real (a person attaches the wire and places the object), "
+        "twin (the real code paths against the emulator and simulator)",
+    )
+    parser.add_argument(
+        "--rig-config", metavar="TOML", help="--backend real: the real rig's config file"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from toolstudio import paper
+    from toolstudio.config import ConfigError
+    from toolstudio.execute import execute_result
+    from toolstudio.fabricate import FabricationError
+    from toolstudio.results import ResultError
+    from toolstudio.rig.base import JointLimitError
+    from toolstudio.rig.real import OperatorAbort, RealRigError
+    from toolstudio.wire import WireError
+
+    trials = paper.C_trials if args.trials is None else args.trials
+    if trials < 1:
+        raise UserError(f"--trials must be at least 1, got {trials}")
+    if args.wire and args.as_given:
+        raise UserError("--wire and --as-given exclude each other: pick the wire to run")
+    result_dir = Path(args.result)
+    out = Path(args.out) if args.out else result_dir / "execute.json"
+    rig = _open_rig(args, result_dir)
+    try:
+        report = execute_result(result_dir, trials, args.seed, args.wire, args.as_given, rig=rig)
+    except (FabricationError, ResultError, ConfigError, WireError, JointLimitError) as exc:
+        raise UserError(str(exc)) from exc
+    except (RealRigError, OperatorAbort) as exc:
+        raise UserError(str(exc)) from exc
+    finally:
+        if rig is not None:
+            rig.close()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2))
+    except OSError as exc:
+        raise UserError(f"cannot write {out}: {exc}") from exc
+    print(_table(report))
+    print(f"wrote {out}")
+    return 0
+
+
+def _open_rig(args: argparse.Namespace, result_dir: Path):
+    """The real or twin rig for the result's rig config (None: execute_result's simulator)."""
+    if args.backend == "sim":
+        return None
+    from toolstudio.results import OptimizeResult, ResultError
+    from toolstudio.rig.backends import make_rig
+    from toolstudio.rig.real import RealRigError
+
+    try:
+        config = OptimizeResult.load(result_dir).rig_config()
+        return make_rig(args.backend, config, real_config=args.rig_config, seed=args.seed)
+    except (ResultError, RealRigError) as exc:
+        raise UserError(str(exc)) from exc
+
+
+def _table(report: dict) -> str:
+    w = report["wire"]
+    lines = [
+        f"wire: {w['source']}, {w['length_m'] * 1000:.0f} mm, {w['bends']} bend(s)"
+        + (
+            f", d_chamfer {w['fidelity_chamfer']:.0f} px vs the optimised image"
+            if w.get("fidelity_chamfer") is not None
+            else ""
+        ),
+        f"{'task':<12} {'mean':>8} {'sd':>7} {'success':>8} {'infeasible':>10}  events",
+    ]
+    for t in report["tasks"]:
+        c = t["final_chamfer"]
+        n = len(c["trials"])
+        lines.append(
+            f"{t['name']:<12} {c['mean']:8.1f} {c['sd']:7.1f} {round(c['success'] * n):>5}/{n:<2}"
+            f" {t['infeasible']:>10}  {', '.join(c['events']) or '-'}"
+        )
+    lines.append(
+        f"all tasks: mean d_chamfer {report['mean_chamfer']:.1f} px, success "
+        f"{report['success_rate']:.0%}, infeasible {report['infeasible']}/{report['runs']} "
+        f"(success: d_chamfer < {report['success_chamfer']:.0f} px)"
+    )
+    return "\n".join(lines)

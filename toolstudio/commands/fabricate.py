@@ -1,0 +1,79 @@
+"""Turn an optimised tool image into a wire a person can bend.
+
+Writes to --out: wire.json (the bent wire, its length, bends and d_chamfer against the optimised
+image), bend_table.csv (feed / bend sequence from the mount end), template.svg (1:1 printable,
+with a 50 mm scale bar), guide.stl and guide.3mf (a printable bending guide) and preview.png.
+RESULT_DIR is a result of `toolstudio optimize`; a 64×64 tool image PNG works too (with the
+default rig, or --rig). A wire that does not reach the paper's 150 px acceptance is still
+written, marked as a best effort; --strict makes that exit 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from toolstudio.cli import UserError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "result", metavar="RESULT_DIR", help="result directory of `toolstudio optimize` (or a PNG)"
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="directory for the outputs")
+    parser.add_argument(
+        "--springback",
+        type=float,
+        default=1.0,
+        help="over-bend factor for the bend table's bend_to_deg (1.0 = none; steel ≈ 1.05-1.2)",
+    )
+    parser.add_argument("--rig", metavar="RIG.toml", help="rig config, only for a bare PNG")
+    parser.add_argument(
+        "--strict", action="store_true", help="exit 1 when the wire is only a best effort"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
+    from toolstudio.fabricate import OUTPUTS, FabricationError, fabricate, image_to_wire
+    from toolstudio.fabricate.pipeline import write_outputs
+    from toolstudio.results import OptimizeResult, ResultError
+
+    source, out = Path(args.result), Path(args.out)
+    try:
+        if source.is_file() and source.suffix.lower() == ".png":
+            image = cv2.imread(str(source), cv2.IMREAD_GRAYSCALE)
+            if image is None:
+                raise UserError(f"{source} is not a readable PNG image")
+            rig = RigConfig.load(args.rig) if args.rig else DEFAULT_RIG
+            _, report = image_to_wire(image, rig)
+            title = f"toolstudio wire for {source.name} - print at 100 %"
+            write_outputs(report, image, rig, out, args.springback, title=title)
+        else:
+            if args.rig:
+                raise UserError("--rig is only for a bare PNG: a result directory carries its rig")
+            result = OptimizeResult.load(source)
+            if result.wire and (out / "wire.json").resolve() == (source / result.wire).resolve():
+                raise UserError(
+                    f"--out {out} would overwrite the result's own wire {result.wire}; "
+                    "choose another directory"
+                )
+            report = fabricate(source, out, args.springback)
+    except (FabricationError, ResultError, ConfigError) as exc:
+        raise UserError(str(exc)) from exc
+    except OSError as exc:
+        raise UserError(f"cannot write to {out}: {exc}") from exc
+    print(report.summary())
+    print(
+        f"source: {report.source}; bends (deg, from the mount end): "
+        + (
+            ", ".join(f"{b['angle_deg']:+.0f}" for b in report.plan.to_json()["bend_list"])
+            or "none"
+        )
+    )
+    for w in report.warnings:
+        print(f"warning: {w}")
+    print(f"wrote {', '.join(OUTPUTS)} to {out}")
+    return 1 if args.strict and not report.accepted else 0

@@ -1,0 +1,193 @@
+"""Image or result → fabricated wire and its report; result dir → every fabrication output.
+
+Where a result already carries a wire (the optimiser may output wires directly, or the tool was
+given with --tool), that wire is used, not re-traced: it is the tool that was optimised. It
+still has to be bendable: a wire written by toolstudio (wire.json with "corners") is taken as
+designed; any other polyline is read as corners (Douglas–Peucker at `GIVEN_SIMPLIFY`, so a
+densely sampled curve becomes bendable pieces) and repaired by the rules if it breaks them,
+which the report says ("given+repaired", deviation in mm). Fidelity is always measured against
+the result's tool image.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from shapely.geometry import LineString
+
+from toolstudio.config import RigConfig
+from toolstudio.fabricate.bend_table import check_springback, write_bend_table
+from toolstudio.fabricate.errors import FabricationError
+from toolstudio.fabricate.guide_mesh import GuideConfig, build_guide, write_guide
+from toolstudio.fabricate.preview import write_preview
+from toolstudio.fabricate.report import FabricationReport, measure
+from toolstudio.fabricate.rules import BendPlan, BendRules, deviation, enforce
+from toolstudio.fabricate.template_svg import write_template
+from toolstudio.fabricate.trace import TraceConfig, binarize, trace
+from toolstudio.results import OptimizeResult
+from toolstudio.wire import Wire, WireError
+
+GIVEN_SIMPLIFY = 0.001  # [m] corner tolerance when reading a foreign polyline as a bend plan
+
+OUTPUTS = ("wire.json", "bend_table.csv", "template.svg", "guide.stl", "guide.3mf", "preview.png")
+
+
+def _adjustment_warnings(adjustments: list[str]) -> list[str]:
+    kinds = {a.split(":", 1)[0] for a in adjustments}
+    out = []
+    if "sharp-bend" in kinds:
+        out.append("a bend sharper than the rig's max_bend_angle was opened up to the limit")
+    if "too-long" in kinds:
+        out.append("the shape was longer than the rig's max_length: the wire was cut short")
+    if kinds & {"outside", "crossing"}:
+        out.append("the wire was cut where it would leave the tool frame or cross itself")
+    return out
+
+
+def image_to_wire(
+    tool_image: NDArray, rig: RigConfig, config: TraceConfig | None = None
+) -> tuple[Wire, FabricationReport]:
+    """A bendable one-stroke wire that follows a tool image, and how faithful it is.
+
+    Raises FabricationError for an empty image, one that does not touch the mount, or one whose
+    mount-connected pixels are too short for any wire; a shape the rules cannot follow closely
+    comes back as a best effort (`report.accepted` False, with warnings).
+    """
+    rules = BendRules.from_rig(rig)
+    img = binarize(tool_image, rig)
+    tr = trace(img, rig, rules, config)
+    d, coverage, excess, warnings = measure(tr.plan, img, rig)
+    report = FabricationReport(
+        plan=tr.plan,
+        source="traced",
+        fidelity_chamfer=d,
+        coverage=coverage,
+        excess=excess,
+        bridges=tr.bridges,
+        adjustments=tr.adjustments,
+        deviation=deviation(tr.plan.fillet(), tr.path),
+        warnings=_adjustment_warnings(tr.adjustments) + warnings,
+    )
+    if tr.bridges:
+        report.warnings.append(
+            f"bridged {len(tr.bridges)} gap(s) in the pixels ({sum(tr.bridges) * 1000:.0f} mm)"
+        )
+    return report.wire, report
+
+
+def plan_from_wire(
+    wire: Wire, rig: RigConfig, corners: NDArray | None = None
+) -> tuple[BendPlan, list[str]]:
+    """A given wire as a bend plan (its own corners if known), repaired only if it must be."""
+    rules = BendRules.from_rig(rig)
+    try:
+        wire.check_fits(rig)
+    except WireError as exc:
+        raise FabricationError(f"the result's wire cannot be fabricated: {exc}") from exc
+    if corners is not None:
+        pts = np.asarray(corners, dtype=float)
+    else:
+        pts = np.asarray(
+            LineString(wire.points).simplify(GIVEN_SIMPLIFY, preserve_topology=False).coords
+        )
+    if np.linalg.norm(pts[0]) > 1e-9:
+        pts = np.vstack([np.zeros(2), pts])  # the wire starts at the mount itself
+    plan, notes = enforce(pts, rules)
+    return plan, notes
+
+
+def wire_file_to_plan(path: Path, rig: RigConfig) -> tuple[BendPlan, list[str], Wire]:
+    try:
+        data = json.loads(path.read_text())
+        wire = Wire.from_json(data)
+    except (OSError, json.JSONDecodeError, WireError) as exc:
+        raise FabricationError(f"cannot read the result's wire {path}: {exc}") from exc
+    plan, notes = plan_from_wire(wire, rig, data.get("corners"))
+    return plan, notes, wire
+
+
+def fabricate_plan(
+    plan: BendPlan,
+    image: NDArray,
+    rig: RigConfig,
+    source: str,
+    notes: list[str],
+    reference: NDArray,
+) -> FabricationReport:
+    img = binarize(image, rig)
+    d, coverage, excess, warnings = measure(plan, img, rig)
+    dev = deviation(plan.fillet(), reference)
+    if notes:
+        warnings.insert(
+            0,
+            f"the given wire breaks the bending rules; fabricated the closest bendable wire "
+            f"({dev * 1000:.1f} mm from it): {'; '.join(notes[:3])}",
+        )
+    return FabricationReport(
+        plan=plan,
+        source=source,
+        fidelity_chamfer=d,
+        coverage=coverage,
+        excess=excess,
+        adjustments=notes,
+        deviation=dev,
+        warnings=_adjustment_warnings(notes) + warnings,
+    )
+
+
+def wire_for_result(result_dir: str | Path) -> tuple[FabricationReport, OptimizeResult, RigConfig]:
+    """The fabricated wire of a result directory (its own wire if it has one, else traced)."""
+    result_dir = Path(result_dir)
+    result = OptimizeResult.load(result_dir)
+    rig = result.rig_config()
+    image = result.tool(result_dir)
+    if result.wire:
+        path = result_dir / result.wire
+        plan, notes, given = wire_file_to_plan(path, rig)
+        source = "given+repaired" if notes else "given"
+        report = fabricate_plan(plan, image, rig, source, notes, given.points)
+    else:
+        _, report = image_to_wire(image, rig)
+    return report, result, rig
+
+
+def write_outputs(
+    report: FabricationReport,
+    image: NDArray,
+    rig: RigConfig,
+    out_dir: str | Path,
+    springback: float = 1.0,
+    guide_config: GuideConfig | None = None,
+    title: str = "",
+) -> dict[str, Path]:
+    """wire.json, bend_table.csv, template.svg, guide.stl, guide.3mf and preview.png in out_dir."""
+    check_springback(springback)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    guide = build_guide(report.plan, guide_config)
+    body = report.to_json() | {"springback": springback, "rig": rig.to_dict()}
+    paths = {"wire.json": out / "wire.json"}
+    paths["wire.json"].write_text(json.dumps(body, indent=2))
+    paths["bend_table.csv"] = write_bend_table(out / "bend_table.csv", report.plan, springback)
+    paths["template.svg"] = write_template(out / "template.svg", report.plan, springback, title)
+    paths["guide.stl"], paths["guide.3mf"] = write_guide(out, guide)
+    paths["preview.png"] = write_preview(
+        out / "preview.png", report, binarize(image, rig), rig, guide, springback
+    )
+    return paths
+
+
+def fabricate(
+    result_dir: str | Path, out_dir: str | Path, springback: float = 1.0
+) -> FabricationReport:
+    """Every fabrication output of an optimisation result, written to out_dir."""
+    check_springback(springback)
+    report, result, rig = wire_for_result(result_dir)
+    title = f"toolstudio wire for {Path(result_dir).name} ({result.mode}, {result.variant})"
+    write_outputs(
+        report, result.tool(result_dir), rig, out_dir, springback, title=title + " - print at 100 %"
+    )
+    return report

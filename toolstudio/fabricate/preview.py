@@ -1,0 +1,118 @@
+"""preview.png: everything fabrication made, on one page, to check before bending or printing.
+
+Panels: the optimised tool image with the wire over it; the wire's raster against the image
+(white = both, red = pixels the wire misses, blue = wire where the image has none) with the
+fidelity; the bend plan with numbered bends and the bend table; the printable guide in 3D.
+Drawn with matplotlib's object API (no pyplot state), so it is safe from any thread.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+from toolstudio.config import RigConfig
+from toolstudio.fabricate.bend_table import bend_steps
+from toolstudio.fabricate.guide_mesh import Guide
+from toolstudio.fabricate.report import FabricationReport
+from toolstudio.imaging import Image
+from toolstudio.wire import rasterize
+
+
+def write_preview(
+    path: str | Path,
+    report: FabricationReport,
+    image: Image,
+    rig: RigConfig,
+    guide: Guide | None = None,
+    springback: float = 1.0,
+) -> Path:
+    path = Path(path)
+    tc = rig.tool
+    extent = (
+        tc.x_range[0] * 1000,
+        tc.x_range[1] * 1000,
+        tc.y_range[0] * 1000,
+        tc.y_range[1] * 1000,
+    )
+    wire_mm = report.plan.fillet() * 1000
+    fig = Figure(figsize=(19, 4.6), dpi=100)
+    grid = fig.add_gridspec(1, 5, width_ratios=[1, 1, 1, 0.8, 1.3])
+    axes = [fig.add_subplot(grid[0, k]) for k in range(4)]
+    ax3d = fig.add_subplot(grid[0, 4], projection="3d")
+
+    ax = axes[0]
+    ax.imshow(image, cmap="gray", extent=extent, origin="upper", interpolation="nearest")
+    ax.plot(wire_mm[:, 0], wire_mm[:, 1], "-", color="tab:orange", lw=1.5, label="wire")
+    ax.plot([0], [0], "o", color="tab:red", ms=5, label="mount")
+    ax.set_title("optimised tool image + wire")
+    ax.legend(loc="upper right", fontsize=7)
+
+    raster = rasterize(report.wire, rig) > 0
+    img = image > 0
+    rgb = np.zeros((*img.shape, 3))
+    rgb[img & raster] = 1.0
+    rgb[img & ~raster] = (0.9, 0.15, 0.1)
+    rgb[~img & raster] = (0.2, 0.4, 1.0)
+    axes[1].imshow(rgb, extent=extent, origin="upper", interpolation="nearest")
+    verdict = "accepted" if report.accepted else "BEST EFFORT"
+    axes[1].set_title(
+        f"d_chamfer {report.fidelity_chamfer:.0f} px ({verdict}, < {report.acceptance_chamfer:.0f})"
+    )
+
+    ax = axes[2]
+    corners = report.plan.points * 1000
+    ax.plot(wire_mm[:, 0], wire_mm[:, 1], "-", color="0.5", lw=3)
+    ax.plot(corners[:, 0], corners[:, 1], ":", color="tab:blue", lw=0.8)
+    ax.plot([0], [0], "s", color="tab:red", ms=6)
+    for b in report.plan.bends():
+        c = np.asarray(b.corner) * 1000
+        ax.annotate(
+            f"{b.index}: {np.degrees(b.angle):+.0f}°",
+            c,
+            fontsize=8,
+            color="tab:red",
+            xytext=(4, 4),
+            textcoords="offset points",
+        )
+    ax.set_aspect("equal")
+    ax.set_xlabel("x_t [mm]")
+    ax.set_ylabel("y_t [mm]")
+    rows = [
+        f"{s.step:>3} feed {s.feed_mm:6.1f} mm "
+        + ("" if s.angle_deg is None else f"{s.angle_deg:+6.1f}° → {s.bend_to_deg:+6.1f}°")
+        for s in bend_steps(report.plan, springback)
+    ]
+    ax.set_title(f"bend plan: {report.length_m * 1000:.0f} mm, {report.bends} bend(s)")
+    axes[3].axis("off")
+    more = [f"... {len(rows) - 24} more in bend_table.csv"] if len(rows) > 24 else []
+    axes[3].text(
+        0.0,
+        1.0,
+        "bend table (from the mount end)\n\n" + "\n".join(rows[:24] + more),
+        transform=axes[3].transAxes,
+        fontsize=8,
+        va="top",
+        family="monospace",
+    )
+
+    if guide is not None:
+        m = guide.mesh
+        tris = m.vertices[m.faces]
+        normals = m.face_normals
+        shade = 0.35 + 0.65 * np.clip(normals @ np.array([0.3, -0.4, 0.87]), 0, 1)
+        colours = np.stack([shade * 0.55, shade * 0.75, shade * 0.95, np.ones_like(shade)], axis=1)
+        ax3d.add_collection3d(Poly3DCollection(tris, facecolors=colours, linewidths=0))
+        lo, hi = m.bounds
+        ax3d.set_xlim(lo[0], hi[0])
+        ax3d.set_ylim(lo[1], hi[1])
+        ax3d.set_zlim(0, hi[2])
+        ax3d.set_box_aspect((hi[0] - lo[0], hi[1] - lo[1], 3 * hi[2]))  # height shown ×3
+        ax3d.view_init(elev=50, azim=-65)
+        ax3d.set_title(f"bending guide, {len(guide.pegs)} peg(s) [mm, height ×3]")
+    fig.tight_layout()
+    fig.savefig(path)
+    return path

@@ -1,0 +1,428 @@
+"""The bending rules of a hand-bent wire, the bend plan that obeys them, and how to repair a plan.
+
+A *bend plan* is the design of a planar wire: corner points from the mount outwards (straight
+pieces with a signed bend at each interior corner). The real wire cannot have sharp corners: each
+bend is an arc of centreline radius R = min_bend_radius + wire Ø / 2, which shortens the straight
+pieces on both sides by the tangent length R·tan(|α|/2). `BendPlan.fillet()` is that real shape,
+and it is the polyline the simulator executes and the raster measures, so fidelity and execution
+are judged on the wire a person can actually bend.
+
+Rules (decided here, because the issue only names them):
+- every straight piece *between the arcs* (and from the mount / to the tip) is at least
+  `min_straight` long: bender jaws and the mount need something straight to grip;
+- |bend| ≤ `max_bend_angle`; bends under `min_bend_angle` are not bent at all (a hand bender
+  cannot make them reliably and at 4.7 mm/px the image cannot show them);
+- developed (cut) length ≤ `max_length`; the wire stays in the tool frame; it does not cross
+  itself (a planar wire that crosses itself is not planar).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import shapely
+from numpy.typing import ArrayLike, NDArray
+from shapely.geometry import LineString
+
+from toolstudio.config import RigConfig
+from toolstudio.fabricate.errors import FabricationError
+
+Points = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BendRules:
+    """What a bent wire must obey; from the rig's [tool] section plus two fabrication choices."""
+
+    wire_diameter: float
+    min_bend_radius: float  # inner radius [m]
+    min_straight: float
+    max_bend_angle: float  # [rad]
+    max_length: float
+    mount_radius: float
+    x_range: tuple[float, float]
+    y_range: tuple[float, float]
+    min_bend_angle: float = math.radians(5.0)
+    arc_step: float = math.radians(10.0)  # discretisation of an arc in the executed polyline
+
+    @classmethod
+    def from_rig(cls, rig: RigConfig, **overrides: float) -> BendRules:
+        tc = rig.tool
+        return cls(
+            wire_diameter=tc.wire_diameter,
+            min_bend_radius=tc.min_bend_radius,
+            min_straight=tc.min_straight,
+            max_bend_angle=tc.max_bend_angle,
+            max_length=tc.max_length,
+            mount_radius=tc.mount_radius,
+            x_range=tc.x_range,
+            y_range=tc.y_range,
+            **overrides,
+        )
+
+    @property
+    def centre_radius(self) -> float:
+        """Radius of the wire's centreline in a bend."""
+        return self.min_bend_radius + self.wire_diameter / 2
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        for key in ("max_bend_angle", "min_bend_angle", "arc_step"):
+            d[key.replace("angle", "angle_deg").replace("step", "step_deg")] = math.degrees(
+                d.pop(key)
+            )
+        return d
+
+
+@dataclass(frozen=True)
+class Bend:
+    """One bend: corner index in the plan, signed angle (+ = left / CCW seen from above)."""
+
+    index: int
+    corner: tuple[float, float]
+    angle: float  # [rad]
+    centre: tuple[float, float]  # centre of the arc (where a guide peg goes, inner side)
+    mark: float  # developed length from the mount end to the middle of the arc [m]
+
+    def to_json(self) -> dict:
+        return {
+            "index": self.index,
+            "angle_deg": round(math.degrees(self.angle), 3),
+            "corner": [round(v, 6) for v in self.corner],
+            "centre": [round(v, 6) for v in self.centre],
+            "mark_mm": round(self.mark * 1000, 2),
+        }
+
+
+def _turns(points: Points) -> NDArray[np.float64]:
+    d = np.diff(points, axis=0)
+    a, b = d[:-1], d[1:]
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    dot = np.sum(a * b, axis=1)
+    return np.arctan2(cross, dot)
+
+
+@dataclass(frozen=True)
+class BendPlan:
+    """Corner points from the mount (points[0]) to the tip; bends at interior corners."""
+
+    points: Points
+    rules: BendRules
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+            raise ValueError(f"a bend plan needs at least 2 corner points, got shape {pts.shape}")
+        object.__setattr__(self, "points", pts)
+
+    # -- geometry --------------------------------------------------------------------------------
+    @property
+    def segments(self) -> NDArray[np.float64]:
+        return np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+
+    @property
+    def angles(self) -> NDArray[np.float64]:
+        """Signed bend angle at each interior corner [rad]."""
+        if len(self.points) < 3:
+            return np.zeros(0)
+        return _turns(self.points)
+
+    @property
+    def tangents(self) -> NDArray[np.float64]:
+        """Tangent length of each bend's arc; 0 for the two ends (n_points,)."""
+        t = np.zeros(len(self.points))
+        t[1:-1] = self.rules.centre_radius * np.tan(np.abs(self.angles) / 2)
+        return t
+
+    @property
+    def straights(self) -> NDArray[np.float64]:
+        """Length of straight wire of each piece once the arcs are bent."""
+        t = self.tangents
+        return self.segments - t[:-1] - t[1:]
+
+    @property
+    def developed_length(self) -> float:
+        """The cut length: straights plus arcs."""
+        arcs = self.rules.centre_radius * np.abs(self.angles)
+        return float(self.straights.sum() + arcs.sum())
+
+    def bends(self) -> list[Bend]:
+        r = self.rules.centre_radius
+        angles, straights, t = self.angles, self.straights, self.tangents
+        arcs = r * np.abs(angles)
+        out: list[Bend] = []
+        for i, angle in enumerate(angles, start=1):
+            mark = straights[:i].sum() + arcs[: i - 1].sum() + arcs[i - 1] / 2
+            u = self.points[i] - self.points[i - 1]
+            u = u / max(np.linalg.norm(u), 1e-12)
+            normal = np.array([-u[1], u[0]]) * math.copysign(1.0, angle)
+            centre = self.points[i] - t[i] * u + r * normal
+            out.append(
+                Bend(
+                    i,
+                    tuple(map(float, self.points[i])),
+                    float(angle),
+                    tuple(map(float, centre)),
+                    float(mark),
+                )
+            )
+        return out
+
+    def fillet(self) -> Points:
+        """The bent wire: straights joined by arcs of the centreline radius (the real shape)."""
+        r, step = self.rules.centre_radius, self.rules.arc_step
+        pts, angles, t = self.points, self.angles, self.tangents
+        out = [pts[0]]
+        for i in range(1, len(pts) - 1):
+            u1 = (pts[i] - pts[i - 1]) / max(np.linalg.norm(pts[i] - pts[i - 1]), 1e-12)
+            a = float(angles[i - 1])
+            t1 = pts[i] - t[i] * u1
+            normal = np.array([-u1[1], u1[0]]) * math.copysign(1.0, a)
+            centre = t1 + r * normal
+            start = math.atan2(*(t1 - centre)[::-1])
+            n = max(1, math.ceil(abs(a) / step))
+            phi = start + np.linspace(0.0, a, n + 1)
+            out.extend(centre + r * np.stack([np.cos(phi), np.sin(phi)], axis=1))
+        out.append(pts[-1])
+        return _dedupe(np.asarray(out))
+
+    def to_json(self) -> dict:
+        return {
+            "corners": self.points.round(6).tolist(),
+            "straights_mm": (self.straights * 1000).round(2).tolist(),
+            "bend_list": [b.to_json() for b in self.bends()],
+        }
+
+    # -- rules -----------------------------------------------------------------------------------
+    def violations(self) -> list[Violation]:
+        """Every broken rule, the most fundamental first (the order repairs go in)."""
+        rules, out = self.rules, []
+        if np.linalg.norm(self.points[0]) > rules.mount_radius:
+            out.append(Violation("mount", 0, "the wire does not start at the mount"))
+        angles = np.abs(self.angles)
+        for i in np.flatnonzero(angles < rules.min_bend_angle):
+            out.append(
+                Violation("tiny-bend", int(i) + 1, f"bend of {math.degrees(angles[i]):.1f}°")
+            )
+        for i in np.flatnonzero(angles > rules.max_bend_angle + 1e-9):
+            out.append(
+                Violation(
+                    "sharp-bend",
+                    int(i) + 1,
+                    f"bend of {math.degrees(angles[i]):.0f}° > "
+                    f"{math.degrees(rules.max_bend_angle):.0f}°",
+                )
+            )
+        straights = self.straights
+        for k in np.argsort(straights):
+            if straights[k] < rules.min_straight - 1e-9:
+                out.append(
+                    Violation(
+                        "short-straight",
+                        int(k),
+                        f"straight {k + 1} is {straights[k] * 1000:.1f} mm "
+                        f"< {rules.min_straight * 1000:.0f} mm",
+                    )
+                )
+        if self.developed_length > rules.max_length + 1e-9:
+            out.append(
+                Violation(
+                    "too-long",
+                    len(self.points) - 1,
+                    f"wire of {self.developed_length * 1000:.0f} mm "
+                    f"> {rules.max_length * 1000:.0f} mm",
+                )
+            )
+        wire = self.fillet()
+        # Corners too: with overlapping arcs (negative straights) the fillet alone can look fine.
+        if not (_inside(wire, rules) and _inside(self.points, rules)):
+            out.append(Violation("outside", len(self.points) - 1, "leaves the tool frame"))
+        if not LineString(wire).is_simple:
+            out.append(Violation("crossing", len(self.points) - 1, "crosses itself"))
+        return out
+
+
+@dataclass(frozen=True)
+class Violation:
+    kind: str
+    index: int  # corner (bends) or piece (straights) it concerns
+    message: str
+
+
+def _dedupe(points: Points, eps: float = 1e-9) -> Points:
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > eps])
+    return points[keep]
+
+
+def _inside(points: Points, rules: BendRules) -> bool:
+    (x0, x1), (y0, y1) = rules.x_range, rules.y_range
+    x, y = points[:, 0], points[:, 1]
+    return bool(x.min() >= x0 and x.max() <= x1 and y.min() >= y0 - 1e-9 and y.max() <= y1)
+
+
+# --- repairs ------------------------------------------------------------------------------------
+def _delete(points: Points, i: int) -> Points:
+    return np.delete(points, i, axis=0)
+
+
+def _rotate_tail(points: Points, i: int, delta: float) -> Points:
+    """Rotate the corners after i about corner i by delta [rad]."""
+    c, s = math.cos(delta), math.sin(delta)
+    rot = np.array([[c, -s], [s, c]])
+    out = points.copy()
+    out[i + 1 :] = (points[i + 1 :] - points[i]) @ rot.T + points[i]
+    return out
+
+
+def _shift_tail(points: Points, k: int, amount: float) -> Points:
+    """Lengthen piece k (corners k → k+1) by `amount`, moving everything after it rigidly."""
+    u = points[k + 1] - points[k]
+    u = u / max(np.linalg.norm(u), 1e-12)
+    out = points.copy()
+    out[k + 1 :] += amount * u
+    return out
+
+
+def _line_intersection(p1: Points, p2: Points, q1: Points, q2: Points) -> Points | None:
+    d1, d2 = p2 - p1, q2 - q1
+    den = d1[0] * d2[1] - d1[1] * d2[0]
+    if abs(den) < 1e-12:
+        return None
+    s = ((q1[0] - p1[0]) * d2[1] - (q1[1] - p1[1]) * d2[0]) / den
+    return p1 + s * d1
+
+
+def _cut_at(points: Points, length: float) -> Points:
+    """The polyline truncated at arc length `length` along its corners."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if length >= s[-1]:
+        return points
+    length = max(length, 1e-6)  # a wire keeps at least its first millimetre's worth of points
+    k = min(int(np.searchsorted(s, length, side="right")) - 1, len(seg) - 1)
+    frac = (length - s[k]) / max(seg[k], 1e-12)
+    end = points[k] + frac * (points[k + 1] - points[k])
+    return _dedupe(np.vstack([points[: k + 1], end]))
+
+
+def _repairs(plan: BendPlan, v: Violation) -> list[Points]:
+    """Candidate corner lists that remove the violation (the caller keeps the least deviating)."""
+    pts, rules, n = plan.points, plan.rules, len(plan.points)
+    if v.kind == "mount":
+        return [np.vstack([np.zeros(2), pts])]
+    if v.kind == "tiny-bend":
+        return [_delete(pts, v.index)]
+    if v.kind == "sharp-bend":
+        i = v.index
+        a = float(plan.angles[i - 1])
+        return [_rotate_tail(pts, i, math.copysign(rules.max_bend_angle, a) - a)]
+    if v.kind == "short-straight":
+        k = v.index
+        deficit = rules.min_straight - float(plan.straights[k])
+        options: list[Points] = []
+        if k > 0 and k + 1 < n - 1:  # between two bends: merge them or drop one
+            q = _line_intersection(pts[k - 1], pts[k], pts[k + 1], pts[k + 2])
+            if q is not None and np.linalg.norm(q - (pts[k] + pts[k + 1]) / 2) < 2 * (
+                float(plan.segments[k]) + rules.min_straight
+            ):
+                options.append(np.vstack([pts[:k], q, pts[k + 2 :]]))
+            options.append(np.vstack([pts[:k], (pts[k] + pts[k + 1]) / 2, pts[k + 2 :]]))
+            options += [_delete(pts, k), _delete(pts, k + 1)]
+        elif k == 0 and n > 2:  # from the mount to the first bend
+            options.append(_delete(pts, 1))
+        elif k == n - 2 and n > 2:  # from the last bend to the tip
+            options += [_delete(pts, n - 1), _delete(pts, n - 2)]
+        options.append(_shift_tail(pts, k, deficit + 1e-6))  # or lengthen the piece
+        return options
+    if v.kind == "too-long":
+        over = plan.developed_length - rules.max_length
+        total = float(plan.segments.sum())
+        return [_cut_at(pts, total - over - 1e-6)]
+    if v.kind in ("outside", "crossing"):
+        return [_cut_at(pts, _first_bad_length(plan, v.kind))]
+    raise ValueError(f"unknown violation kind {v.kind!r}")
+
+
+def _first_bad_length(plan: BendPlan, kind: str) -> float:
+    """Arc length along the corners just before the wire first leaves the frame / crosses itself."""
+    pts = plan.points
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    total = float(seg.sum())
+    lo, hi = 0.0, total
+    ok: Callable[[Points], bool]
+    if kind == "outside":
+
+        def ok(p: Points) -> bool:
+            return _inside(BendPlan(p, plan.rules).fillet(), plan.rules) and _inside(p, plan.rules)
+    else:
+
+        def ok(p: Points) -> bool:
+            return LineString(BendPlan(p, plan.rules).fillet()).is_simple
+
+    for _ in range(30):  # bisection: fillets change with the cut, so no closed form
+        mid = (lo + hi) / 2
+        if ok(_cut_at(pts, mid)):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def deviation(a: ArrayLike, b: ArrayLike) -> float:
+    """Symmetric Hausdorff distance between two polylines [m]."""
+    return float(shapely.hausdorff_distance(LineString(a), LineString(b), densify=0.1))
+
+
+class RulesError(FabricationError):
+    """No rule-abiding wire was found near the requested shape."""
+
+
+_HARD = {"too-long", "outside", "crossing"}
+
+
+def enforce(
+    points: ArrayLike, rules: BendRules, max_steps: int = 300
+) -> tuple[BendPlan, list[str]]:
+    """The rule-abiding plan closest to `points` (corner list), and what was changed and why.
+
+    One violation is repaired at a time, choosing among its candidate repairs the one whose bent
+    wire deviates least from the requested shape. Every repair either removes a corner, shortens
+    the wire, or lengthens one piece without touching any angle, so the loop ends.
+    """
+    ref = np.asarray(points, dtype=float)
+    plan = BendPlan(_dedupe(ref), rules)
+    notes: list[str] = []
+    seen: set[bytes] = set()
+    for _ in range(max_steps):
+        found = plan.violations()
+        if not found:
+            return plan, notes
+        key = plan.points.round(9).tobytes()
+        if key in seen:  # repairs going round in circles: no nearby shape obeys every rule
+            break
+        seen.add(key)
+        v = found[0]
+        hard = {f.kind for f in found} & _HARD
+        best: tuple[tuple[int, float], BendPlan] | None = None
+        for cand in _repairs(plan, v):
+            cand = _dedupe(cand)
+            if len(cand) < 2:
+                continue
+            c_plan = BendPlan(cand, rules)
+            # A repair that makes the wire too long, leave the frame or cross itself only moves
+            # the problem (and could undo the cut that fixed it): rank it last.
+            new_hard = {f.kind for f in c_plan.violations()} & _HARD
+            score = (len(new_hard - hard), deviation(c_plan.fillet(), ref))
+            if best is None or score < best[0]:
+                best = (score, c_plan)
+        if best is None:
+            break
+        notes.append(f"{v.kind}: {v.message}")
+        plan = best[1]
+    raise RulesError(
+        "could not make the wire obey the bending rules "
+        f"(last problem: {plan.violations()[0].message if plan.violations() else 'none'})"
+    )
