@@ -47,3 +47,25 @@ def overlaps(
     rig: RigConfig, wire: Wire | None, theta: ArrayLike, xy: ArrayLike, margin: float = 0.0
 ) -> bool:
     return clearance(rig, wire, theta, xy) < margin
+
+
+def clearance_poses(
+    rig: RigConfig, wire: Wire | None, thetas: ArrayLike, xy: ArrayLike
+) -> NDArray[np.float64]:
+    """`clearance` for many poses θ (N, n) at once → (N,) [m]; the optimiser's batch screen."""
+    thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+    p = np.asarray(xy, dtype=float)
+    joints = joint_positions(rig, thetas)  # (N, n + 1, 2)
+    d = point_segment_distance(p, joints[:, :-1], joints[:, 1:]) - rig.arm.link_radius
+    gap = d.min(axis=1)
+    if wire is not None:
+        tip = joints[:, -1]
+        phi = thetas.sum(axis=1)
+        c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        q = wire.points
+        wx = tip[:, :1] + c * q[None, :, 0] - s * q[None, :, 1]
+        wy = tip[:, 1:] + s * q[None, :, 0] + c * q[None, :, 1]
+        pts = np.stack([wx, wy], axis=-1)  # (N, K, 2)
+        dw = point_segment_distance(p, pts[:, :-1], pts[:, 1:]) - rig.tool.wire_diameter / 2
+        gap = np.minimum(gap, dw.min(axis=1))
+    return gap - rig.object.radius

@@ -28,12 +28,28 @@ Image = NDArray[np.uint8]  # H×W, values 0/1
 
 # --- distances ----------------------------------------------------------------------------------
 def distance_to_white(s: NDArray) -> NDArray[np.float32]:
-    """Euclidean distance of every pixel to the nearest white (non-zero) pixel of s, in px."""
+    """Euclidean distance of every pixel to the nearest white (non-zero) pixel of s, in px.
+
+    OpenCV's SIMD paths make the result depend on the input buffer's memory alignment in the
+    last float bits; the input is therefore copied to a 64-byte aligned buffer, so the same
+    image gives the same distances in every process (collection is identical for any number
+    of workers).
+    """
     s = np.asarray(s)
     if not s.any():
         return np.full(s.shape, float(np.hypot(*s.shape)), dtype=np.float32)
-    zero_at_white = (s == 0).astype(np.uint8)
-    return cv2.distanceTransform(zero_at_white, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    zero_at_white = _aligned(s.shape, np.uint8)
+    np.equal(s, 0, out=zero_at_white, casting="unsafe")
+    out = _aligned(s.shape, np.float32)
+    return cv2.distanceTransform(zero_at_white, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=out)
+
+
+def _aligned(shape: tuple[int, ...], dtype: type, alignment: int = 64) -> NDArray:
+    item = np.dtype(dtype).itemsize
+    n = int(np.prod(shape))
+    raw = np.empty(n * item + alignment, dtype=np.uint8)
+    start = -raw.ctypes.data % alignment
+    return raw[start : start + n * item].view(dtype).reshape(shape)
 
 
 def chamfer(s1: NDArray, s2: NDArray) -> float:
@@ -58,6 +74,33 @@ def chamfer_batch(s1: NDArray, s2: NDArray) -> NDArray[np.float64]:
     flat_a, flat_b = a.reshape(-1, *a.shape[-2:]), b.reshape(-1, *b.shape[-2:])
     out = np.array([chamfer(x, y) for x, y in zip(flat_a, flat_b, strict=True)])
     return out.reshape(a.shape[:-2])
+
+
+def chamfer_pairs(images: NDArray, pairs: NDArray) -> NDArray[np.float64]:
+    """`chamfer(images[i], images[j])` for every row (i, j) of `pairs`, bit-identical to it.
+
+    Collection scores 1 + C_seq frame pairs of every kept move, and most frames repeat (the
+    object rests before and after contact): each distinct image gets one distance transform, and
+    identical images are 0 apart without any.
+    """
+    imgs = np.asarray(images) > 0
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    ids: dict[bytes, int] = {}
+    uid = np.array([ids.setdefault(im.tobytes(), len(ids)) for im in imgs], dtype=np.int64)
+    dts: dict[int, NDArray[np.float32]] = {}
+
+    def dt(k: int) -> NDArray[np.float32]:
+        if uid[k] not in dts:
+            dts[uid[k]] = distance_to_white(imgs[k])
+        return dts[uid[k]]
+
+    out = np.zeros(len(pairs), dtype=np.float64)
+    for n in np.flatnonzero(uid[pairs[:, 0]] != uid[pairs[:, 1]]):
+        i, j = pairs[n]
+        out[n] = float(
+            (imgs[i] * dt(j)).sum(dtype=np.float64) + (imgs[j] * dt(i)).sum(dtype=np.float64)
+        )
+    return out
 
 
 def blur(s: NDArray, c_blur: float = paper.C_blur) -> NDArray[np.float32]:
@@ -125,24 +168,56 @@ def crop_transform(camera_from_world: NDArray, region: ImageFrame) -> NDArray[np
     return np.linalg.inv(camera_from_crop)
 
 
-def crop(frame_rgb: NDArray[np.uint8], camera_from_world: NDArray, region: ImageFrame) -> NDArray:
-    """Step "Crop": the metric `region` of the table, rectified, at region.size² pixels."""
+Window = tuple[int, int, int, int]  # (row0, col0, row1, col1) of an image, end exclusive
+
+
+def crop(
+    frame_rgb: NDArray[np.uint8],
+    camera_from_world: NDArray,
+    region: ImageFrame,
+    window: Window | None = None,
+) -> NDArray:
+    """Step "Crop": the metric `region` of the table, rectified, at region.size² pixels.
+
+    With `window`, only those pixels of the crop are computed (the same values as in the full
+    crop, which only its offset changes).
+    """
     m = crop_transform(camera_from_world, region)
-    return cv2.warpPerspective(
-        frame_rgb, m, (region.size, region.size), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0)
-    )
+    if window is None:
+        shape = (region.size, region.size)
+    else:
+        r0, c0, r1, c1 = window
+        m = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]]) @ m
+        shape = (c1 - c0, r1 - r0)
+    return cv2.warpPerspective(frame_rgb, m, shape, flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
 
 
-def clean_and_resize(mask: NDArray[np.uint8], size: int, coverage: float, kernel: int) -> Image:
+def crop_footprint(camera_from_crop: NDArray, window: Window, margin: int = 3) -> Window:
+    """(v0, u0, v1, u1): the camera pixels that `crop(..., window)` reads (bilinear + margin).
+
+    `camera_from_crop` is `inv(crop_transform(camera_from_world, region))`, computed once.
+    """
+    r0, c0, r1, c1 = window
+    corners = np.array([[c0, r0], [c1, r0], [c0, r1], [c1, r1]], dtype=float)
+    uv = apply_homography(camera_from_crop, corners)
+    u0, v0 = np.floor(uv.min(axis=0)).astype(int) - margin
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + margin
+    return int(v0), int(u0), int(v1), int(u1)
+
+
+def clean_and_resize(
+    mask: NDArray[np.uint8], size: int | tuple[int, int], coverage: float, kernel: int
+) -> Image:
     """Steps "Closing", "Opening" and "Resize": a supersampled 0/255 mask → size² 0/1 image.
 
     INTER_AREA averages, then a coverage threshold decides: thin wires survive where
-    nearest-neighbour resizing would drop them.
+    nearest-neighbour resizing would drop them. `size` may be (width, height) for a window.
     """
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
-    small = cv2.resize(mask, (size, size), interpolation=cv2.INTER_AREA)
+    dsize = (size, size) if isinstance(size, int) else size
+    small = cv2.resize(mask, dsize, interpolation=cv2.INTER_AREA)
     return (small >= coverage * 255).astype(np.uint8)
 
 
@@ -153,16 +228,23 @@ def segment(
     kind: str,
     cam: CameraConfig,
     thresholds: ColorThresholds = DEFAULT_THRESHOLDS,
+    window: Window | None = None,
 ) -> Image:
     """Crop → colour extraction → closing → opening → resize (paper, "Detailed Implementation").
 
     `kind` is "object" (the task image s) or "wire" (the tool image t). The simulated and the
     real camera both end here; only where the frame comes from differs.
+
+    `window` (row0, col0, row1, col1 of the output image) segments only those pixels and leaves
+    the rest 0: the same image whenever nothing of `kind` lies within 2 output pixels of the
+    window's edge (the simulator uses it around the object, where it is ~10× cheaper).
     """
     if frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3 or frame_rgb.dtype != np.uint8:
         raise ValueError(f"segment: expected an H×W×3 uint8 RGB frame, got {frame_rgb.shape}")
     big = region.scaled(cam.supersample)
-    rgb = crop(frame_rgb, camera_from_world, big)
+    ss = cam.supersample
+    big_window = None if window is None else tuple(v * ss for v in window)
+    rgb = crop(frame_rgb, camera_from_world, big, big_window)  # type: ignore[arg-type]
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     if kind == "object":
         mask, coverage = thresholds.object_mask(hsv), cam.task_coverage
@@ -170,7 +252,12 @@ def segment(
         mask, coverage = thresholds.wire_mask(hsv), cam.tool_coverage
     else:
         raise ValueError(f"segment: kind must be 'object' or 'wire', not {kind!r}")
-    return clean_and_resize(mask, region.size, coverage, cam.morph_kernel)
+    if window is None:
+        return clean_and_resize(mask, region.size, coverage, cam.morph_kernel)
+    r0, c0, r1, c1 = window
+    out = np.zeros((region.size, region.size), np.uint8)
+    out[r0:r1, c0:c1] = clean_and_resize(mask, (c1 - c0, r1 - r0), coverage, cam.morph_kernel)
+    return out
 
 
 def project_points(camera_from_world: NDArray, xy: NDArray) -> NDArray[np.float64]:

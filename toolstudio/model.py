@@ -82,7 +82,14 @@ class ToolNet(nn.Module):
 
     def forward(self, s: torch.Tensor, t: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """s, t: (B, 1, H, W) in [0, 1]; u: (B, 2n) radians → (B, 1, H, W) in (0, 1)."""
-        z = torch.cat([self.encode_s(s), self.encode_t(t), u], dim=1)
+        return self.decode(torch.cat([self.encode_s(s), self.encode_t(t), u], dim=1))
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """The head after the encoders: z = (z_s, z_t, u) (B, 256 + 2n) → (B, 1, H, W).
+
+        Split out so the optimiser can encode s (fixed per task) and t (fixed in trajectory mode)
+        once and reuse them for every candidate and iteration.
+        """
         h = self.fc(z)
         b = self.cfg.bottleneck
         return self.deconv(h.view(-1, self.cfg.channels[-1], b, b))

@@ -19,8 +19,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from toolstudio.collision import clearance
 from toolstudio.config import RigConfig
-from toolstudio.geometry import camera_homography, joint_positions, tool_to_world, within_limits
-from toolstudio.imaging import Image
+from toolstudio.geometry import (
+    camera_homography,
+    joint_positions,
+    task_frame,
+    tool_to_world,
+    within_limits,
+)
+from toolstudio.imaging import Image, Window, crop_footprint, crop_transform, segment
 from toolstudio.rig.base import Arm, Camera, FrameCallback, Rig
 from toolstudio.wire import Wire
 
@@ -246,19 +252,30 @@ class SimCamera(Camera):
         uv = xy @ self.camera_from_world[:2, :2].T + self.camera_from_world[:2, 2]
         return np.round(uv * 16).astype(np.int32)  # 4 bits of sub-pixel precision
 
-    def read(self) -> NDArray[np.uint8]:
+    def read(self, window: Window | None = None) -> NDArray[np.uint8]:
+        """The frame; with `window` (row0, col0, row1, col1) only that patch of it, same pixels.
+
+        Drawing is in integer 1/16-pixel coordinates, so shifting by the patch origin draws
+        exactly the pixels of the full frame. Patches are for the noiseless camera only.
+        """
         w, rig = self.world, self.rig
-        frame = self._blank.copy()
+        if window is None:
+            frame, off = self._blank.copy(), 0
+        else:
+            r0, c0, r1, c1 = window
+            frame = np.empty((r1 - r0, c1 - c0, 3), np.uint8)
+            frame[:] = BACKGROUND_RGB
+            off = np.array([c0 * 16, r0 * 16], dtype=np.int32)
         joints = joint_positions(rig, w.theta)
         link_px = max(1, round(2 * rig.arm.link_radius * self._px_per_m))
-        cv2.polylines(frame, [self._to_px(joints)], False, ARM_RGB, link_px, cv2.LINE_AA, 4)
+        cv2.polylines(frame, [self._to_px(joints) - off], False, ARM_RGB, link_px, cv2.LINE_AA, 4)
         if w.wire is not None:
             pts = tool_to_world(rig, w.theta, w.wire.points)
             wire_px = max(1, round(rig.tool.wire_diameter * self._px_per_m))
-            cv2.polylines(frame, [self._to_px(pts)], False, WIRE_RGB, wire_px, cv2.LINE_AA, 4)
+            cv2.polylines(frame, [self._to_px(pts) - off], False, WIRE_RGB, wire_px, cv2.LINE_AA, 4)
         pos = w.object_position()
         if pos is not None:
-            centre = tuple(int(v) for v in self._to_px(pos))
+            centre = tuple(int(v) for v in self._to_px(pos) - off)
             radius = round(rig.object.radius * self._px_per_m * 16)
             cv2.circle(frame, centre, radius, OBJECT_RGB, -1, cv2.LINE_AA, 4)
         sigma = rig.camera.noise_sigma
@@ -278,6 +295,7 @@ class SimRig(Rig):
         self.camera = SimCamera(self.world, seed)
         self._cache_key: tuple[float, float] | None = None
         self._cache_image: Image | None = None
+        self._camera_from_crop: NDArray[np.float64] | None = None  # of the supersampled task crop
 
     def attach_tool(self, wire: Wire | None) -> None:
         self.world.attach_wire(wire)
@@ -302,6 +320,21 @@ class SimRig(Rig):
         events, self.world.events = self.world.events, []
         return events
 
+    def reset(self, seed: int | None = None) -> None:
+        """A fresh world with the same tool: arm at θ = 0, no object, camera noise reseeded.
+
+        pymunk's contact order depends on the space's history, so an episode after others can
+        differ in the last bits from the same episode in a new world; resetting makes an episode
+        a function of its own seed only (resumable, parallel collection relies on it).
+        """
+        wire = self.world.wire
+        self.world = SimWorld(self.config)
+        self.world.attach_wire(wire)
+        self.arm.world = self.world
+        self.camera.world = self.world
+        self.camera._rng = np.random.default_rng(seed)
+        self._cache_key, self._cache_image = None, None
+
     def task_image(self) -> Image:
         """As on any rig (render + segment), memoised on the object pose when there is no noise.
 
@@ -313,9 +346,48 @@ class SimRig(Rig):
         pos = self.world.object_position()
         key = None if pos is None else (float(pos[0]), float(pos[1]))
         if self._cache_key != key or self._cache_image is None:
-            self._cache_image = super().task_image()
+            self._cache_image = self.render_task_image()
             self._cache_key = key
         return self._cache_image.copy()
+
+    def render_task_image(self) -> Image:
+        """s of the world as it is now, always rendered (no memo); around the object if noiseless."""
+        pos = self.world.object_position()
+        if self.config.camera.noise_sigma > 0 or pos is None:
+            return super().task_image()
+        return self._object_window(pos)
+
+    def _object_window(self, pos: NDArray[np.float64]) -> Image:
+        """The same task image, segmented only around the object (the only red thing), ~5× faster.
+
+        Bit-identical to the full frame (tests/test_collect.py checks thousands of poses): the
+        window keeps 2 output pixels of black around the disc, so closing, opening and the
+        block-wise INTER_AREA resize see the same pixels as in the full image.
+        """
+        region = task_frame(self.config)
+        ss = self.config.camera.supersample
+        col, row = region.to_pixel(pos)
+        pad = self.config.object.radius / min(region.pixel_size) + 2
+        size = region.size
+        c0, c1 = max(0, math.floor(col - pad)), min(size, math.ceil(col + pad))
+        r0, r1 = max(0, math.floor(row - pad)), min(size, math.ceil(row + pad))
+        if c1 <= c0 or r1 <= r0:  # entirely outside the task image
+            return np.zeros((size, size), np.uint8)
+        window = (r0, c0, r1, c1)
+        cam = self.camera
+        if self._camera_from_crop is None:
+            big = region.scaled(ss)
+            self._camera_from_crop = np.linalg.inv(crop_transform(cam.camera_from_world, big))
+        v0, u0, v1, u1 = crop_footprint(self._camera_from_crop, tuple(v * ss for v in window))
+        h, w = self.config.camera.height, self.config.camera.width
+        v0, u0, v1, u1 = max(v0, 0), max(u0, 0), min(v1, h), min(u1, w)
+        patch = cam.read((v0, u0, v1, u1))
+        patch_from_world = (
+            np.array([[1.0, 0, -u0], [0, 1.0, -v0], [0, 0, 1.0]]) @ cam.camera_from_world
+        )
+        return segment(
+            patch, patch_from_world, region, "object", self.config.camera, cam.thresholds, window
+        )
 
 
 def render_object_image(rig: RigConfig, xy: ArrayLike) -> Image:

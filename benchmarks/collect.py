@@ -1,0 +1,124 @@
+"""Collection speed: the paper-sized dataset (48 tools, 36,000 samples) on 1 and 2 workers.
+
+Prints JSON: wall time including crash-safe writing (every kept move flushed, fsync at least
+every second and at the end), moves/s, samples/s, and the same for `--scale` × the paper's size
+on 2 workers; then reading: open time, random-batch `get` throughput and peak RSS after reading
+every sample of the largest file (it is memory-mapped, not loaded). The machine's load average is printed too: on a shared 2-core machine the numbers
+are only comparable between runs at similar load.
+
+    python benchmarks/collect.py            # 48 tools on 1 and 2 workers, then 10× on 2
+    python benchmarks/collect.py --scale 0  # skip the 10× run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from toolstudio.data.dataset import Dataset
+from toolstudio.data.session import collect_dataset
+
+
+def _cpu() -> float:
+    own, kids = (
+        resource.getrusage(resource.RUSAGE_SELF),
+        resource.getrusage(resource.RUSAGE_CHILDREN),
+    )
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def run(tools: int, workers: int, out: Path) -> dict:
+    t0, c0 = time.perf_counter(), _cpu()
+    s = collect_dataset(out, tools=tools, seed=0, workers=workers, force=True, progress=False)
+    total, cpu = time.perf_counter() - t0, _cpu() - c0
+    return {
+        # CPU seconds of parent + workers: what the run costs independent of other load; on an
+        # otherwise idle machine the wall time is about cpu_s / workers.
+        "cpu_s": round(cpu, 3),
+        "cpu_ms_per_move": round(cpu / s.moves_tried * 1000, 2),
+        "tools": tools,
+        "workers": workers,
+        "samples": s.samples,
+        "moves_tried": s.moves_tried,
+        "kept_moves": s.moves,
+        "wall_s": s.wall_s,  # collection + writing, until the file is synced
+        "wall_with_verify_s": round(total, 3),  # + reopening, CRC check and content hash
+        "moves_per_s": round(s.moves_tried / s.wall_s, 1),
+        "samples_per_s": round(s.samples / s.wall_s, 1),
+        "file_mb": round(out.stat().st_size / 1e6, 2),
+        "content_hash": s.content_hash[:16],
+    }
+
+
+def read_speed_in_subprocess(path: Path) -> dict:
+    """`read_speed` in a fresh process, so its peak RSS is reading alone."""
+    out = subprocess.run(
+        [sys.executable, __file__, "--read", str(path)], capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout)
+
+
+def read_speed(path: Path, batch: int = 100, batches: int = 200) -> dict:
+    """Opening (scan + CRC of every record), random training batches, RSS after all samples."""
+    t0 = time.perf_counter()
+    ds = Dataset.open(path)
+    open_s = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(ds), (batches, batch))
+    t0 = time.perf_counter()
+    for b in idx:
+        ds.get(b)
+    get_s = time.perf_counter() - t0
+    for start in range(0, len(ds), 4096):  # touch every sample once
+        ds.get(np.arange(start, min(start + 4096, len(ds))))
+    return {
+        "samples": len(ds),
+        "open_s": round(open_s, 3),
+        "random_batch": batch,
+        "get_samples_per_s": round(batches * batch / get_s),
+        "max_rss_mb_after_reading_all": round(
+            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        ),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tools", type=int, default=48)
+    parser.add_argument("--scale", type=int, default=10, help="also run scale × tools (0: skip)")
+    parser.add_argument("--read", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.read:
+        print(json.dumps(read_speed(args.read)))
+        return
+    result: dict = {"cpu_count": os.cpu_count(), "loadavg_before": os.getloadavg()}
+    with tempfile.TemporaryDirectory() as tmp:
+        for workers in (1, 2):
+            result[f"paper_{workers}_workers"] = run(
+                args.tools, workers, Path(tmp) / f"w{workers}.tsd"
+            )
+        same = (
+            result["paper_1_workers"]["content_hash"] == result["paper_2_workers"]["content_hash"]
+        )
+        result["identical_for_1_and_2_workers"] = same
+        if args.scale > 1:
+            big = run(args.tools * args.scale, 2, Path(tmp) / "big.tsd")
+            result[f"x{args.scale}_2_workers"] = big
+            result[f"read_x{args.scale}"] = read_speed_in_subprocess(Path(tmp) / "big.tsd")
+        else:
+            result["read_paper"] = read_speed_in_subprocess(Path(tmp) / "w2.tsd")
+    result["loadavg_after"] = os.getloadavg()
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""What the studio costs an optimisation, and how responsive the panel stays (JSON on stdout).
+
+For each batch size B the same optimisation (variant "paper", mode "both", untrained seeded
+ToolNet: the cost of a forward/backward does not depend on the weights) runs three ways:
+- `bare_s`: `optimize()` with no callback;
+- `controller_s`: through `StudioController` with no recording (progress copied every iteration);
+- `studio_s`: through the controller with a live `StudioApp` (viser server, render thread) and
+  the Rerun recording, i.e. what a user pressing Optimise gets.
+Times are the optimiser's own wall time (`stats.wall_s`), so fabrication after the run is not in
+them. During the studio run a GUI widget is changed every 50 ms from another thread (as a click
+is) and `panel_latency_ms` is how long the change took to reach the controller (median, max).
+
+    nice python benchmarks/studio.py [--batch 10 100] [--iters 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import platform
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import torch
+
+from toolstudio.layout import Layout
+from toolstudio.model import ToolNet
+from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
+from toolstudio.studio.app import StudioApp
+from toolstudio.studio.controller import StudioController
+
+LAYOUT = {"name": "bench", "task": [{"name": "a", "start": [0.10, 0.40], "target": [-0.02, 0.40]}]}
+
+
+def _model() -> ToolNet:
+    torch.manual_seed(0)
+    return ToolNet().eval()
+
+
+def _controller(tmp: Path, model: ToolNet, record: bool, b: int, iters: int) -> StudioController:
+    c = StudioController(
+        model=model,
+        layout=Layout.from_dict(LAYOUT),
+        layouts_dir=tmp / "layouts",
+        recordings_dir=tmp / "recordings",
+        record=record,
+    )
+    c.set_settings(variant="paper", mode="both", batch=b, iterations=iters)
+    return c
+
+
+def _poke(app: StudioApp, stop: threading.Event, latencies: list[float]) -> None:
+    """Change the seed widget every 50 ms the way a click does, timing its arrival."""
+    seed = 0
+    while not stop.is_set():
+        seed = 1 - seed
+        t0 = time.perf_counter()
+        app.panel.seed.value = seed
+        while app.c.settings.seed != seed and time.perf_counter() - t0 < 5:
+            time.sleep(0.0005)
+        latencies.append((time.perf_counter() - t0) * 1000)
+        time.sleep(0.05)
+
+
+def bench(b: int, iters: int) -> dict:
+    model = _model()
+    problem = Problem.from_layout(Layout.from_dict(LAYOUT))
+    cfg = OptimizeConfig(mode="both", variant="paper", batch=b, iters=iters)
+    optimize(model, problem, cfg)  # warm-up
+    bare = optimize(model, problem, cfg).stats["wall_s"]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        c = _controller(tmp, model, False, b, iters)
+        try:
+            controller_s = c.optimise().result.extra["stats"]["wall_s"]
+        finally:
+            c.close()
+        c = _controller(tmp, model, True, b, iters)
+        with contextlib.redirect_stdout(sys.stderr):  # viser's banner: stdout is for the JSON
+            app = StudioApp(c, port=0)
+        stop, latencies = threading.Event(), []
+        poker = threading.Thread(target=_poke, args=(app, stop, latencies), daemon=True)
+        try:
+            job = c.start_optimise()
+            poker.start()
+            run = job.result()
+            stop.set()
+            poker.join()
+            studio_s = run.result.extra["stats"]["wall_s"]
+        finally:
+            with contextlib.redirect_stdout(sys.stderr):
+                app.stop()
+            c.close()
+    return {
+        "batch": b,
+        "iters": iters,
+        "bare_s": round(bare, 3),
+        "controller_s": round(controller_s, 3),
+        "studio_s": round(studio_s, 3),
+        "studio_overhead": round(studio_s / bare - 1, 3),
+        "panel_latency_ms": {
+            "median": round(statistics.median(latencies), 2) if latencies else None,
+            "max": round(max(latencies), 2) if latencies else None,
+            "samples": len(latencies),
+        },
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, nargs="+", default=[10, 100])
+    p.add_argument("--iters", type=int, default=30)
+    args = p.parse_args()
+    torch.set_num_threads(2)
+    out = {
+        "machine": f"{platform.machine()} {torch.get_num_threads()} torch threads",
+        "results": [bench(b, args.iters) for b in args.batch],
+    }
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

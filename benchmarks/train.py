@@ -1,0 +1,225 @@
+"""Training throughput of Tool-Net on this machine: prints one JSON object.
+
+    python benchmarks/train.py [--threads 2] [--steps 30] [--compile] [--data recordings/x.tsd]
+                               [--loss-check STEPS]
+
+What it measures (batch C_batch^train = 100 unless --batch):
+- `step`: samples/s of forward + backward + Adam on ready tensors, per variant: eager fp32,
+  channels_last, bf16 autocast, fused Adam, bf16 + fused Adam (what `toolstudio train` uses
+  with precision "auto" on a CPU with native bf16), optionally torch.compile (+ its compile time);
+- `batch_ms`: the cost of preparing one batch: Algorithm 1 dense vs `ToolNoise`, light noise,
+  blur per batch vs precomputed targets, tensor assembly;
+- `loop`: samples/s of the real training loop pieces (ToolNoise + as_batch + train_step) on a
+  dataset's samples (--data) or synthetic ones;
+- `loss_check` (--loss-check N, needs --data): validation MSE after N steps from the same
+  initial weights and batches in fp32 and in bf16, to show bf16 does not harm the loss.
+Numbers are best-of-repeats (the machine is shared; `load_avg` says how busy it was).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from toolstudio.imaging import blur_batch
+from toolstudio.model import ToolNet
+from toolstudio.noise import ToolNoise, add_noise_to_tool
+from toolstudio.train import make_optimizer, train_step
+from toolstudio.training.data import SplitArrays, as_batch
+
+CPU = torch.device("cpu")
+
+
+def synthetic(n: int, rng: np.random.Generator) -> SplitArrays:
+    from toolstudio.config import DEFAULT_RIG
+    from toolstudio.rig.sim import render_object_image
+    from toolstudio.wire import random_wire, rasterize
+
+    tools = np.stack([rasterize(random_wire(rng, DEFAULT_RIG), DEFAULT_RIG) for _ in range(20)])
+    xy = np.c_[rng.uniform(-0.15, 0.15, 64), rng.uniform(0.25, 0.45, 64)]
+    objects = np.stack([render_object_image(DEFAULT_RIG, p) for p in xy])
+    s_i, s_f = objects[rng.integers(0, 64, n)], objects[rng.integers(0, 64, n)]
+    return SplitArrays(
+        index=np.arange(n),
+        s_initial=s_i,
+        target=blur_batch(s_f).astype(np.float16),
+        tool_key=rng.integers(0, len(tools), n),
+        u=rng.uniform(-0.8, 0.8, (n, 4)).astype(np.float32),
+        changed=np.ones(n, bool),
+        tools=tools,
+    )
+
+
+def best_rate(fn, n_samples: int, steps: int, repeats: int = 3) -> dict:
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            fn()
+        rates.append(steps * n_samples / (time.perf_counter() - t0))
+    return {"best": round(max(rates)), "median": round(statistics.median(rates))}
+
+
+def step_variants(arr: SplitArrays, bs: int, steps: int, use_compile: bool) -> dict:
+    idx = np.arange(bs)
+    s, t, u, y = as_batch(arr, idx, None, CPU)
+    out = {}
+
+    def make(precision="fp32", channels_last=False, fused=False, compiled=False):
+        torch.manual_seed(0)
+        model = ToolNet()
+        opt = (
+            make_optimizer(model, 1e-3, CPU)
+            if fused
+            else torch.optim.Adam(model.parameters(), lr=1e-3)
+        )
+        ss, tt = s, t
+        if channels_last:
+            model = model.to(memory_format=torch.channels_last)
+            ss = s.contiguous(memory_format=torch.channels_last)
+            tt = t.contiguous(memory_format=torch.channels_last)
+        net = torch.compile(model) if compiled else model
+        t0 = time.perf_counter()
+        train_step(net, opt, (ss, tt, u, y), precision)  # warm-up (and compilation)
+        warm = time.perf_counter() - t0
+        for _ in range(2):
+            train_step(net, opt, (ss, tt, u, y), precision)
+        return (lambda: train_step(net, opt, (ss, tt, u, y), precision)), warm
+
+    variants = {
+        "eager_fp32": {},
+        "channels_last_fp32": {"channels_last": True},
+        "bf16_autocast": {"precision": "bf16"},
+        "fused_adam_fp32": {"fused": True},
+        "bf16_fused_adam": {"precision": "bf16", "fused": True},
+        "bf16_fused_channels_last": {"precision": "bf16", "fused": True, "channels_last": True},
+    }
+    if use_compile:
+        variants["compile_fp32"] = {"compiled": True}
+        variants["compile_bf16_fused"] = {"compiled": True, "precision": "bf16", "fused": True}
+    for name, kw in variants.items():
+        try:
+            fn, warm = make(**kw)
+            out[name] = {**best_rate(fn, bs, steps), "first_step_s": round(warm, 2)}
+        except Exception as exc:  # a variant this build cannot run is reported, not fatal
+            out[name] = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
+    return out
+
+
+def batch_costs(arr: SplitArrays, bs: int, rng: np.random.Generator) -> dict:
+    idx = rng.integers(0, len(arr), bs)
+    tools = arr.tools[arr.tool_key[idx]]
+    paper_noise = ToolNoise(arr.tools, "paper", 30, 30)
+    light = ToolNoise(arr.tools, "light", 5, 5)
+    s_final = (arr.target[idx] > 0.99).astype(np.uint8)
+
+    def ms(fn, n=50) -> float:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return round((time.perf_counter() - t0) / n * 1e3, 3)
+
+    return {
+        "algorithm1_dense": ms(lambda: add_noise_to_tool(tools, rng)),
+        "algorithm1_ToolNoise": ms(lambda: paper_noise(arr.tool_key[idx], rng)),
+        "light_ToolNoise": ms(lambda: light(arr.tool_key[idx], rng)),
+        "blur_per_batch": ms(lambda: blur_batch(s_final), 10),
+        "assemble_precomputed": ms(lambda: as_batch(arr, idx, tools, CPU)),
+    }
+
+
+def loop_rate(arr: SplitArrays, bs: int, steps: int, precision: str) -> dict:
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    model = ToolNet()
+    opt = make_optimizer(model, 1e-3, CPU)
+    noise = ToolNoise(arr.tools, "paper", 30, 30)
+
+    def one():
+        idx = rng.integers(0, len(arr), bs)
+        batch = as_batch(arr, idx, noise(arr.tool_key[idx], rng), CPU)
+        train_step(model, opt, batch, precision)
+
+    for _ in range(3):
+        one()
+    return best_rate(one, bs, steps)
+
+
+def loss_check(arr: SplitArrays, val: SplitArrays, bs: int, steps: int) -> dict:
+    from toolstudio.train import predict
+
+    out = {}
+    for precision in ("fp32", "bf16"):
+        rng = np.random.default_rng(0)
+        torch.manual_seed(0)
+        model = ToolNet()
+        opt = make_optimizer(model, 1e-3, CPU)
+        noise = ToolNoise(arr.tools, "paper", 30, 30)
+        model.train()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            idx = rng.integers(0, len(arr), bs)
+            train_step(
+                model, opt, as_batch(arr, idx, noise(arr.tool_key[idx], rng), CPU), precision
+            )
+        wall = time.perf_counter() - t0
+        preds, sse = predict(model, val, np.arange(len(val)), CPU)
+        out[precision] = {"val_mse": sse / preds.size, "wall_s": round(wall, 1)}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile")
+    ap.add_argument("--data", help="a dataset (.tsd) for the loop and the loss check")
+    ap.add_argument("--loss-check", type=int, default=0, metavar="STEPS")
+    ap.add_argument("--no-speed", action="store_true", help="only the loss check")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(0)
+    load_before = os.getloadavg()[0]
+    val = None
+    if args.data:
+        from toolstudio.data.dataset import Dataset
+        from toolstudio.training.data import load_split, split_by_tool
+
+        ds = Dataset.open(args.data)
+        ids = ds.sample_tool_ids()
+        tr, va = split_by_tool(ids, 0.15, 0)
+        tr_idx = np.flatnonzero(np.isin(ids, tr))
+        arr = load_split(ds, tr_idx[:: max(1, len(tr_idx) // 20000)], 0.2)
+        val = load_split(ds, np.flatnonzero(np.isin(ids, va))[::4], 0.2)
+    else:
+        arr = synthetic(4000, rng)
+    result = {
+        "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}",
+        "threads": torch.get_num_threads(),
+        "batch": args.batch,
+        "load_avg_before": round(load_before, 2),
+    }
+    if not args.no_speed:
+        result["step_samples_per_s"] = step_variants(arr, args.batch, args.steps, args.compile)
+        result["batch_ms"] = batch_costs(arr, args.batch, rng)
+        result["loop_samples_per_s"] = {
+            p: loop_rate(arr, args.batch, args.steps, p) for p in ("fp32", "bf16")
+        }
+    if args.loss_check and val is not None:
+        result["loss_check"] = {
+            "steps": args.loss_check,
+            **loss_check(arr, val, args.batch, args.loss_check),
+        }
+    result["load_avg_after"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

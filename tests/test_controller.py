@@ -1,0 +1,293 @@
+"""The studio controller with no browser: the actions a panel, a script and a notebook share.
+
+Runs the real optimiser, fabrication, pymunk rig and Rerun recorder with small batches. Where
+the shipped Tool-Net exists it is used (and the loss must fall); otherwise a random network with
+calibrated BatchNorm statistics stands in for the tests that do not judge the model.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from toolstudio.checkpoint import save_checkpoint, shipped_model_path
+from toolstudio.cli import main
+from toolstudio.config import DEFAULT_RIG, RigConfig
+from toolstudio.geometry import task_frame
+from toolstudio.imaging import centroid_px
+from toolstudio.layout import Layout
+from toolstudio.model import ToolNet
+from toolstudio.studio.controller import StudioController
+from toolstudio.studio.inputs import default_trajectory
+from toolstudio.studio.state import StudioError
+from toolstudio.wire import rasterize
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYOUTS = ROOT / "layouts"
+SHIPPED = shipped_model_path().exists()
+FABRICATION = {
+    "wire.json",
+    "bend_table.csv",
+    "template.svg",
+    "guide.stl",
+    "guide.3mf",
+    "preview.png",
+}
+
+
+@pytest.fixture(scope="module")
+def model() -> ToolNet:
+    if SHIPPED:
+        from toolstudio.checkpoint import load_model
+
+        return load_model(None, rig=DEFAULT_RIG)[0]
+    torch.manual_seed(0)
+    m = ToolNet()
+    with torch.no_grad():  # BatchNorm statistics of real-looking inputs, so eval mode is sane
+        m.train()
+        m(torch.rand(32, 1, 64, 64), torch.rand(32, 1, 64, 64), torch.rand(32, 4) - 0.5)
+    return m.eval()
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, model) -> Path:
+    path = tmp_path_factory.mktemp("model") / "studio-test.pt"
+    return save_checkpoint(path, model, DEFAULT_RIG, {"note": "studio tests"})
+
+
+@pytest.fixture
+def studio(tmp_path, model):
+    c = StudioController(
+        model=model, layouts_dir=tmp_path / "layouts", recordings_dir=tmp_path / "recordings"
+    )
+    c.set_settings(variant="paper", batch=4, iterations=3)
+    yield c
+    c.close()
+
+
+# --- the full script: layout → optimise → execute → export -------------------------------------
+SCRIPT = """
+[studio]
+layout = "{layout}"
+
+[[step]]
+action = "settings"
+variant = "paper"
+batch = 6
+iterations = 8
+trials = 2
+
+[[step]]
+action = "snapshot"
+path = "{out}/before.png"
+
+[[step]]
+action = "optimise"
+
+[[step]]
+action = "execute"
+
+[[step]]
+action = "export"
+path = "{out}/guide.zip"
+"""
+
+
+@pytest.fixture(scope="module")
+def scripted(tmp_path_factory, checkpoint) -> dict:
+    out = tmp_path_factory.mktemp("script")
+    script = out / "run.toml"
+    script.write_text(SCRIPT.format(layout=LAYOUTS / "push-lateral.toml", out=out))
+    args = [
+        "script",
+        str(script),
+        "--recordings",
+        str(out / "recordings"),
+        "--summary",
+        str(out / "summary.json"),
+    ]
+    if not SHIPPED:
+        args += ["--model", str(checkpoint)]
+    assert main(args) == 0
+    return {"out": out, "steps": json.loads((out / "summary.json").read_text())}
+
+
+def test_script_writes_every_output_of_the_studio(scripted) -> None:
+    out, steps = scripted["out"], scripted["steps"]
+    assert [s["action"] for s in steps] == ["settings", "snapshot", "optimise", "execute", "export"]
+    opt = steps[2]
+    run_dir = Path(opt["directory"])
+    assert (run_dir / "result.json").is_file() and (run_dir / "tool.png").is_file()
+    assert {p.name for p in (run_dir / "fabrication").iterdir()} >= FABRICATION
+    assert opt["iterations_run"] == 8 and not opt["cancelled"]
+    assert Path(opt["recording"]).is_file() and Path(opt["recording"]).parent == out / "recordings"
+    # execute: the nominal run and the perturbed trials, kept in the run directory too
+    executed = steps[3]["tasks"]["a"]
+    assert len(executed["trials"]["trials"]) == 2 and np.isfinite(executed["final_chamfer"])
+    assert json.loads((run_dir / "execution.json").read_text())["a"][
+        "final_chamfer"
+    ] == pytest.approx(executed["final_chamfer"])
+    names = set(zipfile.ZipFile(out / "guide.zip").namelist())
+    assert FABRICATION | {"result.json"} <= names
+    assert (out / "before.png").is_file() and (out / "before-task.png").is_file()
+
+
+@pytest.mark.skipif(
+    not SHIPPED, reason="judging the loss needs the shipped Tool-Net (toolstudio/models)"
+)
+def test_script_lowers_the_loss_with_the_shipped_model(scripted) -> None:
+    opt = scripted["steps"][2]
+    assert opt["loss"] < opt["first_loss"]
+
+
+def test_script_refuses_bad_files_before_running_anything(tmp_path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[step]]\naction = "optimize"\n')
+    assert main(["script", str(bad)]) == 2
+    assert "unknown; actions: load_layout" in capsys.readouterr().err
+    bad.write_text('[[step]]\naction = "set_start"\ntask = "a"\n')
+    assert main(["script", str(bad)]) == 2
+    assert "missing xy" in capsys.readouterr().err
+    bad.write_text('[[step]]\naction = "export"\npath = "x.zip"\ncolour = 1\n')
+    assert main(["script", str(bad)]) == 2
+    assert "unknown key(s) colour" in capsys.readouterr().err
+    assert not (tmp_path / "x.zip").exists()
+
+
+# --- cancel and recordings ------------------------------------------------------------------
+def test_cancel_stops_within_one_iteration_and_keeps_the_run(studio) -> None:
+    studio.set_settings(iterations=500)
+    seen = threading.Event()
+    studio.subscribe(
+        lambda topic: topic == "progress" and studio.progress.iteration >= 1 and seen.set()
+    )
+    job = studio.start_optimise()
+    assert seen.wait(60)
+    assert studio.cancel()
+    asked_at = studio.progress.iteration  # read after asking: the run may be one further
+    run = job.result(60)
+    assert run.cancelled
+    assert studio.progress.iteration <= asked_at + 1 < 500
+    assert (run.directory / "result.json").is_file()  # nothing lost: the best so far is saved
+    assert any("cancelled" in w for w in run.result.warnings)
+    assert not studio.cancel()  # nothing left to cancel
+
+
+def test_two_runs_write_two_recordings(studio, tmp_path) -> None:
+    from rerun.chunk import RrdReader
+
+    a, b = studio.optimise(), studio.optimise()
+    assert a.recording != b.recording and a.directory != b.directory
+    recordings = sorted((tmp_path / "recordings").glob("*.rrd"))
+    assert recordings == sorted([a.recording, b.recording])
+    store = RrdReader(b.recording).stream().collect()
+    table = store.reader(index="iteration", contents="/optim/best/tool").to_arrow_table()
+    assert table.column("iteration").to_pylist() == [0, 1, 2, 3]
+
+
+# --- layout editing -------------------------------------------------------------------------
+def test_poses_are_clamped_and_a_start_on_the_arm_is_refused(studio) -> None:
+    (_x0, x1), (y0, _y1) = studio.workspace_limits()
+    assert studio.set_target((9.0, -9.0)) == (
+        pytest.approx(x1, abs=1e-4),
+        pytest.approx(y0, abs=1e-4),
+    )
+    before = studio.selected_task.start
+    with pytest.raises(StudioError, match="overlaps the arm"):
+        studio.set_start((0.0, 0.10))
+    assert studio.selected_task.start == before
+    assert studio.object_position() == pytest.approx(before)  # the object stays where it was
+
+
+def test_an_out_of_reach_target_is_flagged_before_optimising(studio) -> None:
+    studio.set_target((0.0, 0.03))
+    assert "a" in studio.unreachable_tasks()
+    level, text = studio.messages[-1]
+    assert level == "warning" and "out of reach" in text
+    studio.set_target((-0.05, 0.40))
+    assert studio.unreachable_tasks() == {}
+
+
+def test_layouts_save_load_and_multi_task(studio, tmp_path) -> None:
+    studio.add_task("far", start=(0.12, 0.42), target=(0.0, 0.45))
+    assert [t.name for t in studio.layout.tasks] == ["a", "far"]
+    assert studio.selected_task.name == "far"
+    with pytest.raises(StudioError, match="exists already"):
+        studio.add_task("far")
+    path = studio.save_layout("two-pushes")
+    assert path == tmp_path / "layouts" / "two-pushes.toml"
+    assert studio.layout_names() == ["two-pushes"]
+    studio.remove_task("a")
+    with pytest.raises(StudioError, match="at least one task"):
+        studio.remove_task("far")
+    loaded = studio.load_layout("two-pushes")
+    assert [(t.name, t.start, t.target) for t in loaded.tasks] == [
+        ("a", (0.1, 0.38), (-0.04, 0.4)),
+        ("far", (0.12, 0.42), (0.0, 0.45)),
+    ]
+    with pytest.raises(StudioError, match="does not exist"):
+        studio.load_layout("nope")
+    other = Layout.from_dict(
+        {"task": [{"start": [0.1, 0.38], "target": [0.0, 0.4]}]},
+        RigConfig.from_dict({"arm": {"link_lengths": [0.16, 0.10]}}),
+    )
+    with pytest.raises(StudioError, match="another rig"):
+        studio.load_layout(other)
+
+
+def test_settings_are_checked_by_name(studio) -> None:
+    with pytest.raises(StudioError, match="choose one of tool, trajectory, both"):
+        studio.set_settings(mode="shape")
+    with pytest.raises(StudioError, match="unknown setting"):
+        studio.set_settings(learning_rate=1)
+    with pytest.raises(StudioError, match="batch must be"):
+        studio.set_settings(batch=0)
+    assert studio.settings.batch == 4  # a refused change changes nothing
+
+
+def test_the_camera_and_task_image_show_the_object_at_start(studio) -> None:
+    frame = studio.camera_frame()
+    assert frame.shape == (DEFAULT_RIG.camera.height, DEFAULT_RIG.camera.width, 3)
+    s = studio.task_image()
+    xy = task_frame(DEFAULT_RIG).to_metres(np.array(centroid_px(s)))
+    assert xy == pytest.approx(studio.selected_task.start, abs=0.01)
+
+
+# --- modes, busy refusal, observers -----------------------------------------------------------
+def test_trajectory_mode_keeps_the_mounted_tool_and_tool_mode_the_trajectory(studio) -> None:
+    wire = studio.random_tool(3)
+    studio.set_settings(mode="trajectory", fixed_tool="current")
+    first = studio.optimise()
+    assert np.array_equal(first.tool, rasterize(wire, DEFAULT_RIG))
+    studio.set_settings(mode="tool")
+    second = studio.optimise()  # same task name: the last run's trajectory is kept fixed
+    a, b = first.result.tasks[0], second.result.tasks[0]
+    assert b.theta_start + b.theta_end == pytest.approx(a.theta_start + a.theta_end)
+    # with no earlier run, joint 1 sweeps its whole range towards the target (here CCW)
+    u = default_trajectory(DEFAULT_RIG, studio.selected_task)
+    assert u.tolist() == pytest.approx([-np.pi / 4, 0.0, np.pi / 4, 0.0])
+
+
+def test_busy_actions_are_refused_and_observers_see_the_run(studio) -> None:
+    topics: list[str] = []
+    studio.subscribe(topics.append)
+    studio.subscribe(lambda _t: 1 / 0)  # a broken view never breaks an action
+    studio.set_settings(iterations=60)
+    job = studio.start_optimise()
+    with pytest.raises(StudioError, match="while optimising"):
+        studio.start_optimise()
+    with pytest.raises(StudioError, match="while optimising"):
+        studio.start_execute()
+    run = job.result(60)
+    assert {"run", "progress", "settings", "message"} <= set(topics)
+    assert topics.count("progress") >= 61 - 1
+    assert run.result.loss == pytest.approx(min(studio.progress.best_losses))
+    data = studio.export()
+    assert set(zipfile.ZipFile(io.BytesIO(data)).namelist()) >= FABRICATION

@@ -1,0 +1,234 @@
+"""The evaluation protocol, its baselines, the oracle, the report and `toolstudio reproduce`.
+
+Everything runs for real (Tool-Net forward/backward, pymunk executions, fabrication, files) at
+tiny sizes: a ToolNet with fixed random weights (the protocol's mechanics do not depend on how
+good the model is), batch 4, 3 iterations, 2 trials, 1–2 random tools, a few dozen oracle calls.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from toolstudio.checkpoint import save_checkpoint
+from toolstudio.cli import main
+from toolstudio.config import DEFAULT_RIG
+from toolstudio.evaluate.baselines import random_tools
+from toolstudio.evaluate.oracle import OracleConfig, decode, run_oracle
+from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout, reexecute_entry
+from toolstudio.evaluate.random_search import run_random_search
+from toolstudio.evaluate.reproduce import ReproduceConfig, reproduce
+from toolstudio.evaluate.sim_objective import do_nothing_chamfer
+from toolstudio.layout import Layout
+from toolstudio.model import ToolNet
+from toolstudio.optimize.chain import fits
+from toolstudio.wire import Wire
+
+LATERAL = """name = "tiny"
+[[task]]
+name = "a"
+start = [-0.08, 0.38]
+target = [0.08, 0.38]
+"""
+# one ordinary push and the issue's out-of-reach pull: a multi-task layout
+MULTI = {
+    "name": "two",
+    "task": [
+        {"name": "a", "start": [-0.07, 0.40], "target": [0.07, 0.40]},
+        {"name": "far", "start": [0.10, 0.40], "target": [0.00, 0.28]},
+    ],
+}
+TINY = EvaluateConfig(
+    random_tools=2, trials=2, batch=4, iters=3, verify=1, oracle_budget=12, seed=3
+)
+
+
+@pytest.fixture(scope="module")
+def model() -> ToolNet:
+    torch.manual_seed(0)
+    m = ToolNet()
+    with torch.no_grad():
+        m.train()
+        m(torch.rand(32, 1, 64, 64), torch.rand(32, 1, 64, 64), torch.rand(32, 4) - 0.5)
+    return m.eval()
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, model) -> Path:
+    path = tmp_path_factory.mktemp("model") / "random.pt"
+    return save_checkpoint(path, model, DEFAULT_RIG, {"note": "random weights, evaluate tests"})
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory, checkpoint) -> Path:
+    """`toolstudio evaluate` on a one-task layout through the CLI, both variants."""
+    d = tmp_path_factory.mktemp("single")
+    layout = d / "tiny.toml"
+    layout.write_text(LATERAL)
+    out = d / "eval"
+    argv = ["evaluate", str(layout), "--model", str(checkpoint), "--random-tools", "2"]
+    argv += ["--trials", "2", "--seed", "3", "--variant", "both", "--batch", "4", "--iters", "3"]
+    argv += ["--verify", "1", "--oracle-budget", "12", "--device", "cpu", "--out", str(out)]
+    assert main(argv) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def multi(tmp_path_factory, model) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("multi")
+    doc = evaluate_layout(model, Layout.from_dict(MULTI), replace(TINY, oracle_budget=0), out, "m")
+    return out, doc
+
+
+def _entries(task: dict) -> list[dict]:
+    out = [*task["variants"].values(), *task["random"]]
+    out += [task[k] for k in ("oracle", "random_search") if k in task]
+    return out
+
+
+def test_evaluate_json_is_well_formed(single: Path) -> None:
+    doc = json.loads((single / "evaluate.json").read_text())
+    assert doc["seed"] == 3 and doc["model"].endswith("random.pt")
+    assert doc["variants"] == ["toolstudio", "paper"]
+    (task,) = doc["tasks"]
+    assert task["name"] == "a" and task["reachable"] and task["scored"]
+    for key in ("mean", "var", "success"):
+        assert isinstance(task["optimized"][key], float)
+    assert len(task["random"]) == 2 and all("mean" in e and "var" in e for e in task["random"])
+    lay = Layout.from_dict(
+        {"name": "x", "task": [{k: task[k] for k in ("name", "start", "target")}]}
+    )
+    assert task["initial_chamfer"] == pytest.approx(do_nothing_chamfer(lay.rig, lay.tasks[0]))
+    assert task["do_nothing"]["mean"] == task["initial_chamfer"]
+    assert task["model_picked"]["label"] in {e["label"] for e in task["random"]}
+    picked = min(task["random"], key=lambda e: e["predicted_loss"])
+    assert task["model_picked"]["label"] == picked["label"]
+    # the search baselines spent their budget, plus the evaluation's trials
+    assert task["oracle"]["search"]["calls"] == 12
+    assert task["oracle"]["sim_calls"] == 12 + 2
+    assert task["random_search"]["search"]["calls"] == 12
+    report = (single / "report.md").read_text()
+    assert "| a | Tool-Net optimised (toolstudio) |" in report
+    assert "oracle: CMA-ES" in report and "success (< 100 px)" in report
+    assert (single / "optimize-eval.png").stat().st_size > 10_000
+
+
+def test_evaluate_numbers_are_recomputable_from_the_artefacts(single: Path) -> None:
+    doc = json.loads((single / "evaluate.json").read_text())
+    (task,) = doc["tasks"]
+    for e in _entries(task):
+        c = np.asarray(e["trial_chamfers"])
+        assert len(c) == doc["trials"]
+        assert e["mean"] == pytest.approx(c.mean()) and e["var"] == pytest.approx(c.var())
+        assert e["success"] == pytest.approx(np.mean(c < doc["success_chamfer"]))
+        again = reexecute_entry(single, e)  # a fresh simulator, from wire.json + execution.json
+        np.testing.assert_allclose(again.chamfers, c, rtol=1e-9, atol=1e-6)
+    # the optimised tool's executed wire is the fabricated one, not the optimiser's raw answer
+    tool = doc["tools"]["toolstudio:a"]
+    fabricated = Wire.load(single / tool["fabricated"])
+    executed = Wire.load(single / task["optimized"]["wire"])
+    np.testing.assert_allclose(executed.points, fabricated.points, atol=1e-6)
+
+
+def test_random_tools_are_the_same_for_every_task(multi) -> None:
+    out, doc = multi
+    files = [json.loads((out / r["wire"]).read_text())["points"] for r in doc["random_tools"]]
+    for task in doc["tasks"]:
+        for r, e, pts in zip(doc["random_tools"], task["random"], files, strict=True):
+            assert e["label"] == r["label"]
+            assert json.loads((out / e["wire"]).read_text())["points"] == pts
+    a = random_tools(DEFAULT_RIG, 3, seed=3)
+    b = random_tools(DEFAULT_RIG, 3, seed=3)
+    c = random_tools(DEFAULT_RIG, 3, seed=4)
+    assert [w.points.tolist() for _, w in a] == [w.points.tolist() for _, w in b]
+    assert [w.points.tolist() for _, w in a] != [w.points.tolist() for _, w in c]
+    assert [label for label, _ in a] == ["a", "b", "c"]
+
+
+def test_multitask_layout_gives_the_cross_table(multi) -> None:
+    out, doc = multi
+    cross = doc["cross"]["toolstudio"]
+    assert cross["tools"] == ["a", "far", "all"] and cross["tasks"] == ["a", "far"]
+    assert np.asarray(cross["mean"]).shape == (3, 2)
+    for j, task in enumerate(doc["tasks"]):
+        assert task["optimized"]["method"] == "toolstudio:all"
+        assert cross["mean"][2][j] == task["optimized"]["mean"]
+        assert cross["mean"][j][j] == task["optimized_alone"]["mean"]
+    # the tool optimised for all tasks was optimised on both at once
+    res = json.loads(
+        (out / doc["tools"]["toolstudio:all"]["result_dir"] / "result.json").read_text()
+    )
+    assert [t["name"] for t in res["tasks"]] == ["a", "far"]
+
+
+def test_out_of_reach_task_is_reported_not_scored(multi) -> None:
+    out, doc = multi
+    far = doc["tasks"][1]
+    assert not far["reachable"] and not far["scored"] and "radial carry" in far["reach_reason"]
+    from toolstudio.evaluate.report import write_report
+
+    text = write_report(doc, out).read_text()
+    assert "Task far is beyond any tool's reach" in text
+    assert "not scored (out of reach)" in text
+    assert "Tool optimised for each task alone vs for all tasks" in text
+
+
+def test_oracle_improves_over_its_initial_guess() -> None:
+    layout = Layout.load(Path(__file__).resolve().parents[1] / "layouts" / "pull-hook.toml")
+    res = run_oracle(layout.rig, layout.tasks, OracleConfig(budget=30, seed=0))
+    assert res.calls <= 30 and len(res.history) == res.calls
+    assert res.best < res.initial
+    assert res.history[-1] == pytest.approx(res.best) and np.all(np.diff(res.history) <= 0)
+    res.wire.check_fits(layout.rig)
+    rs = run_random_search(layout.rig, layout.tasks, 30, seed=0)
+    assert rs.calls == 30 and rs.best <= rs.initial
+
+
+def test_oracle_decodes_only_rule_abiding_wires() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        chain, u = decode(rng.uniform(-1.5, 1.5, 6 + 4), DEFAULT_RIG, 1)
+        assert chain.length <= DEFAULT_RIG.tool.max_length + 1e-9
+        assert all(abs(t) <= DEFAULT_RIG.tool.max_bend_angle + 1e-9 for t in chain.turns)
+        assert np.all(u >= DEFAULT_RIG.arm.theta_min[0] - 1e-12)
+        assert np.all(u <= DEFAULT_RIG.arm.theta_max[0] + 1e-12)
+        assert all(v >= DEFAULT_RIG.tool.min_straight - 1e-9 for v in chain.lengths)
+        assert isinstance(fits(chain, DEFAULT_RIG), bool)
+
+
+def test_cli_refuses_bad_input(tmp_path, checkpoint, capsys) -> None:
+    layout = tmp_path / "tiny.toml"
+    layout.write_text(LATERAL)
+    base = ["evaluate", str(layout), "--model", str(checkpoint), "--out", str(tmp_path / "o")]
+    assert main([*base, "--trials", "0"]) == 2
+    assert "--trials must be at least 1" in capsys.readouterr().err
+    assert main([*base, "--oracle-budget", "-1"]) == 2
+    assert "--oracle-budget" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_reproduce_writes_one_report(tmp_path, model) -> None:
+    quick = ReproduceConfig.make(quick=True)
+    cfg = replace(
+        quick,
+        data_tools=1,
+        samples=2,
+        sample_iters=2,
+        evaluate=replace(quick.evaluate, random_tools=1, trials=1, iters=1, oracle_budget=0),
+    )
+    path = reproduce(model, tmp_path, cfg, "random weights")
+    text = path.read_text()
+    for heading in ('Fig. "predict"', "Samples 1–5", "optimize-transition", "Findings"):
+        assert heading in text
+    for name in ("push-far", "pull-hook", "push-lateral", "push-away", "reach-far"):
+        assert (tmp_path / "evaluate" / name / "evaluate.json").exists()
+    assert "beyond any tool's reach" in text  # reach-far
+    cross = json.loads((tmp_path / "evaluate" / "reversed-pushes" / "evaluate.json").read_text())
+    assert cross["cross"]["toolstudio"]["tools"] == ["a", "b", "all"]
+    assert (tmp_path / "predict.png").exists() and (tmp_path / "optimize.png").exists()

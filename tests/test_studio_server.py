@@ -1,0 +1,134 @@
+"""A real viser server in the test process: GUI handles driven from Python change the scene.
+
+Setting a handle's value (or a button's) runs its callbacks exactly as a click in a browser does;
+the assertions read the scene and the widgets the browser would be sent.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+import viser.transforms as vtf
+
+from toolstudio.model import ToolNet
+from toolstudio.studio.app import StudioApp
+from toolstudio.studio.controller import StudioController
+
+
+@pytest.fixture(scope="module")
+def model() -> ToolNet:
+    torch.manual_seed(0)
+    m = ToolNet()
+    with torch.no_grad():
+        m.train()
+        m(torch.rand(16, 1, 64, 64), torch.rand(16, 1, 64, 64), torch.rand(16, 4) - 0.5)
+    return m.eval()
+
+
+@pytest.fixture
+def app(tmp_path, model):
+    c = StudioController(
+        model=model, layouts_dir=tmp_path / "layouts", recordings_dir=tmp_path / "rec"
+    )
+    a = StudioApp(c, port=0, animate=True)
+    yield a
+    a.stop()
+    c.close()
+
+
+def _node(app: StudioApp, name: str):
+    return app.server.scene.get_handle_by_name(name)
+
+
+def _angle(wxyz) -> float:
+    return float(vtf.SO3(np.asarray(wxyz)).as_rpy_radians().yaw)
+
+
+def test_the_scene_has_the_arm_tool_tasks_and_region(app) -> None:
+    assert app.port > 0 and app.url.endswith(str(app.port))
+    for name in ("/arm/j1", "/arm/j1/j2", "/arm/j1/j2/tool/wire", "/object", "/reach",
+                 "/tasks/a/start", "/tasks/a/target", "/views/camera", "/views/task"):  # fmt: skip
+        assert _node(app, name) is not None, name
+    start = app.c.selected_task.start
+    assert tuple(_node(app, "/tasks/a/start").position[:2]) == pytest.approx(start)
+    assert tuple(_node(app, "/object").position[:2]) == pytest.approx(start, abs=1e-6)
+
+
+def test_settings_widgets_drive_the_controller_and_follow_it(app) -> None:
+    p = app.panel
+    p.batch.value = 5
+    p.mode.value = "trajectory"
+    assert app.c.settings.batch == 5 and app.c.settings.mode == "trajectory"
+    app.c.set_settings(iterations=7, fixed_tool="file")  # e.g. another tab or a script
+    assert app.wait_drawn()
+    assert p.iterations.value == 7 and not p.fixed_tool.disabled and not p.tool_file.disabled
+    p.variant.value = "nonsense"  # a value no dropdown offers: refused, the widget is reset
+    assert app.c.settings.variant == "toolstudio"
+    assert app.wait_drawn() and "unknown" in app.c.messages[-1][1]
+
+
+def test_add_and_remove_task_buttons_change_the_scene(app) -> None:
+    app.panel.add_task_btn.value = True
+    assert [t.name for t in app.c.layout.tasks] == ["a", "b"]
+    assert app.wait_drawn()
+    assert _node(app, "/tasks/b/target") is not None
+    assert app.panel.task_choice.value == "b" and not app.panel.remove_task_btn.disabled
+    app.panel.remove_task_btn.value = True
+    assert app.wait_drawn()
+    assert _node(app, "/tasks/b/start") is None
+    assert app.panel.remove_task_btn.disabled
+
+
+def test_dropping_handles_moves_the_object_or_snaps_back(app) -> None:
+    app.drop("a", "start", (0.13, 0.36))
+    assert app.wait_drawn()
+    assert app.c.selected_task.start == (0.13, 0.36)
+    assert tuple(_node(app, "/object").position[:2]) == pytest.approx((0.13, 0.36), abs=1e-6)
+    app.drop("a", "start", (0.0, 0.12))  # on the arm: refused, the handle goes back
+    assert app.wait_drawn()
+    assert app.c.selected_task.start == (0.13, 0.36)
+    assert tuple(_node(app, "/tasks/a/start").position[:2]) == pytest.approx((0.13, 0.36))
+    app.drop("a", "target", (0.0, 0.03))  # out of reach: kept, flagged in the scene and panel
+    assert app.wait_drawn()
+    assert "out of reach" in app.scene._tasks["a"].target_label.text
+    assert "out of reach" in app.panel.reach_md.content
+
+
+def test_optimise_execute_export_through_the_buttons(app) -> None:
+    p, c = app.panel, app.c
+    c.set_settings(variant="paper", batch=4, iterations=4, trials=1)
+    p.optimise_btn.value = True
+    c.wait(60)
+    assert app.wait_drawn(30)
+    assert c.last_run is not None and "finished" in p.progress_md.content
+    assert len(p.loss_plot.data[0]) == 5 and np.isfinite(p.loss_plot.data[1]).all()
+    assert p.progress_bar.value == pytest.approx(100.0)
+    assert _node(app, "/views/candidates").visible and _node(app, "/views/prediction").visible
+    assert not p.execute_btn.disabled and not p.export_btn.disabled
+    theta_end = c.last_run.result.tasks[0].theta_end
+
+    p.execute_btn.value = True
+    c.wait(60)
+    assert app.wait_drawn(30)
+    assert "final d_chamfer" in p.execution_md.content
+    assert _angle(app.scene.j1.wxyz) == pytest.approx(theta_end[0], abs=1e-6)
+    assert _angle(app.scene.j2.wxyz) == pytest.approx(theta_end[1], abs=1e-6)
+    assert c.current_wire is c.last_run.wire  # the fabricated wire is on the arm now
+
+    p.export_btn.value = True
+    name, data = app.last_download
+    assert (
+        name.endswith(".zip") and "bend_table.csv" in zipfile.ZipFile(io.BytesIO(data)).namelist()
+    )
+
+
+def test_a_busy_port_moves_to_the_next_free_one(app) -> None:
+    other = StudioApp(app.c, port=app.port)
+    try:
+        assert other.port != app.port and other.port_moved
+    finally:
+        other.stop()

@@ -1,0 +1,181 @@
+"""Collect a Tool-Net dataset with the paper's procedure (a)-(h) (on the simulator by default).
+
+Examples:
+  toolstudio collect --out recordings/sim.tsd --tools 48 --workers 2 --seed 0
+  toolstudio collect --out recordings/sim.tsd --tools 96 --resume      # continue or extend
+  toolstudio collect --out recordings/sim.tsd --preview recordings/sim.png
+  toolstudio collect --preview-only recordings/sim.tsd recordings/sim.png
+
+Each kept move is written and flushed at once: after a crash or Ctrl-C, --resume continues
+without losing or duplicating anything. A summary goes to <out>.summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+from toolstudio.cli import UserError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.add_argument("--out", type=Path, default=Path("recordings/sim.tsd"), help="dataset file")
+    p.add_argument("--tools", type=int, default=48, help="random tools to collect (paper: 48)")
+    p.add_argument(
+        "--workers", type=int, help="worker processes (same data for any; default 2, real/twin 1)"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="continue (or extend) --out")
+    mode.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument(
+        "--backend",
+        choices=["sim", "real", "twin"],
+        default="sim",
+        help="the rig: sim (pymunk), real (Dynamixel + RealSense, a person attaches tools and "
+        "places the object), twin (the real code paths against the emulator and simulator)",
+    )
+    p.add_argument(
+        "--rig-config",
+        type=Path,
+        help="--backend real: the real rig's TOML (copy configs/real-rig.example.toml)",
+    )
+    p.add_argument("--rig", type=Path, help="rig config TOML (sections [arm], [tool], ...)")
+    p.add_argument("--c-changed", type=int, help="changed moves kept per tool (paper: 10)")
+    p.add_argument("--c-unchanged", type=int, help="unchanged moves kept per tool (paper: 5)")
+    p.add_argument("--c-seq", type=int, help="random sub-moves per kept move (paper: 24)")
+    p.add_argument("--max-attempts", type=int, help="attempts per tool before it is capped (200)")
+    p.add_argument("--preview", type=Path, metavar="PNG", help="also draw the preview picture")
+    p.add_argument(
+        "--preview-only",
+        nargs=2,
+        type=Path,
+        metavar=("DATASET", "PNG"),
+        help="draw the preview of an existing dataset and exit",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from toolstudio.config import ConfigError, RigConfig
+    from toolstudio.data.collect import CollectConfig
+
+    if args.preview_only:
+        dataset, png = args.preview_only
+        _preview(dataset, png)
+        return 0
+    if args.tools < 0:
+        raise UserError(f"--tools must be ≥ 0, got {args.tools}")
+    workers = args.workers if args.workers is not None else (2 if args.backend == "sim" else 1)
+    if workers < 1:
+        raise UserError(f"--workers must be ≥ 1, got {workers}")
+    if args.backend != "sim" and workers != 1:
+        raise UserError(f"--backend {args.backend} is one rig: --workers must be 1")
+    try:
+        rig = RigConfig.load(args.rig) if args.rig else RigConfig()
+    except ConfigError as exc:
+        raise UserError(str(exc)) from exc
+    overrides = {
+        "C_changed": args.c_changed,
+        "C_unchanged": args.c_unchanged,
+        "C_seq": args.c_seq,
+        "max_attempts": args.max_attempts,
+    }
+    try:
+        cfg = CollectConfig(**{k: v for k, v in overrides.items() if v is not None})
+    except ValueError as exc:
+        raise UserError(str(exc)) from exc
+    from toolstudio.rig.real import OperatorAbort, RealRigError
+
+    physical = None
+    if args.backend != "sim":
+        from toolstudio.rig.backends import make_rig
+
+        if args.out.exists() and not (args.resume or args.force):  # before asking any person
+            raise UserError(
+                f"{args.out} exists; pass --resume to continue it or --force to replace it"
+            )
+        try:
+            physical = make_rig(args.backend, rig, real_config=args.rig_config, seed=args.seed)
+        except RealRigError as exc:
+            raise UserError(str(exc)) from exc
+    try:
+        return _collect(args, rig, cfg, workers, physical)
+    except RealRigError as exc:
+        raise UserError(str(exc)) from exc
+    except OperatorAbort as exc:
+        print(
+            f"toolstudio collect: {exc}; {args.out} keeps every move written so far; "
+            "continue with --resume",
+            file=sys.stderr,
+        )
+        return 130
+    finally:
+        if physical is not None:
+            physical.close()
+
+
+def _collect(args: argparse.Namespace, rig, cfg, workers: int, physical) -> int:
+    from toolstudio.data.fileformat import DatasetError, TruncatedTailWarning
+    from toolstudio.data.session import collect_dataset, summary_path
+
+    factory = None
+    if physical is not None:
+        from toolstudio.rig.backends import lend
+
+        factory = lend(physical)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TruncatedTailWarning)
+        warnings.showwarning = _show_warning
+        try:
+            summary = collect_dataset(
+                args.out,
+                tools=args.tools,
+                seed=args.seed,
+                rig=rig,
+                cfg=cfg,
+                workers=workers,
+                resume=args.resume,
+                force=args.force,
+                progress=not args.no_progress,
+                backend=args.backend,
+                rig_factory=factory,
+            )
+        except DatasetError as exc:
+            raise UserError(str(exc)) from exc
+        except KeyboardInterrupt:
+            print(
+                f"toolstudio collect: interrupted; {args.out} keeps every move written so far; "
+                "continue with --resume",
+                file=sys.stderr,
+            )
+            return 130
+    for line in summary.lines():
+        print(line)
+    print(f"summary      {summary_path(args.out)}")
+    if args.preview:
+        _preview(args.out, args.preview)
+    return 0
+
+
+def _preview(dataset: Path, png: Path) -> None:
+    from toolstudio.data.dataset import Dataset
+    from toolstudio.data.fileformat import DatasetError
+    from toolstudio.data.preview import draw_preview
+
+    try:
+        with Dataset.open(dataset) as ds:
+            if ds.n_moves == 0:
+                raise UserError(f"{dataset} has no kept moves yet; nothing to preview")
+            info = draw_preview(ds, png)
+    except DatasetError as exc:
+        raise UserError(str(exc)) from exc
+    print(f"preview      {png}: {json.dumps(info)}")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"toolstudio collect: warning: {message}", file=sys.stderr)

@@ -1,0 +1,96 @@
+"""The paper's evaluation, executed in the simulator: optimised vs random tools, and baselines.
+
+For each task: optimise tool + trajectory, fabricate the wire, re-optimise the trajectory for the
+fabricated wire, execute --trials times (perturbed) → d_chamfer mean / variance. Random tools
+(a)–(d), drawn from --seed and the same for every task, get only their trajectory optimised; the
+oracle (CMA-ES, simulator in the loop) and random search spend --oracle-budget simulator calls
+each; do-nothing is d_chamfer(start, target). Multi-task layouts add the paper's cross table
+(tool optimised for each task alone and for all, executed on every task).
+
+Writes DIR/evaluate.json, DIR/report.md, DIR/optimize-eval.png (+ DIR/multitask.png) and every
+artefact the numbers come from (tools/, tasks/<task>/<method>/wire.json + execution.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from toolstudio import paper
+from toolstudio.cli import UserError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("layout", help="layout TOML (see layouts/)")
+    p.add_argument("--random-tools", type=int, default=paper.C_random_tools)
+    p.add_argument("--trials", type=int, default=paper.C_trials, help="executions per method")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--variant",
+        choices=("toolstudio", "paper", "both"),
+        default="toolstudio",
+        help="optimiser variant (both: toolstudio and paper side by side)",
+    )
+    p.add_argument("--batch", type=int, default=None, help="optimiser batch (variant default)")
+    p.add_argument("--iters", type=int, default=paper.C_iter)
+    p.add_argument("--verify", type=int, default=None, help="toolstudio's simulator check (12)")
+    p.add_argument(
+        "--oracle-budget",
+        type=int,
+        default=None,
+        help="simulator calls of the CMA-ES oracle and of random search (default 400; 0: off)",
+    )
+    p.add_argument("--model", help="Tool-Net checkpoint (default: the shipped model)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--out", required=True, help="evaluation directory")
+
+
+def variants_of(name: str) -> tuple[str, ...]:
+    return ("toolstudio", "paper") if name == "both" else (name,)
+
+
+def run(args: argparse.Namespace) -> int:
+    from toolstudio.commands.optimize import _device, load_model_for
+    from toolstudio.evaluate.oracle import DEFAULT_BUDGET
+    from toolstudio.evaluate.protocol import EvaluateConfig, EvaluateError, evaluate_layout
+    from toolstudio.evaluate.report import write_report
+    from toolstudio.layout import Layout, LayoutError
+
+    try:
+        layout = Layout.load(args.layout)
+    except LayoutError as exc:
+        raise UserError(str(exc)) from exc
+    if args.trials < 1:
+        raise UserError(f"--trials must be at least 1, got {args.trials}")
+    if args.random_tools < 0:
+        raise UserError(f"--random-tools must be ≥ 0, got {args.random_tools}")
+    if args.oracle_budget is not None and args.oracle_budget < 0:
+        raise UserError(
+            f"--oracle-budget must be ≥ 0 simulator calls (0: off), got {args.oracle_budget}"
+        )
+    if args.batch is not None and args.batch < 1:
+        raise UserError(f"--batch must be at least 1, got {args.batch}")
+    if args.verify is not None and args.verify < 0:
+        raise UserError("--verify must be ≥ 0")
+    try:
+        config = EvaluateConfig(
+            random_tools=args.random_tools,
+            trials=args.trials,
+            seed=args.seed,
+            variants=variants_of(args.variant),
+            batch=args.batch,
+            iters=args.iters,
+            verify=args.verify,
+            oracle_budget=DEFAULT_BUDGET if args.oracle_budget is None else args.oracle_budget,
+            device=_device(args.device),
+        )
+    except EvaluateError as exc:
+        raise UserError(str(exc)) from exc
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; give a directory")
+    model, model_name = load_model_for(args.model, layout.rig, config.device)
+    doc = evaluate_layout(model, layout, config, out, model_name, log=print)
+    report = write_report(doc, out)
+    print(f"wrote {out / 'evaluate.json'} and {report} ({doc['wall_s']:.0f} s)")
+    return 0

@@ -1,0 +1,287 @@
+"""Run a sequence of studio actions from a TOML file, headless (no browser; a server only on request).
+
+Each `[[step]]` names a controller action and its arguments; the steps run in order, exactly as
+the panel's buttons would run them, and write the same files (runs under recordings/runs/,
+Rerun recordings, exports). The whole file is checked before the first step runs.
+
+    [studio]                      # optional; command-line options win
+    layout = "layouts/push.toml"
+
+    [[step]]
+    action = "settings"
+    mode = "both"
+    batch = 8
+    iterations = 10
+
+    [[step]]
+    action = "optimise"
+
+    [[step]]
+    action = "execute"
+
+    [[step]]
+    action = "export"
+    path = "recordings/guide.zip"
+
+Actions: see `ACTIONS` below (or `examples/script.toml`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from toolstudio.cli import UserError
+
+
+@dataclass(frozen=True)
+class Action:
+    required: tuple[str, ...] = ()
+    optional: tuple[str, ...] = ()
+    help: str = ""
+
+
+ACTIONS: dict[str, Action] = {
+    "load_layout": Action(("path",), (), "load a layout file (or a name in the layouts folder)"),
+    "new_layout": Action(
+        ("name",), ("task",), "start a layout: task = [{name, start, target}, ...]"
+    ),
+    "save_layout": Action((), ("name",), "save the layout to the layouts folder"),
+    "add_task": Action((), ("name", "start", "target"), "add a task (multi-task)"),
+    "remove_task": Action(("name",), (), "remove a task"),
+    "select_task": Action(("name",), (), "select the task the scene shows"),
+    "set_start": Action(("xy",), ("task",), "move a task's START [x, y] m"),
+    "set_target": Action(("xy",), ("task",), "move a task's TARGET [x, y] m"),
+    "settings": Action(
+        (),
+        ("mode", "variant", "batch", "iterations", "seed", "fixed_tool", "tool_file", "trials"),
+        "change optimisation settings",
+    ),
+    "mount_tool": Action((), ("file", "random"), "mount a wire .json, or a random tool (seed)"),
+    "optimise": Action(
+        (), ("cancel_after",), "optimise (cancel_after = N stops after iteration N)"
+    ),
+    "execute": Action((), (), "execute the last run's fabricated tool and trajectories"),
+    "export": Action(("path",), (), "write the bend-template zip of the last run"),
+    "snapshot": Action(("path",), (), "write the camera frame (PNG) and the task image beside it"),
+}
+_STUDIO_KEYS = {"layout", "backend", "model", "record"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, help="the script (TOML with [[step]] tables)")
+    p.add_argument(
+        "--backend",
+        choices=("sim", "real", "twin"),
+        help="which rig (default: the file's, or sim); see `toolstudio studio --help`",
+    )
+    p.add_argument("--rig-config", type=Path, help="--backend real: the real rig's TOML")
+    p.add_argument("--model", type=Path, help="Tool-Net checkpoint (default: the shipped model)")
+    p.add_argument("--layouts", type=Path, default=Path("layouts"), help="layout folder")
+    p.add_argument(
+        "--recordings", type=Path, default=Path("recordings"), help="runs and .rrd folder"
+    )
+    p.add_argument("--no-record", action="store_true", help="do not write Rerun recordings")
+    p.add_argument("--summary", type=Path, help="also write what every step returned as JSON here")
+    p.add_argument(
+        "--serve", action="store_true", help="also serve the studio to watch the script run"
+    )
+    p.add_argument("--port", type=int, default=8080, help="port for --serve (default 8080)")
+
+
+def load_script(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The [studio] table and the steps, checked; every mistake names the step and the fix."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise UserError(f"script {path} does not exist") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"script {path} is not valid TOML: {exc}") from exc
+    unknown = sorted(set(data) - {"studio", "step"})
+    if unknown:
+        raise UserError(
+            f"{path}: unknown table(s) {', '.join(unknown)}; a script has [studio] and [[step]]"
+        )
+    studio = data.get("studio", {})
+    bad = sorted(set(studio) - _STUDIO_KEYS)
+    if bad:
+        raise UserError(
+            f"{path} [studio]: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(_STUDIO_KEYS))}"
+        )
+    steps = data.get("step", [])
+    if not steps:
+        raise UserError(f'{path}: no [[step]]; add e.g. [[step]] action = "optimise"')
+    for i, step in enumerate(steps, 1):
+        name = step.get("action")
+        if name not in ACTIONS:
+            raise UserError(
+                f"{path} step {i}: action {name!r} is unknown; actions: {', '.join(ACTIONS)}"
+            )
+        spec = ACTIONS[name]
+        keys = set(step) - {"action"}
+        missing = [k for k in spec.required if k not in keys]
+        extra = sorted(keys - set(spec.required) - set(spec.optional))
+        if missing:
+            raise UserError(f"{path} step {i} ({name}): missing {', '.join(missing)}")
+        if extra:
+            allowed = ", ".join((*spec.required, *spec.optional)) or "nothing"
+            raise UserError(
+                f"{path} step {i} ({name}): unknown key(s) {', '.join(extra)}; it takes {allowed}"
+            )
+    return studio, steps
+
+
+def run(args: argparse.Namespace) -> int:
+    from toolstudio.studio.controller import StudioController
+    from toolstudio.studio.state import StudioError
+
+    studio, steps = load_script(args.file)
+    model = args.model or (Path(studio["model"]) if "model" in studio else None)
+    if model is not None and not Path(model).is_file():
+        raise UserError(
+            f"model {model} does not exist (a checkpoint written by `toolstudio train`)"
+        )
+    try:
+        backend = args.backend or studio.get("backend", "sim")
+        controller = StudioController(
+            backend=backend,
+            rig_options={"real_config": args.rig_config} if backend == "real" else None,
+            model=model,
+            layout=studio.get("layout"),
+            layouts_dir=args.layouts,
+            recordings_dir=args.recordings,
+            record=not args.no_record and bool(studio.get("record", True)),
+        )
+    except StudioError as exc:
+        raise UserError(str(exc)) from exc
+    app = None
+    results: list[dict[str, Any]] = []
+    try:
+        if args.serve:
+            from toolstudio.studio.app import StudioApp
+
+            app = StudioApp(controller, port=args.port)
+            print(f"toolstudio script: watch at {app.url}", flush=True)
+        for i, step in enumerate(steps, 1):
+            t0 = time.perf_counter()
+            try:
+                out = run_step(controller, step)
+            except StudioError as exc:
+                raise UserError(f"step {i} ({step['action']}): {exc}") from exc
+            out = {
+                "step": i,
+                "action": step["action"],
+                "seconds": round(time.perf_counter() - t0, 3),
+                **out,
+            }
+            results.append(out)
+            print(json.dumps(out), flush=True)
+    finally:
+        if args.summary is not None:
+            args.summary.parent.mkdir(parents=True, exist_ok=True)
+            args.summary.write_text(json.dumps(results, indent=2))
+        if app is not None:
+            app.stop()
+        controller.close()
+    return 0
+
+
+def run_step(c: Any, step: dict[str, Any]) -> dict[str, Any]:
+    """One action on the controller; returns what a person would want to read about it."""
+    kw = {k: v for k, v in step.items() if k != "action"}
+    handlers: dict[str, Callable[[], dict[str, Any]]] = {
+        "load_layout": lambda: _layout_info(c.load_layout(kw["path"])),
+        "new_layout": lambda: _layout_info(c.new_layout(kw["name"], kw.get("task"))),
+        "save_layout": lambda: {"path": str(c.save_layout(kw.get("name")))},
+        "add_task": lambda: {
+            "task": c.add_task(kw.get("name"), kw.get("start"), kw.get("target")).name
+        },
+        "remove_task": lambda: (
+            c.remove_task(kw["name"]),
+            {"tasks": [t.name for t in c.layout.tasks]},
+        )[1],
+        "select_task": lambda: {"task": c.select_task(kw["name"]).name},
+        "set_start": lambda: {"start": list(c.set_start(kw["xy"], kw.get("task")))},
+        "set_target": lambda: {"target": list(c.set_target(kw["xy"], kw.get("task")))},
+        "settings": lambda: {"settings": asdict(c.set_settings(**kw))},
+        "mount_tool": lambda: _mount(c, kw),
+        "optimise": lambda: _optimise(c, kw.get("cancel_after")),
+        "execute": lambda: {"tasks": c.execute().summary()},
+        "export": lambda: {"path": str(c.export_to(kw["path"]))},
+        "snapshot": lambda: _snapshot(c, Path(kw["path"])),
+    }
+    return handlers[step["action"]]()
+
+
+def _layout_info(layout: Any) -> dict[str, Any]:
+    return {
+        "layout": layout.name,
+        "tasks": [
+            {"name": t.name, "start": list(t.start), "target": list(t.target)} for t in layout.tasks
+        ],
+    }
+
+
+def _mount(c: Any, kw: dict[str, Any]) -> dict[str, Any]:
+    from toolstudio.studio.state import StudioError
+
+    if ("file" in kw) == ("random" in kw):
+        raise StudioError('mount_tool takes either file = "wire.json" or random = SEED')
+    wire = c.load_tool(kw["file"]) if "file" in kw else c.random_tool(int(kw["random"]))
+    return {"wire": wire.family, "length_m": round(wire.length, 4)}
+
+
+def _optimise(c: Any, cancel_after: int | None) -> dict[str, Any]:
+    stop = None
+    if cancel_after is not None:
+        cancel_after = int(cancel_after)
+        done = threading.Event()
+
+        def watch(topic: str) -> None:
+            if topic == "progress" and c.progress.iteration >= cancel_after and not done.is_set():
+                done.set()
+                c.cancel()
+
+        stop = c.subscribe(watch)
+    try:
+        run = c.optimise()
+    finally:
+        if stop is not None:
+            stop()
+    return {
+        "directory": str(run.directory),
+        "loss": run.loss,
+        "first_loss": c.progress.best_losses[0] if c.progress.best_losses else None,
+        "iterations_run": c.progress.iteration,
+        "cancelled": run.cancelled,
+        "recording": str(run.recording) if run.recording else None,
+        "fabricated": run.fabrication is not None,
+        "warnings": list(run.warnings),
+        "tasks": [
+            {
+                "name": t.name,
+                "theta_start": t.theta_start,
+                "theta_end": t.theta_end,
+                "predicted_chamfer": t.predicted_chamfer,
+            }
+            for t in run.result.tasks
+        ],
+    }
+
+
+def _snapshot(c: Any, path: Path) -> dict[str, Any]:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frame = c.camera_frame()
+    cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    task_path = path.with_name(f"{path.stem}-task.png")
+    cv2.imwrite(str(task_path), c.task_image() * 255)
+    return {"camera": str(path), "task_image": str(task_path)}

@@ -1,0 +1,106 @@
+"""Open the studio: a viser app in a browser tab on the simulated (or real) rig with Tool-Net.
+
+`toolstudio` with no command is `toolstudio studio`. Open the printed address in a browser; drag
+START / TARGET on the table, press Optimise, then Execute and Export bend template. Several tabs
+may be open at once: they all show the same studio. Ctrl-C stops it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from toolstudio.cli import UserError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=8080,
+        help="port (default 8080; a busy one moves to the next free)",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("sim", "real", "twin"),
+        default="sim",
+        help="which rig: sim (default), real (Dynamixel + RealSense), twin (emulator + simulator "
+        "through the real SDKs)",
+    )
+    p.add_argument(
+        "--rig-config",
+        type=Path,
+        help="--backend real: the real rig's TOML (configs/real-rig.example.toml)",
+    )
+    p.add_argument("--model", type=Path, help="Tool-Net checkpoint (default: the shipped model)")
+    p.add_argument("--layout", help="layout to open (a path, or a name in --layouts)")
+    p.add_argument(
+        "--layouts", type=Path, default=Path("layouts"), help="layout folder (default layouts/)"
+    )
+    p.add_argument(
+        "--recordings",
+        type=Path,
+        default=Path("recordings"),
+        help="where runs (runs/) and Rerun recordings (.rrd) go (default recordings/)",
+    )
+    p.add_argument("--no-record", action="store_true", help="do not write Rerun recordings")
+    p.add_argument(
+        "--rerun-web",
+        action="store_true",
+        help="also serve the Rerun web viewer (live runs) and show its link in the panel",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from toolstudio.studio.state import StudioError
+
+    if args.model is not None and not args.model.is_file():
+        raise UserError(
+            f"--model {args.model} does not exist (a checkpoint written by `toolstudio train`)"
+        )
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port} is not a port number (0..65535; 0 = any free port)")
+    try:
+        controller, app = _start(args)
+    except StudioError as exc:
+        raise UserError(str(exc)) from exc
+    try:
+        if app.port_moved:
+            print(f"port {args.port} is busy: the studio serves on port {app.port} instead")
+        print(f"toolstudio studio: open {app.url}  (Ctrl-C stops it)", flush=True)
+        while True:
+            time.sleep(1.0)
+    finally:
+        app.stop()
+        controller.close()
+
+
+def _start(args: argparse.Namespace):
+    from toolstudio.studio.app import StudioApp
+    from toolstudio.studio.controller import StudioController
+
+    web = None
+    if args.rerun_web:
+        from toolstudio.studio.recording import serve_web
+
+        web = serve_web()
+        print(f"Rerun web viewer: {web.url}")
+    controller = StudioController(
+        backend=args.backend,
+        model=args.model,
+        layout=args.layout,
+        layouts_dir=args.layouts,
+        recordings_dir=args.recordings,
+        record=not args.no_record,
+        rerun_web=web,
+        rig_options={"real_config": args.rig_config} if args.backend == "real" else None,
+    )
+    try:
+        controller.load_model()  # a wrong checkpoint is refused now, not at the first Optimise
+        app = StudioApp(controller, args.host, args.port, rerun_url=web.url if web else None)
+    except BaseException:
+        controller.close()
+        raise
+    return controller, app

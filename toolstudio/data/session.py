@@ -1,0 +1,315 @@
+"""One collection run into one dataset file: new, resumed or forced, with progress and summary.
+
+Resume rules (what a user who was interrupted wants: nothing lost, nothing twice):
+- a truncated tail (the record being written when the run stopped) is cut off, with a warning;
+- tools with an end record are done and skipped;
+- a tool with kept moves continues at the attempt after its last kept move, with its counts and
+  discard statistics restored, which reproduces exactly what an uninterrupted run writes;
+- a different seed, rig, backend or collection parameter is refused (the file would mix two
+  distributions); a larger `tools` extends the dataset, since tool k depends only on (seed, k).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import json
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from toolstudio import __version__
+from toolstudio.config import ConfigError, RigConfig
+from toolstudio.data.collect import (
+    DISCARD_REASONS,
+    CollectConfig,
+    RigFactory,
+    SimRigFactory,
+    ToolJob,
+)
+from toolstudio.data.dataset import Dataset, open_quietly
+from toolstudio.data.fileformat import FORMAT_VERSION, DatasetError, DatasetWriter
+from toolstudio.data.workers import run_parallel
+
+
+class DatasetExistsError(DatasetError):
+    """The output exists and neither resuming nor replacing it was asked for."""
+
+
+def summary_path(out: str | Path) -> Path:
+    out = Path(out)
+    return out.with_name(out.name + ".summary.json")
+
+
+def make_header(
+    rig: RigConfig, cfg: CollectConfig, seed: int, tools: int, backend: str
+) -> dict[str, Any]:
+    return {
+        "format": "toolstudio-dataset",
+        "format_version": FORMAT_VERSION,
+        "code_version": __version__,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "rig": rig.to_dict(),
+        "rig_fingerprint": rig.fingerprint(),
+        "seed": int(seed),
+        "collect": cfg.to_dict(),
+        "backend": backend,
+        "task_image_size": rig.workspace.image_size,
+        "tool_image_size": rig.tool.image_size,
+        "pairs_per_move": cfg.pairs_per_move,
+        "samples_per_move": 2 * cfg.pairs_per_move,
+        "tools_requested": int(tools),
+        "sample_order": (
+            "tools by index; a tool's kept moves in kept order; per move its pairs "
+            "(pair 0 = s_start→s_end, then C_seq random F_from<F_to) then the same pairs mirrored"
+        ),
+    }
+
+
+def check_resumable(path: Path, old: dict[str, Any], new: dict[str, Any]) -> None:
+    """Refuse to append to a file collected with other settings; say what differs and the fix."""
+    problems: list[str] = []
+    if old.get("seed") != new["seed"]:
+        problems.append(f"seed {old.get('seed')} (asked: {new['seed']})")
+    if old.get("backend") != new["backend"]:
+        problems.append(f"backend {old.get('backend')!r} (asked: {new['backend']!r})")
+    try:
+        problems += [
+            f"rig {d}"
+            for d in RigConfig.from_dict(old["rig"]).differences(RigConfig.from_dict(new["rig"]))
+        ]
+    except (KeyError, ConfigError) as exc:
+        problems.append(f"rig unreadable ({exc})")
+    old_c = json.loads(json.dumps(old.get("collect")))
+    new_c = json.loads(json.dumps(new["collect"]))
+    for key in sorted(set(old_c or {}) | set(new_c)):
+        if (old_c or {}).get(key) != new_c.get(key):
+            problems.append(f"{key} {(old_c or {}).get(key)} (asked: {new_c.get(key)})")
+    if problems:
+        raise DatasetError(
+            f"cannot resume {path}: it was collected with other settings: "
+            + "; ".join(problems)
+            + ". Resume with the file's settings, or use another --out (or --force to replace it)"
+        )
+    if old.get("code_version") != new["code_version"]:
+        warnings.warn(
+            f"{path} was written by toolstudio {old.get('code_version')}, this is "
+            f"{new['code_version']}: resumed tools may differ from what the old version would "
+            "have collected",
+            stacklevel=3,
+        )
+
+
+def plan_jobs(ds: Dataset | None, tools: int) -> list[ToolJob]:
+    """The tool jobs still to do for `tools` tools, given what the file already holds."""
+    if ds is None:
+        return [ToolJob(t) for t in range(tools)]
+    present = {int(t) for t in ds.tool_indices}
+    by_tool: dict[int, list[dict[str, Any]]] = {}
+    for meta in ds.move_meta():
+        by_tool.setdefault(int(meta["tool"]), []).append(meta)
+    jobs = []
+    for t in range(tools):
+        if t in ds.tool_ends:
+            continue
+        moves = by_tool.get(t, [])
+        if not moves:
+            jobs.append(ToolJob(t, write_tool=t not in present))
+            continue
+        discarded: dict[str, int] = {}
+        for m in moves:
+            for k, v in m.get("skipped", {}).items():
+                discarded[k] = discarded.get(k, 0) + int(v)
+        jobs.append(
+            ToolJob(
+                t,
+                first_attempt=max(int(m["attempt"]) for m in moves) + 1,
+                kept_changed=sum(bool(m["changed"]) for m in moves),
+                kept_unchanged=sum(not m["changed"] for m in moves),
+                discarded=discarded,
+                write_tool=False,
+            )
+        )
+    return jobs
+
+
+@dataclass
+class CollectSummary:
+    """What the dataset file holds after a run (all runs of it), and what this run did."""
+
+    path: str
+    tools: int  # tools whose collection finished (complete or capped)
+    samples: int
+    moves: int  # kept moves
+    moves_tried: int  # attempts, kept or discarded
+    kept_changed: int
+    kept_unchanged: int
+    discarded: dict[str, int]
+    capped_tools: list[int]
+    incomplete_tools: list[int]
+    wall_s: float  # this run, collection + crash-safe writing, until the file is synced
+    workers: int
+    seed: int
+    resumed: bool
+    content_hash: str
+    this_run: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def lines(self) -> list[str]:
+        d = {k: v for k, v in self.discarded.items() if v}
+        run = self.this_run
+        rate = run["moves_tried"] / self.wall_s if self.wall_s > 0 else 0.0
+        out = [
+            f"dataset      {self.path}: {self.samples} samples from {self.moves} kept moves, "
+            f"{self.tools} tools",
+            f"moves tried  {self.moves_tried} (kept {self.kept_changed} changed + "
+            f"{self.kept_unchanged} unchanged)",
+            "discarded    " + (", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"),
+            f"this run     {run['moves_tried']} moves tried, {run['samples']} samples written in "
+            f"{self.wall_s:.2f} s ({rate:.0f} moves/s, workers: {self.workers})",
+        ]
+        if self.capped_tools:
+            out.append(
+                f"capped tools {self.capped_tools} reached max_attempts without their quotas"
+            )
+        if self.incomplete_tools:
+            out.append(f"unfinished   tools {self.incomplete_tools}: continue with --resume")
+        return out
+
+
+def dataset_stats(ds: Dataset) -> dict[str, Any]:
+    """Totals over the whole file (every run that wrote it)."""
+    discarded = dict.fromkeys(DISCARD_REASONS, 0)
+    attempts = 0
+    last_attempt: dict[int, int] = {}
+    for meta in ds.move_meta():
+        t = int(meta["tool"])
+        last_attempt[t] = max(last_attempt.get(t, -1), int(meta["attempt"]))
+        if t not in ds.tool_ends:
+            for k, v in meta.get("skipped", {}).items():
+                discarded[k] = discarded.get(k, 0) + int(v)
+    for end in ds.tool_ends.values():
+        attempts += end.attempts
+        for k, v in end.discarded.items():
+            discarded[k] = discarded.get(k, 0) + int(v)
+    attempts += sum(a + 1 for t, a in last_attempt.items() if t not in ds.tool_ends)
+    changed = sum(bool(m["changed"]) for m in ds.move_meta())
+    return {
+        "tools": len(ds.tool_ends),
+        "samples": len(ds),
+        "moves": ds.n_moves,
+        "moves_tried": attempts,
+        "kept_changed": changed,
+        "kept_unchanged": ds.n_moves - changed,
+        "discarded": discarded,
+        "capped_tools": sorted(t for t, e in ds.tool_ends.items() if e.status == "capped"),
+        "incomplete_tools": ds.incomplete_tools,
+    }
+
+
+def collect_dataset(
+    out: str | Path,
+    tools: int,
+    seed: int = 0,
+    rig: RigConfig | None = None,
+    cfg: CollectConfig | None = None,
+    workers: int = 2,
+    resume: bool = False,
+    force: bool = False,
+    progress: bool = True,
+    rig_factory: RigFactory | None = None,
+    backend: str = "sim",
+    write_summary: bool = True,
+) -> CollectSummary:
+    """Collect (or continue) a dataset of `tools` tools into `out`; see the module docstring.
+
+    `rig_factory(tool)` gives the rig a tool is collected on (default: a fresh noiseless-or-not
+    `SimRig` per tool). A physical rig is one rig: pass a factory returning it and workers=1.
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    rig = rig or RigConfig()
+    cfg = cfg or CollectConfig()
+    if tools < 0:
+        raise ValueError("tools must be ≥ 0")
+    if workers < 1:
+        raise ValueError("workers must be ≥ 1")
+    if backend != "sim" and workers != 1:
+        raise ValueError(f"the {backend!r} backend is one physical rig: use workers=1")
+    factory = rig_factory or SimRigFactory(rig, seed)
+    header = make_header(rig, cfg, seed, tools, backend)
+    existing: Dataset | None = None
+    if out.exists() and not force:
+        if not resume:
+            raise DatasetExistsError(
+                f"{out} exists; pass --resume to continue it or --force to replace it"
+            )
+        existing = open_quietly(out)
+        check_resumable(out, existing.header, header)
+        existing.close()
+    jobs = plan_jobs(existing, tools)
+    if existing is not None:
+        writer = DatasetWriter.append(out, existing._scanned)
+    else:
+        writer = DatasetWriter.create(out, header)
+    per_tool = cfg.moves_per_tool
+    have = 0 if existing is None else sum(1 for m in existing.move_meta() if m["tool"] < tools)
+    bar = _progress(progress, total=tools * per_tool, initial=have)
+    run_moves = run_tools = run_tried = 0
+    try:
+        with writer, contextlib.closing(run_parallel(jobs, factory, seed, cfg, workers)) as msgs:
+            for msg in msgs:
+                writer.write(msg.kind, msg.payload)
+                if msg.changed is not None:
+                    run_moves += 1
+                    if bar is not None:
+                        bar.update(1)
+                if msg.end is not None:
+                    run_tools += 1
+                    job = next(j for j in jobs if j.tool == msg.tool)
+                    run_tried += msg.end.attempts - job.first_attempt
+                    missing = per_tool - msg.end.kept_changed - msg.end.kept_unchanged
+                    if bar is not None:
+                        bar.total -= missing
+                        bar.set_postfix(tools=f"{run_tools}/{len(jobs)}", refresh=False)
+                        bar.refresh()
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    ds = Dataset.open(out)
+    stats = dataset_stats(ds)
+    summary = CollectSummary(
+        path=str(out),
+        wall_s=round(wall, 4),
+        workers=workers,
+        seed=seed,
+        resumed=existing is not None,
+        content_hash=ds.content_hash(),
+        this_run={
+            "tools": run_tools,
+            "moves_tried": run_tried,
+            "kept_moves": run_moves,
+            "samples": run_moves * ds.samples_per_move,
+            "moves_per_s": round(run_tried / wall, 1) if wall > 0 else None,
+            "samples_per_s": round(run_moves * ds.samples_per_move / wall, 1) if wall else None,
+        },
+        **stats,
+    )
+    ds.close()
+    if write_summary:
+        summary_path(out).write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+    return summary
+
+
+def _progress(enabled: bool, total: int, initial: int) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    tqdm.monitor_interval = 0  # no monitor thread: worker processes are forked after this
+    return tqdm(total=total, initial=initial, unit="move", desc="collect", dynamic_ncols=True)

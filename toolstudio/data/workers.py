@@ -1,0 +1,187 @@
+"""Running tool jobs on worker processes; records come back one kept move at a time.
+
+Why processes: pymunk stepping and OpenCV calls are Python-bound, so threads would not help.
+Each worker takes the next tool from a shared queue (load balance) and sends every record as soon
+as it exists, so the single writer in the parent can flush it: a crash loses at most the moves in
+flight. Records arrive in any order; the file does not need an order (the reader sorts into the
+canonical one), so results are identical whatever the number of workers.
+
+Workers ignore Ctrl-C (the parent handles it and stops them) and die with their parent (Linux
+`PR_SET_PDEATHSIG`, plus a parent check between tools), so a SIGKILLed collection leaves no
+orphans burning CPU.
+
+Start method: `fork` costs milliseconds where `forkserver` costs about a second (a third of the
+paper-sized collection), but a forked child inherits every lock of the parent's other threads.
+OpenCV's thread pool is such a thread (a child deadlocked in its first OpenCV call), so it is shut
+down (`cv2.setNumThreads(1)`) while the workers are forked, and they are forked before any queue
+feeder thread exists. With other Python threads alive (a GUI, a web server) `forkserver` is used.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import multiprocessing as mp
+import os
+import queue
+import signal
+import sys
+import threading
+import traceback
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import cv2
+
+from toolstudio.data.collect import CollectConfig, RigFactory, ToolJob, collect_tool
+from toolstudio.data.fileformat import KIND_MOVE, KIND_TOOL, KIND_TOOL_END
+from toolstudio.data.records import MoveEntry, ToolEnd, ToolEntry
+
+
+class WorkerError(RuntimeError):
+    """A worker process failed; the message carries its traceback."""
+
+
+@dataclass(frozen=True)
+class Message:
+    """One record for the writer: kind + encoded payload, plus what progress and stats need."""
+
+    kind: bytes
+    payload: bytes
+    tool: int
+    changed: bool | None = None  # for moves
+    end: ToolEnd | None = None  # for tool ends
+
+
+def _message(entry: ToolEntry | MoveEntry | ToolEnd) -> Message:
+    if isinstance(entry, ToolEntry):
+        return Message(KIND_TOOL, entry.encode(), entry.tool)
+    if isinstance(entry, MoveEntry):
+        return Message(KIND_MOVE, entry.encode(), entry.tool, changed=entry.changed)
+    return Message(KIND_TOOL_END, entry.encode(), entry.tool, end=entry)
+
+
+def run_inline(
+    jobs: list[ToolJob], factory: RigFactory, seed: int, cfg: CollectConfig
+) -> Iterator[Message]:
+    """One process: the same messages, in job order (for --workers 1, tests and debugging)."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        for job in jobs:
+            rig = factory(job.tool)
+            try:
+                for entry in collect_tool(rig, job, seed, cfg):
+                    yield _message(entry)
+            finally:
+                rig.close()
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _die_with_parent() -> None:
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def _worker(
+    jobs: mp.Queue,
+    results: mp.Queue,
+    factory: RigFactory,
+    seed: int,
+    cfg: CollectConfig,
+    parent: int,
+) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
+    cv2.setNumThreads(1)
+    try:
+        while (job := jobs.get()) is not None:
+            if os.getppid() != parent:
+                return
+            rig = factory(job.tool)
+            try:
+                for entry in collect_tool(rig, job, seed, cfg):
+                    results.put(_message(entry))
+            finally:
+                rig.close()
+    except BaseException:
+        results.put(("error", traceback.format_exc()))
+        return
+    results.put(("done", None))
+
+
+def _context() -> mp.context.BaseContext:
+    """fork (instant) from a process without other Python threads, else forkserver (≈1 s).
+
+    Native BLAS threads are fork-safe; Python threads (a web server, a GUI) may hold locks that a
+    forked child would wait on forever.
+    """
+    methods = mp.get_all_start_methods()
+    if "fork" in methods and threading.active_count() == 1:
+        return mp.get_context("fork")
+    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+
+
+def run_parallel(
+    jobs: list[ToolJob], factory: RigFactory, seed: int, cfg: CollectConfig, workers: int
+) -> Iterator[Message]:
+    """Messages from `workers` processes in arrival order; stops them on exit, error or Ctrl-C."""
+    if workers <= 1 or len(jobs) <= 1:
+        yield from run_inline(jobs, factory, seed, cfg)
+        return
+    workers = min(workers, len(jobs))
+    ctx = _context()
+    job_q: mp.Queue = ctx.Queue()
+    result_q: mp.Queue = ctx.Queue()
+    procs = [
+        ctx.Process(
+            target=_worker,
+            args=(job_q, result_q, factory, seed, cfg, os.getpid()),
+            daemon=True,
+            name=f"toolstudio-collect-{i}",
+        )
+        for i in range(workers)
+    ]
+    # Fork before any queue feeder thread exists, and without OpenCV's thread pool: a child that
+    # inherits the pool's locks deadlocks in its first OpenCV call (setNumThreads(1) joins it).
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        for p in procs:
+            p.start()
+    finally:
+        cv2.setNumThreads(threads)
+    for job in jobs:
+        job_q.put(job)
+    for _ in range(workers):
+        job_q.put(None)
+    try:
+        running = workers
+        while running:
+            try:
+                msg = result_q.get(timeout=0.5)
+            except queue.Empty:
+                dead = [p for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise WorkerError(
+                        f"collection worker {dead[0].name} died (exit code {dead[0].exitcode})"
+                    ) from None
+                continue
+            if isinstance(msg, tuple):
+                if msg[0] == "error":
+                    raise WorkerError(f"a collection worker failed:\n{msg[1]}")
+                running -= 1
+                continue
+            yield msg
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
+        job_q.close()
+        result_q.close()
+        job_q.cancel_join_thread()
+        result_q.cancel_join_thread()

@@ -1,0 +1,526 @@
+"""The paper's evaluation protocol ("Evaluation of Optimization Phase"), in the simulator.
+
+For each task of a layout:
+1. optimise tool and trajectory together (`optimize`, mode "both", for each asked variant);
+2. fabricate the wire (the paper's "man-made tool": `fabricate.wire_for_result`);
+3. re-optimise only the trajectory for the fabricated wire (mode "trajectory");
+4. execute `trials` times with the perturbations of `execute` and measure d_chamfer(final,
+   target): mean and variance.
+Random tools (a)–(d) get steps 3–4 only; the oracle and random search (simulator in the loop)
+and do-nothing are scored by the same executions. Every method is executed on the same seeds
+(common random numbers: trial k of every method starts from the same perturbed pose and friction),
+so differences between methods are not differences in luck.
+
+Multi-task layouts (several `[[task]]`) follow the paper's "Tool Shape Optimization for Multiple
+Tasks": a tool is optimised for each task alone and one for all tasks together; each is
+fabricated and executed on every task (trajectory re-optimised per task) → a cross table. The
+task's `optimized` entry is then the tool optimised for all tasks (the layout's shared tool).
+
+Decisions where the issue is silent:
+- A tool that cannot be fabricated (the paper variant's pixels may not touch the mount) is no
+  tool: its entry is scored as not moving the object, with `fabrication_error` saying why.
+- A task that `reach.check_task` flags is still run (the user sees the best anything can do) but
+  is `scored: false` and the report says it is beyond any tool's reach instead of scoring it.
+- Every artefact an entry's numbers come from is saved beside it (`tasks/<task>/<method>/`: the
+  executed `wire.json`, `execution.json` with θ_start, θ_end, seed, perturbation and each trial),
+  so `evaluate.json` can be recomputed by re-executing them (`reexecute_entry`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from toolstudio import paper
+from toolstudio.config import RigConfig
+from toolstudio.evaluate.baselines import do_nothing, model_pick, random_tools
+from toolstudio.evaluate.oracle import DEFAULT_BUDGET, OracleConfig, run_oracle
+from toolstudio.evaluate.random_search import run_random_search
+from toolstudio.evaluate.sim_objective import SearchResult, do_nothing_chamfer
+from toolstudio.execute import SUCCESS_CHAMFER, Perturbation, TaskExecution, execute_task
+from toolstudio.layout import Layout, Task, layout_to_dict
+from toolstudio.model import ToolNet
+from toolstudio.optimize.optimizer import (
+    VARIANTS,
+    OptimizeConfig,
+    Problem,
+    optimize,
+    write_result,
+)
+from toolstudio.optimize.reach import check_task
+from toolstudio.rig.sim import SimRig
+from toolstudio.wire import Wire, rasterize
+
+SCHEMA = "toolstudio-evaluate/1"
+ALL = "all"  # scope name of the tool optimised for every task of a multi-task layout
+
+Log = Callable[[str], None]
+
+
+class EvaluateError(ValueError):
+    """An evaluation that cannot run as asked; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    random_tools: int = paper.C_random_tools
+    trials: int = paper.C_trials
+    seed: int = 0
+    variants: tuple[str, ...] = ("toolstudio",)  # the first is the primary ("optimized")
+    batch: int | None = None  # None: each variant's default
+    iters: int = paper.C_iter
+    verify: int | None = None  # toolstudio variant's simulator check (None: its default)
+    oracle_budget: int = DEFAULT_BUDGET  # simulator calls of the oracle and of random search
+    device: str = "cpu"
+    perturbation: Perturbation = field(default_factory=Perturbation)
+    success_chamfer: float = SUCCESS_CHAMFER
+
+    def __post_init__(self) -> None:
+        if self.trials < 1:
+            raise EvaluateError(f"trials must be at least 1, got {self.trials}")
+        if self.random_tools < 0:
+            raise EvaluateError(f"random tools must be ≥ 0, got {self.random_tools}")
+        if not self.variants or len(set(self.variants)) != len(self.variants):
+            raise EvaluateError(f"variants must be distinct and not empty, got {self.variants}")
+        for v in self.variants:
+            if v not in VARIANTS:
+                raise EvaluateError(f"unknown variant {v!r}; known: {', '.join(VARIANTS)}")
+        if self.oracle_budget < 0:
+            raise EvaluateError(f"the oracle budget must be ≥ 0 calls, got {self.oracle_budget}")
+        if self.iters < 0:
+            raise EvaluateError(f"iters must be ≥ 0, got {self.iters}")
+
+    @property
+    def primary(self) -> str:
+        return self.variants[0]
+
+    def optimize_config(self, variant: str, mode: str) -> OptimizeConfig:
+        extra = {} if self.verify is None else {"verify": self.verify}
+        return OptimizeConfig(
+            mode=mode,
+            variant=variant,
+            batch=self.batch,
+            iters=self.iters,
+            seed=self.seed,
+            device=self.device,
+            **extra,
+        )
+
+
+@dataclass
+class ToolRecord:
+    """An optimised (both) and fabricated tool: what every task then executes."""
+
+    key: str  # "<variant>:<scope>"
+    variant: str
+    scope: str  # a task name, or ALL
+    wire: Wire | None  # None: fabrication failed
+    result_dir: str
+    fabricated: str | None
+    tool_image: str
+    fabricated_image: str | None
+    fidelity_chamfer: float | None
+    optimize_wall_s: float
+    fabricate_wall_s: float
+    sim_calls: int  # executions inside the optimisation (toolstudio's check)
+    predicted_loss: float
+    fabrication_error: str | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d.pop("wire")
+        return d
+
+
+def single_task_layout(layout: Layout, tasks: tuple[Task, ...], suffix: str) -> Layout:
+    return Layout(f"{layout.name}-{suffix}", tasks, layout.rig, layout.description)
+
+
+def _slug(key: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in key)
+
+
+class Evaluation:
+    """One run of the protocol on one layout into one directory (see the module docstring)."""
+
+    def __init__(
+        self,
+        model: ToolNet,
+        layout: Layout,
+        config: EvaluateConfig,
+        out: str | Path,
+        model_name: str,
+        log: Log | None = None,
+    ) -> None:
+        self.model = model
+        self.layout = layout
+        self.rig: RigConfig = layout.rig
+        self.cfg = config
+        self.out = Path(out)
+        self.model_name = model_name
+        self.log = log or (lambda _msg: None)
+        self._sim = SimRig(self.rig)
+
+    # -- steps -------------------------------------------------------------------------------
+    def optimise_tool(self, variant: str, scope: str, tasks: tuple[Task, ...]) -> ToolRecord:
+        """Steps 1–2: optimise tool + trajectory for `tasks`, then fabricate the wire."""
+        from toolstudio.fabricate import FabricationError, wire_for_result
+
+        key = f"{variant}:{scope}"
+        d = self.out / "tools" / _slug(key)
+        sub = single_task_layout(self.layout, tasks, scope)
+        problem = Problem.from_layout(sub)
+        cfg = self.cfg.optimize_config(variant, "both")
+        t0 = time.perf_counter()
+        sol = optimize(self.model, problem, cfg)
+        opt_wall = time.perf_counter() - t0
+        result = write_result(d / "optimize", problem, sub, cfg, sol, self.model_name)
+        t1 = time.perf_counter()
+        wire, fab, fab_img, fidelity, error, warnings = None, None, None, None, None, []
+        try:
+            report, _, _ = wire_for_result(d / "optimize")
+            wire = report.wire
+            fab = d / "fabricated.json"
+            fab.write_text(json.dumps(report.to_json() | {"family": "fabricated"}, indent=2))
+            fab_img = d / "fabricated.png"
+            cv2.imwrite(str(fab_img), rasterize(wire, self.rig) * 255)
+            fidelity = float(report.fidelity_chamfer)
+            warnings = list(report.warnings)
+        except FabricationError as exc:
+            error = str(exc)
+        rec = ToolRecord(
+            key=key,
+            variant=variant,
+            scope=scope,
+            wire=wire,
+            result_dir=self._rel(d / "optimize"),
+            fabricated=None if fab is None else self._rel(fab),
+            tool_image=self._rel(d / "optimize" / result.tool_image),
+            fabricated_image=None if fab_img is None else self._rel(fab_img),
+            fidelity_chamfer=fidelity,
+            optimize_wall_s=opt_wall,
+            fabricate_wall_s=time.perf_counter() - t1,
+            sim_calls=int(sol.stats.get("executions", 0)),
+            predicted_loss=float(sol.loss),
+            fabrication_error=error,
+            warnings=warnings + list(result.warnings),
+        )
+        self.log(
+            f"  tool {key}: L {sol.loss:.4f}, {opt_wall:.1f} s"
+            + (f", fabricated (fidelity {fidelity:.0f} px)" if wire is not None else "")
+            + (f", NOT fabricated: {error}" if error else "")
+        )
+        return rec
+
+    def run_entry(
+        self,
+        key: str,
+        wire: Wire | None,
+        task: Task,
+        variant: str,
+        cost_wall_s: float = 0.0,
+        cost_calls: int = 0,
+        initial_chamfer: float = 0.0,
+        extra: dict | None = None,
+    ) -> dict:
+        """Steps 3–4 for one tool on one task: trajectory-only optimisation, then `trials` runs."""
+        d = self.out / "tasks" / _slug(task.name) / _slug(key)
+        d.mkdir(parents=True, exist_ok=True)
+        entry: dict[str, Any] = {"method": key, "variant": variant, **(extra or {})}
+        if wire is None:  # no tool was made: the object stays where it is
+            trials = [float(initial_chamfer)] * self.cfg.trials
+            entry |= {"no_tool": True, "predicted_loss": float("inf")}
+            entry |= self._summary(trials, wall=cost_wall_s, calls=cost_calls)
+            return entry
+        sub = single_task_layout(self.layout, (task,), task.name)
+        problem = Problem.from_layout(sub)
+        cfg = self.cfg.optimize_config(variant, "trajectory")
+        t0 = time.perf_counter()
+        sol = optimize(self.model, problem, cfg, tool=wire)
+        traj_wall = time.perf_counter() - t0
+        write_result(d / "trajectory", problem, sub, cfg, sol, self.model_name)
+        th_s, th_e = sol.theta(0)
+        entry |= {
+            "predicted_loss": float(sol.loss),
+            "trajectory_wall_s": traj_wall,
+            "trajectory_sim_calls": int(sol.stats.get("executions", 0)),
+        }
+        return entry | self._execute(
+            d,
+            wire,
+            th_s,
+            th_e,
+            task,
+            wall=cost_wall_s + traj_wall,
+            calls=cost_calls + int(sol.stats.get("executions", 0)),
+        )
+
+    def search_entry(self, search: SearchResult, task: Task) -> dict:
+        """An oracle / random-search answer, executed on the evaluation's seeds."""
+        d = self.out / "tasks" / _slug(task.name) / search.method
+        d.mkdir(parents=True, exist_ok=True)
+        n = search.u.shape[1] // 2
+        entry = {"method": search.method, "search": search.to_json()}
+        return entry | self._execute(
+            d, search.wire, search.u[0, :n], search.u[0, n:], task, search.wall_s, search.calls
+        )
+
+    def _execute(self, d: Path, wire: Wire, th_s, th_e, task: Task, wall: float, calls: int):
+        (d / "wire.json").write_text(json.dumps(wire.to_json(), indent=2))
+        t0 = time.perf_counter()
+        ex = execute_task(
+            self.rig,
+            wire,
+            th_s,
+            th_e,
+            task,
+            self.cfg.trials,
+            self.cfg.seed,
+            self.cfg.perturbation,
+            rig=self._sim,
+        )
+        exec_wall = time.perf_counter() - t0
+        record = {
+            "task": asdict(task),
+            "theta_start": [float(v) for v in th_s],
+            "theta_end": [float(v) for v in th_e],
+            "trials": self.cfg.trials,
+            "seed": self.cfg.seed,
+            "perturbation": asdict(self.cfg.perturbation),
+            "execution": ex.to_json(),
+        }
+        (d / "execution.json").write_text(json.dumps(record, indent=2))
+        out = {
+            "wire": self._rel(d / "wire.json"),
+            "execution": self._rel(d / "execution.json"),
+            "theta_start": record["theta_start"],
+            "theta_end": record["theta_end"],
+            "infeasible": int(sum(t.infeasible for t in ex.trials)),
+            "events": sorted({e for t in ex.trials for e in t.events}),
+            "execute_wall_s": exec_wall,
+        }
+        return out | self._summary(
+            [float(c) for c in ex.chamfers], wall=wall + exec_wall, calls=calls + self.cfg.trials
+        )
+
+    def _summary(self, trials: list[float], wall: float, calls: int) -> dict:
+        c = np.asarray(trials, dtype=float)
+        return {
+            "mean": float(c.mean()),
+            "var": float(c.var()),
+            "sd": float(c.std()),
+            "success": float(np.mean(c < self.cfg.success_chamfer)),
+            "trial_chamfers": [float(v) for v in c],
+            "wall_s": float(wall),
+            "sim_calls": int(calls),
+        }
+
+    def _rel(self, p: Path) -> str:
+        return str(Path(p).relative_to(self.out))
+
+    # -- the whole protocol --------------------------------------------------------------------
+    def run(self) -> dict:
+        t_all = time.perf_counter()
+        cfg, layout = self.cfg, self.layout
+        self.out.mkdir(parents=True, exist_ok=True)
+        multi = len(layout.tasks) > 1
+        self.log(
+            f"evaluate {layout.name}: {len(layout.tasks)} task(s), variants "
+            f"{', '.join(cfg.variants)}, {cfg.random_tools} random tools, {cfg.trials} trials"
+        )
+        # random tools, identical for every task (drawn from the seed alone)
+        rand = random_tools(self.rig, cfg.random_tools, cfg.seed)
+        rand_json = []
+        for label, w in rand:
+            p = self.out / "random-tools" / f"{label}.json"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_text(json.dumps(w.to_json(), indent=2))
+            cv2.imwrite(str(p.with_suffix(".png")), rasterize(w, self.rig) * 255)
+            rand_json.append(
+                {
+                    "label": label,
+                    "wire": self._rel(p),
+                    "image": self._rel(p.with_suffix(".png")),
+                    "family": w.family,
+                    "length_m": w.length,
+                }
+            )
+        # steps 1–2 per variant and scope
+        tools: dict[str, ToolRecord] = {}
+        for variant in cfg.variants:
+            for task in layout.tasks:
+                rec = self.optimise_tool(variant, task.name, (task,))
+                tools[rec.key] = rec
+            if multi:
+                rec = self.optimise_tool(variant, ALL, layout.tasks)
+                tools[rec.key] = rec
+        tasks_out = []
+        for task in layout.tasks:
+            initial = do_nothing_chamfer(self.rig, task)
+            reach = check_task(self.rig, task)
+            self.log(
+                f"task {task.name}: do-nothing {initial:.0f} px"
+                + ("" if reach.reachable else f" — OUT OF REACH: {reach.reason}")
+            )
+            entries: dict[str, dict] = {}
+            for key, rec in tools.items():
+                if not multi and rec.scope != task.name:
+                    continue
+                entries[key] = self.run_entry(
+                    key,
+                    rec.wire,
+                    task,
+                    rec.variant,
+                    rec.optimize_wall_s + rec.fabricate_wall_s,
+                    rec.sim_calls,
+                    initial,
+                    {"tool": key, "fabrication_error": rec.fabrication_error},
+                )
+            random_entries = [
+                self.run_entry(
+                    f"random:{label}",
+                    w,
+                    task,
+                    cfg.primary,
+                    initial_chamfer=initial,
+                    extra={"label": label},
+                )
+                for label, w in rand
+            ]
+            pick = model_pick(random_entries)
+            t_out: dict[str, Any] = {
+                "name": task.name,
+                "start": list(task.start),
+                "target": list(task.target),
+                "initial_chamfer": initial,
+                "reachable": reach.reachable,
+                "reach_reason": reach.reason,
+                "scored": reach.reachable,
+                "optimized": entries[f"{cfg.primary}:{ALL if multi else task.name}"],
+                "variants": {
+                    v: entries[f"{v}:{ALL if multi else task.name}"] for v in cfg.variants
+                },
+                "random": random_entries,
+                "model_picked": None
+                if pick is None
+                else {"label": random_entries[pick]["label"], **random_entries[pick]},
+                "do_nothing": do_nothing(initial, cfg.success_chamfer),
+            }
+            if multi:
+                t_out["optimized_alone"] = entries[f"{cfg.primary}:{task.name}"]
+                t_out["cross"] = {k: e for k, e in entries.items()}
+            if cfg.oracle_budget > 0:
+                oracle = run_oracle(
+                    self.rig,
+                    (task,),
+                    OracleConfig(budget=cfg.oracle_budget, seed=cfg.seed),
+                    cfg.perturbation,
+                )
+                search = run_random_search(
+                    self.rig, (task,), cfg.oracle_budget, cfg.seed, cfg.perturbation
+                )
+                t_out["oracle"] = self.search_entry(oracle, task)
+                t_out["random_search"] = self.search_entry(search, task)
+            tasks_out.append(t_out)
+            self.log("  " + _line(t_out))
+        doc: dict[str, Any] = {
+            "schema": SCHEMA,
+            "layout": layout_to_dict(layout),
+            "model": self.model_name,
+            "seed": cfg.seed,
+            "trials": cfg.trials,
+            "variants": list(cfg.variants),
+            "primary_variant": cfg.primary,
+            "success_chamfer": cfg.success_chamfer,
+            "perturbation": asdict(cfg.perturbation),
+            "oracle_budget": cfg.oracle_budget,
+            "config": {k: v for k, v in asdict(cfg).items() if k != "perturbation"},
+            "random_tools": rand_json,
+            "tools": {k: r.to_json() for k, r in tools.items()},
+            "tasks": tasks_out,
+        }
+        if multi:
+            doc["cross"] = cross_table(doc)
+        doc["wall_s"] = time.perf_counter() - t_all
+        (self.out / "evaluate.json").write_text(json.dumps(doc, indent=2))
+        return doc
+
+
+def _line(t: dict) -> str:
+    parts = [f"optimized {t['optimized']['mean']:.0f} px"]
+    if t["random"]:
+        parts.append("random " + "/".join(f"{e['mean']:.0f}" for e in t["random"]))
+    for k in ("oracle", "random_search"):
+        if k in t:
+            parts.append(f"{k.replace('_', ' ')} {t[k]['mean']:.0f}")
+    return ", ".join(parts)
+
+
+def cross_table(doc: dict) -> dict:
+    """Tool (optimised for one task, or for all) × task: executed d_chamfer, per variant."""
+    task_names = [t["name"] for t in doc["tasks"]]
+    out = {}
+    for v in doc["variants"]:
+        rows = [*task_names, ALL]
+        cells = [
+            [doc["tasks"][j]["cross"][f"{v}:{r}"] for j in range(len(task_names))] for r in rows
+        ]
+        out[v] = {
+            "tools": rows,
+            "tasks": task_names,
+            "mean": [[c["mean"] for c in row] for row in cells],
+            "sd": [[c["sd"] for c in row] for row in cells],
+            "success": [[c["success"] for c in row] for row in cells],
+        }
+    return out
+
+
+def evaluate_layout(
+    model: ToolNet,
+    layout: Layout,
+    config: EvaluateConfig,
+    out: str | Path,
+    model_name: str,
+    log: Log | None = None,
+) -> dict:
+    """Run the protocol and write `out/evaluate.json`; returns its content."""
+    return Evaluation(model, layout, config, out, model_name, log).run()
+
+
+def reexecute_entry(out: str | Path, entry: dict) -> TaskExecution:
+    """Execute an entry again from its saved artefacts alone (wire.json + execution.json)."""
+    out = Path(out)
+    rec = json.loads((out / entry["execution"]).read_text())
+    doc = json.loads((out / "evaluate.json").read_text())
+    rig = RigConfig.from_dict(doc["layout"]["rig"])
+    t = rec["task"]
+    task = Task(t["name"], tuple(t["start"]), tuple(t["target"]))
+    return execute_task(
+        rig,
+        Wire.load(out / entry["wire"]),
+        rec["theta_start"],
+        rec["theta_end"],
+        task,
+        rec["trials"],
+        rec["seed"],
+        Perturbation(**rec["perturbation"]),
+    )
+
+
+__all__ = [
+    "ALL",
+    "EvaluateConfig",
+    "EvaluateError",
+    "Evaluation",
+    "cross_table",
+    "evaluate_layout",
+    "reexecute_entry",
+]

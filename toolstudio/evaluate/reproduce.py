@@ -1,0 +1,432 @@
+"""`toolstudio reproduce`: the paper's experiments, rerun on the simulated rig, into one report.
+
+| paper | here |
+|---|---|
+| Fig. "predict" (inference on collected data) | 5 changed moves of a small dataset collected on the fly, predicted by the model |
+| Fig. "optimize": Samples 1–5, tool only / trajectory only / both | those 5 moves as tasks (their own images), paper variant |
+| Fig. "optimize-transition" (Samples 1 and 4) | the best final candidate's tool over the iterations (optimiser callback) |
+| Tasks 1–3 vs Tool (a)–(d) (Fig. "optimize-eval") | `push-far` (far object: a straight tool), `pull-hook` (pull towards the base: a hook), `push-lateral`, plus `push-away` and `reach-far` (radial: the hard and the impossible case) |
+| reversed tasks (a), (b) and both | `reversed-pushes` with the cross table |
+
+Sizes: the full run uses the paper's constants (C_batch = 10 for the paper variant, the toolstudio
+defaults, 5 trials, 4 random tools, 400-call oracle); `--quick` shrinks everything (batch 4, 3
+iterations, 2 trials, 2 random tools, 40-call oracle, 2 data tools) for smoke runs — its numbers
+show that the pipeline runs, not how well anything works.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from toolstudio.config import RigConfig
+from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout
+from toolstudio.evaluate.report import cross_markdown, methods, write_report
+from toolstudio.imaging import blur
+from toolstudio.layout import Layout, Task
+from toolstudio.model import ToolNet
+from toolstudio.optimize.objective import TaskImages
+from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
+from toolstudio.optimize.state import IterationState
+
+LAYOUTS = Path(__file__).resolve().parents[2] / "layouts"
+SINGLE_TASKS = (
+    ("Task 1", "push-far"),
+    ("Task 2", "pull-hook"),
+    ("Task 3", "push-lateral"),
+    ("push away", "push-away"),
+    ("out of reach", "reach-far"),
+)
+REVERSED = "reversed-pushes"
+TRANSITION_SAMPLES = (0, 3)  # the paper shows Samples 1 and 4
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    quick: bool = False
+    seed: int = 0
+    data_tools: int = 8
+    samples: int = 5
+    sample_batch: int | None = None  # paper variant for Figs. optimize / transition (10)
+    sample_iters: int = 50
+    evaluate: EvaluateConfig = field(
+        default_factory=lambda: EvaluateConfig(variants=("toolstudio", "paper"))
+    )
+    layouts_dir: Path = LAYOUTS
+
+    @classmethod
+    def make(cls, quick: bool, seed: int = 0, device: str = "cpu") -> ReproduceConfig:
+        if quick:
+            ev = EvaluateConfig(
+                random_tools=2,
+                trials=2,
+                seed=seed,
+                variants=("toolstudio", "paper"),
+                batch=4,
+                iters=3,
+                verify=2,
+                oracle_budget=40,
+                device=device,
+            )
+            return cls(True, seed, 2, 5, 4, 3, ev)
+        ev = EvaluateConfig(seed=seed, variants=("toolstudio", "paper"), device=device)
+        return cls(False, seed, 8, 5, None, 50, ev)
+
+
+@dataclass
+class Sample:
+    name: str
+    task: Task
+    s_initial: np.ndarray
+    s_final: np.ndarray
+    tool: np.ndarray
+    wire: object
+    u: np.ndarray
+
+
+def collect_samples(out: Path, cfg: ReproduceConfig, rig: RigConfig, log: Log) -> list[Sample]:
+    """A small dataset collected now, and its first `samples` changed moves as Samples 1–5."""
+    from toolstudio.data.dataset import Dataset
+    from toolstudio.data.session import collect_dataset
+
+    path = out / "data" / "sim.tsd"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    summary = collect_dataset(
+        path, cfg.data_tools, cfg.seed, rig, workers=1, force=True, progress=False
+    )
+    log(f"collected {summary.this_run['kept_moves']} moves of {cfg.data_tools} tools into {path}")
+    samples: list[Sample] = []
+    with Dataset.open(path) as ds:
+        tools, wires = ds.tool_images(), ds.tool_wires()
+        tool_ids = ds.move_tool_ids()
+        changed = [m for m, meta in enumerate(ds.move_meta()) if meta["changed"]]
+        # round robin over the tools, so the samples show different tools as the paper's do
+        by_tool: dict[int, list[int]] = {}
+        for m in changed:
+            by_tool.setdefault(int(tool_ids[m]), []).append(m)
+        order = [
+            ms[k]
+            for k in range(max(map(len, by_tool.values()), default=0))
+            for ms in by_tool.values()
+            if k < len(ms)
+        ]
+        for m in order:
+            if len(samples) >= cfg.samples:
+                break
+            mv = ds.move(m)
+            xy0, xy1 = mv.object_xy[0], mv.object_xy[-1]
+            if not (np.all(np.isfinite(xy0)) and np.all(np.isfinite(xy1))):
+                continue
+            k = len(samples) + 1
+            samples.append(
+                Sample(
+                    f"Sample {k}",
+                    Task(f"sample{k}", tuple(map(float, xy0)), tuple(map(float, xy1))),
+                    mv.frames[0],
+                    mv.frames[-1],
+                    tools[tool_ids[m]],
+                    wires[tool_ids[m]],
+                    np.concatenate([mv.thetas[0], mv.thetas[-1]]),
+                )
+            )
+    return samples
+
+
+def _problem(rig: RigConfig, s: Sample) -> Problem:
+    images = TaskImages((s.task.name,), s.s_initial[None], s.s_final[None], blur(s.s_final)[None])
+    return Problem(rig, (s.task,), images)
+
+
+def predict_figure(model: ToolNet, samples: list[Sample], path: Path) -> Path:
+    """Fig. "predict": s_initial, t, the predicted and the actual s_final per sample."""
+    s = torch.as_tensor(np.stack([x.s_initial for x in samples]), dtype=torch.float32)[:, None]
+    t = torch.as_tensor(np.stack([x.tool for x in samples]), dtype=torch.float32)[:, None]
+    u = torch.as_tensor(np.stack([x.u for x in samples]), dtype=torch.float32)
+    with torch.no_grad():
+        model.eval()
+        pred = model(s, t, u)[:, 0].numpy()
+    cols = ("s_initial", "tool t", "predicted", "actual s_final")
+    fig, axes = plt.subplots(len(samples), 4, figsize=(7, 1.8 * len(samples)), squeeze=False)
+    for i, x in enumerate(samples):
+        deg = np.degrees(x.u).round(0).astype(int).tolist()
+        for j, img in enumerate((x.s_initial, x.tool, pred[i], x.s_final)):
+            ax = axes[i, j]
+            ax.imshow(img, cmap="gray", vmin=0, vmax=1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(cols[j], fontsize=9)
+        axes[i, 0].set_ylabel(f"{x.name}\nu={deg}°", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+class ToolTrace:
+    """Optimiser callback keeping every iteration's tools (copies: the arrays are reused)."""
+
+    def __init__(self) -> None:
+        self.tools: list[np.ndarray] = []
+
+    def __call__(self, state: IterationState) -> None:
+        self.tools.append(state.tools.copy())
+
+
+def optimise_samples(model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig, out: Path):
+    """Fig. "optimize" (tool only / trajectory only / both) and Fig. "optimize-transition"."""
+    rows, transitions = [], []
+    for i, s in enumerate(samples):
+        problem = _problem(rig, s)
+        row = {"sample": s.name}
+        for mode in ("tool", "trajectory", "both"):
+            oc = OptimizeConfig(
+                mode=mode,
+                variant="paper",
+                batch=cfg.sample_batch,
+                iters=cfg.sample_iters,
+                seed=cfg.seed,
+                device=cfg.evaluate.device,
+            )
+            trace = ToolTrace()
+            sol = optimize(
+                model,
+                problem,
+                oc,
+                tool=s.wire if mode == "trajectory" else None,
+                trajectory=s.u if mode == "tool" else None,
+                callback=trace,
+            )
+            row[mode] = {"tool": sol.tool, "pred": sol.predictions[0], "loss": float(sol.loss)}
+            if mode == "tool" and i in TRANSITION_SAMPLES:
+                steps = [tools[sol.index] for tools in trace.tools[: sol.iteration + 1]]
+                transitions.append((s.name, steps, sol.iteration))
+        rows.append(row)
+    fig, axes = plt.subplots(len(rows), 7, figsize=(12, 1.9 * len(rows)), squeeze=False)
+    titles = (
+        "sample t",
+        "sample s_final",
+        "tool only: t",
+        "predicted",
+        "trajectory only: predicted",
+        "both: t",
+        "predicted",
+    )
+    for i, (s, row) in enumerate(zip(samples, rows, strict=True)):
+        cells = (
+            s.tool,
+            s.s_final,
+            row["tool"]["tool"],
+            row["tool"]["pred"],
+            row["trajectory"]["pred"],
+            row["both"]["tool"],
+            row["both"]["pred"],
+        )
+        for j, img in enumerate(cells):
+            ax = axes[i, j]
+            ax.imshow(img, cmap="gray", vmin=0, vmax=1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(titles[j], fontsize=8)
+        axes[i, 0].set_ylabel(s.name, fontsize=8)
+        for j, mode in ((3, "tool"), (4, "trajectory"), (6, "both")):
+            axes[i, j].set_xlabel(f"L={row[mode]['loss']:.4f}", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "optimize.png", dpi=100)
+    plt.close(fig)
+    trans_path = None
+    if transitions:
+        n = 8
+        fig, axes = plt.subplots(
+            len(transitions), n, figsize=(1.6 * n, 1.9 * len(transitions)), squeeze=False
+        )
+        for i, (name, steps, best_it) in enumerate(transitions):
+            picks = np.unique(np.linspace(0, len(steps) - 1, n).round().astype(int))
+            for j in range(n):
+                ax = axes[i, j]
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if j < len(picks):
+                    ax.imshow(steps[picks[j]], cmap="gray", vmin=0, vmax=1)
+                    ax.set_title(f"iter {picks[j]}", fontsize=8)
+                else:
+                    ax.axis("off")
+            axes[i, 0].set_ylabel(f"{name}\n(best at {best_it})", fontsize=8)
+        fig.tight_layout()
+        trans_path = out / "optimize-transition.png"
+        fig.savefig(trans_path, dpi=100)
+        plt.close(fig)
+    losses = [
+        {"sample": r["sample"], **{m: r[m]["loss"] for m in ("tool", "trajectory", "both")}}
+        for r in rows
+    ]
+    return losses, trans_path
+
+
+def _summary_rows(label: str, doc: dict) -> list[str]:
+    out = []
+    for t in doc["tasks"]:
+        for name, e in methods(t, doc["variants"]):
+            success = f"{e['success']:.0%}" if t["scored"] else "n/s"
+            out.append(
+                f"| {label} ({doc['layout']['name']}, {t['name']}) | {name} | "
+                f"{e['mean']:.0f} ± {e['sd']:.0f} | {success} | {e['wall_s']:.1f} | "
+                f"{e['sim_calls']} |"
+            )
+    return out
+
+
+def findings(docs: list[tuple[str, dict]]) -> list[str]:
+    """Plain statements computed from the numbers (no adjective is written by hand)."""
+    out = []
+    for label, doc in docs:
+        for t in doc["tasks"]:
+            where = f"{label} ({doc['layout']['name']}, task {t['name']})"
+            if not t["scored"]:
+                out.append(f"{where}: beyond any tool's reach — {t['reach_reason']}; not scored.")
+                continue
+            best_random = min((e["mean"] for e in t["random"]), default=float("nan"))
+            parts = []
+            for v in doc["variants"]:
+                e = t["variants"][v]
+                verdict = "beats" if e["mean"] < best_random else "does not beat"
+                parts.append(
+                    f"Tool-Net ({v}) {e['mean']:.0f} px, success {e['success']:.0%}, "
+                    f"{verdict} the best random tool ({best_random:.0f} px)"
+                )
+            if "oracle" in t:
+                parts.append(
+                    f"oracle {t['oracle']['mean']:.0f} px ({t['oracle']['success']:.0%})"
+                    f" in {t['oracle']['wall_s']:.0f} s / {t['oracle']['sim_calls']} "
+                    f"calls; random search {t['random_search']['mean']:.0f} px"
+                )
+            parts.append(f"do nothing {t['initial_chamfer']:.0f} px")
+            out.append(f"{where}: " + "; ".join(parts) + ".")
+    return out
+
+
+def reproduce(
+    model: ToolNet, out: str | Path, cfg: ReproduceConfig, model_name: str, log: Log | None = None
+) -> Path:
+    """Run every experiment into `out` and write `out/report.md`; returns its path."""
+    log = log or (lambda _m: None)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    layouts = {name: Layout.load(cfg.layouts_dir / f"{name}.toml") for _, name in SINGLE_TASKS}
+    layouts[REVERSED] = Layout.load(cfg.layouts_dir / f"{REVERSED}.toml")
+    rig = layouts[REVERSED].rig
+    samples = collect_samples(out, cfg, rig, log)
+    if not samples:
+        raise ValueError(
+            f"the {cfg.data_tools}-tool dataset has no changed move with a known object position; "
+            "collect more tools"
+        )
+    predict_figure(model, samples, out / "predict.png")
+    log(f"Fig. predict: {len(samples)} samples")
+    losses, trans = optimise_samples(model, samples, cfg, rig, out)
+    log("Fig. optimize / optimize-transition done")
+    docs: list[tuple[str, dict]] = []
+    for label, name in (*SINGLE_TASKS, ("reversed tasks", REVERSED)):
+        d = out / "evaluate" / name
+        ev = replace(cfg.evaluate)
+        doc = evaluate_layout(model, layouts[name], ev, d, model_name, log)
+        write_report(doc, d)
+        docs.append((label, doc))
+    wall = time.perf_counter() - t0
+    e = cfg.evaluate
+    size = (
+        "QUICK smoke-test sizes: these numbers show that the pipeline runs, not how well it works"
+        if cfg.quick
+        else "full sizes"
+    )
+    lines = [
+        "# toolstudio reproduction of the Tool-Net paper's experiments (simulated rig)",
+        "",
+        f"Model `{model_name}`; seed {cfg.seed}; {size}. Total wall time {wall:.0f} s.",
+        "",
+        '## Prediction examples (Fig. "predict")',
+        "",
+        f"Changed moves of a {cfg.data_tools}-tool dataset collected for this report "
+        "(`data/sim.tsd`), predicted by the model.",
+        "",
+        "![predict](predict.png)",
+        "",
+        '## Samples 1–5: tool only / trajectory only / both (Fig. "optimize"), paper variant',
+        "",
+        "| sample | L tool only | L trajectory only | L both |",
+        "|---|---|---|---|",
+        *[
+            f"| {r['sample']} | {r['tool']:.4f} | {r['trajectory']:.4f} | {r['both']:.4f} |"
+            for r in losses
+        ],
+        "",
+        "![optimize](optimize.png)",
+        "",
+    ]
+    if trans:
+        lines += [
+            "## Transition of the best tool over the iterations (Fig. "
+            '"optimize-transition"), Samples 1 and 4, tool only',
+            "",
+            f"![optimize-transition]({trans.name})",
+            "",
+        ]
+    lines += [
+        '## Tasks vs random tools (a)–(d) and the baselines (Fig. "optimize-eval")',
+        "",
+        f"{e.trials} perturbed executions per method and task (the same perturbations for "
+        f"every method), success = d_chamfer < {e.success_chamfer:.0f} px; oracle and random "
+        f"search {e.oracle_budget} simulator calls each. Wall time and simulator calls include "
+        "each method's own optimisation and its evaluation trials.",
+        "",
+        "| task | method | d_chamfer mean ± sd [px] | success | wall [s] | simulator calls |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, doc in docs:
+        lines += _summary_rows(label, doc)
+    lines += [""]
+    for label, doc in docs:
+        name = doc["layout"]["name"]
+        lines += [f"### {label}: `{name}`", "", f"![{name}](evaluate/{name}/optimize-eval.png)", ""]
+        if doc.get("cross"):
+            lines += [
+                "Tool optimised for task (a) alone, (b) alone, and both:",
+                "",
+                cross_markdown(doc),
+                f"![multitask](evaluate/{name}/multitask.png)",
+                "",
+            ]
+    lines += ["## Findings (computed from the numbers above)", ""]
+    lines += [f"- {f}" for f in findings(docs)]
+    lines += [""]
+    (out / "reproduce.json").write_text(
+        json.dumps(
+            {
+                "wall_s": wall,
+                "quick": cfg.quick,
+                "samples": losses,
+                "evaluations": {
+                    doc["layout"]["name"]: f"evaluate/{doc['layout']['name']}/evaluate.json"
+                    for _, doc in docs
+                },
+            },
+            indent=2,
+        )
+    )
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

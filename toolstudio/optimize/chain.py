@@ -1,0 +1,148 @@
+"""Manufacturable wires as the toolstudio variant's search space: straight pieces and bends.
+
+A `Chain` is a wire as a bender makes it: a heading at the mount, then straight pieces with a
+signed bend between each two. Every chain this module returns obeys the rig's rules (pieces of at
+least `min_straight`, bends of at most `max_bend_angle`, total length within `max_length`, inside
+the tool frame and ahead of the mount), so a candidate *is* a wire: it is rasterised exactly as a
+camera sees a wire (the model sees in-distribution tools) and executes without any tracing step.
+The optimiser changes chains by mutation (jitter, add a bend, remove a bend) rather than by image
+gradients, which is what keeps the tool one connected stroke.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from toolstudio.config import RigConfig
+from toolstudio.wire import Wire, WireError
+
+MAX_PIECES = 6  # at most 5 bends: more is hard to bend by hand and rarely helps a push
+MIN_LENGTH = 0.06  # [m] shorter tools barely leave the link
+
+
+@dataclass(frozen=True)
+class Chain:
+    heading: float  # [rad] of the first piece, CCW from the tool frame's +y_t
+    lengths: tuple[float, ...]  # [m] straight pieces from the mount
+    turns: tuple[float, ...]  # [rad] signed bends between pieces (len(lengths) − 1)
+
+    @property
+    def length(self) -> float:
+        return float(sum(self.lengths))
+
+    def points(self) -> NDArray[np.float64]:
+        pts = [np.zeros(2)]
+        h = self.heading
+        for i, seg in enumerate(self.lengths):
+            if i > 0:
+                h += self.turns[i - 1]
+            pts.append(pts[-1] + seg * np.array([-math.sin(h), math.cos(h)]))
+        return np.array(pts)
+
+    def wire(self, family: str = "chain") -> Wire:
+        return Wire(self.points(), family)
+
+
+def chain_from_wire(wire: Wire, rig: RigConfig, tolerance: float = 0.002) -> Chain:
+    """The chain closest to a polyline: corners by Douglas–Peucker, then the rules enforced."""
+    pts = np.asarray(wire.points, dtype=np.float64)
+    approx = cv2.approxPolyDP(pts.astype(np.float32).reshape(-1, 1, 2), tolerance, False)
+    v = approx.reshape(-1, 2).astype(np.float64)
+    v[0] = 0.0  # starts at the mount
+    seg = np.diff(v, axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    keep = lengths > 1e-6
+    seg, lengths = seg[keep], lengths[keep]
+    if len(lengths) == 0:
+        raise WireError("cannot make a chain of a wire with no length")
+    headings = np.arctan2(-seg[:, 0], seg[:, 1])
+    turns = np.angle(np.exp(1j * np.diff(headings)))
+    return repair(Chain(float(headings[0]), tuple(lengths), tuple(turns)), rig)
+
+
+def repair(chain: Chain, rig: RigConfig) -> Chain:
+    """Merge short pieces, clip bends and total length to the rules (does not check the frame)."""
+    tc = rig.tool
+    lengths, turns = list(chain.lengths), list(chain.turns)
+    # merge pieces shorter than min_straight into a neighbour (dropping the bend between them)
+    i = 0
+    while len(lengths) > 1 and i < len(lengths):
+        if lengths[i] < tc.min_straight:
+            j = i - 1 if i > 0 else i  # bend index to drop
+            if i > 0:
+                lengths[i - 1] += lengths[i]
+            else:
+                lengths[1] += lengths[0]
+            del lengths[i]
+            del turns[j]
+            i = max(i - 1, 0)
+        else:
+            i += 1
+    while len(lengths) > MAX_PIECES:  # drop the smallest bend
+        k = int(np.argmin(np.abs(turns)))
+        lengths[k] += lengths[k + 1]
+        del lengths[k + 1]
+        del turns[k]
+    lengths = [max(v, tc.min_straight) for v in lengths]
+    total = sum(lengths)
+    lo, hi = MIN_LENGTH, tc.max_length
+    if total > hi or total < lo:
+        scale = min(max(total, lo), hi) / total
+        lengths = [max(v * scale, tc.min_straight) for v in lengths]
+    turns = [float(np.clip(a, -tc.max_bend_angle, tc.max_bend_angle)) for a in turns]
+    heading = float(np.angle(np.exp(1j * chain.heading)))
+    return Chain(heading, tuple(float(v) for v in lengths), tuple(turns))
+
+
+def fits(chain: Chain, rig: RigConfig) -> bool:
+    """Inside the tool frame and ahead of the mount (the rules of `Wire.check_fits`)."""
+    try:
+        chain.wire().check_fits(rig)
+    except WireError:
+        return False
+    return True
+
+
+def mutate(chain: Chain, rng: np.random.Generator, rig: RigConfig, tries: int = 20) -> Chain:
+    """A nearby rule-abiding chain: jitter, or add / remove a bend; the parent if none fits."""
+    tc = rig.tool
+    for _ in range(tries):
+        lengths, turns = list(chain.lengths), list(chain.turns)
+        heading = chain.heading
+        op = rng.random()
+        if op < 0.15 and len(lengths) < MAX_PIECES:  # add a bend inside a random piece
+            k = int(rng.integers(len(lengths)))
+            f = rng.uniform(0.25, 0.75)
+            a, b = lengths[k] * f, lengths[k] * (1 - f)
+            lengths[k : k + 1] = [a, b]
+            turns.insert(k, float(rng.normal(0.0, 0.9)))
+        elif op < 0.25 and len(lengths) > 1:  # remove a bend
+            k = int(rng.integers(len(turns)))
+            lengths[k] += lengths[k + 1]
+            del lengths[k + 1]
+            del turns[k]
+        else:  # jitter everything a little
+            scale = rng.choice([0.3, 1.0])
+            heading += float(rng.normal(0.0, 0.15 * scale))
+            turns = [t + float(rng.normal(0.0, 0.3 * scale)) for t in turns]
+            lengths = [v * float(np.exp(rng.normal(0.0, 0.15 * scale))) for v in lengths]
+        child = repair(Chain(heading, tuple(lengths), tuple(turns)), rig)
+        if fits(child, rig) and child.length <= tc.max_length + 1e-9:
+            return child
+    return chain
+
+
+def random_chain(rng: np.random.Generator, rig: RigConfig) -> Chain:
+    """A chain from the project's random tool families (`toolstudio.wire.random_wire`)."""
+    from toolstudio.wire import random_wire
+
+    for _ in range(50):
+        chain = chain_from_wire(random_wire(rng, rig), rig)
+        if fits(chain, rig):
+            return chain
+    raise WireError("could not draw a random chain that fits the tool frame")

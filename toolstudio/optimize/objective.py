@@ -1,0 +1,121 @@
+"""The optimisation objective: the task images, Tool-Net's prediction and L per candidate.
+
+Step (a) renders s_current / s_target from the layout poses through the rig's camera pipeline;
+step (c) computes L = MSE(f(s_current, t, u), blur(s_target)) for every candidate and task.
+
+What makes it cheap: s_current is fixed per task, so its encoder runs once per run; in trajectory
+mode t is fixed too, so its encoder runs once as well; the candidates of a multi-task layout share
+their tool, so t is encoded once per candidate and reused for every task. The model runs in eval
+mode (BatchNorm running statistics: candidates never influence each other) with its weights frozen
+for the duration (no weight gradients are computed, only input gradients).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from toolstudio.config import RigConfig
+from toolstudio.imaging import blur
+from toolstudio.layout import Task
+from toolstudio.model import ToolNet
+from toolstudio.rig.sim import render_object_image
+
+
+@dataclass
+class TaskImages:
+    """s_current, s_target (binary) and s'_target (blurred) of each task, (T, H, W)."""
+
+    names: tuple[str, ...]
+    s_current: NDArray[np.uint8]
+    s_target: NDArray[np.uint8]
+    target_blur: NDArray[np.float32]
+
+    @classmethod
+    def render(cls, rig: RigConfig, tasks: tuple[Task, ...] | list[Task]) -> TaskImages:
+        cur = np.stack([render_object_image(rig, t.start) for t in tasks])
+        tgt = np.stack([render_object_image(rig, t.target) for t in tasks])
+        return cls(tuple(t.name for t in tasks), cur, tgt, np.stack([blur(x) for x in tgt]))
+
+    @property
+    def n_tasks(self) -> int:
+        return len(self.names)
+
+
+@contextlib.contextmanager
+def frozen_eval(model: ToolNet) -> Iterator[ToolNet]:
+    """Eval mode and no weight gradients while optimising; the model is restored afterwards."""
+    was_training = model.training
+    flags = [p.requires_grad for p in model.parameters()]
+    model.eval()
+    model.requires_grad_(False)
+    try:
+        yield model
+    finally:
+        for p, f in zip(model.parameters(), flags, strict=True):
+            p.requires_grad_(f)
+        model.train(was_training)
+
+
+class Objective:
+    """f and L for a fixed set of tasks; tensors live on `device`."""
+
+    def __init__(
+        self,
+        model: ToolNet,
+        images: TaskImages,
+        device: torch.device | str = "cpu",
+        bf16: bool = False,
+    ) -> None:
+        self.model = model
+        self.images = images
+        self.device = torch.device(device)
+        self.bf16 = bf16
+        dev = self.device
+        self.target_blur = torch.as_tensor(images.target_blur, dtype=torch.float32, device=dev)
+        s = torch.as_tensor(images.s_current, dtype=torch.float32, device=dev).unsqueeze(1)
+        with torch.no_grad(), self._autocast():
+            self.z_s = model.encode_s(s).float()  # (T, latent): fixed for the whole run
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if not self.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def encode_tools(self, t: torch.Tensor) -> torch.Tensor:
+        """(B, H, W) or (B, 1, H, W) tool images → (B, latent), differentiable in t."""
+        if t.dim() == 3:
+            t = t.unsqueeze(1)
+        with self._autocast():
+            return self.model.encode_t(t).float()
+
+    def predict(self, z_t: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """z_t (B, latent) or (1, latent), u (B, T, 2n) → predicted s (B, T, H, W)."""
+        b, n_t, _ = u.shape
+        z_s = self.z_s.unsqueeze(0).expand(b, n_t, -1)
+        z_t = z_t.unsqueeze(1).expand(b, n_t, -1)
+        z = torch.cat([z_s, z_t, u.to(torch.float32)], dim=-1).reshape(b * n_t, -1)
+        with self._autocast():
+            out = self.model.decode(z).float()
+        return out.view(b, n_t, *out.shape[-2:])
+
+    def task_losses(self, pred: torch.Tensor) -> torch.Tensor:
+        """MSE per candidate and task (B, T) against the blurred targets."""
+        return ((pred - self.target_blur) ** 2).mean(dim=(-2, -1))
+
+
+def predicted_chamfer(pred: NDArray, s_current: NDArray, s_target: NDArray) -> float:
+    """d_chamfer between the binarised prediction and the (binary) target image [px].
+
+    Binarised as training scores it (`toolstudio.training.scoring`: the k brightest pixels, k =
+    the object's pixels in s_current, each ≥ 0.5), not at 0.5 on a prediction of a *blurred*
+    target, which fattens the object and fails even a perfect prediction.
+    """
+    from toolstudio.training.scoring import predicted_chamfer as score
+
+    return float(np.asarray(score(pred, s_current, s_target)).reshape(-1)[0])

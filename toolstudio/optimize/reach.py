@@ -1,0 +1,130 @@
+"""Geometric reachability of a task, checked before any optimisation runs.
+
+Some targets cannot be reached by any tool: with θ₂ ∈ ±45° the link-2 tip stays 0.232–0.25 m from
+the base, so a tool point's distance from the base changes little over a move, and the tool frame
+bounds where tool points can be. Two necessary conditions, both computed from the rig only:
+
+1. *Position*: the object's start and target must lie where some tool point can be (within the
+   tool frame, no farther from the mount than the longest wire) at some pose, inflated by the
+   object radius plus the success tolerance.
+2. *Carry*: one tool point must be able to go from touching the object at its start to touching it
+   at its target in a single move. For a tool point q the pose enters only through θ₁ (a rotation
+   about the base, which keeps distances) and θ₂, so q's distance from the base r_q(θ₂) sweeps an
+   interval as θ₂ spans its limits, and its bearing spans θ₁'s range on top. A task is carried
+   only if some q has r_q passing through both |start| + o and |target| + o (o: where on the
+   object's rim it touches, the same at both ends; the target end within the success tolerance)
+   while the bearing of each is reachable.
+
+The carry condition ignores the object sliding along the wire, which can add a little radial
+motion; only the success tolerance (`SUCCESS_CHAMFER` ≈ 2 cm at the target) is allowed for it. So a task
+flagged unreachable needs a radial carry no tool point can make; a task that passes may still be
+hard. This is a screen, not a proof of feasibility.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from toolstudio.config import RigConfig
+from toolstudio.layout import Task
+
+SUCCESS_TOLERANCE = 0.02  # [m] centre error that still scores below SUCCESS_CHAMFER (≈ 100 px)
+GRID_TOLERANCE = 0.006  # [m] the resolution of the tool-point grid below
+
+
+@dataclass(frozen=True)
+class Reach:
+    reachable: bool
+    reason: str  # empty when reachable
+    radial_change: float  # |target| − |start| from the base [m]
+    max_radial_carry: float  # the largest radial change any tool point can make in one move [m]
+
+
+def _tool_points(rig: RigConfig, n: int = 41) -> NDArray[np.float64]:
+    """Candidate tool points: a grid over the tool frame within a wire length of the mount."""
+    tc = rig.tool
+    xs = np.linspace(tc.x_range[0], tc.x_range[1], n)
+    ys = np.linspace(tc.y_range[0], tc.y_range[1], n)
+    q = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    return q[np.linalg.norm(q, axis=1) <= tc.max_length]
+
+
+def _polar_sweeps(rig: RigConfig, q: NDArray, n_theta: int = 61) -> tuple[NDArray, NDArray]:
+    """Distance from the base and bearing of each tool point, for θ₁ = 0 and θ₂ on a grid.
+
+    Returns r (Q, n_theta) and bearing (Q, n_theta) [rad, CCW from +y]; θ₁ adds to the bearing.
+    """
+    if rig.arm.n_joints != 2:
+        raise ValueError("the reachability screen models a 2-joint arm")
+    l1, l2 = rig.arm.link_lengths
+    th2 = np.linspace(rig.arm.theta_min[1], rig.arm.theta_max[1], n_theta)
+    c, s = np.cos(th2)[None, :], np.sin(th2)[None, :]
+    # tool frame at θ₁ = 0: origin at joint 2 + l2 along link 2, rotated by θ₂ (see geometry).
+    px = q[:, :1] + 0.0
+    py = q[:, 1:] + l2
+    wx = c * px - s * py
+    wy = s * px + c * py + l1
+    wx = wx + rig.arm.base[0]
+    wy = wy + rig.arm.base[1]
+    r = np.hypot(wx - rig.arm.base[0], wy - rig.arm.base[1])
+    bearing = np.arctan2(-(wx - rig.arm.base[0]), wy - rig.arm.base[1])
+    return r, bearing
+
+
+def check_task(
+    rig: RigConfig,
+    task: Task,
+    tolerance: float = SUCCESS_TOLERANCE,
+    grid_tolerance: float = GRID_TOLERANCE,
+) -> Reach:
+    """Screen one task; `tolerance` is how far from the target the object may end."""
+    q = _tool_points(rig)
+    r, bearing = _polar_sweeps(rig, q)
+    base = np.asarray(rig.arm.base)
+    th1_lo, th1_hi = rig.arm.theta_min[0], rig.arm.theta_max[0]
+    radius = rig.object.radius
+
+    def near(xy: tuple[float, float], offset: float, slack: float) -> NDArray[np.bool_]:
+        """(Q, n_theta): q at that θ₂ can be `offset` beyond xy (radially) for some θ₁."""
+        d = np.asarray(xy) - base
+        r_xy = float(np.hypot(*d))
+        b_xy = np.arctan2(-d[0], d[1])
+        ang_slack = (radius + slack) / max(r_xy, 1e-6)  # contact anywhere on the object's rim
+        th1 = b_xy - bearing
+        ang_ok = (th1 >= th1_lo - ang_slack) & (th1 <= th1_hi + ang_slack)
+        return (np.abs(r - (r_xy + offset)) <= slack) & ang_ok
+
+    r_start = float(np.hypot(*(np.asarray(task.start) - base)))
+    r_target = float(np.hypot(*(np.asarray(task.target) - base)))
+    carry = float(np.max(r.max(axis=1) - r.min(axis=1)))
+    change = r_target - r_start
+    offsets = np.linspace(-radius, radius, 9)  # where on the rim the carrying point touches
+    for name, xy, slack in (
+        ("start", task.start, grid_tolerance),
+        ("target", task.target, tolerance),
+    ):
+        if not any(near(xy, o, slack + radius).any() for o in (0.0,)):
+            return Reach(
+                False,
+                f"the object's {name} {list(xy)} lies where no tool point can be (tool frame "
+                f"{list(rig.tool.x_range)} × {list(rig.tool.y_range)} m, joints within limits)",
+                change,
+                carry,
+            )
+    for o in offsets:
+        a = near(task.start, o, grid_tolerance).any(axis=1)
+        b = near(task.target, o, tolerance).any(axis=1)
+        if (a & b).any():
+            return Reach(True, "", change, carry)
+    return Reach(
+        False,
+        f"the task needs a radial carry of {change * 100:+.1f} cm from the base "
+        f"({r_start:.3f} → {r_target:.3f} m); with the joints within their limits a tool point's "
+        f"distance from the base changes by at most {carry * 100:.1f} cm in one move, and no "
+        f"point passes both radii at reachable bearings (within {tolerance * 100:.0f} cm)",
+        change,
+        carry,
+    )

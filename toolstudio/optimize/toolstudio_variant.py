@@ -1,0 +1,344 @@
+"""toolstudio's optimiser (`--variant toolstudio`, the default): wires, not pixels.
+
+Why not the paper's pixel updates: on this rig they fragment the tool into scattered pixels the
+model was trained (with 30 + 30 pixel noise) to ignore, and the optimised tools lose to random
+ones once executed (`shared/notes/prototype.md`). Each idea below answers one failure; their
+executed effect is measured in `benchmarks/optimize_executed.py` (figures in docs/optimizer.md).
+
+- **Candidates are wires** (`chain.py`): straight pieces and bends within the rig's rules, changed
+  by mutation (an evolutionary search: elites, mutated children, fresh immigrants). The model
+  only ever sees rasters of real wires, so it cannot be fooled by pixel patterns no wire makes,
+  and the answer needs no tracing to become a wire.
+- **Model-guided trajectories**: every wire carries `starts` trajectories per task, each refined
+  by eq. (traj-opt) steps through Tool-Net (the paper's trajectory update, unchanged).
+- **Contact-aware, feasible starts** (`checks.py`): initial trajectories are drawn among moves
+  whose θ_start clears the object and whose sweep touches it; any candidate whose start overlaps
+  the object, or whose move never touches an object that must move, pays `penalty` on L.
+- **A final check**: the `verify` best distinct candidates are executed in the simulator
+  (`VERIFY_TRIALS` trials with the usual start / friction perturbations, on seeds an evaluation
+  does not use), and the one that ends closest to the target on average is the answer; their count is reported (`stats.executions`) — on a real rig these are real trials,
+  and each one is a data point for closing the loop. `verify = 0` trusts the model alone.
+
+Multi-task: one wire per candidate, each task picks its best start; the wire's score is the sum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from toolstudio.model import ToolNet
+from toolstudio.optimize.chain import Chain, mutate, random_chain
+from toolstudio.optimize.checks import ToolShape, penalties
+from toolstudio.optimize.objective import Objective, frozen_eval
+from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError, Problem, Solution
+from toolstudio.optimize.state import Best, IterationCallback, IterationState
+from toolstudio.optimize.trajectory import (
+    clip_to_limits,
+    limits,
+    random_trajectories,
+    trajectory_step,
+)
+from toolstudio.wire import Wire, rasterize
+
+INIT_DRAWS = 48  # random trajectories screened per wire and task for the contact-aware start
+VERIFY_TRIALS = 2  # perturbed simulator trials per verified candidate and task
+DIVERSE_GAP = 0.1  # [rad] verified candidates differ by at least this in some joint angle
+
+
+@dataclass
+class Member:
+    """One wire of the population with its trajectories (starts, T, 2n)."""
+
+    chain: Chain | None  # None: a fixed tool given as an image
+    wire: Wire | None
+    image: NDArray[np.uint8]
+    shape: ToolShape
+    u: NDArray[np.float64]
+
+
+@dataclass
+class Record:
+    """The best trajectory per task of one wire, as scored (archive entry)."""
+
+    member: Member
+    u: NDArray[np.float64]  # (T, 2n)
+    loss: float
+    task_losses: NDArray[np.float64]
+    score: float
+    prediction: NDArray[np.float32]  # (T, H, W)
+    iteration: int
+    index: int
+
+
+def _moves(problem: Problem) -> list[bool]:
+    return [bool(np.hypot(*np.subtract(t.target, t.start)) > 1e-3) for t in problem.tasks]
+
+
+def _init_u(
+    rng: np.random.Generator, problem: Problem, shape: ToolShape, starts: int, cfg: OptimizeConfig
+) -> NDArray[np.float64]:
+    """`starts` trajectories per task, preferring feasible starts whose sweep touches the object."""
+    rig = problem.rig
+    out = np.empty((starts, problem.n_tasks, 2 * rig.arm.n_joints))
+    for k, (task, moves) in enumerate(zip(problem.tasks, _moves(problem), strict=True)):
+        draws = random_trajectories(rng, rig, (INIT_DRAWS,))
+        pen, infeasible, _ = penalties(
+            shape, draws, np.asarray(task.start), moves, cfg.start_margin, 1.0
+        )
+        good = np.flatnonzero(pen == 0)
+        ok = good if len(good) else np.flatnonzero(~infeasible)
+        pool = ok if len(ok) else np.arange(INIT_DRAWS)
+        out[:, k] = draws[rng.choice(pool, size=starts, replace=len(pool) < starts)]
+    return out
+
+
+def _member(rng, problem: Problem, cfg: OptimizeConfig, chain: Chain, u: NDArray | None) -> Member:
+    wire = chain.wire()
+    shape = ToolShape(problem.rig, wire=wire)
+    if u is None:
+        u = _init_u(rng, problem, shape, cfg.starts, cfg)
+    return Member(chain, wire, rasterize(wire, problem.rig), shape, u.copy())
+
+
+def run_toolstudio(
+    model: ToolNet,
+    problem: Problem,
+    cfg: OptimizeConfig,
+    tool: NDArray | Wire | None,
+    trajectory: NDArray | None,
+    callback: IterationCallback | None,
+) -> Solution:
+    rig = problem.rig
+    rng = np.random.default_rng(cfg.seed)
+    n_tasks = problem.n_tasks
+    opt_tool, opt_u = cfg.mode in ("tool", "both"), cfg.mode in ("trajectory", "both")
+    starts = cfg.starts if opt_u else 1
+    pop_size = cfg.batch_size if opt_tool else max(1, cfg.batch_size // 4)
+    dev = torch.device(cfg.device)
+    obj = Objective(model, problem.images, dev, bf16=cfg.use_bf16(pop_size * starts * n_tasks))
+    u_min, u_max = limits(rig, dev)
+    moves = _moves(problem)
+    fixed_u = None if trajectory is None else np.asarray(trajectory, dtype=float)
+
+    def new_member(chain: Chain, u: NDArray | None = None) -> Member:
+        if fixed_u is not None:
+            u = fixed_u[None].repeat(starts, axis=0)
+        return _member(rng, problem, cfg, chain, u)
+
+    if opt_tool:
+        population = [new_member(random_chain(rng, rig)) for _ in range(pop_size)]
+    else:
+        population = [_fixed_member(rng, problem, cfg, tool, starts, fixed_u)]
+        population += [
+            Member(
+                population[0].chain,
+                population[0].wire,
+                population[0].image,
+                population[0].shape,
+                _init_u(rng, problem, population[0].shape, starts, cfg),
+            )
+            for _ in range(pop_size - 1)
+        ]
+
+    archive: dict[int, Record] = {}
+    history: dict[str, list[float]] = {"best": [], "mean": []}
+    stats = {"infeasible_starts": 0, "no_contact": 0, "rows_scored": 0}
+    cancelled = False
+    best: Best | None = None
+    with frozen_eval(model):
+        for it in range(cfg.iters + 1):
+            p = len(population)
+            tools = torch.as_tensor(
+                np.stack([m.image for m in population]), dtype=torch.float32, device=dev
+            )
+            with torch.no_grad():
+                z_t = obj.encode_tools(tools).repeat_interleave(starts, dim=0)
+            u = torch.as_tensor(
+                np.concatenate([m.u for m in population]), dtype=torch.float32, device=dev
+            )  # (p·starts, T, 2n)
+            if opt_u and it > 0:
+                for _ in range(cfg.traj_steps):
+                    u.requires_grad_(True)
+                    loss = obj.task_losses(obj.predict(z_t, u)).sum()
+                    (g,) = torch.autograd.grad(loss, u)
+                    u = trajectory_step(u.detach(), g, u_min, u_max, cfg.gamma)
+            with torch.no_grad():
+                pred = obj.predict(z_t, u)
+                task_l = obj.task_losses(pred).double().cpu().numpy()  # (p·starts, T)
+            u_np = clip_to_limits(rig, u.detach().cpu().numpy())
+            pen = np.zeros_like(task_l)
+            for i, m in enumerate(population):
+                m.u = u_np[i * starts : (i + 1) * starts]
+                for k, task in enumerate(problem.tasks):
+                    pk, inf, noc = penalties(
+                        m.shape,
+                        m.u[:, k],
+                        np.asarray(task.start),
+                        moves[k],
+                        cfg.start_margin,
+                        cfg.penalty,
+                    )
+                    pen[i * starts : (i + 1) * starts, k] = pk
+                    stats["infeasible_starts"] += int(inf.sum())
+                    stats["no_contact"] += int(noc.sum())
+            stats["rows_scored"] += task_l.size
+            score_rows = (task_l + pen).reshape(p, starts, n_tasks)
+            pick = score_rows.argmin(axis=1)  # best start per wire and task (p, T)
+            idx = np.arange(p)[:, None] * starts + pick
+            task_idx = np.arange(n_tasks)[None, :]
+            scores = np.take_along_axis(score_rows, pick[:, None, :], axis=1)[:, 0].sum(axis=1)
+            best_u = u_np[idx, task_idx]  # (p, T, 2n)
+            pred_np = pred.cpu().numpy()
+            best_pred = pred_np[idx, task_idx]  # (p, T, H, W)
+            best_tl = task_l[idx, task_idx]  # (p, T)
+            for i, m in enumerate(population):
+                key = id(m) if m.chain is None else hash(m.chain)
+                rec = archive.get(key)
+                if rec is None or scores[i] < rec.score:
+                    archive[key] = Record(
+                        m,
+                        best_u[i],
+                        float(best_tl[i].sum()),
+                        best_tl[i],
+                        float(scores[i]),
+                        best_pred[i],
+                        it,
+                        i,
+                    )
+            top = min(archive.values(), key=lambda r: r.score)
+            if best is None or top.score < best.loss:
+                best = Best(
+                    top.score, top.iteration, top.index, top.member.image, top.u, top.prediction
+                )
+            history["best"].append(best.loss)
+            history["mean"].append(float(scores.mean()))
+            if callback is not None:
+                state = IterationState(
+                    iteration=it,
+                    iterations=cfg.iters,
+                    tools=np.stack([m.image for m in population]),
+                    u=best_u,
+                    losses=scores,
+                    predictions=best_pred,
+                    best=best,
+                    task_names=problem.images.names,
+                )
+                if callback(state):
+                    cancelled = True
+                    break
+            if it == cfg.iters:
+                break
+            if opt_tool:
+                population = _next_generation(rng, population, scores, cfg, new_member)
+    stats["iterations_run"] = len(history["best"]) - 1
+    answer, executed, verified = _final_pick(problem, archive, cfg)
+    stats["executions"] = executed
+    if verified is not None:
+        stats["verified_chamfer"] = verified
+    stats["score"] = answer.score
+    stats["distinct_wires"] = len(archive)
+    rows = max(stats["rows_scored"], 1)
+    stats["infeasible_fraction"] = stats["infeasible_starts"] / rows
+    stats["no_contact_fraction"] = stats["no_contact"] / rows
+    return Solution(
+        tool=answer.member.image,
+        u=answer.u,
+        loss=answer.loss,
+        task_losses=answer.task_losses,
+        predictions=answer.prediction,
+        iteration=answer.iteration,
+        index=answer.index,
+        wire=answer.member.wire,
+        cancelled=cancelled,
+        history=history,
+        stats=stats,
+    )
+
+
+def _fixed_member(rng, problem: Problem, cfg: OptimizeConfig, tool, starts, fixed_u) -> Member:
+    """The given tool of mode 'trajectory': a wire (checked against the rig) or a tool image."""
+    rig = problem.rig
+    if isinstance(tool, Wire):
+        tool.check_fits(rig)
+        wire, image, shape = tool, rasterize(tool, rig), ToolShape(rig, wire=tool)
+    elif tool is not None:
+        image = (np.asarray(tool) > 0).astype(np.uint8)
+        if image.shape != (rig.tool.image_size,) * 2:
+            raise OptimizeError(f"tool image must be {rig.tool.image_size}² pixels")
+        wire, shape = None, ToolShape(rig, image=image)
+    else:
+        raise OptimizeError("mode 'trajectory' needs a tool")
+    u = _init_u(rng, problem, shape, starts, cfg) if fixed_u is None else fixed_u[None]
+    return Member(None, wire, image, shape, u)
+
+
+def _next_generation(rng, population, scores, cfg: OptimizeConfig, new_member) -> list[Member]:
+    p = len(population)
+    order = np.argsort(scores)
+    n_elite = max(1, round(cfg.elite * p))
+    n_imm = round(cfg.immigrants * p)
+    elites = [population[i] for i in order[:n_elite]]
+    out = list(elites)
+    while len(out) < p - n_imm:
+        parent = elites[int(rng.integers(n_elite))]
+        child = mutate(parent.chain, rng, population[0].shape.rig)
+        out.append(new_member(child, parent.u))
+    while len(out) < p:
+        out.append(new_member(random_chain(rng, population[0].shape.rig)))
+    return out
+
+
+def _final_pick(problem: Problem, archive: dict[int, Record], cfg: OptimizeConfig):
+    """The lowest score, or among the `verify` lowest the one that executes best in the sim.
+
+    Returns (record, executions, executed d_chamfer per task of the record or None).
+    """
+    ranked = sorted(archive.values(), key=lambda r: r.score)
+    if cfg.verify <= 0 or ranked[0].member.wire is None:
+        return ranked[0], 0, None
+    ranked = _diverse(ranked, cfg.verify)
+    from toolstudio.execute import Perturbation, execute_task
+    from toolstudio.rig.sim import SimRig
+
+    rig = SimRig(problem.rig)
+    best, best_c, best_tasks, executed = ranked[0], np.inf, None, 0
+    n = ranked[0].u.shape[-1] // 2
+    for rec in ranked:
+        per_task = []
+        for k, task in enumerate(problem.tasks):
+            ex = execute_task(
+                problem.rig,
+                rec.member.wire,
+                rec.u[k, :n],
+                rec.u[k, n:],
+                task,
+                trials=VERIFY_TRIALS,
+                seed=cfg.seed + 7919,  # never the evaluation's seeds
+                perturbation=Perturbation(),
+                rig=rig,
+            )
+            per_task.append(float(ex.chamfers.mean()))
+            executed += VERIFY_TRIALS
+        if sum(per_task) < best_c:
+            best, best_c, best_tasks = rec, sum(per_task), per_task
+    return best, executed, best_tasks
+
+
+def _diverse(ranked: list[Record], k: int, min_gap: float = DIVERSE_GAP) -> list[Record]:
+    """The k best records whose trajectories differ by ≥ min_gap rad somewhere (L∞).
+
+    Mutated children inherit their parent's trajectories, so the best few records are often one
+    lineage sharing one move: a model error there (e.g. a full sweep it wrongly trusts) would
+    fail every check. Checking distinct moves makes the check find the model's mistakes.
+    """
+    picked: list[Record] = []
+    for rec in ranked:
+        if all(np.max(np.abs(rec.u - p.u)) >= min_gap for p in picked):
+            picked.append(rec)
+            if len(picked) == k:
+                break
+    return picked

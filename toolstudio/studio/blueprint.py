@@ -1,0 +1,197 @@
+"""The Rerun layout (blueprint) of an optimisation recording, built by code.
+
+The Python here is the source of truth; `layouts/optimisation.rbl` is generated from it
+(`python -m toolstudio.studio.blueprint`) and the same blueprint is embedded in every recording as
+its default, so `rerun recordings/<run>.rrd` opens these views in a stock viewer and
+`rerun layouts/optimisation.rbl <run>.rrd` does too. A blueprint applies to recordings of the same
+application id, hence `APPLICATION_ID` is shared with `toolstudio.studio.recording`.
+
+The views name entity paths only (never task names or batch sizes), so one committed `.rbl` fits
+every layout: per-task images are tiled side by side inside one image, all tasks share the table.
+
+Rerun gives every view and container a random id; here the ids are derived from the view names
+(uuid5) so regenerating the file gives the same content and a diff shows real layout changes.
+`.rbl` files are tied to the pinned rerun-sdk version (adjacent minor versions at best): after a
+rerun upgrade, regenerate the file; `blueprint_contents` compares two files structurally.
+"""
+
+from __future__ import annotations
+
+import argparse
+import uuid
+from pathlib import Path
+from typing import Any
+
+import rerun.blueprint as rrb
+
+APPLICATION_ID = "toolstudio"
+DEFAULT_PATH = Path("layouts/optimisation.rbl")
+
+# Entity paths written by `RunRecorder` (kept here because the views are built on them).
+TABLE = "/table"
+EVENTS = "/events"
+CONFIG = "/config"
+BEST_TOOL = "/optim/best/tool"
+BEST_PREDICTION = "/optim/best/prediction"
+BEST_THETA = "/optim/best/theta"
+CANDIDATES = "/optim/candidates"
+CURRENT_IMAGES = "/optim/tasks/current"
+TARGET_IMAGES = "/optim/tasks/target"
+LOSS = "/optim/loss"
+LOSS_BEST = f"{LOSS}/best"
+LOSS_BATCH_MIN = f"{LOSS}/batch_min"
+LOSS_CANDIDATES = f"{LOSS}/candidates"
+
+_ID_NAMESPACE = uuid.UUID("6f1c7d0e-5b0a-4e57-9f43-2d1f0b6a8c11")
+
+
+def _table_view() -> rrb.Spatial3DView:
+    # The table is drawn in metres at z = 0 (x right, y forward); a 3D view looking straight down
+    # shows it the way the studio and the task images do (far edge at the top).
+    return rrb.Spatial3DView(
+        name="Table: best candidate at θ_start / θ_end",
+        origin=TABLE,
+        eye_controls=rrb.EyeControls3D(
+            kind=rrb.Eye3DKind.Orbital,
+            position=(0.0, 0.24, 0.62),
+            look_target=(0.0, 0.24, 0.0),
+            eye_up=(0.0, 1.0, 0.0),
+        ),
+        line_grid=rrb.LineGrid3D(visible=True, spacing=0.05),  # 5 cm squares
+    )
+
+
+def optimisation_blueprint() -> rrb.Blueprint:
+    """Table and losses on the left; tools, task images, events and settings on the right."""
+    left = rrb.Vertical(
+        _table_view(),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(
+                name="Loss L: best so far and batch minimum",
+                origin=LOSS,
+                contents=[LOSS_BEST, LOSS_BATCH_MIN],
+            ),
+            rrb.TimeSeriesView(
+                name="Loss L of every candidate",
+                origin=LOSS,
+                contents=[LOSS_CANDIDATES],
+                plot_legend=rrb.PlotLegend(visible=False),
+            ),
+        ),
+        row_shares=[3, 2],
+        name="table and loss",
+    )
+    right = rrb.Vertical(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="Best tool t", origin=BEST_TOOL),
+            rrb.Spatial2DView(name="Top-k candidates of this iteration", origin=CANDIDATES),
+            column_shares=[1, 2],
+            name="tools",
+        ),
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="s_current", origin=CURRENT_IMAGES),
+            rrb.Spatial2DView(name="s_target", origin=TARGET_IMAGES),
+            rrb.Spatial2DView(name="Predicted s (best)", origin=BEST_PREDICTION),
+            name="task images",
+        ),
+        rrb.Tabs(
+            rrb.TextLogView(name="Events", origin=EVENTS),
+            rrb.TimeSeriesView(name="θ of the best [deg]", origin=BEST_THETA),
+            rrb.TextDocumentView(name="Run settings", origin=CONFIG),
+            name="events and settings",
+        ),
+        row_shares=[2, 2, 2],
+        name="tools and tasks",
+    )
+    bp = rrb.Blueprint(
+        rrb.Horizontal(left, right, column_shares=[1, 1], name="optimisation"),
+        # "following": a live run shows its latest iteration, a finished one opens at its end.
+        rrb.TimePanel(timeline="iteration", play_state="following", state="collapsed"),
+        # The views need the room more than the entity tree and the selection details do.
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        collapse_panels=False,
+    )
+    _stable_ids(bp.root_container, "root")
+    return bp
+
+
+def _stable_ids(part: Any, path: str) -> None:
+    """Replace Rerun's random view/container ids by ones derived from the position in the tree."""
+    name = getattr(part, "name", None) or type(part).__name__
+    here = f"{path}/{name}"
+    part.id = uuid.uuid5(_ID_NAMESPACE, here)
+    for i, child in enumerate(getattr(part, "contents", None) or []):
+        if hasattr(child, "id"):
+            _stable_ids(child, f"{here}[{i}]")
+
+
+def write_blueprint(path: str | Path = DEFAULT_PATH) -> Path:
+    """Write the optimisation blueprint as an `.rbl` (no viewer needed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    optimisation_blueprint().save(APPLICATION_ID, path)
+    return path
+
+
+# Columns that differ between two writes of the same blueprint (timestamps, write order, row ids).
+_VOLATILE_COLUMNS = {"log_time", "blueprint", "rerun.controls.RowId"}
+
+
+def blueprint_contents(path: str | Path) -> dict[str, Any]:
+    """The blueprint store inside an `.rbl` or `.rrd`, as comparable data.
+
+    Returns {"application_id": ..., "entities": {entity_path: {column: values}}}; timestamps and
+    the store's random recording id are left out, so two writes of the same layout compare equal
+    and a recording's embedded default blueprint compares equal to `layouts/optimisation.rbl`.
+    Raises ValueError when the file holds no blueprint.
+    """
+    from rerun.chunk import RrdReader  # the catalog extra: only needed to read files back
+
+    reader = RrdReader(Path(path))
+    stores = reader.blueprints()
+    if not stores:
+        raise ValueError(f"{path} holds no blueprint (was it written with a default blueprint?)")
+    store = stores[0]
+    entities: dict[str, dict[str, Any]] = {}
+    for chunk in reader.stream(store=store).to_chunks():
+        batch = chunk.to_record_batch()
+        cols = {
+            name: batch.column(name).to_pylist()
+            for name in batch.schema.names
+            if name not in _VOLATILE_COLUMNS
+        }
+        entities.setdefault(str(chunk.entity_path), {}).update(cols)
+    return {"application_id": store.application_id, "entities": entities}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m toolstudio.studio.blueprint",
+        description="Write the Rerun layout of optimisation recordings (layouts/optimisation.rbl).",
+    )
+    parser.add_argument("path", nargs="?", default=str(DEFAULT_PATH), help="where to write")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="do not write; exit 1 if the file differs from what the code builds",
+    )
+    args = parser.parse_args(argv)
+    if args.check:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            fresh = write_blueprint(Path(tmp) / "fresh.rbl")
+            try:
+                same = blueprint_contents(fresh) == blueprint_contents(args.path)
+            except (OSError, ValueError) as exc:
+                print(f"{args.path}: cannot be read ({exc}); regenerate it without --check")
+                return 1
+        print(f"{args.path}: {'up to date' if same else 'OUT OF DATE: regenerate it'}")
+        return 0 if same else 1
+    print(write_blueprint(args.path))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

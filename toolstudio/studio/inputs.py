@@ -1,0 +1,78 @@
+"""What the studio is handed: the rig behind it, tool files, and a default trajectory.
+
+Small pure helpers the controller calls and a user may call too (a notebook mounting a wire file
+checks it the same way the panel does).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from toolstudio.config import RigConfig
+from toolstudio.layout import Task
+from toolstudio.rig.base import Rig
+from toolstudio.studio.state import StudioError
+from toolstudio.wire import Wire, WireError
+
+
+def make_rig(backend: str, config: RigConfig, **options: object) -> Rig:
+    """The rig behind the studio; the studio itself never asks which one it got.
+
+    `options` go to `toolstudio.rig.backends.make_rig` (e.g. real_config for --backend real).
+    """
+    from toolstudio.rig.backends import BACKENDS
+    from toolstudio.rig.backends import make_rig as make_backend_rig
+    from toolstudio.rig.real import RealRigError
+
+    if backend not in BACKENDS:
+        raise StudioError(f"backend {backend!r} is unknown; use one of {', '.join(BACKENDS)}")
+    try:
+        return make_backend_rig(backend, config, **options)  # type: ignore[arg-type]
+    except RealRigError as exc:
+        raise StudioError(str(exc)) from exc
+
+
+def default_trajectory(rig: RigConfig, task: Task) -> NDArray[np.float64]:
+    """u for tool mode with no earlier run: joint 1 sweeps its whole range towards the target.
+
+    A sweep in the direction the object has to turn about the base is the simplest move that can
+    push it there; joint 2 stays straight. Returns (2n,) = θ_start, θ_end [rad].
+    """
+    base = np.asarray(rig.arm.base)
+
+    def bearing(xy: tuple[float, float]) -> float:
+        d = np.asarray(xy) - base
+        return float(np.arctan2(-d[0], d[1]))
+
+    lo, hi = np.asarray(rig.arm.theta_min), np.asarray(rig.arm.theta_max)
+    start, end = np.zeros(rig.arm.n_joints), np.zeros(rig.arm.n_joints)
+    ccw = bearing(task.target) >= bearing(task.start)
+    start[0], end[0] = (lo[0], hi[0]) if ccw else (hi[0], lo[0])
+    return np.concatenate([start, end])
+
+
+def load_tool_file(path: str | Path, rig: RigConfig) -> Wire | NDArray[np.uint8]:
+    """A fixed tool for trajectory mode: a wire JSON, or a tool image PNG of the rig's size."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudioError(f"tool file {path} does not exist; give a wire .json or a tool .png")
+    if path.suffix.lower() == ".json":
+        try:
+            wire = Wire.load(path)
+            wire.check_fits(rig)
+        except WireError as exc:
+            raise StudioError(f"tool file {path}: {exc}") from exc
+        return wire
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    size = rig.tool.image_size
+    if img is None:
+        raise StudioError(f"tool file {path} is not a readable image or wire .json")
+    if img.shape != (size, size):
+        raise StudioError(
+            f"tool image {path} is {img.shape[1]}×{img.shape[0]}; it must be {size}×{size}"
+        )
+    return (img > 127).astype(np.uint8)

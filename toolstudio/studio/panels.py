@@ -1,0 +1,289 @@
+"""The studio's control panel: layout, settings, run, execute, export, as viser GUI handles.
+
+Each folder is built by one `_build_*` method that keeps its handles private; every callback only
+calls a controller method through `guard` (which turns a refusal into a notification for the
+tab that clicked), so the panel holds no state of its own and several tabs stay in agreement.
+`sync()` writes the controller's values back into the widgets; writes made while syncing are
+not echoed back to the controller (a thread-local flag), so no update loops.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import viser
+import viser.uplot
+
+from toolstudio.studio.controller import StudioController
+from toolstudio.studio.scene import rgb_image
+from toolstudio.studio.state import FIXED_TOOLS, MODES, VARIANTS
+
+Guard = Callable[[Any, Callable[[], Any]], bool]  # (event or None, action) → done (not refused)
+_NEW = "(current, unsaved)"
+
+
+class ControlPanel:
+    def __init__(
+        self,
+        gui: viser.GuiApi,
+        controller: StudioController,
+        guard: Guard,
+        on_export: Callable[[Any], None],
+        refresh: Callable[[], None],
+        rerun_url: str | None = None,
+    ) -> None:
+        self.gui = gui
+        self.refresh = refresh
+        self.c = controller
+        self.guard = guard
+        self.on_export = on_export
+        self.rerun_url = rerun_url
+        self._local = threading.local()
+
+    # -- helpers -------------------------------------------------------------------------------------
+    @property
+    def _syncing(self) -> bool:
+        return getattr(self._local, "syncing", False)
+
+    def _bind(self, handle: Any, action: Callable[[Any], Any]) -> None:
+        """On a user's change of `handle`, call `action(value)` through the guard."""
+
+        @handle.on_update
+        def _(event: Any) -> None:
+            # A refused value is put back to the controller's (no widget shows what is not so).
+            if not self._syncing and not self.guard(event, lambda: action(handle.value)):
+                self.refresh()
+
+    def _click(self, button: viser.GuiButtonHandle, action: Callable[[Any], Any]) -> None:
+        @button.on_click
+        def _(event: Any) -> None:
+            self.guard(event, lambda: action(event))
+
+    # -- building --------------------------------------------------------------------------------
+    def setup(self) -> None:
+        gui = self.gui
+        gui.configure_theme(
+            control_width="large", dark_mode=True, show_logo=False, show_share_button=False
+        )
+        gui.main_panel.dock_right()
+        self.status = gui.add_markdown("**toolstudio** · a robot designs its own tool")
+        self._build_run()
+        self._build_settings()
+        self._build_layout()
+        self.log = gui.add_markdown("")
+        self.sync()
+
+    def _build_layout(self) -> None:
+        gui, c = self.gui, self.c
+        with gui.add_folder("Layout & tasks"):
+            self.layout_choice = gui.add_dropdown(
+                "Layout", [_NEW, *c.layout_names()], initial_value=_NEW, hint="layouts/*.toml"
+            )
+            self.load_btn = gui.add_button("Load layout", icon=viser.Icon.FOLDER_OPEN)
+            self.layout_name = gui.add_text("Name", c.layout.name)
+            self.save_btn = gui.add_button("Save layout", icon=viser.Icon.DEVICE_FLOPPY)
+            self.task_choice = gui.add_dropdown("Task", [t.name for t in c.layout.tasks])
+            self.add_task_btn = gui.add_button("Add task", icon=viser.Icon.PLUS)
+            self.remove_task_btn = gui.add_button("Remove task", icon=viser.Icon.TRASH, color="red")
+            self.reach_md = gui.add_markdown("")
+
+        def load(_event: Any) -> None:
+            if self.layout_choice.value != _NEW:
+                c.load_layout(self.layout_choice.value)
+
+        self._click(self.load_btn, load)
+        self._click(self.save_btn, lambda _e: c.save_layout(self.layout_name.value))
+        self._bind(self.task_choice, c.select_task)
+        self._click(self.add_task_btn, lambda _e: c.add_task())
+        self._click(self.remove_task_btn, lambda _e: c.remove_task())
+
+    def _build_settings(self) -> None:
+        gui, c = self.gui, self.c
+        s = c.settings
+        with gui.add_folder("Settings"):
+            self.mode = gui.add_dropdown(
+                "Mode",
+                MODES,
+                initial_value=s.mode,
+                hint="what is optimised: the tool, the trajectory, or both",
+            )
+            self.variant = gui.add_dropdown(
+                "Variant",
+                VARIANTS,
+                initial_value=s.variant,
+                hint="toolstudio: wire candidates, feasible starts; paper: as written",
+            )
+            self.batch = gui.add_number("Batch", s.batch, min=1, max=4096, step=1)
+            self.iterations = gui.add_number("Iterations", s.iterations, min=1, max=10000, step=1)
+            self.seed = gui.add_number("Seed", s.seed, min=0, step=1)
+            self.fixed_tool = gui.add_dropdown(
+                "Fixed tool",
+                FIXED_TOOLS,
+                initial_value=s.fixed_tool,
+                hint="the tool trajectory mode keeps",
+            )
+            self.tool_file = gui.add_text(
+                "Tool file", s.tool_file, hint="wire .json or 64×64 tool .png"
+            )
+            self.random_btn = gui.add_button("Mount a random tool", icon=viser.Icon.DICE)
+        self._bind(self.mode, lambda v: c.set_settings(mode=v))
+        self._bind(self.variant, lambda v: c.set_settings(variant=v))
+        self._bind(self.batch, lambda v: c.set_settings(batch=int(v)))
+        self._bind(self.iterations, lambda v: c.set_settings(iterations=int(v)))
+        self._bind(self.seed, lambda v: c.set_settings(seed=int(v)))
+        self._bind(self.fixed_tool, lambda v: c.set_settings(fixed_tool=v))
+        self._bind(self.tool_file, lambda v: c.set_settings(tool_file=v))
+        self._click(
+            self.random_btn,
+            lambda _e: c.random_tool(int(np.random.default_rng().integers(1 << 31))),
+        )
+
+    def _build_run(self) -> None:
+        gui, c = self.gui, self.c
+        with gui.add_folder("Optimise & execute"):
+            self.optimise_btn = gui.add_button(
+                "Optimise", icon=viser.Icon.PLAYER_PLAY, color="green"
+            )
+            self.cancel_btn = gui.add_button(
+                "Cancel", icon=viser.Icon.PLAYER_STOP, color="red", disabled=True
+            )
+            self.progress_bar = gui.add_progress_bar(0.0, animated=False)
+            self.progress_md = gui.add_markdown("no run yet")
+            self.loss_plot = gui.add_uplot(
+                data=(np.zeros(1), np.full(1, np.nan), np.full(1, np.nan)),
+                series=(
+                    viser.uplot.Series(label="iteration"),
+                    viser.uplot.Series(label="best L", stroke="#4dabf7", width=2),
+                    viser.uplot.Series(label="batch min", stroke="#adb5bd", width=1),
+                ),
+                title="loss L",
+                scales={"x": viser.uplot.Scale(time=False, auto=True)},
+                aspect=2.0,
+            )
+            size = c.config.tool.image_size
+            self.best_tool = gui.add_image(
+                np.zeros((size * 2, size * 2, 3), np.uint8), label="best tool t"
+            )
+            self.execute_btn = gui.add_button("Execute", icon=viser.Icon.ROBOT, disabled=True)
+            self.execution_md = gui.add_markdown("")
+            self.export_btn = gui.add_button(
+                "Export bend template", icon=viser.Icon.DOWNLOAD, disabled=True
+            )
+            if self.rerun_url:
+                gui.add_markdown(f"[Open the live Rerun viewer]({self.rerun_url})")
+        self._click(self.optimise_btn, lambda _e: c.start_optimise())
+        self._click(self.cancel_btn, lambda _e: c.cancel())
+        self._click(self.execute_btn, lambda _e: c.start_execute())
+        self._click(self.export_btn, self.on_export)
+
+    # -- syncing from the controller ---------------------------------------------------------------
+    def sync(self, topics: set[str] | None = None) -> None:
+        """Write the controller's state into the widgets (all of it, or only what `topics` touch)."""
+        every = topics is None
+        topics = topics or set()
+        self._local.syncing = True
+        try:
+            if every or "settings" in topics:
+                self._sync_settings()
+            if every or topics & {"layout"}:
+                self._sync_layout()
+            if every or topics & {"run", "progress"}:
+                self._sync_run()
+            if every or topics & {"run", "execution"}:
+                self._sync_execution()
+            if every or "message" in topics:
+                self._sync_log()
+        finally:
+            self._local.syncing = False
+
+    def _sync_settings(self) -> None:
+        s = self.c.settings
+        self.mode.value, self.variant.value = s.mode, s.variant
+        self.batch.value, self.iterations.value, self.seed.value = s.batch, s.iterations, s.seed
+        self.fixed_tool.value, self.tool_file.value = s.fixed_tool, s.tool_file
+        self.fixed_tool.disabled = s.mode != "trajectory"
+        self.tool_file.disabled = s.mode != "trajectory" or s.fixed_tool != "file"
+
+    def _sync_layout(self) -> None:
+        c = self.c
+        names = [t.name for t in c.layout.tasks]
+        self.task_choice.options = names
+        self.task_choice.value = c.selected_task.name
+        self.layout_name.value = c.layout.name
+        self.layout_choice.options = [_NEW, *c.layout_names()]
+        self.remove_task_btn.disabled = len(names) < 2
+        bad = c.unreachable_tasks()
+        if bad:
+            self.reach_md.content = "\n\n".join(
+                f"⚠️ **{n}: out of reach** — {r}" for n, r in bad.items()
+            )
+        else:
+            self.reach_md.content = f"✅ {len(names)} task(s), all within reach"
+
+    def _sync_run(self) -> None:
+        c = self.c
+        status, p = c.status, c.progress
+        optimising = status == "optimising"
+        self.optimise_btn.disabled = c.busy
+        self.cancel_btn.disabled = not optimising
+        has_run = c.last_run is not None
+        self.execute_btn.disabled = c.busy or not has_run or c.last_run.wire is None
+        self.export_btn.disabled = c.busy or not has_run or c.last_run.fabrication is None
+        self.progress_bar.animated = optimising
+        self.progress_bar.value = 100.0 * p.fraction
+        if p.best_losses:
+            n = len(p.best_losses)
+            self.loss_plot.data = (
+                np.arange(n, dtype=float),
+                np.asarray(p.best_losses, dtype=float),
+                np.asarray(p.batch_min, dtype=float),
+            )
+        if optimising:
+            text = f"**optimising** · iteration {p.iteration} / {p.iterations}"
+        elif status != "idle":
+            text = f"**{status}** …"
+        elif has_run:
+            run = c.last_run
+            text = (
+                f"**{'cancelled' if run.cancelled else 'finished'}** · iteration {p.iteration} / "
+                f"{p.iterations} · {run.seconds:.1f} s · `{run.directory.name}`"
+            )
+        else:
+            text = "no run yet"
+        if p.best_loss is not None:
+            text += f" · best L = {p.best_loss:.5f}"
+        self.progress_md.content = text
+        self.status.content = (
+            f"**toolstudio** · {c.backend} rig · layout *{c.layout.name}* · {status}"
+        )
+
+    def sync_best_tool(self) -> None:
+        """The best tool image (rate-limited by the app with the scene's images)."""
+        p = self.c.progress
+        if p.best_tool is not None:
+            self.best_tool.image = rgb_image(p.best_tool, 2)
+
+    def _sync_execution(self) -> None:
+        ex = self.c.last_execution
+        if ex is None:
+            return
+        lines = [
+            "| task | final d_chamfer | doing nothing | trials mean ± sd |",
+            "|---|---|---|---|",
+        ]
+        for name, s in ex.summary().items():
+            tr = s["trials"]
+            trials = f"{tr['mean']:.0f} ± {tr['sd']:.0f} px" if tr else "–"
+            lines.append(
+                f"| {name} | **{s['final_chamfer']:.0f} px** | {s['start_chamfer']:.0f} px | {trials} |"
+            )
+        self.execution_md.content = "\n".join(lines)
+
+    def _sync_log(self) -> None:
+        icons = {"info": "", "warning": "⚠️ ", "error": "❌ "}
+        self.log.content = "\n\n".join(
+            f"<small>{icons.get(level, '')}{text}</small>" for level, text in self.c.messages[-4:]
+        )

@@ -1,0 +1,173 @@
+"""What the studio controller holds and hands out: settings, live progress, runs, executions.
+
+These are plain values (frozen where they are shared between threads), so a browser tab, a
+headless script and a notebook all read the same things, and a snapshot handed to one observer
+can never change under another. The controller owns the only mutable copy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from toolstudio import paper
+from toolstudio.results import OptimizeResult
+from toolstudio.wire import Wire
+
+MODES = ("tool", "trajectory", "both")
+VARIANTS = ("toolstudio", "paper")
+FIXED_TOOLS = ("current", "file", "random")  # which tool trajectory mode keeps fixed
+
+MAX_BATCH = 4096  # beyond this one iteration takes minutes on a CPU: almost surely a typo
+MAX_ITERATIONS = 10_000
+
+
+class StudioError(ValueError):
+    """An action the studio refuses; the message names the problem and what to do instead."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The optimisation settings of the panel (and of `toolstudio script`'s `settings` step).
+
+    Defaults are the paper's C_batch^optimize and C_iter with the toolstudio variant, the one
+    that beats random tools once executed. `fixed_tool` matters in trajectory mode only:
+    "current" keeps the tool on the rig, "file" a wire JSON or tool PNG (`tool_file`), "random" a
+    random wire drawn with `seed`.
+    """
+
+    mode: str = "both"
+    variant: str = "toolstudio"
+    batch: int = paper.C_batch_optimize
+    iterations: int = paper.C_iter
+    seed: int = 0
+    fixed_tool: str = "current"
+    tool_file: str = ""
+    trials: int = paper.C_trials  # executions per task behind the reported mean d_chamfer
+
+    def updated(self, **changes: Any) -> Settings:
+        """A copy with `changes` applied and checked; unknown names are refused by name."""
+        known = set(self.__dataclass_fields__)
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise StudioError(
+                f"unknown setting(s) {', '.join(unknown)}; settings are {', '.join(sorted(known))}"
+            )
+        try:
+            cast = {k: type(getattr(self, k))(v) for k, v in changes.items()}
+        except (TypeError, ValueError) as exc:
+            raise StudioError(f"bad setting value in {changes}: {exc}") from exc
+        return replace(self, **cast).checked()
+
+    def checked(self) -> Settings:
+        if self.mode not in MODES:
+            raise StudioError(f"mode {self.mode!r} is unknown; choose one of {', '.join(MODES)}")
+        if self.variant not in VARIANTS:
+            raise StudioError(
+                f"variant {self.variant!r} is unknown; choose one of {', '.join(VARIANTS)}"
+            )
+        if self.fixed_tool not in FIXED_TOOLS:
+            raise StudioError(
+                f"fixed tool {self.fixed_tool!r} is unknown; choose one of {', '.join(FIXED_TOOLS)}"
+            )
+        if not 1 <= self.batch <= MAX_BATCH:
+            raise StudioError(f"batch must be 1..{MAX_BATCH}, got {self.batch}")
+        if not 1 <= self.iterations <= MAX_ITERATIONS:
+            raise StudioError(f"iterations must be 1..{MAX_ITERATIONS}, got {self.iterations}")
+        if not 1 <= self.trials <= 100:
+            raise StudioError(f"trials must be 1..100, got {self.trials}")
+        if self.seed < 0:
+            raise StudioError(f"seed must be ≥ 0, got {self.seed}")
+        return self
+
+
+@dataclass(frozen=True)
+class Progress:
+    """The live view of a running (or the last) optimisation, copied out of the callback.
+
+    `best_losses[i]` is the best L seen up to iteration i, `batch_min[i]` the batch minimum at i;
+    `candidates` are the top-k tools of the latest iteration (lowest L first).
+    """
+
+    iteration: int = 0
+    iterations: int = 0
+    best_losses: tuple[float, ...] = ()
+    batch_min: tuple[float, ...] = ()
+    best_tool: NDArray[np.uint8] | None = None
+    best_prediction: NDArray[np.float32] | None = None  # (n_tasks, 64, 64)
+    best_u: NDArray[np.float64] | None = None  # (n_tasks, 2n)
+    candidates: NDArray[np.uint8] | None = None  # (k, 64, 64)
+    task_names: tuple[str, ...] = ()
+
+    @property
+    def fraction(self) -> float:
+        return 0.0 if self.iterations <= 0 else min(1.0, self.iteration / self.iterations)
+
+    @property
+    def best_loss(self) -> float | None:
+        return self.best_losses[-1] if self.best_losses else None
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """One finished (or cancelled) optimisation: where its files are and what it found."""
+
+    directory: Path  # holds result.json, the tool PNG, fabrication/ and (maybe) the .rrd
+    result: OptimizeResult
+    tool: NDArray[np.uint8]
+    cancelled: bool
+    seconds: float
+    recording: Path | None = None
+    wire: Wire | None = None  # the fabricated (or optimised) wire Execute runs
+    fabrication: Path | None = None  # directory of the fabrication outputs
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def loss(self) -> float:
+        return float(self.result.loss)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera frame of an executed move, for the animation."""
+
+    theta: NDArray[np.float64]
+    object_xy: NDArray[np.float64] | None
+    task_image: NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class TaskReplay:
+    """The nominal execution of one task (no perturbation), frame by frame, and its score."""
+
+    name: str
+    frames: tuple[Frame, ...]
+    final_chamfer: float  # d_chamfer(final task image, target image) [px]
+    start_chamfer: float  # d_chamfer(start image, target image): what doing nothing scores
+    events: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ExecutionReport:
+    """Execute: the best tool and trajectory on the rig, per task."""
+
+    replays: tuple[TaskReplay, ...]
+    summaries: dict[str, dict] = field(default_factory=dict)  # TaskExecution.summary() per task
+    wire: Wire | None = None
+    run: Path | None = None
+
+    def summary(self) -> dict[str, dict]:
+        """Per task: nominal final vs start d_chamfer and the perturbed trials' statistics."""
+        out = {}
+        for r in self.replays:
+            out[r.name] = {
+                "final_chamfer": r.final_chamfer,
+                "start_chamfer": r.start_chamfer,
+                "events": list(r.events),
+                "trials": self.summaries.get(r.name, {}),
+            }
+        return out

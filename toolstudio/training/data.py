@@ -1,0 +1,141 @@
+"""A dataset's samples in RAM, split by tool, shaped so that a training batch costs microseconds.
+
+Why in RAM and precomputed: at ≈3,000 samples/s a batch of 100 has ≈30 ms of compute; reading
+and unpacking it from the file (≈1 ms), blurring 100 targets (≈6 ms) and Algorithm 1 on 100 tools
+(≈1.5 ms dense) would eat a fifth of that. The blur is deterministic, so the blurred s'_final is
+computed once per distinct image (float16: 8 KB a sample, ≈1.2 GB for 100,000 samples); the
+noise is not, so it is drawn fresh per sample from candidates precomputed per tool
+(`toolstudio.noise.ToolNoise`). A tool and its mirror image are two noise "keys", one tool id:
+the split is by tool id, so a validation tool's mirror never trains.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from toolstudio.data.dataset import Dataset
+from toolstudio.imaging import blur
+
+CHUNK = 4096  # samples read from the file at a time
+
+
+class TrainingDataError(ValueError):
+    """A dataset that cannot be trained on as it is (too few tools, wrong joints, ...)."""
+
+
+@dataclass
+class SplitArrays:
+    """One split (train or validation) of a dataset, in RAM."""
+
+    index: NDArray[np.int64]  # (N,) sample indices in the dataset
+    s_initial: NDArray[np.uint8]  # (N, H, W) 0/1
+    target: NDArray[np.float16]  # (N, H, W) blur(s_final, C_blur)
+    tool_key: NDArray[np.int64]  # (N,) row of `tools`
+    u: NDArray[np.float32]  # (N, 2n)
+    changed: NDArray[np.bool_]  # (N,)
+    tools: NDArray[np.uint8]  # (K, H_t, W_t): t per key (tool id × mirrored)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.s_initial, self.target, self.u, self.tools))
+
+
+def split_by_tool(
+    tool_ids: NDArray[np.int64], val_fraction: float, seed: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(train tool ids, validation tool ids): disjoint, ≥ 1 each, drawn with `seed`."""
+    tools = np.unique(tool_ids)
+    if len(tools) < 2:
+        raise TrainingDataError(
+            f"the dataset has {len(tools)} tool(s); validation needs tools that never train, so "
+            "collect at least 2 (better ≥ 20): `toolstudio collect --tools 48 ...`"
+        )
+    if not 0.0 < val_fraction < 1.0:
+        raise TrainingDataError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    n_val = min(max(1, round(val_fraction * len(tools))), len(tools) - 1)
+    val = np.sort(np.random.default_rng(seed).choice(tools, n_val, replace=False))
+    train = np.setdiff1d(tools, val)
+    return train, val
+
+
+def _blur_unique(s_final: NDArray[np.uint8], c_blur: float) -> NDArray[np.float16]:
+    """blur() of each image, computed once per distinct image (sub-moves share end frames)."""
+    b = len(s_final)
+    packed = np.packbits(s_final.reshape(b, -1).astype(bool), axis=1)
+    uniq, first, inverse = np.unique(packed, axis=0, return_index=True, return_inverse=True)
+    blurred = np.stack([blur(s_final[i], c_blur) for i in first]) if len(uniq) else s_final * 0.0
+    return blurred.astype(np.float16)[inverse.reshape(-1)]
+
+
+def load_split(
+    ds: Dataset, indices: NDArray[np.int64], c_blur: float, progress: bool = False
+) -> SplitArrays:
+    """Read samples `indices` of `ds` into RAM with their blurred targets."""
+    indices = np.asarray(indices, dtype=np.int64)
+    n, size = len(indices), ds.image_size
+    s_initial = np.empty((n, size, size), np.uint8)
+    target = np.empty((n, size, size), np.float16)
+    u = np.empty((n, 2 * ds.rig.arm.n_joints), np.float32)
+    changed = np.empty(n, bool)
+    tool_key = np.empty(n, np.int64)
+    keys: dict[tuple[int, bool], int] = {}
+    tools: list[NDArray[np.uint8]] = []
+    chunks = range(0, n, CHUNK)
+    if progress:
+        from tqdm import tqdm
+
+        chunks = tqdm(chunks, desc="reading samples", unit="chunk", leave=False)
+    for start in chunks:
+        sl = slice(start, min(start + CHUNK, n))
+        b = ds.get(indices[sl])
+        if b.u.shape[1] != u.shape[1]:
+            raise TrainingDataError(
+                f"{ds.path}: samples have {b.u.shape[1]} trajectory values, the rig's "
+                f"{ds.rig.arm.n_joints} joints need {u.shape[1]}; the file is inconsistent"
+            )
+        s_initial[sl], u[sl], changed[sl] = b.s_initial, b.u, b.changed
+        target[sl] = _blur_unique(b.s_final, c_blur)
+        for i, key in enumerate(zip(b.tool_id.tolist(), b.mirrored.tolist(), strict=True)):
+            if key not in keys:
+                keys[key] = len(tools)
+                tools.append(b.t[i])
+            tool_key[start + i] = keys[key]
+    size_t = ds.tool_image_size
+    return SplitArrays(
+        index=indices,
+        s_initial=s_initial,
+        target=target,
+        tool_key=tool_key,
+        u=u,
+        changed=changed,
+        tools=np.stack(tools) if tools else np.zeros((0, size_t, size_t), np.uint8),
+    )
+
+
+def as_batch(
+    arrays: SplitArrays,
+    idx: NDArray[np.int64],
+    t: NDArray[np.uint8] | None,
+    device: torch.device,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(s, t, u, y) tensors for samples `idx`; t None means the clean tools (validation)."""
+    if t is None:
+        t = arrays.tools[arrays.tool_key[idx]]
+    s = torch.from_numpy(arrays.s_initial[idx]).unsqueeze(1)
+    tt = torch.from_numpy(np.ascontiguousarray(t)).unsqueeze(1)
+    y = torch.from_numpy(arrays.target[idx]).unsqueeze(1)
+    u = torch.from_numpy(arrays.u[idx])
+    nb = device.type == "cuda"
+    return (
+        s.to(device, non_blocking=nb).float(),
+        tt.to(device, non_blocking=nb).float(),
+        u.to(device, non_blocking=nb),
+        y.to(device, non_blocking=nb).float(),
+    )
