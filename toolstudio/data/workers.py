@@ -14,7 +14,8 @@ Start method: `fork` costs milliseconds where `forkserver` costs about a second 
 paper-sized collection), but a forked child inherits every lock of the parent's other threads.
 OpenCV's thread pool is such a thread (a child deadlocked in its first OpenCV call), so it is shut
 down (`cv2.setNumThreads(1)`) while the workers are forked, and they are forked before any queue
-feeder thread exists. With other Python threads alive (a GUI, a web server) `forkserver` is used.
+feeder thread exists. With any other thread alive, Python or native (a GUI, a web server, torch's
+OpenMP pool, Rerun), `forkserver` is used.
 """
 
 from __future__ import annotations
@@ -91,9 +92,11 @@ def _worker(
     factory: RigFactory,
     seed: int,
     cfg: CollectConfig,
-    parent: int,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The process to outlive: the collector when forked, the fork server (which lives exactly as
+    # long as the collector) otherwise.
+    parent = os.getppid()
     _die_with_parent()
     cv2.setNumThreads(1)
     try:
@@ -112,14 +115,23 @@ def _worker(
     results.put(("done", None))
 
 
-def _context() -> mp.context.BaseContext:
-    """fork (instant) from a process without other Python threads, else forkserver (≈1 s).
+def _native_threads() -> int:
+    """OS threads of this process (Python's, and native pools: torch/OpenMP, Rerun, OpenCV)."""
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return max(threading.active_count(), 2)  # unknown: assume other threads exist
 
-    Native BLAS threads are fork-safe; Python threads (a web server, a GUI) may hold locks that a
-    forked child would wait on forever.
+
+def _context() -> mp.context.BaseContext:
+    """fork (instant) from a single-threaded process, else forkserver (≈1 s).
+
+    A forked child inherits every lock any other thread held at that instant, Python's (a web
+    server, a GUI) or native (an OpenMP pool after torch ran, Rerun's sink): it may wait on one
+    forever. So fork only when this is the process's only thread (call with OpenCV's pool joined).
     """
     methods = mp.get_all_start_methods()
-    if "fork" in methods and threading.active_count() == 1:
+    if "fork" in methods and _native_threads() == 1:
         return mp.get_context("fork")
     return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
 
@@ -132,22 +144,22 @@ def run_parallel(
         yield from run_inline(jobs, factory, seed, cfg)
         return
     workers = min(workers, len(jobs))
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # joins OpenCV's pool, so a plain CLI run is single-threaded here
     ctx = _context()
     job_q: mp.Queue = ctx.Queue()
     result_q: mp.Queue = ctx.Queue()
     procs = [
         ctx.Process(
             target=_worker,
-            args=(job_q, result_q, factory, seed, cfg, os.getpid()),
+            args=(job_q, result_q, factory, seed, cfg),
             daemon=True,
             name=f"toolstudio-collect-{i}",
         )
         for i in range(workers)
     ]
     # Fork before any queue feeder thread exists, and without OpenCV's thread pool: a child that
-    # inherits the pool's locks deadlocks in its first OpenCV call (setNumThreads(1) joins it).
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
+    # inherits the pool's locks deadlocks in its first OpenCV call (setNumThreads(1) joined it).
     try:
         for p in procs:
             p.start()
@@ -167,6 +179,10 @@ def run_parallel(
                 if dead:
                     raise WorkerError(
                         f"collection worker {dead[0].name} died (exit code {dead[0].exitcode})"
+                    ) from None
+                if all(p.exitcode is not None for p in procs):  # gone without saying "done"
+                    raise WorkerError(
+                        "every collection worker exited before finishing its tools"
                     ) from None
                 continue
             if isinstance(msg, tuple):
