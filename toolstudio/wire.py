@@ -21,7 +21,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.interpolate import BSpline
 
 from toolstudio.config import RigConfig
 from toolstudio.geometry import mirror_points, tool_frame
@@ -181,6 +180,8 @@ def _family_points(family: str, rng: np.random.Generator, length: float, rig: Ri
         ]
         return _turtle(lengths, turns, heading)
     if family == "spline":
+        from scipy.interpolate import BSpline  # 0.7 s to import: only when a spline is drawn
+
         k = int(rng.integers(4, 7))
         ctrl = np.zeros((k, 2))
         ctrl[1:, 0] = rng.uniform(tc.x_range[0], tc.x_range[1], k - 1) * 0.6

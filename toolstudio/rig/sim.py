@@ -138,22 +138,27 @@ class SimWorld:
         total = n_frames * substeps
         ks = np.arange(total + 1)
         thetas = start + delta * (ks / total)[:, None]
-        joints = joint_positions(self.rig, thetas)  # all sub-step poses at once: cheap per step
-        pos = [joints[:, 0, :].tolist(), joints[:, 1, :].tolist()]
-        ang = [thetas[:, 0].tolist(), thetas.sum(axis=1).tolist()]
-        bodies = self.bodies
+        # Constant joint velocity: both bodies spin at constant rates and body 1 rotates about
+        # the fixed base, so per step only body 2's linear velocity (its elbow's chord) changes.
+        elbow = joint_positions(self.rig, thetas)[:, 1, :]
+        velocity = (np.diff(elbow, axis=0) / dt).tolist()
+        omega = (float(delta[0] / duration), float((delta[0] + delta[1]) / duration))
+        link1, link2 = self.bodies
         step = self.space.step
-        for k in range(1, total + 1):
-            for i in (0, 1):
-                p0, p1 = pos[i][k - 1], pos[i][k]
-                bodies[i].velocity = ((p1[0] - p0[0]) / dt, (p1[1] - p0[1]) / dt)
-                bodies[i].angular_velocity = (ang[i][k] - ang[i][k - 1]) / dt
+
+        def spin() -> None:
+            link1.angular_velocity, link2.angular_velocity = omega
+
+        spin()
+        for k in range(total):
+            link2.velocity = velocity[k]
             step(dt)
-            if k % substeps == 0:
-                self._set_pose(thetas[k])
+            if (k + 1) % substeps == 0:
+                self._set_pose(thetas[k + 1])
                 self._check_object()
                 if on_frame is not None:
-                    on_frame(thetas[k].copy())
+                    on_frame(thetas[k + 1].copy())
+                spin()
         self._set_pose(np.asarray(theta_end, dtype=float))
         self.settle()
 
