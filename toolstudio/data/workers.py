@@ -10,12 +10,12 @@ Workers ignore Ctrl-C (the parent handles it and stops them) and die with their 
 `PR_SET_PDEATHSIG`, plus a parent check between tools), so a SIGKILLed collection leaves no
 orphans burning CPU.
 
-Start method: `fork` costs milliseconds where `forkserver` costs about a second (a third of the
+Start method: `fork` costs milliseconds where `spawn` costs about a second (a third of the
 paper-sized collection), but a forked child inherits every lock of the parent's other threads.
 OpenCV's thread pool is such a thread (a child deadlocked in its first OpenCV call), so it is shut
 down (`cv2.setNumThreads(1)`) while the workers are forked, and they are forked before any queue
 feeder thread exists. With any other thread alive, Python or native (a GUI, a web server, torch's
-OpenMP pool, Rerun), `forkserver` is used.
+OpenMP pool, Rerun), workers are spawned instead.
 """
 
 from __future__ import annotations
@@ -94,9 +94,7 @@ def _worker(
     cfg: CollectConfig,
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # The process to outlive: the collector when forked, the fork server (which lives exactly as
-    # long as the collector) otherwise.
-    parent = os.getppid()
+    parent = os.getppid()  # the collector (fork or spawn): die with it
     _die_with_parent()
     cv2.setNumThreads(1)
     try:
@@ -124,16 +122,17 @@ def _native_threads() -> int:
 
 
 def _context() -> mp.context.BaseContext:
-    """fork (instant) from a single-threaded process, else forkserver (≈1 s).
+    """fork (instant) from a single-threaded process, else spawn (≈1 s of imports per worker).
 
     A forked child inherits every lock any other thread held at that instant, Python's (a web
     server, a GUI) or native (an OpenMP pool after torch ran, Rerun's sink): it may wait on one
     forever. So fork only when this is the process's only thread (call with OpenCV's pool joined).
+    Not forkserver: its workers are the server's children, so they outlive a killed collector
+    (and keep its stdout open), where spawned workers die with it (PR_SET_PDEATHSIG).
     """
-    methods = mp.get_all_start_methods()
-    if "fork" in methods and _native_threads() == 1:
+    if "fork" in mp.get_all_start_methods() and _native_threads() == 1:
         return mp.get_context("fork")
-    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    return mp.get_context("spawn")
 
 
 def run_parallel(
