@@ -30,7 +30,7 @@ import torch
 from toolstudio.imaging import blur_batch
 from toolstudio.model import ToolNet
 from toolstudio.noise import ToolNoise, add_noise_to_tool
-from toolstudio.train import make_optimizer, train_step
+from toolstudio.train import init_output_bias, make_optimizer, target_mean, train_step
 from toolstudio.training.data import SplitArrays, as_batch
 
 CPU = torch.device("cpu")
@@ -159,6 +159,7 @@ def loss_check(arr: SplitArrays, val: SplitArrays, bs: int, steps: int) -> dict:
         rng = np.random.default_rng(0)
         torch.manual_seed(0)
         model = ToolNet()
+        init_output_bias(model, target_mean(arr))  # as `toolstudio train` starts
         opt = make_optimizer(model, 1e-3, CPU)
         noise = ToolNoise(arr.tools, "paper", 30, 30)
         model.train()

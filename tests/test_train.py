@@ -26,6 +26,7 @@ from toolstudio.train import (
     TrainConfig,
     TrainError,
     binarize_prediction,
+    evaluate_checkpoint,
     init_output_bias,
     last_path,
     predict,
@@ -99,6 +100,15 @@ def test_checkpoint_carries_what_the_model_was_trained_on(dataset, trained) -> N
     assert side["best_val_loss"] == pytest.approx(result.best_val_loss)
     assert out.with_name("toolnet.curve.png").stat().st_size > 1000
     assert last_path(out).is_file()
+
+
+def test_figures_are_reproducible_from_the_checkpoint(dataset, trained) -> None:
+    out, result = trained
+    clean = evaluate_checkpoint(out, dataset)
+    assert clean["val_loss"] == pytest.approx(result.best_val_loss, rel=1e-5)
+    assert clean["model_chamfer_mean"] == pytest.approx(result.validation["model_chamfer_mean"])
+    noisy = evaluate_checkpoint(out, dataset, noise="paper")
+    assert noisy["n"] == clean["n"] and noisy["val_loss"] != clean["val_loss"]
 
 
 def test_split_is_by_tool_and_a_mirror_stays_with_its_tool(dataset, trained) -> None:

@@ -505,6 +505,39 @@ def train(
     return TrainResult(out, best_val, best_epoch, len(history["epoch"]), validation, meta)
 
 
+def evaluate_checkpoint(
+    checkpoint: str | Path | None,
+    data: str | Path,
+    noise: str = "none",
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> dict[str, Any]:
+    """A model's validation figures on its own held-out tools of `data`, optionally noisy tools.
+
+    The tools are the checkpoint's recorded `val_tool_ids` (so use the dataset it was trained
+    on, or any dataset collected with the same seed: the ids are collection indices). With
+    `noise` "paper" or "light" each validation tool image gets that noise once (seeded): how
+    much the model's prediction depends on the tool's pixels being exact.
+    """
+    from toolstudio.checkpoint import load_model
+
+    dev = resolve_device(device)
+    ds = Dataset.open(data)
+    model, info = load_model(checkpoint, rig=ds.rig, device=dev)
+    val_tools = info.metadata.get("split", {}).get("val_tool_ids")
+    if not val_tools:
+        raise TrainError(f"{info.path} records no validation tools to evaluate on")
+    idx = np.flatnonzero(np.isin(ds.sample_tool_ids(), val_tools))
+    val = load_split(ds, idx, float(info.train_config.get("c_blur", paper.C_blur)))
+    if noise != "none":
+        kind, c_add, c_del = NOISE_PRESETS[noise]
+        val.tools = ToolNoise(val.tools, kind, c_add, c_del)(
+            np.arange(len(val.tools)), np.random.default_rng(seed)
+        )
+    loss, report = validate(model, val, dev, np.flatnonzero(val.changed), ds)
+    return {"checkpoint": str(info.path), "noise": noise, "val_loss": loss, **report}
+
+
 __all__ = [
     "KIND_MODEL",
     "NOISE_PRESETS",
@@ -512,6 +545,7 @@ __all__ = [
     "TrainError",
     "TrainResult",
     "binarize_prediction",
+    "evaluate_checkpoint",
     "last_path",
     "predicted_chamfer",
     "split_by_tool",

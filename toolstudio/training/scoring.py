@@ -93,4 +93,5 @@ def chamfer_report(
         "baseline_chamfer_median": float(np.median(baseline)),
         "fraction_better_than_baseline": float((model < baseline).mean()),
         "fraction_model_below_100px": float((model < 100.0).mean()),
+        "fraction_baseline_below_100px": float((baseline < 100.0).mean()),
     }
