@@ -7,6 +7,7 @@ the assertions read the scene and the widgets the browser would be sent.
 from __future__ import annotations
 
 import io
+import time
 import zipfile
 
 import numpy as np
@@ -132,3 +133,30 @@ def test_a_busy_port_moves_to_the_next_free_one(app) -> None:
         assert other.port != app.port and other.port_moved
     finally:
         other.stop()
+
+
+def test_a_physical_camera_is_shown_live(tmp_path, model, monkeypatch) -> None:
+    """On the twin (the real backend's code paths) an object a hand moves shows up unasked."""
+    monkeypatch.setenv("TOOLSTUDIO_TWIN_DIR", str(tmp_path / "twin"))
+    c = StudioController(
+        backend="twin",
+        model=model,
+        layouts_dir=tmp_path / "layouts",
+        recordings_dir=tmp_path / "rec",
+        record=False,
+    )
+    a = StudioApp(c, port=0, animate=False)
+    try:
+        assert a.live_camera
+        before = np.array(a.scene.camera_image.image)
+        twin = c.rig.twin  # type: ignore[attr-defined]
+        twin.sim.place_object((0.12, 0.42))  # as a hand would: the studio is not told
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            if not np.array_equal(np.array(a.scene.camera_image.image), before):
+                break
+            time.sleep(0.1)
+        assert not np.array_equal(np.array(a.scene.camera_image.image), before)
+    finally:
+        a.stop()
+        c.close()

@@ -24,6 +24,7 @@ from typing import Any
 
 import viser
 
+from toolstudio.rig.sim import SimRig
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.panels import ControlPanel
 from toolstudio.studio.scene import TableScene
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 
 MIN_REDRAW_S = 0.05  # at most ~20 redraws a second
 MIN_IMAGES_S = 0.25  # the progress images at most 4 times a second during a run
+LIVE_CAMERA_S = 0.5  # a physical camera is redrawn this often (the simulator's only on change)
 
 
 class StudioApp:
@@ -69,6 +71,10 @@ class StudioApp:
         self._drawn = 0  # changes drawn so far
         self._images_at = 0.0  # when the progress images were last drawn
         self._images_due: float | None = None  # when held-back images are to be drawn
+        # A real camera sees the world change without the controller knowing (a hand placing the
+        # object), so it is shown live; the simulated one changes only through the controller.
+        self.live_camera = not isinstance(controller.rig, SimRig)
+        self._camera_due = time.monotonic() + LIVE_CAMERA_S
         self._unsubscribe = controller.subscribe(self._on_change)
         self._thread = threading.Thread(target=self._render_loop, name="studio-render", daemon=True)
         self._thread.start()
@@ -145,9 +151,15 @@ class StudioApp:
             with self._cond:
                 while not self._dirty and not self._stopping:
                     # Images held back by the rate limit are drawn when their time comes.
-                    wait = None if self._images_due is None else self._images_due - time.monotonic()
-                    if wait is not None and wait <= 0:
+                    now = time.monotonic()
+                    dues = [d for d in (self._images_due, self._live_due()) if d is not None]
+                    wait = min(dues) - now if dues else None
+                    if self._images_due is not None and self._images_due <= now:
                         self._dirty.add("images")
+                        break
+                    if self.live_camera and self._camera_due <= now:
+                        self._camera_due = now + LIVE_CAMERA_S
+                        self._dirty.add("camera")
                         break
                     self._cond.wait(wait)
                 if self._stopping:
@@ -170,6 +182,8 @@ class StudioApp:
                 self.scene.hide_plan()  # the plan was for the poses before the edit
             if topics & {"scene", "layout"}:
                 self.scene.update_arm()
+                self.scene.update_camera()
+            elif "camera" in topics and self.c.status not in ("executing",):
                 self.scene.update_camera()
             if topics & {"progress", "images", "run"}:
                 self._progress_images(final=self.c.status != "optimising")
@@ -195,6 +209,9 @@ class StudioApp:
             self.panel.sync_best_tool()
         elif self._images_due is None:
             self._images_due = self._images_at + MIN_IMAGES_S
+
+    def _live_due(self) -> float | None:
+        return self._camera_due if self.live_camera else None
 
     def wait_drawn(self, timeout: float = 10.0) -> bool:
         """Wait until every change reported so far is drawn (tests, screenshots)."""
