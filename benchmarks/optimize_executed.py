@@ -40,7 +40,7 @@ from toolstudio.optimize.trajectory import random_trajectories
 from toolstudio.rig.sim import SimRig
 from toolstudio.wire import Wire, random_wire
 
-SHIPPED = ("push-lateral", "push-far", "pull-hook", "reversed-pushes")
+SHIPPED = ("push-lateral", "push-far", "pull-hook", "push-away", "reversed-pushes")
 
 
 def unseen_tasks(rig: RigConfig, n: int, seed: int = 12345) -> list[Layout]:
@@ -119,7 +119,9 @@ def fabricate(tool: np.ndarray, rig: RigConfig) -> tuple[Wire | None, str]:
     return wire, str(getattr(report, "fidelity_chamfer", ""))
 
 
-def run_task(model, layout: Layout, seed: int, trials: int, iters: int) -> dict:
+def run_task(
+    model, layout: Layout, seed: int, trials: int, iters: int, keep_object: float = 0.1
+) -> dict:
     problem = Problem.from_layout(layout)
     rig = layout.rig
     out: dict = {}
@@ -136,7 +138,7 @@ def run_task(model, layout: Layout, seed: int, trials: int, iters: int) -> dict:
     }
     for name, verify in (("toolstudio", OptimizeConfig.verify), ("toolstudio-model-only", 0)):
         t0 = time.perf_counter()
-        cfg = OptimizeConfig(iters=iters, seed=seed, verify=verify)
+        cfg = OptimizeConfig(iters=iters, seed=seed, verify=verify, keep_object=keep_object)
         sol = optimize(model, problem, cfg)
         out[name] = execute(problem, sol.wire, sol.u, trials) | {
             "s": time.perf_counter() - t0,
@@ -161,14 +163,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--trials", type=int, default=5)
     ap.add_argument("--iters", type=int, default=50)
-    ap.add_argument("--model")
+    ap.add_argument("--model", help="checkpoint, or several comma-separated: their ensemble")
     ap.add_argument("--tasks", choices=("all", "shipped", "unseen"), default="all")
     ap.add_argument("--unseen", type=int, default=6)
+    ap.add_argument("--keep-object", type=float, default=OptimizeConfig.keep_object)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     from toolstudio.checkpoint import load_model
 
-    model, info = load_model(args.model, rig=DEFAULT_RIG)
+    if args.model and "," in args.model:  # an ensemble: mean prediction of the models
+        from toolstudio.optimize.ensemble import load_ensemble
+
+        model, model_name = load_ensemble(args.model.split(","), rig=DEFAULT_RIG), args.model
+    else:
+        model, info = load_model(args.model, rig=DEFAULT_RIG)
+        model_name = str(info.path)
     layouts: list[Layout] = []
     if args.tasks in ("all", "shipped"):
         layouts += [Layout.load(f"layouts/{n}.toml") for n in SHIPPED]
@@ -179,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         rate = float(np.mean([probe(layout.rig, t) for t in layout.tasks]))
         kind = "push" if rate >= 0.02 else ("shape" if rate > 0 else "shape?")
         for seed in (int(s) for s in args.seeds.split(",")):
-            res = run_task(model, layout, seed, args.trials, args.iters)
+            res = run_task(model, layout, seed, args.trials, args.iters, args.keep_object)
             row = {
                 "layout": layout.name,
                 "tasks": [replace(t).__dict__ for t in layout.tasks],
@@ -221,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         json.dumps(
             {
                 "benchmark": "optimize_executed",
-                "model": str(info.path),
+                "model": model_name,
                 "success_chamfer": SUCCESS_CHAMFER,
                 "summary": summary,
                 "rows": rows,

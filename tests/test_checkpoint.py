@@ -157,3 +157,15 @@ def test_shipped_default_model_loads_for_the_default_rig() -> None:
     assert v["model_chamfer_mean"] < 0.8 * v["baseline_chamfer_mean"]
     with torch.no_grad():
         assert model(*sample()).shape == (4, 1, 64, 64)
+
+
+def test_each_variant_has_its_shipped_model() -> None:
+    from toolstudio.checkpoint import load_model, shipped_model_for
+
+    default, paper_model = shipped_model_for("toolstudio"), shipped_model_for("paper")
+    assert default.name == "toolnet-default.pt" and paper_model.name == "toolnet-paper.pt"
+    _, info_default = load_model(default)
+    _, info_paper = load_model(paper_model)
+    # the default was trained with toolstudio's light noise, the paper's with Algorithm 1's
+    kinds = [i.metadata["train_config"]["noise_kind"] for i in (info_default, info_paper)]
+    assert kinds == ["light", "paper"]

@@ -284,3 +284,28 @@ def test_with_the_shipped_model_the_optimiser_lowers_l_and_the_predicted_chamfer
         before = predicted_chamfer(first.predictions[k0, 0], im.s_current[0], im.s_target[0])
         after = judge(one, sol)[0].predicted_chamfer
         assert after < before
+
+
+def test_a_prediction_that_loses_the_object_pays_and_a_moved_one_does_not(model, one) -> None:
+    obj = Objective(model, one.images)
+    target = torch.as_tensor(one.images.target_blur)  # (1, H, W)
+    moved = torch.roll(target, shifts=10, dims=-1)  # same mass elsewhere: the MSE's business
+    half = target * 0.5
+    empty = torch.zeros_like(target)
+    preds = torch.stack([target, moved, half, empty])  # (4, 1, H, W)
+    lost = obj.lost_object(preds)[:, 0]
+    assert lost[0] == pytest.approx(0, abs=1e-6) and lost[1] == pytest.approx(0, abs=1e-6)
+    assert lost[2] == pytest.approx(0.25, rel=1e-4) and lost[3] == pytest.approx(1.0)
+    # why it exists: against the blurred target an empty image beats the object left in place
+    in_place = torch.as_tensor(one.images.s_current, dtype=torch.float32)
+    mse = obj.task_losses(torch.stack([in_place, empty]))[:, 0]
+    assert mse[1] < mse[0]
+
+
+def test_keep_object_leaves_the_paper_variant_exactly_as_written(model, one) -> None:
+    runs = [
+        optimize(model, one, OptimizeConfig(variant="paper", batch=3, iters=2, keep_object=w))
+        for w in (0.0, 5.0)
+    ]
+    assert np.array_equal(runs[0].tool, runs[1].tool) and np.allclose(runs[0].u, runs[1].u)
+    assert runs[0].loss == runs[1].loss

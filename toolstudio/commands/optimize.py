@@ -32,7 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=None, help="candidates (paper 10, toolstudio 24)")
     p.add_argument("--iters", type=int, default=paper.C_iter)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--model", help="Tool-Net checkpoint (default: the shipped model)")
+    p.add_argument(
+        "--model",
+        help="Tool-Net checkpoint, or several comma-separated for their ensemble "
+        "(default: the shipped model)",
+    )
     p.add_argument("--data", help="dataset to draw the paper variant's initial tools from")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument(
@@ -85,18 +89,24 @@ def load_tool(path: str, rig):
     return tool
 
 
-def load_model_for(path: str | None, rig, device: str):
+def load_model_for(path: str | None, rig, device: str, variant: str = "toolstudio"):
+    """--model, or the shipped model of the variant (the paper's noise for --variant paper)."""
     try:
-        from toolstudio.checkpoint import load_model
+        from toolstudio.checkpoint import load_model, shipped_model_for
     except ImportError as exc:
         raise UserError(
             "no Tool-Net checkpoint loader in this installation (toolstudio.checkpoint)"
         ) from exc
     try:
-        model, _info = load_model(path, rig=rig, device=device)
+        if path and "," in path:  # "A.pt,B.pt": their ensemble (mean prediction)
+            from toolstudio.optimize.ensemble import load_ensemble
+
+            model = load_ensemble([p for p in path.split(",") if p], rig=rig, device=device)
+        else:
+            model, _info = load_model(path or shipped_model_for(variant), rig=rig, device=device)
     except (OSError, ValueError) as exc:
         raise UserError(f"cannot load the model: {exc}") from exc
-    name = str(path) if path else "shipped default (toolstudio/models/toolnet-default.pt)"
+    name = str(path) if path else f"shipped ({shipped_model_for(variant).name})"
     return model, name
 
 
@@ -172,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         if not reach.reachable:
             print(f"warning: task '{task.name}' is out of reach: {reach.reason}", file=sys.stderr)
 
-    model, model_name = load_model_for(args.model, rig, device)
+    model, model_name = load_model_for(args.model, rig, device, args.variant)
     problem = Problem.from_layout(layout)
     recorder = None
     if args.rrd:

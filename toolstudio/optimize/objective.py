@@ -108,6 +108,18 @@ class Objective:
         """MSE per candidate and task (B, T) against the blurred targets."""
         return ((pred - self.target_blur) ** 2).mean(dim=(-2, -1))
 
+    def lost_object(self, pred: torch.Tensor) -> torch.Tensor:
+        """(1 − predicted mass / target mass)₊² per candidate and task (B, T): 0 … 1.
+
+        Why: against a blurred target, a prediction with *no* object (flung out of view) has a
+        lower MSE than one with the object in the wrong place, so minimising L alone drives moves
+        to full sweeps that throw the object away (measured: radial pulls ended at 2000 px, three
+        times worse than not moving). A pushed rigid object keeps its area, so a prediction that
+        loses mass is penalised; a prediction with the mass elsewhere is left to the MSE.
+        """
+        target = self.target_blur.sum(dim=(-2, -1)).clamp_min(1e-6)
+        return (1 - pred.sum(dim=(-2, -1)) / target).clamp_min(0) ** 2
+
 
 def predicted_chamfer(pred: NDArray, s_current: NDArray, s_target: NDArray) -> float:
     """d_chamfer between the binarised prediction and the (binary) target image [px].

@@ -69,6 +69,7 @@ class OptimizeConfig:
     start_margin: float = 0.003  # [m] clearance required between object and tool at θ_start
     penalty: float = 1.0  # added to L for an infeasible start or a move that never touches
     verify: int = 12  # top candidates executed in the simulator to pick the answer (0: off)
+    keep_object: float = 0.1  # weight of the lost-object term (toolstudio: objects don't vanish)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -14,6 +14,9 @@ executed effect is measured in `benchmarks/optimize_executed.py` (figures in doc
 - **Contact-aware, feasible starts** (`checks.py`): initial trajectories are drawn among moves
   whose θ_start clears the object and whose sweep touches it; any candidate whose start overlaps
   the object, or whose move never touches an object that must move, pays `penalty` on L.
+- **Objects do not vanish** (`keep_object`, `Objective.lost_object`): a prediction that loses
+  the object's mass (flung out of view) pays for it, in the trajectory gradient and the score;
+  without it, moves collapsed to full sweeps at the joint limits on radial tasks.
 - **A final check**: the `verify` best distinct candidates are executed in the simulator
   (`VERIFY_TRIALS` trials with the usual start / friction perturbations, on seeds an evaluation
   does not use), and the one that ends closest to the target on average is the answer; their count is reported (`stats.executions`) — on a real rig these are real trials,
@@ -163,14 +166,16 @@ def run_toolstudio(
             if opt_u and it > 0:
                 for _ in range(cfg.traj_steps):
                     u.requires_grad_(True)
-                    loss = obj.task_losses(obj.predict(z_t, u)).sum()
+                    pred = obj.predict(z_t, u)
+                    loss = (obj.task_losses(pred) + cfg.keep_object * obj.lost_object(pred)).sum()
                     (g,) = torch.autograd.grad(loss, u)
                     u = trajectory_step(u.detach(), g, u_min, u_max, cfg.gamma)
             with torch.no_grad():
                 pred = obj.predict(z_t, u)
                 task_l = obj.task_losses(pred).double().cpu().numpy()  # (p·starts, T)
+                lost = (cfg.keep_object * obj.lost_object(pred)).double().cpu().numpy()
             u_np = clip_to_limits(rig, u.detach().cpu().numpy())
-            pen = np.zeros_like(task_l)
+            pen = lost.copy()  # scored like the penalties below, not part of the reported L
             for i, m in enumerate(population):
                 m.u = u_np[i * starts : (i + 1) * starts]
                 for k, task in enumerate(problem.tasks):
@@ -182,7 +187,7 @@ def run_toolstudio(
                         cfg.start_margin,
                         cfg.penalty,
                     )
-                    pen[i * starts : (i + 1) * starts, k] = pk
+                    pen[i * starts : (i + 1) * starts, k] += pk
                     stats["infeasible_starts"] += int(inf.sum())
                     stats["no_contact"] += int(noc.sum())
             stats["rows_scored"] += task_l.size
