@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from toolnet_fixtures import untrained_toolnet
 
 from toolstudio.checkpoint import save_checkpoint, shipped_model_path
 from toolstudio.cli import main
@@ -48,12 +48,7 @@ def model() -> ToolNet:
         from toolstudio.checkpoint import load_model
 
         return load_model(None, rig=DEFAULT_RIG)[0]
-    torch.manual_seed(0)
-    m = ToolNet()
-    with torch.no_grad():  # BatchNorm statistics of real-looking inputs, so eval mode is sane
-        m.train()
-        m(torch.rand(32, 1, 64, 64), torch.rand(32, 1, 64, 64), torch.rand(32, 4) - 0.5)
-    return m.eval()
+    return untrained_toolnet(0)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from toolnet_fixtures import untrained_toolnet
 
 from toolstudio.checkpoint import save_checkpoint
 from toolstudio.cli import main
@@ -50,12 +50,7 @@ TINY = EvaluateConfig(
 
 @pytest.fixture(scope="module")
 def model() -> ToolNet:
-    torch.manual_seed(0)
-    m = ToolNet()
-    with torch.no_grad():
-        m.train()
-        m(torch.rand(32, 1, 64, 64), torch.rand(32, 1, 64, 64), torch.rand(32, 4) - 0.5)
-    return m.eval()
+    return untrained_toolnet(0)
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from toolnet_fixtures import untrained_toolnet
 
 from toolstudio.checkpoint import save_checkpoint, shipped_model_path
 from toolstudio.cli import main
@@ -46,13 +47,7 @@ TWO = {
 
 @pytest.fixture(scope="module")
 def model() -> ToolNet:
-    torch.manual_seed(0)
-    m = ToolNet()
-    # non-trivial BatchNorm statistics so eval mode differs from train mode
-    with torch.no_grad():
-        m.train()
-        m(torch.rand(32, 1, 64, 64), torch.rand(32, 1, 64, 64), torch.rand(32, 4) - 0.5)
-    return m.eval()
+    return untrained_toolnet(0)
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ import zipfile
 
 import numpy as np
 import pytest
-import torch
 import viser.transforms as vtf
+from toolnet_fixtures import untrained_toolnet
 
 from toolstudio.model import ToolNet
 from toolstudio.studio.app import StudioApp
@@ -22,12 +22,7 @@ from toolstudio.studio.controller import StudioController
 
 @pytest.fixture(scope="module")
 def model() -> ToolNet:
-    torch.manual_seed(0)
-    m = ToolNet()
-    with torch.no_grad():
-        m.train()
-        m(torch.rand(16, 1, 64, 64), torch.rand(16, 1, 64, 64), torch.rand(16, 4) - 0.5)
-    return m.eval()
+    return untrained_toolnet(0)
 
 
 @pytest.fixture
