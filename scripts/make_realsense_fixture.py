@@ -24,7 +24,7 @@ import numpy as np
 import toolstudio
 from toolstudio.calibration import default_marker_positions
 from toolstudio.config import DEFAULT_RIG
-from toolstudio.rig.realsense import load_pyrealsense2
+from toolstudio.rig.realsense import RealSenseCamera, RealSenseConfig, load_pyrealsense2
 from toolstudio.rig.sim import SimRig
 from toolstudio.rig.software_camera import SoftwareCamera
 from toolstudio.wire import Wire
@@ -83,6 +83,28 @@ def record_place(out: Path, positions: np.ndarray) -> None:
             cam.read()
 
 
+def frames_in(path: Path) -> int:
+    """How many frames the real pipeline plays back from a recording."""
+    n = 0
+    with RealSenseCamera(RealSenseConfig(playback_file=path)) as cam:
+        while cam.next_frame() is not None:
+            n += 1
+    return n
+
+
+def recorded(path: Path, expected: int, record, *args):
+    """Record, play back, and record again (at most 3 tries) if the recorder dropped a frame.
+
+    librealsense's recorder writes asynchronously; on a starved CPU it has been seen to lose
+    frames, and a fixture with a missing frame would make every test that reads it wrong.
+    """
+    for _ in range(3):
+        result = record(*args)
+        if frames_in(path) == expected:
+            return result
+    raise SystemExit(f"{path}: the recorder kept fewer than the {expected} frames pushed, 3 times")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for the fixtures")
@@ -96,13 +118,18 @@ def main(argv: list[str] | None = None) -> int:
         "rig": DEFAULT_RIG.to_dict(),
         "camera_from_world": SimRig(DEFAULT_RIG).camera.camera_from_world.tolist(),
         "wire": HOOK.to_json(),
-        "move": {"file": "move.db3", "frames": record_move(out)},
+        "move": {
+            "file": "move.db3",
+            "frames": recorded(
+                out / "move.db3", DEFAULT_RIG.sim.frames_per_move + 1, record_move, out
+            ),
+        },
         "markers": {"file": "markers.db3", "frames": 2, "positions": positions.tolist()},
         "place": {"file": "place.db3", "positions": positions.tolist()},
     }
     (out / "fixture.json").write_text(json.dumps(truth, indent=1) + "\n")
-    record_markers(out, positions)
-    record_place(out, positions)
+    recorded(out / "markers.db3", 2, record_markers, out, positions)
+    recorded(out / "place.db3", len(positions), record_place, out, positions)
     sizes = {p.name: p.stat().st_size for p in sorted(out.glob("*.db3"))}
     print(json.dumps({"out": str(out), "bytes": sizes}))
     return 0
