@@ -87,11 +87,12 @@ class SimWorld:
 
     # -- arm -------------------------------------------------------------------------------------
     def _body_poses(self, theta: NDArray) -> list[tuple[tuple[float, float], float]]:
-        joints = joint_positions(self.rig, theta)
-        return [
-            ((float(joints[0, 0]), float(joints[0, 1])), float(theta[0])),
-            ((float(joints[1, 0]), float(joints[1, 1])), float(theta[0] + theta[1])),
-        ]
+        # Plain floats: this runs at every frame, where numpy's per-call overhead dominated.
+        t1, t2 = float(theta[0]), float(theta[1])
+        bx, by = self.rig.arm.base
+        l1 = self.rig.arm.link_lengths[0]
+        elbow = (bx - l1 * math.sin(t1), by + l1 * math.cos(t1))
+        return [((float(bx), float(by)), t1), (elbow, t1 + t2)]
 
     def _set_pose(self, theta: NDArray) -> None:
         for body, (pos, angle) in zip(self.bodies, self._body_poses(theta), strict=True):
