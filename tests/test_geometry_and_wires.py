@@ -103,3 +103,27 @@ def test_rig_config_round_trips_and_names_differences(tmp_path) -> None:
     path.write_text("[arm]\nlink_lenghts = [0.2, 0.1]\n")
     with pytest.raises(ConfigError, match=r"unknown key.*link_lenghts"):
         RigConfig.load(path)
+
+
+def test_tool_files_are_read_or_refused_with_the_reason(tmp_path) -> None:
+    import cv2
+
+    from toolstudio.wire import load_tool_file
+
+    wire = random_wire(np.random.default_rng(3), DEFAULT_RIG, "L")
+    (tmp_path / "w.json").write_text(__import__("json").dumps(wire.to_json()))
+    assert np.allclose(
+        load_tool_file(tmp_path / "w.json", DEFAULT_RIG).points, wire.points, atol=1e-6
+    )
+    cv2.imwrite(str(tmp_path / "t.png"), rasterize(wire, DEFAULT_RIG) * 255)
+    np.testing.assert_array_equal(
+        load_tool_file(tmp_path / "t.png", DEFAULT_RIG), rasterize(wire, DEFAULT_RIG)
+    )
+    with pytest.raises(WireError, match="does not exist"):
+        load_tool_file(tmp_path / "nope.png", DEFAULT_RIG)
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((32, 32), 255, np.uint8))
+    with pytest.raises(WireError, match="must be 64×64"):
+        load_tool_file(tmp_path / "small.png", DEFAULT_RIG)
+    cv2.imwrite(str(tmp_path / "black.png"), np.zeros((64, 64), np.uint8))
+    with pytest.raises(WireError, match="all black"):
+        load_tool_file(tmp_path / "black.png", DEFAULT_RIG)

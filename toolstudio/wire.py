@@ -226,3 +226,30 @@ def random_wire(
             continue
         return wire
     raise WireError(f"could not draw a {fam!r} tool that fits the tool frame in {max_tries} tries")
+
+
+def load_tool_file(path: str | Path, rig: RigConfig) -> Wire | Image:
+    """A fixed tool from a file: a wire JSON, or a tool image PNG (white = wire) of the rig's size.
+
+    One reader for `optimize --tool`, the studio and scripts, so all refuse the same files with
+    the same reasons (WireError).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise WireError(f"{path} does not exist; give a wire .json or a tool .png")
+    if path.suffix.lower() == ".json":
+        wire = Wire.load(path)
+        wire.check_fits(rig)
+        return wire
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise WireError(f"{path} is not a readable image (give a PNG or a wire .json)")
+    size = rig.tool.image_size
+    if img.shape != (size, size):
+        raise WireError(
+            f"{path}: the tool image must be {size}×{size}, not {img.shape[1]}×{img.shape[0]}"
+        )
+    tool = (img > 127).astype(np.uint8)
+    if not tool.any():
+        raise WireError(f"{path}: the tool image is all black (no tool)")
+    return tool

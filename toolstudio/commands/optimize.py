@@ -62,31 +62,12 @@ def _device(name: str) -> str:
 
 def load_tool(path: str, rig):
     """A fixed tool from a 64×64 PNG (white = wire) or a wire JSON."""
-    import cv2
-    import numpy as np
+    from toolstudio.wire import WireError, load_tool_file
 
-    from toolstudio.wire import Wire, WireError
-
-    p = Path(path)
-    if not p.exists():
-        raise UserError(f"--tool {path}: no such file")
-    if p.suffix.lower() == ".json":
-        try:
-            wire = Wire.load(p)
-            wire.check_fits(rig)
-        except WireError as exc:
-            raise UserError(f"--tool {path}: {exc}") from exc
-        return wire
-    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise UserError(f"--tool {path}: not a readable image (give a PNG or a WIRE.json)")
-    size = rig.tool.image_size
-    if img.shape != (size, size):
-        raise UserError(f"--tool {path}: the tool image must be {size}×{size}, not {img.shape}")
-    tool = (img > 127).astype(np.uint8)
-    if not tool.any():
-        raise UserError(f"--tool {path}: the tool image is all black (no tool)")
-    return tool
+    try:
+        return load_tool_file(path, rig)
+    except WireError as exc:
+        raise UserError(f"--tool {exc}") from exc
 
 
 def load_model_for(path: str | None, rig, device: str, variant: str = "toolstudio"):

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -17,6 +16,7 @@ from toolstudio.layout import Task
 from toolstudio.rig.base import Rig
 from toolstudio.studio.state import StudioError
 from toolstudio.wire import Wire, WireError
+from toolstudio.wire import load_tool_file as wire_tool_file
 
 
 def make_rig(backend: str, config: RigConfig, **options: object) -> Rig:
@@ -57,22 +57,7 @@ def default_trajectory(rig: RigConfig, task: Task) -> NDArray[np.float64]:
 
 def load_tool_file(path: str | Path, rig: RigConfig) -> Wire | NDArray[np.uint8]:
     """A fixed tool for trajectory mode: a wire JSON, or a tool image PNG of the rig's size."""
-    path = Path(path)
-    if not path.is_file():
-        raise StudioError(f"tool file {path} does not exist; give a wire .json or a tool .png")
-    if path.suffix.lower() == ".json":
-        try:
-            wire = Wire.load(path)
-            wire.check_fits(rig)
-        except WireError as exc:
-            raise StudioError(f"tool file {path}: {exc}") from exc
-        return wire
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    size = rig.tool.image_size
-    if img is None:
-        raise StudioError(f"tool file {path} is not a readable image or wire .json")
-    if img.shape != (size, size):
-        raise StudioError(
-            f"tool image {path} is {img.shape[1]}×{img.shape[0]}; it must be {size}×{size}"
-        )
-    return (img > 127).astype(np.uint8)
+    try:
+        return wire_tool_file(path, rig)
+    except WireError as exc:
+        raise StudioError(f"tool file {exc}") from exc
