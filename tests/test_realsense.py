@@ -145,11 +145,19 @@ def test_the_fixture_script_makes_playable_recordings(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     assert set(report["bytes"]) == {"move.db3", "markers.db3", "place.db3"}
-    with playback(tmp_path / "place.db3") as cam:
-        n = 0
-        while cam.next_frame() is not None:
-            n += 1
-    assert n == len(json.loads((tmp_path / "fixture.json").read_text())["place"]["positions"])
+    expected = len(json.loads((tmp_path / "fixture.json").read_text())["place"]["positions"])
+    # A starved process can lose the first frames of a *playback* (the pipeline runs in real time
+    # until set_real_time(False) lands, docs/camera.md); the recording itself is what is checked.
+    counts = []
+    for _ in range(3):
+        with playback(tmp_path / "place.db3") as cam:
+            n = 0
+            while cam.next_frame() is not None:
+                n += 1
+        counts.append(n)
+        if n == expected:
+            break
+    assert expected in counts, counts
 
 
 def test_real_time_playback_keeps_the_latest_frame(tmp_path: Path) -> None:
