@@ -6,11 +6,14 @@ Kept out of conftest.py (shared by every area); `tests/test_fabricate*.py` impor
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.fabricate import BendPlan, BendRules
+from toolstudio.layout import Layout, layout_to_dict
+from toolstudio.results import OptimizeResult, TaskResult
 from toolstudio.wire import Wire
 
 RIG = DEFAULT_RIG
@@ -61,3 +64,35 @@ def check_rules(wire: Wire, plan: BendPlan) -> None:
     bent = turn > 1e-6
     radius = chord[bent] / (2 * np.sin(turn[bent] / 2))
     assert np.all(radius >= r.centre_radius * 0.97), radius.min()
+
+
+def write_result(
+    directory: Path,
+    start: list[float],
+    target: list[float],
+    theta_start: list[float],
+    theta_end: list[float],
+    image: np.ndarray,
+    mode: str = "both",
+    wire_file: str | None = None,
+) -> Path:
+    """A one-task result directory as `toolstudio optimize` writes it (result.json + tool.png)."""
+    layout = Layout.from_dict(
+        {"name": "t", "task": [{"name": "a", "start": start, "target": target}]}
+    )
+    task = TaskResult("a", start, target, theta_start, theta_end, 0.0, 0.0)
+    OptimizeResult(
+        mode=mode,
+        variant="toolstudio",
+        tool_image="tool.png",
+        tasks=[task],
+        layout=layout_to_dict(layout),
+        rig=DEFAULT_RIG.to_dict(),
+        model="test",
+        seed=0,
+        batch=1,
+        iters=0,
+        loss=0.0,
+        wire=wire_file,
+    ).save(directory, image)
+    return directory

@@ -8,12 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fabricate_fixtures import write_result
 
 from toolstudio.cli import main
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.execute import SUCCESS_CHAMFER, execute_result
-from toolstudio.layout import Layout, layout_to_dict
-from toolstudio.results import OptimizeResult, TaskResult
 from toolstudio.wire import Wire, rasterize
 
 RIG = DEFAULT_RIG
@@ -33,25 +32,11 @@ def push_result(directory: Path, theta_start: float, wire_file: str | None = Non
     # Geometry: the rod meets the object and carries it to the rod's final angle, the object's
     # centre one contact distance ahead of the rod's line.
     target = polar(RHO, math.radians(-20.0) - math.asin(CONTACT / RHO))
-    layout = Layout.from_dict(
-        {"name": "push", "task": [{"name": "a", "start": start, "target": target}]}
+    rod = rasterize(Wire(np.array([[0.0, 0.0], [0.0, WIRE_LENGTH]])), RIG)
+    theta_end = [math.radians(-20.0), 0.0]
+    return write_result(
+        directory, start, target, [theta_start, 0.0], theta_end, rod, "trajectory", wire_file
     )
-    task = TaskResult("a", start, target, [theta_start, 0.0], [math.radians(-20.0), 0.0], 0.0, 0.0)
-    OptimizeResult(
-        mode="trajectory",
-        variant="toolstudio",
-        tool_image="tool.png",
-        tasks=[task],
-        layout=layout_to_dict(layout),
-        rig=RIG.to_dict(),
-        model="test",
-        seed=0,
-        batch=1,
-        iters=0,
-        loss=0.0,
-        wire=wire_file,
-    ).save(directory, rasterize(Wire(np.array([[0.0, 0.0], [0.0, WIRE_LENGTH]])), RIG))
-    return directory
 
 
 def test_a_straight_wire_sweeps_the_object_to_where_geometry_puts_it(tmp_path: Path) -> None:

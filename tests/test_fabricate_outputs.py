@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import shapely
 import trimesh
-from fabricate_fixtures import KNOWN, RIG, RULES
+from fabricate_fixtures import KNOWN, RIG, RULES, write_result
 from lxml import etree
 from shapely.geometry import LineString, Point
 
@@ -20,8 +20,6 @@ from toolstudio.fabricate import OUTPUTS, BendPlan, FabricationError
 from toolstudio.fabricate.bend_table import bend_steps, write_bend_table
 from toolstudio.fabricate.guide_mesh import GuideConfig, build_guide
 from toolstudio.fabricate.template_svg import SCALE_BAR_MM, template_svg
-from toolstudio.layout import Layout, layout_to_dict
-from toolstudio.results import OptimizeResult, TaskResult
 from toolstudio.wire import Wire, rasterize
 
 
@@ -163,25 +161,8 @@ def test_bend_table_runs_from_the_mount_with_signed_angles(tmp_path: Path) -> No
 
 
 def make_result(directory: Path, image: np.ndarray, wire_file: str | None = None) -> Path:
-    layout = Layout.from_dict(
-        {"name": "t", "task": [{"name": "a", "start": [0.1, 0.35], "target": [0.0, 0.35]}]}
-    )
-    task = TaskResult("a", [0.1, 0.35], [0.0, 0.35], [0.5, 0.0], [-0.3, 0.0], 0.0, 0.0)
-    OptimizeResult(
-        mode="both",
-        variant="toolstudio",
-        tool_image="tool.png",
-        tasks=[task],
-        layout=layout_to_dict(layout),
-        rig=RIG.to_dict(),
-        model="test",
-        seed=0,
-        batch=1,
-        iters=0,
-        loss=0.0,
-        wire=wire_file,
-    ).save(directory, image)
-    return directory
+    start, target = [0.1, 0.35], [0.0, 0.35]
+    return write_result(directory, start, target, [0.5, 0.0], [-0.3, 0.0], image, "both", wire_file)
 
 
 def test_fabricate_command_writes_every_output(tmp_path: Path, capsys) -> None:
