@@ -3,8 +3,13 @@
 Prints JSON: wall time including crash-safe writing (every kept move flushed, fsync at least
 every second and at the end), moves/s, samples/s, and the same for `--scale` × the paper's size
 on 2 workers; then reading: open time, random-batch `get` throughput and peak RSS after reading
-every sample of the largest file (it is memory-mapped, not loaded). The machine's load average is printed too: on a shared 2-core machine the numbers
-are only comparable between runs at similar load.
+every sample of the largest file (it is memory-mapped, not loaded). The machine's load average
+is printed too: on a shared 2-core machine the wall times are only comparable between runs at
+similar load; `cpu_ms_per_move` (parent + workers) much less depends on it.
+
+Goal on a 2-core machine (issue 2): the paper size in ≤ 3 s and 10× in ≤ 30 s wall on 2 workers.
+Workers are forked (spawning them costs ≈0.5 s of imports each); the dataset is bit-identical
+to what earlier versions collected for the same seed (`content_hash`).
 
     python benchmarks/collect.py            # 48 tools on 1 and 2 workers, then 10× on 2
     python benchmarks/collect.py --scale 0  # skip the 10× run

@@ -1,13 +1,15 @@
 """Speed of the optimisation phase: a whole run (incl. Algorithm 2) per mode and batch; JSON out.
 
     python benchmarks/optimize.py [--batches 10,100,1000] [--modes both,tool,trajectory]
-                                  [--iters 50] [--precision auto,fp32] [--threads 2]
+                                  [--iters 50] [--precision auto,bf16] [--threads 2]
                                   [--model PATH] [--toolstudio]
 
 Goals on the 2-core CPU machine (issue 3): B = 10 in ≤ 0.3 s, B = 1000 in ≤ 8 s (50 iterations).
 Also prints training samples/s (forward + backward + Adam step, batch 100) for reference, and,
 with --toolstudio, the default variant's wall time at its default settings. The weights do not
-change the cost, so without a checkpoint a randomly initialised Tool-Net is timed.
+change the cost, so without a checkpoint a randomly initialised Tool-Net is timed. Each run
+reports wall and CPU seconds (all threads) and the 1-minute load average: on a shared machine
+the wall time depends on the other jobs, the CPU time much less.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import sys
 import time
 
@@ -40,6 +43,11 @@ def _model(path: str | None) -> ToolNet:
     return ToolNet().eval()
 
 
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def train_samples_per_s(model: ToolNet, batch: int = 100, steps: int = 10) -> float:
     m = ToolNet(model.cfg).train()
     opt = torch.optim.Adam(m.parameters(), 1e-3)
@@ -59,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batches", default="10,100,1000")
     ap.add_argument("--modes", default="both,tool,trajectory")
     ap.add_argument("--iters", type=int, default=50)
-    ap.add_argument("--precision", default="auto,fp32")
+    ap.add_argument("--precision", default="auto")  # auto = fp32; "auto,bf16" adds bf16
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--model")
     ap.add_argument("--toolstudio", action="store_true")
@@ -95,9 +103,10 @@ def main(argv: list[str] | None = None) -> int:
                     init_tools=pool,
                     **kw,
                 )
-                t0 = time.perf_counter()
+                c0, t0 = _cpu_s(), time.perf_counter()
                 sol = optimize(model, problem, cfg, init_tools=pool, **kw)
                 wall = time.perf_counter() - t0
+                cpu = _cpu_s() - c0
                 runs.append(
                     {
                         "variant": "paper",
@@ -107,7 +116,9 @@ def main(argv: list[str] | None = None) -> int:
                         "precision": precision,
                         "bf16": cfg.use_bf16(b),
                         "wall_s": round(wall, 3),
+                        "cpu_s": round(cpu, 3),  # all threads: robust to other jobs' load
                         "per_iter_ms": round(1000 * wall / max(args.iters, 1), 2),
+                        "load_1min": round(os.getloadavg()[0], 2),
                         "loss": sol.loss,
                     }
                 )

@@ -362,3 +362,30 @@ def test_distance_transform_does_not_depend_on_memory_alignment() -> None:
         view[:] = img
         outs.add(distance_to_white(view).tobytes())
     assert len(outs) == 1
+
+
+def test_chamfer_pairs_reuses_known_distance_transforms() -> None:
+    rng = np.random.default_rng(3)
+    imgs = (rng.random((5, 64, 64)) > 0.99).astype(np.uint8)
+    pairs = np.array([[0, 1], [2, 3], [1, 4]])
+    known: dict = {}
+    first = chamfer_pairs(imgs[:2], np.array([[0, 1]]), known)
+    assert len(known) == 2
+    assert first[0] == chamfer(imgs[0], imgs[1])
+    assert chamfer_pairs(imgs, pairs, known).tolist() == [
+        chamfer(imgs[i], imgs[j]) for i, j in pairs
+    ]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork start method")
+def test_a_plain_collector_process_forks_its_workers() -> None:
+    """numpy's and OpenCV's idle OpenBLAS pools stop at fork: they must not force spawn (≈0.5 s)."""
+    code = (
+        "import cv2, numpy\n"
+        "from toolstudio.data.session import collect_dataset\n"
+        "from toolstudio.data.workers import _context\n"
+        "cv2.setNumThreads(1)\n"
+        "print(_context().get_start_method())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "fork"

@@ -24,9 +24,17 @@ from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout, reexec
 from toolstudio.evaluate.random_search import run_random_search
 from toolstudio.evaluate.reproduce import ReproduceConfig, reproduce
 from toolstudio.evaluate.sim_objective import do_nothing_chamfer
+from toolstudio.evaluate.task_suite import (
+    SuiteConfig,
+    build_suite,
+    classify,
+    load_suite,
+    save_suite,
+)
 from toolstudio.layout import Layout
 from toolstudio.model import ToolNet
 from toolstudio.optimize.chain import fits
+from toolstudio.optimize.reach import check_task
 from toolstudio.wire import Wire
 
 LATERAL = """name = "tiny"
@@ -44,7 +52,7 @@ MULTI = {
     ],
 }
 TINY = EvaluateConfig(
-    random_tools=2, trials=2, batch=4, iters=3, verify=1, oracle_budget=12, seed=3
+    random_tools=2, trials=2, batch=4, iters=3, verify=1, rounds=2, oracle_budget=12, seed=3
 )
 
 
@@ -68,6 +76,7 @@ def single(tmp_path_factory, checkpoint) -> Path:
     out = d / "eval"
     argv = ["evaluate", str(layout), "--model", str(checkpoint), "--random-tools", "2"]
     argv += ["--trials", "2", "--seed", "3", "--variant", "both", "--batch", "4", "--iters", "3"]
+    argv += ["--rounds", "1"]
     argv += ["--verify", "1", "--oracle-budget", "12", "--device", "cpu", "--out", str(out)]
     assert main(argv) == 0
     return out
@@ -227,3 +236,23 @@ def test_reproduce_writes_one_report(tmp_path, model) -> None:
     cross = json.loads((tmp_path / "evaluate" / "reversed-pushes" / "evaluate.json").read_text())
     assert cross["cross"]["toolstudio"]["tools"] == ["a", "b", "all"]
     assert (tmp_path / "predict.png").exists() and (tmp_path / "optimize.png").exists()
+
+
+def test_a_task_suite_is_seeded_classified_and_saved(tmp_path) -> None:
+    cfg = SuiteConfig(
+        shape=1, push=1, seed=5, random_wires=4, trajectories=2, oracle_budget=8, achievable=0.0
+    )
+    tasks = build_suite(DEFAULT_RIG, cfg)
+    assert sorted(t.kind for t in tasks) == ["push", "shape"]
+    for t in tasks:
+        assert check_task(DEFAULT_RIG, t.task).reachable
+        if t.kind == "shape":
+            assert t.p_tool <= cfg.shape_p_tool
+        else:
+            assert t.p_tool >= cfg.push_p_tool and t.p_pair > 0
+    assert build_suite(DEFAULT_RIG, cfg) == tasks  # seeded: the same suite every time
+    save_suite(tasks, cfg, tmp_path / "suite.json")
+    assert load_suite(tmp_path / "suite.json") == tasks
+    # a task no search achieves is dropped: it would test nothing about the optimiser
+    strict = replace(cfg, achievable=1.01)
+    assert classify(DEFAULT_RIG, tasks[0].task, strict, np.random.default_rng(0), "x") is None

@@ -127,3 +127,19 @@ def test_tool_files_are_read_or_refused_with_the_reason(tmp_path) -> None:
     cv2.imwrite(str(tmp_path / "black.png"), np.zeros((64, 64), np.uint8))
     with pytest.raises(WireError, match="all black"):
         load_tool_file(tmp_path / "black.png", DEFAULT_RIG)
+
+
+def test_spline_tools_are_scipys_bspline_bit_for_bit() -> None:
+    """Spline tools are evaluated without SciPy (its import costs every collection worker ≈0.4 s)."""
+    from scipy.interpolate import BSpline
+
+    from toolstudio.wire import _bspline
+
+    rng = np.random.default_rng(0)
+    x = np.linspace(0, 1, 200)
+    for _ in range(300):
+        k, degree = int(rng.integers(4, 8)), int(rng.integers(1, 4))
+        ctrl = rng.uniform(-0.1, 0.2, (k, 2))
+        inner = np.sort(rng.uniform(0, 1, k - degree - 1))
+        knots = np.concatenate([np.zeros(degree + 1), inner, np.ones(degree + 1)])
+        assert np.array_equal(_bspline(knots, ctrl, degree, x), BSpline(knots, ctrl, degree)(x))

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from toolnet_fixtures import untrained_toolnet
+from toolnet_fixtures import ONE, TWO, untrained_toolnet
 
 from toolstudio.checkpoint import save_checkpoint, shipped_model_path
 from toolstudio.cli import main
@@ -35,14 +35,6 @@ from toolstudio.results import OptimizeResult
 from toolstudio.wire import Wire, rasterize
 
 LAYOUTS = Path(__file__).resolve().parents[1] / "layouts"
-ONE = {"name": "one", "task": [{"name": "a", "start": [-0.08, 0.38], "target": [0.08, 0.38]}]}
-TWO = {
-    "name": "two",
-    "task": [
-        {"name": "a", "start": [-0.07, 0.40], "target": [0.07, 0.40]},
-        {"name": "b", "start": [0.07, 0.40], "target": [-0.07, 0.40]},
-    ],
-}
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +181,9 @@ def test_toolstudio_candidates_are_wires_and_the_answer_starts_clear(model, two)
     sol = optimize(model, two, cfg, callback=keep)
     assert sol.wire is not None
     np.testing.assert_array_equal(sol.tool, rasterize(sol.wire, DEFAULT_RIG))
-    assert sol.stats["executions"] == 2 * 2 * 2  # verify × tasks × trials
+    rounds = len(sol.stats["loop"]["rounds"])  # the closed loop ran 1 to `rounds` rounds
+    assert 1 <= rounds <= cfg.rounds
+    assert sol.stats["executions"] == rounds * 2 * 2 * 2  # rounds × verify × tasks × trials
     for s in keep.states:
         assert s.tools.shape == (8, 64, 64) and s.u.shape == (8, 2, 4)
     results = judge(two, sol)
@@ -251,7 +245,12 @@ def test_cli_writes_a_well_formed_result(tmp_path, checkpoint, capsys) -> None:
 def test_cli_toolstudio_writes_the_wire_and_refuses_bad_input(tmp_path, checkpoint) -> None:
     out = tmp_path / "ts"
     args = ["optimize", str(LAYOUTS / "push-lateral.toml"), "--batch", "4", "--iters", "2"]
-    assert main([*args, "--verify", "1", "--model", str(checkpoint), "--out", str(out)]) == 0
+    assert (
+        main(
+            [*args, "--verify", "1", "--rounds", "2", "--model", str(checkpoint), "--out", str(out)]
+        )
+        == 0
+    )
     res = OptimizeResult.load(out)
     assert res.variant == "toolstudio" and res.wire == "wire.json"
     wire = Wire.load(out / "wire.json")

@@ -129,3 +129,62 @@ def test_joint_commands_outside_the_limits_are_refused() -> None:
     with pytest.raises(JointLimitError):
         rig.arm.move([np.nan, 0.0])
     np.testing.assert_array_equal(rig.arm.angles(), [0.0, 0.0])
+
+
+def test_direct_chipmunk_calls_equal_pymunks_public_api() -> None:
+    """The stepping loop calls chipmunk directly; pymunk's setters and Space.step give the same."""
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        theta_end = rng.uniform(-0.7, 0.7, 2)
+        xy = rng.uniform([-0.1, 0.25], [0.1, 0.45])
+        fast, public = _recorded_move(True, theta_end, xy), _recorded_move(False, theta_end, xy)
+        assert np.array_equal(fast[0], public[0]) and fast[1] == public[1]
+
+
+def _recorded_move(
+    fast: bool, theta_end: np.ndarray, xy: np.ndarray
+) -> tuple[np.ndarray, list[str]]:
+    rig = pushing_rig()
+    rig.world._fast = fast
+    rig.place_object(xy)
+    frames: list[np.ndarray] = []
+    rig.arm.move(theta_end, lambda _theta: frames.append(rig.object_position()))
+    return np.array(frames), rig.take_events()
+
+
+def test_culled_arm_and_wire_draw_the_same_patch_pixels() -> None:
+    """Segments out of a patch's reach are left out of the drawing; the patch does not change."""
+    import cv2
+
+    from toolstudio.geometry import tool_to_world
+    from toolstudio.rig.sim import ARM_RGB, WIRE_RGB, _runs_near
+    from toolstudio.wire import random_wire
+
+    rng = np.random.default_rng(5)
+    rig = SimRig(DEFAULT_RIG)
+    cam = rig.camera
+    partial = 0
+    for i in range(200):
+        if i % 20 == 0:
+            rig.attach_tool(random_wire(rng, DEFAULT_RIG))
+        theta = rng.uniform(-0.78, 0.78, (1, 2))
+        wire = rig.world.wire
+        assert wire is not None
+        near = tool_to_world(DEFAULT_RIG, theta[0], wire.points)[rng.integers(len(wire.points))]
+        u, v = (cam._to_px(near + rng.normal(0, 0.02, 2)) // 16).tolist()
+        w, h = rng.integers(20, 90, 2).tolist()
+        u0, v0 = max(0, u - w // 2), max(0, v - h // 2)
+        off = np.array([[[u0 * 16, v0 * 16]]], np.int32)
+        size = np.array([[w * 16, h * 16]])
+        arm, wire_px = cam.poses_px(theta)
+        assert wire_px is not None
+        for pts, colour, px in ((arm, ARM_RGB, cam._link_px), (wire_px, WIRE_RGB, cam._wire_px)):
+            full = cam._blank[v0 : v0 + h, u0 : u0 + w].copy()
+            culled = full.copy()
+            cv2.polylines(full, [pts[0] - off[0]], False, colour, px, cv2.LINE_AA, 4)
+            runs = _runs_near(pts - off, size, px)[0]
+            if runs:
+                cv2.polylines(culled, runs, False, colour, px, cv2.LINE_AA, 4)
+            partial += 0 < sum(len(r) for r in runs) < len(pts[0])
+            assert np.array_equal(full, culled)
+    assert partial > 20  # runs that leave segments out were drawn, not only all or nothing

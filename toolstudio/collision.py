@@ -19,28 +19,46 @@ from toolstudio.wire import Wire
 def capsules(rig: RigConfig, wire: Wire | None, theta: ArrayLike) -> NDArray[np.float64]:
     """(K, 5) rows of (ax, ay, bx, by, radius): each link, then each wire segment, at pose θ."""
     joints = joint_positions(rig, theta)
-    rows = [(*joints[i], *joints[i + 1], rig.arm.link_radius) for i in range(rig.arm.n_joints)]
-    if wire is not None:
-        pts = tool_to_world(rig, theta, wire.points)
-        r = rig.tool.wire_diameter / 2
-        rows += [(*pts[i], *pts[i + 1], r) for i in range(len(pts) - 1)]
-    return np.asarray(rows, dtype=float)
+    n = rig.arm.n_joints
+    pts = None if wire is None else tool_to_world(rig, theta, wire.points)
+    caps = np.empty((n + (0 if pts is None else len(pts) - 1), 5))
+    caps[:n, 0:2], caps[:n, 2:4], caps[:n, 4] = joints[:-1], joints[1:], rig.arm.link_radius
+    if pts is not None:
+        caps[n:, 0:2], caps[n:, 2:4], caps[n:, 4] = pts[:-1], pts[1:], rig.tool.wire_diameter / 2
+    return caps
 
 
 def point_segment_distance(p: NDArray, a: NDArray, b: NDArray) -> NDArray[np.float64]:
-    """Distance of points p (..., 2) to segments a–b (..., 2), broadcasting."""
-    ab = b - a
-    denom = np.maximum(np.sum(ab * ab, axis=-1), 1e-18)
-    t = np.clip(np.sum((p - a) * ab, axis=-1) / denom, 0.0, 1.0)
-    closest = a + t[..., None] * ab
-    return np.linalg.norm(p - closest, axis=-1)
+    """Distance of points p (..., 2) to segments a–b (..., 2), broadcasting.
+
+    Written per coordinate (x·x + y·y is what the sums over the last axis and `np.linalg.norm`
+    compute, in the same order): this runs for every placement and swept-clearance check.
+    """
+    p = np.asarray(p, dtype=float)
+    ax, ay, bx, by = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
+    abx, aby = bx - ax, by - ay
+    px, py = p[..., 0], p[..., 1]
+    denom = np.maximum(abx * abx + aby * aby, 1e-18)
+    t = np.clip(((px - ax) * abx + (py - ay) * aby) / denom, 0.0, 1.0)
+    dx, dy = px - (ax + t * abx), py - (ay + t * aby)
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def clearance(rig: RigConfig, wire: Wire | None, theta: ArrayLike, xy: ArrayLike) -> float:
-    """Gap [m] between the object at `xy` and the arm + wire at θ (negative = overlap)."""
-    caps = capsules(rig, wire, theta)
-    d = point_segment_distance(np.asarray(xy, dtype=float), caps[:, 0:2], caps[:, 2:4])
-    return float(np.min(d - caps[:, 4]) - rig.object.radius)
+    """Gap [m] between the object at `xy` and the arm + wire at θ (negative = overlap).
+
+    The minimum over the capsules of (distance − radius), taken per kind of capsule: the same
+    number as over `capsules` (subtracting a constant keeps the order), without building them.
+    """
+    p = np.asarray(xy, dtype=float)
+    joints = joint_positions(rig, theta)
+    d = point_segment_distance(p, joints[:-1], joints[1:])
+    gap = float(np.min(d)) - rig.arm.link_radius
+    if wire is not None:
+        pts = tool_to_world(rig, theta, wire.points)
+        dw = point_segment_distance(p, pts[:-1], pts[1:])
+        gap = min(gap, float(np.min(dw)) - rig.tool.wire_diameter / 2)
+    return gap - rig.object.radius
 
 
 def overlaps(

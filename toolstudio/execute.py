@@ -8,6 +8,7 @@ perturbations (object start pose, friction), because one lucky execution proves 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from numpy.typing import ArrayLike
 from toolstudio.config import RigConfig
 from toolstudio.imaging import chamfer
 from toolstudio.layout import Task
-from toolstudio.rig.base import JointLimitError, Rig, check_limits
+from toolstudio.rig.base import JointLimitError, MoveRecord, Rig, check_limits
 from toolstudio.rig.sim import SimRig, render_object_image
 from toolstudio.wire import Wire, rasterize
 
@@ -79,8 +80,13 @@ def execute_task(
     seed: int = 0,
     perturbation: Perturbation | None = None,
     rig: Rig | None = None,
+    on_move: Callable[[MoveRecord], None] | None = None,
 ) -> TaskExecution:
     """Run one task `trials` times; trial k uses seed (seed, k), so results are reproducible.
+
+    `on_move` receives every feasible trial's move with θ and s at each frame: an execution is
+    a data point like a collected move, which is how the closed loop (`optimize/closed_loop.py`)
+    learns from what its candidates really did.
 
     On a physical rig (`rig` not a SimRig) the arm moves to θ_start instead of jumping there, the
     object is placed at the perturbed start by whoever places objects, and friction cannot be
@@ -97,11 +103,11 @@ def execute_task(
         a = rng.uniform(0, 2 * np.pi)
         start = np.asarray(task.start) + r * np.array([np.cos(a), np.sin(a)])
         mu = 1.0 + rng.uniform(-perturbation.friction, perturbation.friction)
-        out.append(_trial(rig, theta_start, theta_end, start, mu, target))
+        out.append(_trial(rig, theta_start, theta_end, start, mu, target, on_move))
     return TaskExecution(task.name, out)
 
 
-def _trial(rig: Rig, theta_start, theta_end, start, mu_scale, target) -> Trial:
+def _trial(rig: Rig, theta_start, theta_end, start, mu_scale, target, on_move=None) -> Trial:
     rig.remove_object()  # type: ignore[attr-defined]
     if isinstance(rig, SimRig):
         rig.teleport(theta_start)  # no object on the table yet: nothing to sweep
@@ -116,7 +122,10 @@ def _trial(rig: Rig, theta_start, theta_end, start, mu_scale, target) -> Trial:
         s = rig.task_image()
         rig.take_events()
         return Trial(list(map(float, start)), chamfer(s, target), True, ["overlap"])
-    events = rig.move(theta_end).events
+    record = rig.move(theta_end, record=on_move is not None)
+    events = record.events
+    if on_move is not None:
+        on_move(record)
     final = rig.object_position()
     s = rig.task_image()
     final_xy = [float("nan")] * 2 if final is None else list(map(float, final))

@@ -30,11 +30,21 @@ def link_directions(theta: ArrayLike) -> FloatArray:
 
 
 def joint_positions(rig: RigConfig, theta: ArrayLike) -> FloatArray:
-    """Base, each joint and the tip (..., n + 1, 2) for joint angles θ (..., n)."""
-    d = link_directions(theta) * np.asarray(rig.arm.link_lengths)[:, None]
-    pts = np.cumsum(d, axis=-2) + np.asarray(rig.arm.base)
-    base = np.broadcast_to(np.asarray(rig.arm.base, dtype=float), pts[..., :1, :].shape)
-    return np.concatenate([base, pts], axis=-2)
+    """Base, each joint and the tip (..., n + 1, 2) for joint angles θ (..., n).
+
+    The sums of `link_directions` × link lengths, written per coordinate: the same arithmetic
+    (so the same bits) with fewer numpy calls, since the simulator and the placement checks call
+    this thousands of times per second.
+    """
+    theta = np.asarray(theta, dtype=float)
+    phi = np.cumsum(theta, axis=-1)
+    lengths = np.asarray(rig.arm.link_lengths, dtype=float)
+    bx, by = (float(v) for v in rig.arm.base)
+    out = np.empty((*theta.shape[:-1], theta.shape[-1] + 1, 2))
+    out[..., 0, 0], out[..., 0, 1] = bx, by
+    out[..., 1:, 0] = np.cumsum(-np.sin(phi) * lengths, axis=-1) + bx
+    out[..., 1:, 1] = np.cumsum(np.cos(phi) * lengths, axis=-1) + by
+    return out
 
 
 def tip_pose(rig: RigConfig, theta: ArrayLike) -> tuple[FloatArray, float | FloatArray]:

@@ -13,6 +13,8 @@ stay finite and grow with how much is missing.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -46,7 +48,7 @@ def distance_to_white(s: NDArray) -> NDArray[np.float32]:
 
 def _aligned(shape: tuple[int, ...], dtype: type, alignment: int = 64) -> NDArray:
     item = np.dtype(dtype).itemsize
-    n = int(np.prod(shape))
+    n = math.prod(shape)  # not np.prod: this runs for every distance transform
     raw = np.empty(n * item + alignment, dtype=np.uint8)
     start = -raw.ctypes.data % alignment
     return raw[start : start + n * item].view(dtype).reshape(shape)
@@ -76,17 +78,58 @@ def chamfer_batch(s1: NDArray, s2: NDArray) -> NDArray[np.float64]:
     return out.reshape(a.shape[:-2])
 
 
-def chamfer_pairs(images: NDArray, pairs: NDArray) -> NDArray[np.float64]:
+def chamfer_pairs(
+    images: NDArray, pairs: NDArray, known: dict[bytes, NDArray[np.float32]] | None = None
+) -> NDArray[np.float64]:
     """`chamfer(images[i], images[j])` for every row (i, j) of `pairs`, bit-identical to it.
 
     Collection scores 1 + C_seq frame pairs of every kept move, and most frames repeat (the
     object rests before and after contact): each distinct image gets one distance transform, and
-    identical images are 0 apart without any.
+    identical images are 0 apart without any. Each sum Σ s_a·DT(s_b) is then taken over the
+    white pixels of s_a only (a few dozen, not H·W); the sums are exact in float64 (each term
+    is a float32 ≥ 2⁻²⁴ below the image diagonal, and the total stays below 2²⁹), so the order
+    of summation cannot change a bit of `chamfer`'s result. (No matrix product: BLAS threads
+    that spin after each call cost more CPU than the sums.)
+
+    `known` (optional) keeps the distance transforms by image content across calls: collection
+    scores s_start against s_end first, then all pairs of the kept move.
     """
     imgs = np.asarray(images) > 0
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     ids: dict[bytes, int] = {}
-    uid = np.array([ids.setdefault(im.tobytes(), len(ids)) for im in imgs], dtype=np.int64)
+    keys = [im.tobytes() for im in imgs]
+    uid = np.array([ids.setdefault(k, len(ids)) for k in keys], dtype=np.int64)
+    out = np.zeros(len(pairs), dtype=np.float64)
+    differ = np.flatnonzero(uid[pairs[:, 0]] != uid[pairs[:, 1]])
+    if differ.size == 0:
+        return out
+    h, w = imgs.shape[-2:]
+    if h * w * float(np.hypot(h, w)) >= 2.0**29:  # too large for the exactness argument
+        return _chamfer_pairs_loop(imgs, pairs, uid, differ, out)
+    used = np.unique(uid[pairs[differ]]).tolist()  # distinct images that take part
+    first = [int(np.argmax(uid == u)) for u in used]
+    slot = {u: k for k, u in enumerate(used)}
+    known = {} if known is None else known
+    for i in first:
+        if keys[i] not in known:
+            known[keys[i]] = distance_to_white(imgs[i])
+    dts = np.stack([known[keys[i]].ravel() for i in first])
+    sums = np.empty((len(used), len(used)))  # sums[a, b] = Σ s_a · DT(s_b)
+    for a, i in enumerate(first):
+        sums[a] = dts[:, np.flatnonzero(imgs[i])].sum(axis=1, dtype=np.float64)
+    for n in differ.tolist():
+        a, b = slot[int(uid[pairs[n, 0]])], slot[int(uid[pairs[n, 1]])]
+        out[n] = float(sums[a, b] + sums[b, a])
+    return out
+
+
+def _chamfer_pairs_loop(
+    imgs: NDArray[np.bool_],
+    pairs: NDArray[np.int64],
+    uid: NDArray[np.int64],
+    differ: NDArray[np.int64],
+    out: NDArray[np.float64],
+) -> NDArray[np.float64]:
     dts: dict[int, NDArray[np.float32]] = {}
 
     def dt(k: int) -> NDArray[np.float32]:
@@ -94,8 +137,7 @@ def chamfer_pairs(images: NDArray, pairs: NDArray) -> NDArray[np.float64]:
             dts[uid[k]] = distance_to_white(imgs[k])
         return dts[uid[k]]
 
-    out = np.zeros(len(pairs), dtype=np.float64)
-    for n in np.flatnonzero(uid[pairs[:, 0]] != uid[pairs[:, 1]]):
+    for n in differ:
         i, j = pairs[n]
         out[n] = float(
             (imgs[i] * dt(j)).sum(dtype=np.float64) + (imgs[j] * dt(i)).sum(dtype=np.float64)
@@ -182,14 +224,34 @@ def crop(
     With `window`, only those pixels of the crop are computed (the same values as in the full
     crop, which only its offset changes).
     """
-    m = crop_transform(camera_from_world, region)
+    m = _crop_matrix(np.asarray(camera_from_world, dtype=np.float64).tobytes(), region, window)
     if window is None:
         shape = (region.size, region.size)
     else:
         r0, c0, r1, c1 = window
-        m = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]]) @ m
         shape = (c1 - c0, r1 - r0)
     return cv2.warpPerspective(frame_rgb, m, shape, flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+
+
+@functools.lru_cache(maxsize=4096)
+def _crop_matrix(
+    camera_from_world: bytes, region: ImageFrame, window: Window | None
+) -> NDArray[np.float64]:
+    """`crop`'s warp matrix, remembered: a camera's homography is fixed, and the simulator's
+    object windows repeat, so the 3×3 inverse is not recomputed for every frame."""
+    m = crop_transform(np.frombuffer(camera_from_world, dtype=np.float64).reshape(3, 3), region)
+    if window is not None:
+        r0, c0, _, _ = window
+        m = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]]) @ m
+    m.flags.writeable = False
+    return m
+
+
+@functools.lru_cache(maxsize=16)
+def _ellipse(kernel: int) -> NDArray[np.uint8]:
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
+    k.flags.writeable = False
+    return k
 
 
 def crop_footprint(camera_from_crop: NDArray, window: Window, margin: int = 3) -> Window:
@@ -213,7 +275,7 @@ def clean_and_resize(
     INTER_AREA averages, then a coverage threshold decides: thin wires survive where
     nearest-neighbour resizing would drop them. `size` may be (width, height) for a window.
     """
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
+    k = _ellipse(kernel)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
     dsize = (size, size) if isinstance(size, int) else size

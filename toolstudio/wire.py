@@ -180,8 +180,6 @@ def _family_points(family: str, rng: np.random.Generator, length: float, rig: Ri
         ]
         return _turtle(lengths, turns, heading)
     if family == "spline":
-        from scipy.interpolate import BSpline  # 0.7 s to import: only when a spline is drawn
-
         k = int(rng.integers(4, 7))
         ctrl = np.zeros((k, 2))
         ctrl[1:, 0] = rng.uniform(tc.x_range[0], tc.x_range[1], k - 1) * 0.6
@@ -190,11 +188,41 @@ def _family_points(family: str, rng: np.random.Generator, length: float, rig: Ri
         knots = np.concatenate(
             [np.zeros(degree), np.linspace(0, 1, k - degree + 1), np.ones(degree)]
         )
-        curve = BSpline(knots, ctrl, degree)(np.linspace(0, 1, 200))
+        curve = _bspline(knots, ctrl, degree, np.linspace(0, 1, 200))
         curve -= curve[0]
         seglen = np.linalg.norm(np.diff(curve, axis=0), axis=1).sum()
         return curve * (length / max(seglen, 1e-9))
     raise WireError(f"unknown tool family {family!r}; known: {', '.join(FAMILY_MIX)}")
+
+
+def _bspline(
+    knots: NDArray[np.float64], ctrl: NDArray[np.float64], degree: int, x: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """`scipy.interpolate.BSpline(knots, ctrl, degree)(x)`, bit for bit, for x within the knots.
+
+    The same de Boor recursion and summation order as SciPy's C++ evaluator, vectorised over x:
+    importing scipy.interpolate costs ≈0.4 s of CPU in every collection worker (a tenth of a
+    paper-sized collection). tests/test_geometry_and_wires.py compares the two.
+    """
+    t, c, k = np.asarray(knots, dtype=float), np.asarray(ctrl, dtype=float), degree
+    x = np.asarray(x, dtype=float)
+    ell = np.clip(np.searchsorted(t, x, side="right") - 1, k, len(t) - k - 2)  # t[ℓ] ≤ x < t[ℓ+1]
+    h = np.zeros((len(x), k + 1))
+    h[:, 0] = 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for j in range(1, k + 1):
+            hh = h[:, :j].copy()
+            h[:, 0] = 0.0
+            for m in range(1, j + 1):
+                xb, xa = t[ell + m], t[ell + m - j]
+                same = xb == xa
+                w = hh[:, m - 1] / (xb - xa)
+                h[:, m - 1] = np.where(same, h[:, m - 1], h[:, m - 1] + w * (xb - x))
+                h[:, m] = np.where(same, 0.0, w * (x - xa))
+    out = np.zeros((len(x), c.shape[1]))
+    for a in range(k + 1):
+        out += c[ell - k + a] * h[:, a : a + 1]
+    return out
 
 
 def random_wire(

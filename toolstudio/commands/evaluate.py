@@ -34,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=None, help="optimiser batch (variant default)")
     p.add_argument("--iters", type=int, default=paper.C_iter)
     p.add_argument("--verify", type=int, default=None, help="toolstudio's simulator check (12)")
+    p.add_argument("--rounds", type=int, default=None, help="toolstudio's closed-loop rounds (3)")
     p.add_argument(
         "--oracle-budget",
         type=int,
@@ -72,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--batch must be at least 1, got {args.batch}")
     if args.verify is not None and args.verify < 0:
         raise UserError("--verify must be ≥ 0")
+    if args.rounds is not None and args.rounds < 1:
+        raise UserError("--rounds must be ≥ 1 (1: no closed loop)")
     try:
         config = EvaluateConfig(
             random_tools=args.random_tools,
@@ -81,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
             batch=args.batch,
             iters=args.iters,
             verify=args.verify,
+            rounds=args.rounds,
             oracle_budget=DEFAULT_BUDGET if args.oracle_budget is None else args.oracle_budget,
             device=_device(args.device),
         )

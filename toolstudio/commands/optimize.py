@@ -46,6 +46,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="toolstudio: best candidates executed once in the simulator to pick the answer "
         "(default 12; 0 trusts the model alone)",
     )
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        help="toolstudio: closed-loop rounds; when the simulator check fails, fine-tune on what "
+        "the checked candidates did and optimise again (default 3; 1: off)",
+    )
     p.add_argument("--rrd", help="also record the run to this Rerun .rrd file")
     p.add_argument("--out", required=True, help="result directory")
 
@@ -135,6 +142,10 @@ def run(args: argparse.Namespace) -> int:
         if args.verify < 0:
             raise UserError("--verify must be ≥ 0")
         extra["verify"] = args.verify
+    if args.rounds is not None:
+        if args.rounds < 1:
+            raise UserError("--rounds must be ≥ 1 (1: no closed loop)")
+        extra["rounds"] = args.rounds
     device = _device(args.device)
     try:
         config = OptimizeConfig(
@@ -192,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
             trajectory=trajectory,
             init_tools=init_tools,
             callback=recorder,
+            log=lambda line: print(f"  closed loop {line}", file=sys.stderr),
         )
     except (OptimizeError, ValueError) as exc:
         if recorder is not None:
@@ -209,6 +221,12 @@ def run(args: argparse.Namespace) -> int:
         f"(iteration {solution.iteration}, candidate {solution.index}, "
         f"{solution.stats.get('wall_s', 0):.1f} s)"
     )
+    loop = solution.stats.get("loop")
+    if loop and len(loop["rounds"]) > 1:
+        print(
+            f"  closed loop: answer from round {loop['best_round'] + 1} of "
+            f"{len(loop['rounds'])}, {loop['executions']} simulator executions in all"
+        )
     verified = solution.stats.get("verified_chamfer") or [None] * len(result.tasks)
     for t, checked in zip(result.tasks, verified, strict=True):
         deg = np.degrees(t.theta_start + t.theta_end).round(1).tolist()

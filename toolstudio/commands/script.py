@@ -61,7 +61,17 @@ ACTIONS: dict[str, Action] = {
     "set_target": Action(("xy",), ("task",), "move a task's TARGET [x, y] m"),
     "settings": Action(
         (),
-        ("mode", "variant", "batch", "iterations", "seed", "fixed_tool", "tool_file", "trials"),
+        (
+            "mode",
+            "variant",
+            "batch",
+            "iterations",
+            "seed",
+            "fixed_tool",
+            "tool_file",
+            "trials",
+            "rounds",
+        ),
         "change optimisation settings",
     ),
     "mount_tool": Action((), ("file", "random"), "mount a wire .json, or a random tool (seed)"),

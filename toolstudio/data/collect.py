@@ -41,12 +41,13 @@ from toolstudio.config import RigConfig
 from toolstudio.data.records import MoveEntry, ToolEnd, ToolEntry
 from toolstudio.data.sampling import (
     PlacementConfig,
+    draw_pairs,
     place_object,
     random_theta,
     random_theta_end,
 )
 from toolstudio.geometry import task_frame
-from toolstudio.imaging import Image, chamfer, chamfer_pairs
+from toolstudio.imaging import Image, chamfer_pairs
 from toolstudio.rig.base import Rig
 from toolstudio.rig.sim import SimRig
 from toolstudio.wire import FAMILY_MIX, Wire, random_wire
@@ -179,9 +180,10 @@ class _ReplayFrames:
 
     `SimRig.task_image` renders the world (arm at θ_k, object at p_k) and reuses the previous
     image while the object has not moved; `images` reproduces exactly that: the image of frame k
-    is the one rendered at the first frame of its run of equal object positions, with the world
-    put back to that frame's state. s_start is rendered only when it is needed (an object that
-    never moved gives an unchanged move without any image).
+    is the one rendered at the first frame of its run of equal object positions, for that
+    frame's arm pose and object position (`SimRig.render_task_images`, all of a move's frames in
+    one batch). s_start is rendered only when it is needed (an object that never moved gives an
+    unchanged move without any image).
 
     A move whose swept arm and wire provably stay clear of the object (clearance at densely
     sampled poses minus how far any point can travel between samples) is not simulated: the
@@ -233,9 +235,18 @@ class _ReplayFrames:
         self, start: NDArray[np.float64], end: NDArray[np.float64], pos: NDArray[np.float64]
     ) -> bool:
         n = self.samples
-        thetas = start + (end - start) * (np.arange(n + 1) / n)[:, None]
-        gap = float(clearance_poses(self.rig.config, self.rig.world.wire, thetas, pos).min())
         travel = self._reach * float(np.abs(end - start).sum()) / n
+        rig, wire = self.rig.config, self.rig.world.wire
+        # Most moves come close to the object: every 4th pose (the same θ values, so the same
+        # gaps) usually shows it already, and the answer is the one all poses give.
+        coarse = start + (end - start) * (np.arange(n // 4 + 1) * 4 / n)[:, None]
+        if (
+            n % 4 == 0
+            and float(clearance_poses(rig, wire, coarse, pos).min()) <= travel + self.safety
+        ):
+            return False
+        thetas = start + (end - start) * (np.arange(n + 1) / n)[:, None]
+        gap = float(clearance_poses(rig, wire, thetas, pos).min())
         return gap > travel + self.safety
 
     @staticmethod
@@ -248,20 +259,12 @@ class _ReplayFrames:
         ks = list(ks)
         todo = sorted({int(rec.run_start[k]) for k in ks if rec.images[rec.run_start[k]] is None})
         if todo:
-            # The camera draws the world at `world.theta` and the object's position; the bodies
-            # themselves need not move (no physics runs here), and are put back as they were.
-            world, body = self.rig.world, self.rig.world.object
-            assert body is not None
-            theta, xy = world.theta, body.position
-            try:
-                for j in todo:
-                    pos = rec.positions[j]
-                    assert pos is not None
-                    world.theta = rec.thetas[j]
-                    body.position = (float(pos[0]), float(pos[1]))
-                    rec.images[j] = self.rig.render_task_image()
-            finally:
-                world.theta, body.position = theta, xy
+            # The world as it was at those frames (arm at θ_j, object at p_j), drawn in one batch;
+            # no physics runs here, so the world itself is left as it is.
+            thetas = np.array([rec.thetas[j] for j in todo])
+            positions = np.array([rec.positions[j] for j in todo], dtype=float)
+            for j, image in zip(todo, self.rig.render_task_images(thetas, positions), strict=True):
+                rec.images[j] = image
         return [rec.images[rec.run_start[k]] for k in ks]  # type: ignore[misc]
 
 
@@ -389,18 +392,19 @@ def _attempt(
     if known and not task_frame(rc).contains(np.array(known)):
         return Attempt("left_view"), None
     n = len(rec.thetas)
+    dts: dict[bytes, NDArray[np.float32]] = {}  # distance transforms, shared by both scorings
     if frames.still(rec):  # s_end is s_start: d_chamfer = 0
         d = 0.0
     else:
         s_start, s_end = frames.images(rec, [0, n - 1])
-        d = chamfer(s_start, s_end)
+        d = float(chamfer_pairs(np.stack([s_start, s_end]), np.array([[0, 1]]), dts)[0])
     changed = d >= cfg.d_thre
     # (h) keep it only while this tool still needs a move of its kind
     if not need[0 if changed else 1]:
         return Attempt("surplus_changed" if changed else "surplus_unchanged", changed, d), None
     images = np.stack(frames.images(rec, range(n)))
-    pairs = _draw_pairs(rng, n, cfg.C_seq)
-    pair_chamfer = chamfer_pairs(images, pairs)  # pair 0 is (s_start, s_end): exactly d
+    pairs = draw_pairs(rng, n, cfg.C_seq)
+    pair_chamfer = chamfer_pairs(images, pairs, dts)  # pair 0 is (s_start, s_end): exactly d
     positions = np.array(
         [p if p is not None else (np.nan, np.nan) for p in rec.positions], dtype=float
     )
@@ -418,14 +422,3 @@ def _attempt(
         pair_changed=pair_chamfer >= cfg.d_thre,
     )
     return Attempt(None, changed, d), entry
-
-
-def _draw_pairs(rng: np.random.Generator, n_frames: int, c_seq: int) -> NDArray[np.int64]:
-    """Pair 0 = (start, end); then C_seq pairs F_from < F_to uniform over distinct frame pairs."""
-    if n_frames < 2:
-        raise ValueError("a kept move needs at least two frames (start and end)")
-    a = rng.integers(0, n_frames, c_seq)
-    b = rng.integers(0, n_frames - 1, c_seq)
-    b = b + (b >= a)
-    seq = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)
-    return np.concatenate([[[0, n_frames - 1]], seq]).astype(np.int64)

@@ -92,3 +92,14 @@ def _point_along(points: NDArray[np.float64], fraction: float) -> NDArray[np.flo
     s = np.concatenate([[0.0], np.cumsum(seg)])
     target = fraction * s[-1]
     return np.array([np.interp(target, s, points[:, 0]), np.interp(target, s, points[:, 1])])
+
+
+def draw_pairs(rng: np.random.Generator, n_frames: int, c_seq: int) -> NDArray[np.int64]:
+    """Pair 0 = (start, end); then C_seq pairs F_from < F_to uniform over distinct frame pairs."""
+    if n_frames < 2:
+        raise ValueError("a kept move needs at least two frames (start and end)")
+    a = rng.integers(0, n_frames, c_seq)
+    b = rng.integers(0, n_frames - 1, c_seq)
+    b = b + (b >= a)
+    seq = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)
+    return np.concatenate([[[0, n_frames - 1]], seq]).astype(np.int64)

@@ -14,8 +14,10 @@ Start method: `fork` costs milliseconds where `spawn` costs about a second (a th
 paper-sized collection), but a forked child inherits every lock of the parent's other threads.
 OpenCV's thread pool is such a thread (a child deadlocked in its first OpenCV call), so it is shut
 down (`cv2.setNumThreads(1)`) while the workers are forked, and they are forked before any queue
-feeder thread exists. With any other thread alive, Python or native (a GUI, a web server, torch's
-OpenMP pool, Rerun), workers are spawned instead.
+feeder thread exists. The idle OpenBLAS pools of numpy and of OpenCV's own OpenBLAS (one thread
+each on 2 cores, started at import) shut themselves down in their fork handlers, so a throw-away
+fork that exits at once clears them first (`_fork_handlers_ran`). With any other thread alive,
+Python or native (a GUI, a web server, torch's OpenMP pool, Rerun), workers are spawned instead.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ import queue
 import signal
 import sys
 import threading
+import time
 import traceback
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -122,17 +126,46 @@ def _native_threads() -> int:
 
 
 def _context() -> mp.context.BaseContext:
-    """fork (instant) from a single-threaded process, else spawn (≈1 s of imports per worker).
+    """fork (instant) from a single-threaded process, else spawn (≈0.5 s of imports per worker).
 
     A forked child inherits every lock any other thread held at that instant, Python's (a web
     server, a GUI) or native (an OpenMP pool after torch ran, Rerun's sink): it may wait on one
-    forever. So fork only when this is the process's only thread (call with OpenCV's pool joined).
+    forever. So fork only when this is the process's only thread (call with OpenCV's pool joined)
+    once the threads that stop themselves at fork (OpenBLAS pools) are gone.
     Not forkserver: its workers are the server's children, so they outlive a killed collector
     (and keep its stdout open), where spawned workers die with it (PR_SET_PDEATHSIG).
     """
-    if "fork" in mp.get_all_start_methods() and _native_threads() == 1:
+    if "fork" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    if _native_threads() > 1 and threading.active_count() == 1:
+        _fork_handlers_ran()  # only native threads: maybe pools that stop at fork
+    if _native_threads() == 1:
         return mp.get_context("fork")
     return mp.get_context("spawn")
+
+
+def _fork_handlers_ran(timeout: float = 2.0) -> bool:
+    """Fork a child that exits at once, so the libraries' fork handlers run in this process.
+
+    numpy's and OpenCV's OpenBLAS stop their idle thread pools before a fork (and start them
+    again when next needed), which leaves this process single-threaded if nothing else runs.
+    The child only calls _exit; should it hang all the same (a foreign at-fork hook), it is
+    killed after `timeout` and the workers are spawned.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # 3.12+: fork of a threaded process
+        pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child
+        os._exit(0)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        done, _ = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return True
+        time.sleep(0.001)
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    return False
 
 
 def run_parallel(

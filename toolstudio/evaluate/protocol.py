@@ -31,7 +31,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +77,7 @@ class EvaluateConfig:
     batch: int | None = None  # None: each variant's default
     iters: int = paper.C_iter
     verify: int | None = None  # toolstudio variant's simulator check (None: its default)
+    rounds: int | None = None  # toolstudio variant's closed-loop rounds (None: its default)
     oracle_budget: int = DEFAULT_BUDGET  # simulator calls of the oracle and of random search
     device: str = "cpu"
     perturbation: Perturbation = field(default_factory=Perturbation)
@@ -103,6 +104,8 @@ class EvaluateConfig:
 
     def optimize_config(self, variant: str, mode: str) -> OptimizeConfig:
         extra = {} if self.verify is None else {"verify": self.verify}
+        if self.rounds is not None:
+            extra["rounds"] = self.rounds
         return OptimizeConfig(
             mode=mode,
             variant=variant,
@@ -133,10 +136,14 @@ class ToolRecord:
     predicted_loss: float
     fabrication_error: str | None = None
     warnings: list[str] = field(default_factory=list)
+    model: ToolNet | None = None  # closed loop: the fine-tuned model the tool was found with
+    loop: dict | None = None  # closed loop: rounds and executions
+    u: dict[str, list[float]] = field(default_factory=dict)  # task → the optimised trajectory
 
     def to_json(self) -> dict:
-        d = asdict(self)
+        d = asdict(replace(self, wire=None, model=None))
         d.pop("wire")
+        d.pop("model")
         return d
 
 
@@ -212,6 +219,9 @@ class Evaluation:
             predicted_loss=float(sol.loss),
             fabrication_error=error,
             warnings=warnings + list(result.warnings),
+            model=sol.model,
+            loop=sol.stats.get("loop"),
+            u={t.name: sol.u[k].tolist() for k, t in enumerate(tasks)},
         )
         self.log(
             f"  tool {key}: L {sol.loss:.4f}, {opt_wall:.1f} s"
@@ -230,8 +240,16 @@ class Evaluation:
         cost_calls: int = 0,
         initial_chamfer: float = 0.0,
         extra: dict | None = None,
+        model: ToolNet | None = None,
+        guess: list[float] | None = None,
     ) -> dict:
-        """Steps 3–4 for one tool on one task: trajectory-only optimisation, then `trials` runs."""
+        """Steps 3–4 for one tool on one task: trajectory-only optimisation, then `trials` runs.
+
+        `model`: the model the tool was optimised with (a closed loop's fine-tuned one, which
+        knows what the tool's checked moves did); None: the evaluation's model. `guess`: the
+        trajectory the tool was optimised with, one of the toolstudio variant's starts (the
+        paper variant starts from random trajectories, as written).
+        """
         d = self.out / "tasks" / _slug(task.name) / _slug(key)
         d.mkdir(parents=True, exist_ok=True)
         entry: dict[str, Any] = {"method": key, "variant": variant, **(extra or {})}
@@ -244,7 +262,8 @@ class Evaluation:
         problem = Problem.from_layout(sub)
         cfg = self.cfg.optimize_config(variant, "trajectory")
         t0 = time.perf_counter()
-        sol = optimize(self.model, problem, cfg, tool=wire)
+        init = None if guess is None or variant != "toolstudio" else np.asarray(guess)
+        sol = optimize(model or self.model, problem, cfg, tool=wire, trajectory=init)
         traj_wall = time.perf_counter() - t0
         write_result(d / "trajectory", problem, sub, cfg, sol, self.model_name)
         th_s, th_e = sol.theta(0)
@@ -382,7 +401,9 @@ class Evaluation:
                     rec.optimize_wall_s + rec.fabricate_wall_s,
                     rec.sim_calls,
                     initial,
-                    {"tool": key, "fabrication_error": rec.fabrication_error},
+                    {"tool": key, "fabrication_error": rec.fabrication_error, "loop": rec.loop},
+                    model=rec.model,
+                    guess=rec.u.get(task.name),
                 )
             random_entries = [
                 self.run_entry(

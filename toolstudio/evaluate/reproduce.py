@@ -77,6 +77,7 @@ class ReproduceConfig:
                 batch=4,
                 iters=3,
                 verify=2,
+                rounds=1,  # a smoke test: the closed loop has its own tests
                 oracle_budget=40,
                 device=device,
             )

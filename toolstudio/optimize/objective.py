@@ -7,7 +7,9 @@ What makes it cheap: s_current is fixed per task, so its encoder runs once per r
 mode t is fixed too, so its encoder runs once as well; the candidates of a multi-task layout share
 their tool, so t is encoded once per candidate and reused for every task. The model runs in eval
 mode (BatchNorm running statistics: candidates never influence each other) with its weights frozen
-for the duration (no weight gradients are computed, only input gradients).
+for the duration (no weight gradients are computed, only input gradients): in fp32 on a copy with
+BatchNorm folded into the weights and hand-written input gradients (`frozen.py`), and
+`Objective.evaluate` does forward, L, backward (and Algorithm 2) chunk by chunk in one pass.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from toolstudio.config import RigConfig
 from toolstudio.imaging import blur
 from toolstudio.layout import Task
 from toolstudio.model import ToolNet
+from toolstudio.optimize.frozen import Evaluation, FrozenToolNet, ToolUpdate, evaluate, freeze
 from toolstudio.rig.sim import render_object_image
 
 
@@ -76,11 +79,14 @@ class Objective:
         self.images = images
         self.device = torch.device(device)
         self.bf16 = bf16
+        # fp32 runs on the frozen, BatchNorm-folded copy with hand-written input gradients
+        # (frozen.py); bf16 autocast needs the modules themselves.
+        self.net = model if bf16 else freeze(model)
         dev = self.device
         self.target_blur = torch.as_tensor(images.target_blur, dtype=torch.float32, device=dev)
         s = torch.as_tensor(images.s_current, dtype=torch.float32, device=dev).unsqueeze(1)
         with torch.no_grad(), self._autocast():
-            self.z_s = model.encode_s(s).float()  # (T, latent): fixed for the whole run
+            self.z_s = self.net.encode_s(s).float()  # (T, latent): fixed for the whole run
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if not self.bf16:
@@ -92,7 +98,7 @@ class Objective:
         if t.dim() == 3:
             t = t.unsqueeze(1)
         with self._autocast():
-            return self.model.encode_t(t).float()
+            return self.net.encode_t(t).float()
 
     def predict(self, z_t: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """z_t (B, latent) or (1, latent), u (B, T, 2n) → predicted s (B, T, H, W)."""
@@ -101,8 +107,61 @@ class Objective:
         z_t = z_t.unsqueeze(1).expand(b, n_t, -1)
         z = torch.cat([z_s, z_t, u.to(torch.float32)], dim=-1).reshape(b * n_t, -1)
         with self._autocast():
-            out = self.model.decode(z).float()
+            out = self.net.decode(z).float()
         return out.view(b, n_t, *out.shape[-2:])
+
+    def evaluate(
+        self,
+        u: torch.Tensor,
+        t: torch.Tensor | None = None,
+        z_t: torch.Tensor | None = None,
+        grad_t: bool = False,
+        grad_u: bool = False,
+        tool_update: ToolUpdate | None = None,
+    ) -> Evaluation:
+        """L (B, T), f (B, T, H, W) and the gradients of Σ L w.r.t. t and u, in one pass.
+
+        The tools as images t (B, H, W) or, when fixed, as z_t (1 or B, latent). The same
+        numbers as `predict` → `task_losses` → backward, chunk by chunk on the frozen network.
+        `tool_update(t, grad_t)` (per candidate, e.g. Algorithm 2) gives `Evaluation.new_t`.
+        """
+        if tool_update is not None and not grad_t:
+            raise ValueError("tool_update needs grad_t")
+        if isinstance(self.net, FrozenToolNet):
+            return evaluate(
+                self.net,
+                self.z_s,
+                self.target_blur,
+                u,
+                t=t,
+                z_t=z_t,
+                grad_t=grad_t,
+                grad_u=grad_u,
+                tool_update=tool_update,
+            )
+        want = grad_t or grad_u
+        with torch.set_grad_enabled(want):
+            tv = None if t is None else t.detach().requires_grad_(grad_t)
+            uv = u.detach().requires_grad_(grad_u)
+            if tv is not None:
+                zt = self.encode_tools(tv)
+            else:
+                assert z_t is not None
+                zt = z_t.expand(u.shape[0], -1)
+            pred = self.predict(zt, uv)
+            losses = self.task_losses(pred)
+            grads: dict[str, torch.Tensor] = {}
+            if want:
+                names = [n for n, w in (("t", grad_t), ("u", grad_u)) if w]
+                inputs = [tv if n == "t" else uv for n in names]
+                grads = dict(zip(names, torch.autograd.grad(losses.sum(), inputs), strict=True))
+        g_t = grads.get("t")
+        new_t = None
+        if tool_update is not None and t is not None and g_t is not None:
+            with torch.no_grad():
+                new_t = tool_update(t.detach(), g_t)
+            g_t = None
+        return Evaluation(losses.detach(), pred.detach(), g_t, grads.get("u"), new_t)
 
     def task_losses(self, pred: torch.Tensor) -> torch.Tensor:
         """MSE per candidate and task (B, T) against the blurred targets."""

@@ -14,6 +14,7 @@ The per-iteration callback (`toolstudio.optimize.state`) sees the whole batch an
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ from toolstudio.layout import Layout, Task, layout_to_dict
 from toolstudio.model import ToolNet
 from toolstudio.optimize.objective import TaskImages, predicted_chamfer
 from toolstudio.optimize.reach import Reach, check_task
-from toolstudio.optimize.state import IterationCallback
+from toolstudio.optimize.state import Checked, ExecutionCallback, IterationCallback
 from toolstudio.results import OptimizeResult, TaskResult
 from toolstudio.wire import Wire
 
@@ -51,7 +52,7 @@ class OptimizeConfig:
     iters: int = paper.C_iter
     seed: int = 0
     device: str = "cpu"
-    precision: str = "auto"  # "auto" | "fp32" | "bf16" (auto: bf16 for large CPU batches)
+    precision: str = "auto"  # "auto" | "fp32" | "bf16" (auto: fp32, see use_bf16)
     threads: int | None = None  # CPU threads while optimising; None: 1 for small batches
     # the paper's constants (Algorithm 2, eq. traj-opt, initial AddNoiseToTool)
     gamma: float = paper.gamma
@@ -69,6 +70,7 @@ class OptimizeConfig:
     start_margin: float = 0.003  # [m] clearance required between object and tool at θ_start
     penalty: float = 1.0  # added to L for an infeasible start or a move that never touches
     verify: int = 12  # top candidates executed in the simulator to pick the answer (0: off)
+    rounds: int = 3  # closed loop: optimise + check rounds at most, fine-tuning between (1: off)
     keep_object: float = 0.1  # weight of the lost-object term (toolstudio: objects don't vanish)
 
     def __post_init__(self) -> None:
@@ -80,6 +82,8 @@ class OptimizeConfig:
             )
         if self.batch is not None and self.batch < 1:
             raise OptimizeError(f"batch must be at least 1, got {self.batch}")
+        if self.rounds < 1:
+            raise OptimizeError(f"rounds must be at least 1 (1: no closed loop), got {self.rounds}")
         if self.iters < 0:
             raise OptimizeError(f"iters must be ≥ 0, got {self.iters}")
         if self.precision not in ("auto", "fp32", "bf16"):
@@ -97,9 +101,10 @@ class OptimizeConfig:
         return self.batch if self.batch is not None else DEFAULT_BATCH[self.variant]
 
     def use_bf16(self, rows: int) -> bool:
-        """bf16 autocast halves the time of large CPU batches; small ones gain nothing from it."""
-        if self.precision == "auto":
-            return torch.device(self.device).type == "cpu" and rows >= 256
+        """Only when asked: "auto" is fp32. The frozen, BatchNorm-folded fp32 network
+        (`optimize/frozen.py`) runs B = 1000 faster than bf16 autocast on the modules (1.15×
+        quiet, 2–4× under load), whose dL/dt differed from fp32's by up to 20–30 % of its
+        largest value."""
         return self.precision == "bf16"
 
 
@@ -135,6 +140,8 @@ class Solution:
     cancelled: bool = False
     history: dict[str, list[float]] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
+    model: ToolNet | None = None  # closed loop: the fine-tuned model it was found with
+    checked: list[Checked] = field(default_factory=list)  # what the final check executed
 
     def theta(self, task: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         n = self.u.shape[-1] // 2
@@ -190,11 +197,46 @@ def optimize(
     trajectory: NDArray | None = None,
     init_tools: NDArray | None = None,
     callback: IterationCallback | None = None,
+    on_execution: ExecutionCallback | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> Solution:
     """Run the optimisation phase; `tool` for mode trajectory, `trajectory` (T, 2n) for mode tool.
 
     `init_tools` (N, H, W): tool images to draw the initial batch from (the paper draws them from
-    the dataset); None draws random tools from the collection distribution.
+    the dataset); None draws random tools from the collection distribution. In mode trajectory
+    a `trajectory` is an initial guess (toolstudio: one of the starts; the paper variant draws
+    its initial values at random, as written, and ignores it), not a constraint.
+
+    The toolstudio variant with `config.rounds` > 1 closes the loop (`closed_loop.py`): when its
+    simulator check of the answer fails, it fine-tunes a copy of the model on what the checked
+    candidates really did and optimises again; `Solution.model` is then that copy, and
+    `stats["loop"]` says how many rounds and executions it took. `log` hears one line per round.
+    `on_execution(tool_image, move)` receives every move the check executes.
+    """
+    common = {"tool": tool, "trajectory": trajectory, "callback": callback}
+    common["on_execution"] = on_execution
+    if config.variant == "toolstudio" and config.rounds > 1 and config.verify > 0:
+        from toolstudio.optimize.closed_loop import closed_loop
+
+        return closed_loop(model, problem, config, log=log, **common).solution
+    return optimize_once(model, problem, config, init_tools=init_tools, **common)
+
+
+def optimize_once(
+    model: ToolNet,
+    problem: Problem,
+    config: OptimizeConfig,
+    *,
+    tool: NDArray | Wire | None = None,
+    trajectory: NDArray | None = None,
+    init_tools: NDArray | None = None,
+    callback: IterationCallback | None = None,
+    on_execution: ExecutionCallback | None = None,
+    seeds: list[Checked] | None = None,
+) -> Solution:
+    """One optimisation run (`optimize` without the closed loop's rounds).
+
+    `seeds` (toolstudio variant): checked candidates of an earlier round to start from.
     """
     if config.mode == "trajectory" and tool is None:
         raise OptimizeError("mode 'trajectory' needs a tool (--tool PNG or WIRE.json)")
@@ -222,7 +264,9 @@ def optimize(
         else:
             from toolstudio.optimize.toolstudio_variant import run_toolstudio
 
-            sol = run_toolstudio(model, problem, config, tool, trajectory, callback)
+            sol = run_toolstudio(
+                model, problem, config, tool, trajectory, callback, on_execution, seeds
+            )
     finally:
         torch.set_num_threads(threads)
     sol.stats["wall_s"] = time.perf_counter() - t0

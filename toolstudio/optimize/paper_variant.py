@@ -9,6 +9,8 @@ values and iteration k the values after k updates, so C_iter updates score C_ite
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -89,15 +91,30 @@ def run_paper(
         if not opt_t:
             with torch.no_grad():
                 z_fixed = obj.encode_tools(t[:1])
+        # Algorithm 2 per candidate, run on each chunk of candidates as soon as its gradient is
+        # known (one worker thread per chunk: no nested thread pool)
+        step_t = functools.partial(
+            optimize_tool,
+            c_add=cfg.c_add,
+            c_del=cfg.c_del,
+            c_scale=cfg.c_scale,
+            c_grad=cfg.c_grad,
+            workers=1,
+        )
         for it in range(cfg.iters + 1):
             update = it < cfg.iters
-            t_var = t.requires_grad_(opt_t and update)
-            u_var = u.requires_grad_(opt_u and update)
-            with torch.set_grad_enabled(update):
-                z_t = obj.encode_tools(t_var) if z_fixed is None else z_fixed.expand(b, -1)
-                pred = obj.predict(z_t, u_var)
-                task_l = obj.task_losses(pred)
-                loss = task_l.sum(dim=1)  # multi-task: L summed over tasks
+            # (c) L of every candidate and, unless this is the last scoring, (d) its gradients
+            # (they do not mix: eval mode) and the new tools, in one pass on the frozen network
+            ev = obj.evaluate(
+                u,
+                t=t if z_fixed is None else None,
+                z_t=z_fixed,
+                grad_t=opt_t and update,
+                grad_u=opt_u and update,
+                tool_update=step_t if opt_t and update else None,
+            )
+            task_l, pred = ev.task_losses, ev.predictions
+            loss = task_l.sum(dim=1)  # multi-task: L summed over tasks
             l_np = loss.detach().cpu().numpy().astype(np.float64)
             k = int(np.argmin(l_np))
             if best is None or l_np[k] < best.loss:
@@ -128,16 +145,12 @@ def run_paper(
                     break
             if not update:
                 break
-            # (d) backpropagate L of every candidate (their gradients do not mix: eval mode)
-            loss.sum().backward()
-            with torch.no_grad():
-                if opt_u:
-                    u = trajectory_step(u_var.detach(), u_var.grad, u_min, u_max, cfg.gamma)
-                if opt_t:
-                    t = optimize_tool(
-                        t_var.detach(), t_var.grad, cfg.c_add, cfg.c_del, cfg.c_scale, cfg.c_grad
-                    )
-            u, t = u.detach(), t.detach()
+            if opt_u:
+                assert ev.grad_u is not None
+                u = trajectory_step(u, ev.grad_u, u_min, u_max, cfg.gamma)
+            if opt_t:
+                assert ev.new_t is not None
+                t = ev.new_t
     assert best is not None
     return Solution(
         tool=best.tool,

@@ -22,25 +22,36 @@ of the cost.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
 from toolstudio import paper
+from toolstudio.optimize.rows import default_workers, for_rows
 
-_CROSS = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 1.0], [0.0, 1.0, 0.0]]).view(1, 1, 3, 3)
+ROWS = 64  # candidates per pass: a pass's temporaries (a few images each) stay in cache
 
 
 def count_adjacent_white(t: torch.Tensor) -> torch.Tensor:
     """CountAdjacentWhite for every pixel of (B, H, W) or (B, 1, H, W) tools (borders are black).
 
-    The same 4-neighbourhood as `toolstudio.noise.count_adjacent_white`, as a convolution so it
-    stays on the optimiser's device and dtype.
+    The same 4-neighbourhood as `toolstudio.noise.count_adjacent_white`, on the optimiser's
+    device, as float32.
     """
-    x = (t > 0.5).to(torch.float32)
-    if x.dim() == 3:
-        x = x.unsqueeze(1)
-    out = F.conv2d(x, _CROSS.to(x.device), padding=1)
-    return out.view(t.shape)
+    return _adjacent(t > 0.5).to(torch.float32)
+
+
+def _adjacent(white: torch.Tensor) -> torch.Tensor:
+    """White 4-neighbours as uint8: four shifted sums of the zero-padded mask (exact integers).
+
+    Not a convolution: oneDNN takes 10× longer on a 1-channel 3×3 kernel than these additions.
+    """
+    p = F.pad(white.to(torch.uint8), (1, 1, 1, 1))
+    c = p[..., :-2, 1:-1] + p[..., 2:, 1:-1]
+    c += p[..., 1:-1, :-2]
+    c += p[..., 1:-1, 2:]
+    return c
 
 
 def calc_score(
@@ -51,10 +62,11 @@ def calc_score(
 ) -> torch.Tensor:
     """CalcScore for every pixel at once; t binary (white > 0.5), g = dL/dt, same shape."""
     white = t > 0.5
-    c_adj = count_adjacent_white(t)
-    grow = (~white) & (g < 0) & (c_adj > 0)
-    shrink = white & (g > 0)
-    return torch.where(grow, g, torch.where(shrink, g + c_scale * c_adj, c_grad * g))
+    adj = _adjacent(white)
+    grow = (g < 0).logical_and_(adj.bool()).logical_and_(~white)  # black, touching, g < 0
+    shrink = (g > 0).logical_and_(white)
+    score = torch.where(shrink, g + c_scale * adj.to(torch.float32), c_grad * g)
+    return torch.where(grow, g, score)
 
 
 def optimize_tool(
@@ -64,19 +76,31 @@ def optimize_tool(
     c_del: int = paper.C_del_optimize,
     c_scale: float = paper.C_scale,
     c_grad: float = paper.C_grad,
+    workers: int | None = None,
 ) -> torch.Tensor:
     """OptimizeTool for a batch: t (B, H, W) or (B, 1, H, W) binary, g its gradient → new t'.
 
-    Returns a new tensor (same shape and dtype as t); `t` itself is not modified.
+    Returns a new tensor (same shape and dtype as t); `t` itself is not modified. Candidates go
+    through in chunks of `ROWS`, on `workers` threads (None: the optimiser's thread budget).
     """
     shape = t.shape
     b = shape[0]
-    score = calc_score(t, g, c_scale, c_grad).reshape(b, -1)
-    out = (t > 0.5).to(t.dtype).reshape(b, -1).clone()
-    if c_add > 0:
-        front = torch.topk(score, c_add, dim=1, largest=False).indices
-        out.scatter_(1, front, 1.0)
-    if c_del > 0:
-        back = torch.topk(score, c_del, dim=1, largest=True).indices
-        out.scatter_(1, back, 0.0)
+    out = torch.empty((b, math.prod(shape[1:])), dtype=t.dtype, device=t.device)
+    image = shape[1:]
+    t_rows, g_rows = t.reshape(b, out.shape[1]), g.reshape(b, out.shape[1])
+
+    def rows(sl: slice) -> None:
+        n = sl.stop - sl.start
+        tt = t_rows[sl].view(n, *image)
+        score = calc_score(tt, g_rows[sl].view(n, *image), c_scale, c_grad).reshape(n, -1)
+        part = out[sl]
+        torch.gt(tt.reshape(n, -1), 0.5, out=part)  # the binary t (written as t.dtype)
+        if c_add > 0:
+            front = torch.topk(score, c_add, dim=1, largest=False).indices
+            part.scatter_(1, front, 1.0)
+        if c_del > 0:
+            back = torch.topk(score, c_del, dim=1, largest=True).indices
+            part.scatter_(1, back, 0.0)
+
+    for_rows(rows, b, ROWS, default_workers(t.device) if workers is None else workers)
     return out.view(shape)

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from toolstudio.rig.base import MoveRecord
 
 
 @dataclass
@@ -36,7 +39,23 @@ class IterationState:
     predictions: NDArray[np.float32]  # (B, n_tasks, 64, 64)
     best: Best
     task_names: tuple[str, ...] = ()
+    round: int = 0  # closed loop: which optimise + check round (iterations number on across)
+
+
+@dataclass
+class Checked:
+    """A candidate the toolstudio variant's check executed, and how close it ended (summed).
+
+    The closed loop starts its next round from the best of these: near misses are worth
+    mutating, and the fine-tuned model now knows what they really do.
+    """
+
+    chain: Any  # optimize.chain.Chain, or None for a fixed tool
+    u: NDArray[np.float64]  # (T, 2n)
+    chamfer: float  # executed d_chamfer summed over tasks [px]
 
 
 # Returning True from the callback asks the optimiser to stop after this iteration.
 IterationCallback = Callable[[IterationState], bool | None]
+# (tool image, the executed move with θ and s at every frame): see `optimize(on_execution=...)`
+ExecutionCallback = Callable[[NDArray[np.uint8], MoveRecord], None]

@@ -38,7 +38,13 @@ from toolstudio.optimize.chain import Chain, mutate, random_chain
 from toolstudio.optimize.checks import ToolShape, penalties
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError, Problem, Solution
-from toolstudio.optimize.state import Best, IterationCallback, IterationState
+from toolstudio.optimize.state import (
+    Best,
+    Checked,
+    ExecutionCallback,
+    IterationCallback,
+    IterationState,
+)
 from toolstudio.optimize.trajectory import (
     clip_to_limits,
     limits,
@@ -114,6 +120,8 @@ def run_toolstudio(
     tool: NDArray | Wire | None,
     trajectory: NDArray | None,
     callback: IterationCallback | None,
+    on_execution: ExecutionCallback | None = None,
+    seeds: list[Checked] | None = None,
 ) -> Solution:
     rig = problem.rig
     rng = np.random.default_rng(cfg.seed)
@@ -132,8 +140,23 @@ def run_toolstudio(
             u = fixed_u[None].repeat(starts, axis=0)
         return _member(rng, problem, cfg, chain, u)
 
+    def seeded_u(shape: ToolShape, u: NDArray) -> NDArray:
+        out = _init_u(rng, problem, shape, starts, cfg)
+        out[0] = u  # the checked move is the first start; the others are drawn as usual
+        return out
+
+    seeds = list(seeds or [])[:pop_size]
     if opt_tool:
-        population = [new_member(random_chain(rng, rig)) for _ in range(pop_size)]
+        population = []
+        for c in seeds:
+            if c.chain is not None:
+                m = new_member(c.chain)
+                if fixed_u is None:
+                    m.u = seeded_u(m.shape, c.u)
+                population.append(m)
+        population += [
+            new_member(random_chain(rng, rig)) for _ in range(pop_size - len(population))
+        ]
     else:
         population = [_fixed_member(rng, problem, cfg, tool, starts, fixed_u)]
         population += [
@@ -146,6 +169,8 @@ def run_toolstudio(
             )
             for _ in range(pop_size - 1)
         ]
+        for m, c in zip(population[1:], seeds, strict=False):
+            m.u = seeded_u(m.shape, c.u)
 
     archive: dict[int, Record] = {}
     history: dict[str, list[float]] = {"best": [], "mean": []}
@@ -240,7 +265,7 @@ def run_toolstudio(
             if opt_tool:
                 population = _next_generation(rng, population, scores, cfg, new_member)
     stats["iterations_run"] = len(history["best"]) - 1
-    answer, executed, verified = _final_pick(problem, archive, cfg)
+    answer, executed, verified, checked = _final_pick(problem, archive, cfg, on_execution)
     stats["executions"] = executed
     if verified is not None:
         stats["verified_chamfer"] = verified
@@ -261,6 +286,7 @@ def run_toolstudio(
         cancelled=cancelled,
         history=history,
         stats=stats,
+        checked=checked,
     )
 
 
@@ -277,7 +303,9 @@ def _fixed_member(rng, problem: Problem, cfg: OptimizeConfig, tool, starts, fixe
         wire, shape = None, ToolShape(rig, image=image)
     else:
         raise OptimizeError("mode 'trajectory' needs a tool")
-    u = _init_u(rng, problem, shape, starts, cfg) if fixed_u is None else fixed_u[None]
+    u = _init_u(rng, problem, shape, starts, cfg)
+    if fixed_u is not None:  # a given trajectory is the first start; the others are drawn
+        u[0] = fixed_u
     return Member(None, wire, image, shape, u)
 
 
@@ -297,23 +325,37 @@ def _next_generation(rng, population, scores, cfg: OptimizeConfig, new_member) -
     return out
 
 
-def _final_pick(problem: Problem, archive: dict[int, Record], cfg: OptimizeConfig):
+def _final_pick(
+    problem: Problem,
+    archive: dict[int, Record],
+    cfg: OptimizeConfig,
+    on_execution: ExecutionCallback | None = None,
+):
     """The lowest score, or among the `verify` lowest the one that executes best in the sim.
 
-    Returns (record, executions, executed d_chamfer per task of the record or None).
+    Returns (record, executions, executed d_chamfer per task of the record or None, every
+    checked candidate with its summed executed d_chamfer).
     """
     ranked = sorted(archive.values(), key=lambda r: r.score)
     if cfg.verify <= 0 or ranked[0].member.wire is None:
-        return ranked[0], 0, None
+        return ranked[0], 0, None, []
     ranked = _diverse(ranked, cfg.verify)
     from toolstudio.execute import Perturbation, execute_task
     from toolstudio.rig.sim import SimRig
 
     rig = SimRig(problem.rig)
     best, best_c, best_tasks, executed = ranked[0], np.inf, None, 0
+    checked: list[Checked] = []
     n = ranked[0].u.shape[-1] // 2
     for rec in ranked:
         per_task = []
+        on_move = None
+        if on_execution is not None:
+            image = rec.member.image
+
+            def on_move(move, image=image):
+                on_execution(image, move)
+
         for k, task in enumerate(problem.tasks):
             ex = execute_task(
                 problem.rig,
@@ -325,12 +367,14 @@ def _final_pick(problem: Problem, archive: dict[int, Record], cfg: OptimizeConfi
                 seed=cfg.seed + 7919,  # never the evaluation's seeds
                 perturbation=Perturbation(),
                 rig=rig,
+                on_move=on_move,
             )
             per_task.append(float(ex.chamfers.mean()))
             executed += VERIFY_TRIALS
+        checked.append(Checked(rec.member.chain, rec.u.copy(), sum(per_task)))
         if sum(per_task) < best_c:
             best, best_c, best_tasks = rec, sum(per_task), per_task
-    return best, executed, best_tasks
+    return best, executed, best_tasks, checked
 
 
 def _diverse(ranked: list[Record], k: int, min_gap: float = DIVERSE_GAP) -> list[Record]:

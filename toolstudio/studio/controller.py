@@ -632,8 +632,15 @@ class StudioController:
             verdict = "cancelled" if cancelled else "finished"
             self._say(
                 f"optimisation {verdict}: L = {result.loss:.5f} after {self._progress.iteration} of "
-                f"{settings.iterations} iterations ({run.seconds:.1f} s); files in {directory}"
+                f"{self._progress.iterations} iterations ({run.seconds:.1f} s); files in {directory}"
             )
+            loop = result.extra.get("stats", {}).get("loop")
+            if loop and len(loop["rounds"]) > 1:
+                self._say(
+                    f"closed loop: the simulator check failed, so Tool-Net learned from "
+                    f"{loop['executions']} executed moves over {len(loop['rounds'])} rounds; "
+                    f"the answer is from round {loop['best_round'] + 1}"
+                )
             for w in run.warnings:
                 self._say(w, "warning")
             return run

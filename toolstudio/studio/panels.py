@@ -19,7 +19,7 @@ import viser.uplot
 
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.scene import rgb_image
-from toolstudio.studio.state import FIXED_TOOLS, MODES, VARIANTS
+from toolstudio.studio.state import FIXED_TOOLS, MAX_ROUNDS, MODES, VARIANTS
 
 Guard = Callable[[Any, Callable[[], Any]], bool]  # (event or None, action) → done (not refused)
 _NEW = "(current, unsaved)"
@@ -118,6 +118,14 @@ class ControlPanel:
             )
             self.batch = gui.add_number("Batch", s.batch, min=1, max=4096, step=1)
             self.iterations = gui.add_number("Iterations", s.iterations, min=1, max=10000, step=1)
+            self.rounds = gui.add_number(
+                "Loop rounds",
+                s.rounds,
+                min=1,
+                max=MAX_ROUNDS,
+                step=1,
+                hint="toolstudio: when the simulator check fails, learn from it and optimise again",
+            )
             self.seed = gui.add_number("Seed", s.seed, min=0, step=1)
             self.fixed_tool = gui.add_dropdown(
                 "Fixed tool",
@@ -133,6 +141,7 @@ class ControlPanel:
         self._bind(self.variant, lambda v: c.set_settings(variant=v))
         self._bind(self.batch, lambda v: c.set_settings(batch=int(v)))
         self._bind(self.iterations, lambda v: c.set_settings(iterations=int(v)))
+        self._bind(self.rounds, lambda v: c.set_settings(rounds=int(v)))
         self._bind(self.seed, lambda v: c.set_settings(seed=int(v)))
         self._bind(self.fixed_tool, lambda v: c.set_settings(fixed_tool=v))
         self._bind(self.tool_file, lambda v: c.set_settings(tool_file=v))
@@ -203,6 +212,7 @@ class ControlPanel:
         s = self.c.settings
         self.mode.value, self.variant.value = s.mode, s.variant
         self.batch.value, self.iterations.value, self.seed.value = s.batch, s.iterations, s.seed
+        self.rounds.value = s.rounds
         self.fixed_tool.value, self.tool_file.value = s.fixed_tool, s.tool_file
         self.fixed_tool.disabled = s.mode != "trajectory"
         self.tool_file.disabled = s.mode != "trajectory" or s.fixed_tool != "file"

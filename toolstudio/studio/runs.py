@@ -58,6 +58,7 @@ def run_optimiser(
         batch=settings.batch,
         iters=settings.iterations,
         seed=settings.seed,
+        rounds=settings.rounds,
     )
     sol = optimize(model, problem, config, tool=tool, trajectory=trajectory, callback=callback)
     result = write_result(directory, problem, layout, config, sol, model_name)

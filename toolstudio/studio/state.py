@@ -24,6 +24,7 @@ FIXED_TOOLS = ("current", "file", "random")  # which tool trajectory mode keeps 
 
 MAX_BATCH = 4096  # beyond this one iteration takes minutes on a CPU: almost surely a typo
 MAX_ITERATIONS = 10_000
+MAX_ROUNDS = 10
 
 
 class StudioError(ValueError):
@@ -48,6 +49,7 @@ class Settings:
     fixed_tool: str = "current"
     tool_file: str = ""
     trials: int = paper.C_trials  # executions per task behind the reported mean d_chamfer
+    rounds: int = 3  # toolstudio: closed-loop rounds (optimise, check, fine-tune); 1 = off
 
     def updated(self, **changes: Any) -> Settings:
         """A copy with `changes` applied and checked; unknown names are refused by name."""
@@ -76,6 +78,10 @@ class Settings:
             )
         if not 1 <= self.batch <= MAX_BATCH:
             raise StudioError(f"batch must be 1..{MAX_BATCH}, got {self.batch}")
+        if not 1 <= self.rounds <= MAX_ROUNDS:
+            raise StudioError(
+                f"rounds must be 1..{MAX_ROUNDS} (1: no closed loop), got {self.rounds}"
+            )
         if not 1 <= self.iterations <= MAX_ITERATIONS:
             raise StudioError(f"iterations must be 1..{MAX_ITERATIONS}, got {self.iterations}")
         if not 1 <= self.trials <= 100:

@@ -1,0 +1,143 @@
+"""The closed loop: executed moves become samples, fine-tuning learns them, rounds stop on success.
+
+Real components: the pymunk rig executes the moves, a real (untrained) Tool-Net is fine-tuned.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from toolnet_fixtures import untrained_toolnet
+
+from toolstudio import paper
+from toolstudio.config import DEFAULT_RIG
+from toolstudio.execute import execute_task
+from toolstudio.imaging import blur, chamfer
+from toolstudio.layout import Layout, Task
+from toolstudio.optimize.closed_loop import LoopConfig, closed_loop, fine_tune
+from toolstudio.optimize.experience import Experience
+from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError, Problem, optimize
+from toolstudio.rig.base import MoveRecord
+from toolstudio.rig.sim import render_object_image
+from toolstudio.wire import Wire, rasterize
+
+PUSH = Task("a", (-0.08, 0.38), (0.08, 0.38))
+BLADE = Wire(np.array([[0.0, 0.0], [0.0, 0.2]]))
+SWEEP = (np.radians([35.0, 0.0]), np.radians([-10.0, 0.0]))  # the blade pushes it to the target
+
+
+MOVES: list[MoveRecord] = []
+
+
+@pytest.fixture(scope="module")
+def experience() -> Experience:
+    exp = Experience(seed=3)
+    image = rasterize(BLADE, DEFAULT_RIG)
+
+    def record(move: MoveRecord) -> None:
+        MOVES.append(move)
+        exp.add(image, move)
+
+    execute_task(DEFAULT_RIG, BLADE, *SWEEP, PUSH, trials=2, on_move=record)
+    return exp
+
+
+@pytest.fixture(scope="module")
+def problem() -> Problem:
+    return Problem.from_layout(
+        Layout.from_dict(
+            {"name": "p", "task": [{"name": "a", "start": [-0.08, 0.38], "target": [0.08, 0.38]}]}
+        )
+    )
+
+
+def test_an_executed_move_gives_the_collections_samples(experience: Experience) -> None:
+    per_move = 2 * (1 + paper.C_seq)
+    assert experience.moves == 2 and len(experience) == 2 * per_move
+    arr = experience.arrays()
+    # sample 0 is the whole move, sample 1 its mirror: images flipped left↔right, u negated
+    np.testing.assert_array_equal(arr.s_initial[1], arr.s_initial[0][:, ::-1])
+    np.testing.assert_allclose(arr.u[1], -arr.u[0])
+    np.testing.assert_allclose(arr.u[0], np.concatenate(SWEEP), atol=1e-6)
+    np.testing.assert_array_equal(arr.tools[arr.tool_key[1]], arr.tools[arr.tool_key[0]][:, ::-1])
+    assert arr.changed[0]  # the blade pushed the object: a changed move, as collection counts it
+    # the whole move: from the execution's first frame to its last, the target blurred
+    np.testing.assert_array_equal(arr.s_initial[0], MOVES[0].images[0])
+    np.testing.assert_allclose(arr.target[0], blur(MOVES[0].images[-1]), atol=1e-3)
+    assert chamfer(MOVES[0].images[-1], render_object_image(DEFAULT_RIG, PUSH.target)) < 100
+
+
+def test_fine_tuning_learns_the_moves_and_keeps_batchnorm_statistics(
+    experience: Experience,
+) -> None:
+    model = untrained_toolnet(seed=1)
+    bn = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
+    arr = experience.arrays()
+
+    def loss() -> float:
+        with torch.no_grad():
+            s = torch.from_numpy(arr.s_initial).unsqueeze(1).float()
+            t = torch.from_numpy(arr.tools[arr.tool_key]).unsqueeze(1).float()
+            y = torch.from_numpy(arr.target.astype(np.float32)).unsqueeze(1)
+            return float(torch.nn.functional.mse_loss(model(s, t, torch.from_numpy(arr.u)), y))
+
+    before = loss()
+    fine_tune(
+        model,
+        experience,
+        LoopConfig(steps=30, epochs=100, lr=1e-3),
+        np.random.default_rng(0),
+        torch.device("cpu"),
+    )
+    assert loss() < 0.5 * before
+    for k, v in model.state_dict().items():
+        if k in bn:
+            torch.testing.assert_close(v, bn[k])
+
+
+def test_rounds_fine_tune_until_the_check_succeeds(problem: Problem) -> None:
+    model = untrained_toolnet(seed=2)
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    seen: list[tuple[int, int]] = []
+    cfg = OptimizeConfig(mode="both", batch=4, iters=2, starts=2, verify=2, rounds=3, seed=1)
+    res = closed_loop(
+        model,
+        problem,
+        cfg,
+        LoopConfig(steps=5, success_chamfer=-1.0),  # never succeeds: every round runs
+        callback=lambda s: seen.append((s.round, s.iteration)) and None,
+    )
+    assert [r.round for r in res.rounds] == [0, 1, 2]
+    assert [r.samples for r in res.rounds] == [
+        k * 2 * 2 * 2 * (1 + paper.C_seq) for k in (1, 2, 3)
+    ]  # verify × trials moves per round, 2(1 + C_seq) samples each
+    assert [r.fine_tune_loss is not None for r in res.rounds] == [True, True, False]
+    assert res.executions == 3 * 2 * 2 == res.solution.stats["executions"]
+    best = min(res.rounds, key=lambda r: sum(r.verified_chamfer))
+    assert res.solution.stats["loop_round"] == best.round
+    assert (res.model is None) == (best.round == 0)
+    # one run for a watcher: iterations number on across rounds
+    assert [i for _, i in seen] == list(range(3 * (cfg.iters + 1)))
+    assert sorted({r for r, _ in seen}) == [0, 1, 2]
+    for k, v in model.state_dict().items():  # the caller's model is never changed
+        torch.testing.assert_close(v, weights[k])
+
+
+def test_a_successful_check_ends_the_loop_at_once(problem: Problem) -> None:
+    cfg = OptimizeConfig(mode="both", batch=4, iters=1, starts=2, verify=2, rounds=3)
+    res = closed_loop(untrained_toolnet(), problem, cfg, LoopConfig(success_chamfer=1e9))
+    assert len(res.rounds) == 1 and res.model is None
+    assert res.rounds[0].fine_tune_loss is None
+
+
+def test_optimize_runs_the_loop_only_where_it_can_learn(problem: Problem) -> None:
+    model = untrained_toolnet()
+    sol = optimize(model, problem, OptimizeConfig(batch=4, iters=1, starts=2, verify=0, rounds=3))
+    assert "loop" not in sol.stats  # nothing executed: nothing to learn from
+    sol = optimize(model, problem, OptimizeConfig(variant="paper", batch=4, iters=1, rounds=3))
+    assert "loop" not in sol.stats
+    with pytest.raises(OptimizeError, match="rounds"):
+        OptimizeConfig(rounds=0)
+    with pytest.raises(OptimizeError, match="verify"):
+        closed_loop(model, problem, OptimizeConfig(verify=0))

@@ -1,0 +1,240 @@
+"""Closing the loop: optimise → execute the top candidates → learn what happened → re-optimise.
+
+Why: the optimiser seeks what the model *believes* works, and where the model is wrong its
+best candidates are exactly the wrong ones (the prototype's optimised tools lost to random ones
+when executed). The toolstudio variant already executes its `verify` best distinct candidates
+before answering; here every one of those executions also becomes training data
+(`Experience`: the whole move, C_seq sub-moves, mirrored, like collection), the model is
+fine-tuned on them, and the optimiser runs again with the corrected model. It stops as soon as
+the answer's own check succeeds on every task, or after `rounds` rounds, and returns the best
+verified answer of all rounds. On a real rig the same loop runs unchanged: each execution is a
+real push, and the report says how many it took.
+
+Fine-tuning keeps BatchNorm's statistics frozen (a few hundred samples of one task would
+otherwise re-centre every layer on them) and uses the light tool noise the default model was
+trained with; the caller's model is never modified.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from toolstudio.execute import SUCCESS_CHAMFER
+from toolstudio.model import ToolNet
+from toolstudio.noise import ToolNoise
+from toolstudio.optimize.experience import Experience
+from toolstudio.optimize.optimizer import (
+    OptimizeConfig,
+    OptimizeError,
+    Problem,
+    Solution,
+    optimize_once,
+)
+from toolstudio.optimize.state import (
+    Checked,
+    ExecutionCallback,
+    IterationCallback,
+    IterationState,
+)
+from toolstudio.rig.base import MoveRecord
+from toolstudio.training.data import as_batch
+from toolstudio.wire import Wire
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """How the loop fine-tunes (its number of rounds is `OptimizeConfig.rounds`)."""
+
+    epochs: float = 4.0  # passes over the experience per fine-tuning …
+    steps: int = 80  # … but at most this many Adam steps per round
+    batch: int = 64
+    lr: float = 3e-4
+    noise: str = "light"  # tool noise while fine-tuning: the shipped default model's
+    c_noise: int = 5  # pixels added and removed by that noise
+    success_chamfer: float = SUCCESS_CHAMFER  # stop when the check ends below this on every task
+    seeds: int = 4  # best checked candidates of earlier rounds that start the next one
+
+    def __post_init__(self) -> None:
+        if self.steps < 0 or self.epochs < 0 or self.batch < 2 or self.lr <= 0:
+            raise OptimizeError("fine-tuning needs steps, epochs ≥ 0, batch ≥ 2 and lr > 0")
+
+    def steps_for(self, samples: int) -> int:
+        return min(self.steps, math.ceil(self.epochs * samples / self.batch))
+
+
+@dataclass
+class LoopRound:
+    round: int
+    executions: int  # simulator (or rig) trials of this round's check
+    verified_chamfer: list[float]  # the round's answer, executed d_chamfer per task [px]
+    predicted_loss: float
+    samples: int  # experience samples after this round
+    fine_tune_loss: float | None  # mean loss of the fine-tuning after this round
+    wall_s: float
+
+
+@dataclass
+class LoopResult:
+    solution: Solution  # the best verified answer of all rounds
+    rounds: list[LoopRound] = field(default_factory=list)
+    model: ToolNet | None = None  # the model the answer was found with (None: the caller's)
+
+    @property
+    def executions(self) -> int:
+        return sum(r.executions for r in self.rounds)
+
+    def to_json(self) -> dict:
+        return {
+            "rounds": [dataclasses.asdict(r) for r in self.rounds],
+            "executions": self.executions,
+            "best_round": int(self.solution.stats.get("loop_round", 0)),
+        }
+
+
+def fine_tune(
+    model: ToolNet,
+    experience: Experience,
+    cfg: LoopConfig,
+    rng: np.random.Generator,
+    device: torch.device,
+) -> float:
+    """Adam steps on the experience, BatchNorm statistics frozen; returns the mean loss."""
+    arrays = experience.arrays()
+    steps = cfg.steps_for(len(arrays))
+    noise = ToolNoise(arrays.tools, cfg.noise, cfg.c_noise, cfg.c_noise)
+    params = [p for p in model.parameters()]
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    model.eval()  # frozen BatchNorm statistics; gradients still flow through every layer
+    total = 0.0
+    for _ in range(steps):
+        idx = rng.integers(0, len(arrays), min(cfg.batch, len(arrays)))
+        s, t, u, y = as_batch(arrays, idx, noise(arrays.tool_key[idx], rng), device)
+        loss = torch.nn.functional.mse_loss(model(s, t, u), y)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += float(loss.detach())
+    model.requires_grad_(False)
+    return total / max(steps, 1)
+
+
+def _verified(sol: Solution) -> list[float]:
+    v = sol.stats.get("verified_chamfer")
+    return [float("inf")] * len(sol.task_losses) if v is None else [float(c) for c in v]
+
+
+def _round_callback(
+    callback: IterationCallback | None, r: int, config: OptimizeConfig
+) -> IterationCallback | None:
+    """The rounds as one run for whoever watches: iterations numbered on across rounds."""
+    if callback is None:
+        return None
+    per_round = config.iters + 1
+
+    def inner(state: IterationState) -> bool | None:
+        return callback(
+            dataclasses.replace(
+                state,
+                iteration=r * per_round + state.iteration,
+                iterations=config.rounds * per_round - 1,
+                round=r,
+            )
+        )
+
+    return inner
+
+
+def closed_loop(
+    model: ToolNet,
+    problem: Problem,
+    config: OptimizeConfig,
+    loop: LoopConfig | None = None,
+    *,
+    tool: NDArray | Wire | None = None,
+    trajectory: NDArray | None = None,
+    callback: IterationCallback | None = None,
+    on_execution: ExecutionCallback | None = None,
+    log: Callable[[str], None] | None = None,
+) -> LoopResult:
+    """Up to `config.rounds` runs of the toolstudio variant, fine-tuning between them."""
+    loop = loop or LoopConfig()
+    if config.variant != "toolstudio" or config.verify <= 0:
+        raise OptimizeError(
+            "the closed loop learns from the toolstudio variant's check: use --variant "
+            "toolstudio with --verify > 0"
+        )
+    log = log or (lambda _msg: None)
+    dev = torch.device(config.device)
+    rng = np.random.default_rng([config.seed, 0x100B])
+    experience = Experience(seed=config.seed)
+
+    def learn(image: NDArray, move: MoveRecord) -> None:
+        experience.add(image, move)
+        if on_execution is not None:
+            on_execution(image, move)
+
+    current = model
+    best: Solution | None = None
+    checked: list[Checked] = []
+    rounds: list[LoopRound] = []
+    for r in range(config.rounds):
+        t0 = time.perf_counter()
+        before = experience.moves
+        cfg = dataclasses.replace(config, seed=config.seed + 1000 * r)
+        sol = optimize_once(
+            current,
+            problem,
+            cfg,
+            tool=tool,
+            trajectory=trajectory,
+            callback=_round_callback(callback, r, config),
+            on_execution=learn,
+            seeds=sorted(checked, key=lambda c: c.chamfer)[: loop.seeds],
+        )
+        checked += sol.checked
+        sol.stats["loop_round"] = r
+        sol.model = None if current is model else current
+        verified = _verified(sol)
+        ok = all(c < loop.success_chamfer for c in verified)
+        ft_loss = None
+        if not (ok or sol.cancelled or r == config.rounds - 1) and len(experience) and loop.steps:
+            current = copy.deepcopy(current).to(dev)  # earlier answers keep their own model
+            ft_loss = fine_tune(current, experience, loop, rng, dev)
+        rounds.append(
+            LoopRound(
+                round=r,
+                executions=int(sol.stats.get("executions", 0)),
+                verified_chamfer=verified,
+                predicted_loss=float(sol.loss),
+                samples=len(experience),
+                fine_tune_loss=ft_loss,
+                wall_s=time.perf_counter() - t0,
+            )
+        )
+        log(
+            f"round {r + 1}/{config.rounds}: checked answer ends at "
+            f"{', '.join(f'{c:.0f}' for c in verified)} px after "
+            f"{experience.moves - before} executed moves"
+            + ("" if ft_loss is None else f"; fine-tuned on {len(experience)} samples")
+        )
+        if best is None or sum(verified) < sum(_verified(best)):
+            best = sol
+        if ok or sol.cancelled:
+            break
+    assert best is not None
+    result = LoopResult(best, rounds, best.model)
+    best.stats["loop"] = result.to_json()
+    best.stats["executions"] = result.executions
+    best.cancelled = sol.cancelled  # the last run asked to stop
+    return result

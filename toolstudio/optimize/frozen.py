@@ -1,0 +1,462 @@
+"""Tool-Net frozen for the optimisation phase: BatchNorm folded in, input gradients by hand.
+
+Why: the optimiser evaluates f and dL/d(t, u) for a whole batch of candidates at every iteration
+with the weights fixed, and on a CPU the generic path (autograd over `nn.Conv2d` → BatchNorm →
+ReLU, oneDNN for every convolution) spent most of its time in things that function does not need:
+
+- eval-mode BatchNorm is an affine map per channel, so it folds into the preceding convolution's
+  weights and bias (the same function up to float rounding; the checkpoint is untouched, the
+  folded weights are new tensors made when the optimisation starts);
+- no weight gradients are needed, and the input gradient of a stride-2 convolution is the
+  transposed convolution with the same weights (and vice versa), so the backward pass is ten plain
+  forward convolutions, each on the kernel that is fastest for its shape;
+- oneDNN is slow for the transposed convolutions that end in few channels (16 → 8 → 4 → 1, the
+  decoder's large layers and the encoder's input gradient): PyTorch's own im2col kernel
+  (`_slow_conv2d_backward`, which computes exactly a transposed convolution) takes up to half
+  the time (measured: 4 → 1 channels at 32 → 64 px, 16 vs 30 ms for 1000 rows on one core);
+- the activations of a batch of 1000 do not fit in cache, so rows go through in chunks
+  (`CHUNK`); candidates never interact (eval mode), so chunking changes nothing but speed.
+
+`FrozenToolNet` looks like the model to `Objective` (`encode_s`, `encode_t`, `decode`) and is
+differentiable through `torch.autograd` (one autograd node per encoder / decoder call), so every
+caller that takes gradients of L keeps working. An `Ensemble` is frozen member by member.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from toolstudio.optimize.rows import default_workers, for_rows, row_slices
+
+CHUNK = 128  # rows per pass through a network (cache-sized; measured in benchmarks/optimize.py)
+_SLOW_TRANSPOSED_MAX_OUT = 16  # transposed convolutions with ≤ this many output channels: im2col
+
+
+class Unfreezable(ValueError):
+    """The model is not a Tool-Net this module knows how to fold (the caller uses it as is)."""
+
+
+@dataclass(frozen=True)
+class _Layer:
+    weight: torch.Tensor  # Conv2d (out, in, 3, 3) or ConvTranspose2d (in, out, 3, 3), BN folded
+    bias: torch.Tensor
+    transposed: bool
+
+
+def _fold(conv: nn.Conv2d | nn.ConvTranspose2d, bn: nn.BatchNorm2d | None) -> _Layer:
+    transposed = isinstance(conv, nn.ConvTranspose2d)
+    expect_pad = (1, 1) if transposed else (0, 0)
+    if (
+        conv.kernel_size != (3, 3)
+        or conv.stride != (2, 2)
+        or conv.padding != (1, 1)
+        or conv.dilation != (1, 1)
+        or conv.groups != 1
+        or getattr(conv, "output_padding", (0, 0)) != expect_pad
+        or conv.padding_mode != "zeros"
+    ):
+        raise Unfreezable(f"unexpected convolution {conv}")
+    w = conv.weight.detach().float()
+    b = (
+        conv.bias.detach().float()
+        if conv.bias is not None
+        else w.new_zeros(w.shape[1 if transposed else 0])
+    )
+    if bn is not None:
+        if bn.running_mean is None or bn.running_var is None:
+            raise Unfreezable("BatchNorm without running statistics")
+        scale = bn.running_var.detach().float().add(bn.eps).rsqrt()
+        if bn.weight is not None:
+            scale = scale * bn.weight.detach().float()
+        shift = -bn.running_mean.detach().float() * scale
+        if bn.bias is not None:
+            shift = shift + bn.bias.detach().float()
+        shape = (1, -1, 1, 1) if transposed else (-1, 1, 1, 1)
+        w = w * scale.view(shape)
+        b = b * scale + shift
+    return _Layer(w.contiguous(), b.contiguous(), transposed)
+
+
+def _conv(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """The 3×3 stride-2 convolution (padding 1) with weight (out, in, 3, 3)."""
+    return F.conv2d(x, w, b, 2, 1)
+
+
+def _deconv(y: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """Its transpose (output padding 1): (B, in, h, w) → (B, out, 2h, 2w), weight (in, out, 3, 3)."""
+    n, _, h, wd = y.shape
+    c_out = w.shape[1]
+    if y.device.type != "cpu" or c_out > _SLOW_TRANSPOSED_MAX_OUT:
+        return F.conv_transpose2d(y, w, b, 2, 1, 1)
+    # The input gradient of the convolution (out→in channels) whose weight is w: exactly this
+    # transposed convolution. Only the shape of the convolution's input is read (an untouched
+    # empty tensor: a zero-stride one is made contiguous first, a full copy).
+    like = y.new_empty((n, c_out, 2 * h, 2 * wd))
+    out = torch.ops.aten._slow_conv2d_backward.output_mask(
+        y, like, w, (3, 3), (2, 2), (1, 1), (True, False, False)
+    )[0]
+    if b is not None:
+        out.add_(b.view(1, -1, 1, 1))
+    return out
+
+
+def _forward_conv(layer: _Layer, x: torch.Tensor) -> torch.Tensor:
+    if layer.transposed:
+        return _deconv(x, layer.weight, layer.bias)
+    return _conv(x, layer.weight, layer.bias)
+
+
+def _input_grad(layer: _Layer, g: torch.Tensor) -> torch.Tensor:
+    if layer.transposed:
+        return _conv(g, layer.weight, None)
+    return _deconv(g, layer.weight, None)
+
+
+def _relu_grad(g: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.threshold_backward(g, out, 0.0)
+
+
+def _chunks(n: int) -> list[slice]:
+    return row_slices(n, CHUNK)
+
+
+class _FrozenEncoder:
+    """conv → (BN) → ReLU ×k, flatten, linear → ReLU."""
+
+    def __init__(self, enc: nn.Module) -> None:
+        conv, fc = getattr(enc, "conv", None), getattr(enc, "fc", None)
+        if not isinstance(conv, nn.Sequential) or not isinstance(fc, nn.Sequential):
+            raise Unfreezable("encoder without conv / fc stacks")
+        self.layers = _conv_stack(list(conv), last_sigmoid=False)
+        mods = [m for m in fc if not isinstance(m, nn.Flatten)]
+        if len(mods) != 2 or not isinstance(mods[0], nn.Linear) or not isinstance(mods[1], nn.ReLU):
+            raise Unfreezable("encoder head is not Linear → ReLU")
+        if mods[0].bias is None:
+            raise Unfreezable("encoder Linear without bias")
+        self.fc_w = mods[0].weight.detach().float().contiguous()
+        self.fc_b = mods[0].bias.detach().float().contiguous()
+
+    def forward(self, x: torch.Tensor, keep: list | None = None) -> torch.Tensor:
+        for layer in self.layers:
+            x = torch.relu_(_forward_conv(layer, x))
+            if keep is not None:
+                keep.append(x)
+        z = torch.relu_(torch.addmm(self.fc_b, x.flatten(1), self.fc_w.t()))
+        if keep is not None:
+            keep.append(z)
+        return z
+
+    def backward(self, g: torch.Tensor, acts: list) -> torch.Tensor:
+        g = _relu_grad(g, acts[-1]) @ self.fc_w
+        g = g.view(acts[-2].shape)
+        for i in range(len(self.layers) - 1, -1, -1):
+            g = _input_grad(self.layers[i], _relu_grad(g, acts[i]))
+        return g
+
+
+class _FrozenDecoder:
+    """(Linear → ReLU) ×k, view, (deconv → BN → ReLU) ×k', deconv → Sigmoid."""
+
+    def __init__(self, model: nn.Module) -> None:
+        fc, deconv = getattr(model, "fc", None), getattr(model, "deconv", None)
+        if not isinstance(fc, nn.Sequential) or not isinstance(deconv, nn.Sequential):
+            raise Unfreezable("model without fc / deconv stacks")
+        mods = list(fc)
+        if len(mods) % 2 or not all(
+            isinstance(a, nn.Linear) and isinstance(r, nn.ReLU)
+            for a, r in zip(mods[::2], mods[1::2], strict=True)
+        ):
+            raise Unfreezable("head is not (Linear → ReLU)×k")
+        if any(m.bias is None for m in mods[::2]):
+            raise Unfreezable("head Linear without bias")
+        self.fc = [
+            (m.weight.detach().float().contiguous(), m.bias.detach().float().contiguous())
+            for m in mods[::2]
+        ]
+        self.layers = _conv_stack(list(deconv), last_sigmoid=True)
+        self.c0 = self.layers[0].weight.shape[0]
+        self.side = math.isqrt(self.fc[-1][0].shape[0] // self.c0)  # the bottleneck's H = W
+        if self.c0 * self.side**2 != self.fc[-1][0].shape[0]:
+            raise Unfreezable("the head does not end in a square deconvolution input")
+
+    def forward(
+        self, z: torch.Tensor, keep: list | None = None, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The prediction (B, 1, H, W); written into `out` (same shape) when given."""
+        h = z
+        for w, b in self.fc:
+            h = torch.relu_(torch.addmm(b, h, w.t()))
+            if keep is not None:
+                keep.append(h)
+        x = h.view(-1, self.c0, self.side, self.side)
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            x = _forward_conv(layer, x)
+            if i < last:
+                x = torch.relu_(x)
+            elif out is not None:
+                x = torch.sigmoid(x, out=out)
+            else:
+                x = torch.sigmoid_(x)
+            if keep is not None:
+                keep.append(x)
+        return x
+
+    def backward(self, g: torch.Tensor, acts: list) -> torch.Tensor:
+        n_fc = len(self.fc)
+        last = len(self.layers) - 1
+        for i in range(last, -1, -1):
+            out = acts[n_fc + i]
+            g = torch.ops.aten.sigmoid_backward(g, out) if i == last else _relu_grad(g, out)
+            g = _input_grad(self.layers[i], g)
+        g = g.reshape(g.shape[0], -1)
+        for j in range(n_fc - 1, -1, -1):
+            g = _relu_grad(g, acts[j]) @ self.fc[j][0]
+        return g
+
+
+def _conv_stack(mods: Sequence[nn.Module], last_sigmoid: bool) -> list[_Layer]:
+    layers: list[_Layer] = []
+    i = 0
+    while i < len(mods):
+        conv = mods[i]
+        if not isinstance(conv, nn.Conv2d | nn.ConvTranspose2d):
+            raise Unfreezable(f"expected a convolution, got {conv}")
+        bn = mods[i + 1] if i + 1 < len(mods) and isinstance(mods[i + 1], nn.BatchNorm2d) else None
+        j = i + (2 if bn is not None else 1)
+        act = mods[j] if j < len(mods) else None
+        final = j == len(mods) - 1
+        want = nn.Sigmoid if (last_sigmoid and final) else nn.ReLU
+        if not isinstance(act, want):
+            raise Unfreezable(f"expected {want.__name__} after {conv}, got {act}")
+        layers.append(_fold(conv, bn))
+        i = j + 1
+    if not layers:
+        raise Unfreezable("no convolutions")
+    return layers
+
+
+class _Apply(torch.autograd.Function):
+    """One frozen network (encoder or decoder) as one autograd node; rows in CHUNK chunks."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, net: _FrozenEncoder | _FrozenDecoder) -> torch.Tensor:  # type: ignore[override]
+        parts, saved = [], []
+        for sl in _chunks(x.shape[0]):
+            acts: list = []
+            parts.append(net.forward(x[sl], acts))
+            saved.append(acts)
+        ctx.net, ctx.saved = net, saved
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor, None]:  # type: ignore[override]
+        net, saved = ctx.net, ctx.saved  # kept for retain_graph; freed with the graph
+        g = g.contiguous()
+        n = sum(acts[-1].shape[0] for acts in saved)
+        parts = [net.backward(g[sl], acts) for sl, acts in zip(_chunks(n), saved, strict=True)]
+        return (parts[0] if len(parts) == 1 else torch.cat(parts)), None
+
+
+def _run(net: _FrozenEncoder | _FrozenDecoder, x: torch.Tensor) -> torch.Tensor:
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _Apply.apply(x, net)
+    with torch.no_grad():
+        parts = [net.forward(x[sl]) for sl in _chunks(x.shape[0])]
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+class _Member:
+    def __init__(self, model: nn.Module) -> None:
+        self.encode_s = _FrozenEncoder(model.encode_s)
+        self.encode_t = _FrozenEncoder(model.encode_t)
+        self.decode = _FrozenDecoder(model)
+        self.latent = self.encode_s.fc_w.shape[0]
+
+
+class FrozenToolNet:
+    """`encode_s`, `encode_t`, `decode` of a ToolNet or an Ensemble, weights fixed at creation."""
+
+    def __init__(self, model: nn.Module) -> None:
+        from toolstudio.model import ToolNet
+        from toolstudio.optimize.ensemble import Ensemble
+
+        if isinstance(model, Ensemble):
+            members = list(model.members)
+        elif isinstance(model, ToolNet):
+            members = [model]
+        else:
+            raise Unfreezable(f"not a ToolNet: {type(model).__name__}")
+        self.members = [_Member(m) for m in members]
+        self.cfg = members[0].cfg
+        dev = {p.device for m in members for p in m.parameters()}
+        if len(dev) != 1:
+            raise Unfreezable("parameters on several devices")
+
+    def encode_s(self, x: torch.Tensor) -> torch.Tensor:
+        return self._encode(x, "encode_s")
+
+    def encode_t(self, x: torch.Tensor) -> torch.Tensor:
+        return self._encode(x, "encode_t")
+
+    def _encode(self, x: torch.Tensor, which: str) -> torch.Tensor:
+        x = x.float().contiguous()
+        outs = [_run(getattr(m, which), x) for m in self.members]
+        return outs[0] if len(outs) == 1 else torch.cat(outs, dim=-1)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        z = z.float().contiguous()
+        if len(self.members) == 1:
+            return _run(self.members[0].decode, z)
+        total = sum(m.latent for m in self.members)
+        z_s, z_t, u = z[..., :total], z[..., total : 2 * total], z[..., 2 * total :]
+        outs, start = [], 0
+        for m in self.members:
+            sl = slice(start, start + m.latent)
+            part = torch.cat([z_s[..., sl], z_t[..., sl], u], dim=-1).contiguous()
+            outs.append(_run(m.decode, part))
+            start += m.latent
+        return torch.stack(outs).mean(dim=0)
+
+    def __call__(self, s: torch.Tensor, t: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.decode(torch.cat([self.encode_s(s), self.encode_t(t), u.float()], dim=1))
+
+
+def freeze(model: nn.Module) -> FrozenToolNet | nn.Module:
+    """The frozen fast form of `model`, or `model` itself when it is not a (folded) Tool-Net."""
+    try:
+        return FrozenToolNet(model)
+    except Unfreezable:
+        return model
+
+
+@dataclass
+class Evaluation:
+    """L per candidate and task, the predictions, and dL/dt, dL/du of Σ L (None if not asked).
+
+    `new_t`: the tools after `tool_update` (Algorithm 2), when one was given; grad_t is then
+    consumed chunk by chunk and not kept.
+    """
+
+    task_losses: torch.Tensor  # (B, T)
+    predictions: torch.Tensor  # (B, T, H, W)
+    grad_t: torch.Tensor | None  # (B, H, W)
+    grad_u: torch.Tensor | None  # (B, T, 2n)
+    new_t: torch.Tensor | None = None  # (B, H, W)
+
+
+ToolUpdate = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def evaluate(
+    net: FrozenToolNet,
+    z_s: torch.Tensor,
+    target: torch.Tensor,
+    u: torch.Tensor,
+    t: torch.Tensor | None = None,
+    z_t: torch.Tensor | None = None,
+    grad_t: bool = False,
+    grad_u: bool = False,
+    tool_update: ToolUpdate | None = None,
+    chunk: int | None = None,
+    workers: int | None = None,
+) -> Evaluation:
+    """f, L = MSE(f, target) and the input gradients of Σ L for a batch, chunk by chunk.
+
+    z_s (T, latent) the encoded task images, target (T, H, W) the blurred targets, u (B, T, 2n);
+    the tools as images t (B, H, W) or, when fixed, as z_t (1 or B, latent). Every candidate's
+    forward, loss and backward run while its activations are still in cache, which the
+    autograd path (`encode_t` → `decode` → loss → backward over the whole batch) cannot do.
+    `tool_update(t_rows, grad_t_rows)` → new t rows (per candidate, e.g. Algorithm 2) runs on
+    each chunk as soon as its gradient is known (needs grad_t).
+    """
+    b, n_tasks, n_u = u.shape
+    hw = target.shape[-2:]
+    if grad_t and t is None:
+        raise ValueError("grad_t needs the tool images t")
+    if tool_update is not None and not grad_t:
+        raise ValueError("tool_update needs grad_t")
+    dev = u.device
+    losses = torch.empty(b, n_tasks, device=dev)
+    preds = torch.empty(b, n_tasks, *hw, device=dev)
+    g_t = torch.empty(b, *hw, device=dev) if grad_t and tool_update is None else None
+    new_t = (
+        torch.empty(b, *hw, dtype=t.dtype, device=dev) if tool_update and t is not None else None
+    )
+    g_u = torch.empty(b, n_tasks, n_u, device=dev) if grad_u else None
+    step = max(1, (chunk or CHUNK) // n_tasks)
+    n_m = len(net.members)
+    backward = grad_t or grad_u
+
+    def rows(sl: slice) -> None:
+        c = sl.stop - sl.start
+        uu = u[sl].reshape(c * n_tasks, n_u).float()
+        tt = None if t is None else t[sl].float()
+        pred = None
+        saved = []
+        z_start = 0
+        for m in net.members:
+            lat = m.latent
+            acts_t: list | None = [] if grad_t else None
+            if tt is not None:
+                zt = m.encode_t.forward(tt.unsqueeze(1), acts_t)
+            else:
+                assert z_t is not None
+                zt = z_t[:, z_start : z_start + lat]
+                zt = zt.expand(c, lat) if zt.shape[0] == 1 else zt[sl]
+            zs = z_s[:, z_start : z_start + lat]
+            z = torch.cat(
+                [
+                    zs.unsqueeze(0).expand(c, n_tasks, lat).reshape(c * n_tasks, lat),
+                    zt.unsqueeze(1).expand(c, n_tasks, lat).reshape(c * n_tasks, lat),
+                    uu,
+                ],
+                dim=1,
+            )
+            acts_d: list | None = [] if backward else None
+            if n_m == 1:  # straight into the result
+                pred = m.decode.forward(z, acts_d, out=preds[sl].view(c * n_tasks, 1, *hw))
+            else:  # each member's p is kept for its backward: sum into a copy
+                p = m.decode.forward(z, acts_d)
+                pred = p.clone() if pred is None else pred.add_(p)
+            saved.append((acts_t, acts_d))
+            z_start += lat
+        assert pred is not None
+        if n_m > 1:
+            preds[sl] = pred.div_(n_m).view(c, n_tasks, *hw)
+        diff = preds[sl] - target
+        losses[sl] = diff.square().mean(dim=(-2, -1))
+        if not backward:
+            return
+        # dΣL/dpred = 2·(pred − target)/(H·W), shared by the members of an ensemble (mean)
+        g_pred = diff.mul_(2.0 / (hw[0] * hw[1] * n_m)).view(c * n_tasks, 1, *hw)
+        gt_sum = None
+        gu_sum = None
+        for m, (acts_t, acts_d) in zip(net.members, saved, strict=True):
+            lat = m.latent
+            g_z = m.decode.backward(g_pred, acts_d)
+            if grad_u:
+                gu = g_z[:, 2 * lat :]
+                gu_sum = gu if gu_sum is None else gu_sum + gu
+            if grad_t:
+                g_zt = g_z[:, lat : 2 * lat].reshape(c, n_tasks, lat).sum(dim=1)
+                gt = m.encode_t.backward(g_zt, acts_t)
+                gt_sum = gt if gt_sum is None else gt_sum.add_(gt)
+        if g_u is not None and gu_sum is not None:
+            g_u[sl] = gu_sum.view(c, n_tasks, n_u)
+        if gt_sum is not None:
+            gt_img = gt_sum.view(c, *hw)
+            if g_t is not None:
+                g_t[sl] = gt_img
+            if new_t is not None and tool_update is not None and t is not None:
+                new_t[sl] = tool_update(t[sl], gt_img)
+
+    for_rows(rows, b, step, default_workers(dev) if workers is None else workers)
+    return Evaluation(losses, preds, g_t, g_u, new_t)
