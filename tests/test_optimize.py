@@ -303,3 +303,18 @@ def test_keep_object_leaves_the_paper_variant_exactly_as_written(model, one) -> 
     ]
     assert np.array_equal(runs[0].tool, runs[1].tool) and np.allclose(runs[0].u, runs[1].u)
     assert runs[0].loss == runs[1].loss
+
+
+def test_a_given_trajectory_is_one_start_of_a_trajectory_run(model, one) -> None:
+    """Mode trajectory takes a given u as an initial guess (toolstudio: its first start)."""
+    from toolstudio.optimize.toolstudio_variant import _fixed_member
+
+    wire = Wire(np.array([[0.0, 0.0], [0.0, 0.2]]))
+    guess = np.radians([[30.0, 0.0, -10.0, 0.0]])
+    cfg = OptimizeConfig(mode="trajectory", batch=8, iters=1, starts=3, verify=0)
+    m = _fixed_member(np.random.default_rng(0), one, cfg, wire, 3, guess)
+    assert m.u.shape == (3, 1, 4)
+    np.testing.assert_allclose(m.u[0], guess)
+    assert not np.allclose(m.u[1], guess)  # the other starts are drawn as usual
+    sol = optimize(model, one, cfg, tool=wire, trajectory=guess)
+    assert sol.u.shape == (1, 4) and sol.wire is wire
