@@ -111,10 +111,8 @@ def fine_tune(
     arrays = experience.arrays()
     steps = cfg.steps_for(len(arrays))
     noise = ToolNoise(arrays.tools, cfg.noise, cfg.c_noise, cfg.c_noise)
-    params = [p for p in model.parameters()]
-    for p in params:
-        p.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    model.requires_grad_(True)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     model.eval()  # frozen BatchNorm statistics; gradients still flow through every layer
     total = 0.0
     for _ in range(steps):
