@@ -245,6 +245,12 @@ def test_settings_are_checked_by_name(studio) -> None:
     with pytest.raises(StudioError, match="batch must be"):
         studio.set_settings(batch=0)
     assert studio.settings.batch == 4  # a refused change changes nothing
+    with pytest.raises(StudioError, match="rounds must be"):
+        studio.set_settings(rounds=0)
+    before = studio.settings.rounds
+    studio.set_settings(rounds=2)
+    assert studio.settings.rounds == 2
+    studio.set_settings(rounds=before)
 
 
 def test_the_camera_and_task_image_show_the_object_at_start(studio) -> None:
