@@ -107,7 +107,15 @@ def execute_task(
     return TaskExecution(task.name, out)
 
 
-def _trial(rig: Rig, theta_start, theta_end, start, mu_scale, target, on_move=None) -> Trial:
+def _trial(
+    rig: Rig,
+    theta_start,
+    theta_end,
+    start,
+    mu_scale,
+    target,
+    on_move: Callable[[MoveRecord], None] | None = None,
+) -> Trial:
     rig.remove_object()  # type: ignore[attr-defined]
     if isinstance(rig, SimRig):
         rig.teleport(theta_start)  # no object on the table yet: nothing to sweep

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,7 +78,7 @@ def _draw(rng: np.random.Generator, cfg: SuiteConfig, rig: RigConfig) -> Task | 
     angle, dist = rng.uniform(0, 2 * np.pi), rng.uniform(*cfg.distance)
     target = (start[0] + dist * float(np.cos(angle)), start[1] + dist * float(np.sin(angle)))
     task = Task("a", start, target)
-    frame = rig.workspace
+    frame = rig.workspace  # targets well inside the camera's view, beyond the arm's base
     inside = (
         frame.x_range[0] + 0.05 < target[0] < frame.x_range[1] - 0.05
         and frame.y_range[0] + 0.22 < target[1] < frame.y_range[1] - 0.02
@@ -102,7 +103,9 @@ def random_tool_rates(
     return wires_ok / cfg.random_wires, pairs_ok / (cfg.random_wires * cfg.trajectories)
 
 
-def classify(rig: RigConfig, task: Task, cfg: SuiteConfig, rng: np.random.Generator, name: str):
+def classify(
+    rig: RigConfig, task: Task, cfg: SuiteConfig, rng: np.random.Generator, name: str
+) -> SuiteTask | None:
     """The task's SuiteTask, or None when it is neither kind (or no search achieves it)."""
     p_tool, p_pair = random_tool_rates(rig, task, cfg, rng)
     if cfg.shape_p_tool < p_tool < cfg.push_p_tool:
@@ -119,7 +122,9 @@ def classify(rig: RigConfig, task: Task, cfg: SuiteConfig, rng: np.random.Genera
     )
 
 
-def build_suite(rig: RigConfig, cfg: SuiteConfig, log=None) -> list[SuiteTask]:
+def build_suite(
+    rig: RigConfig, cfg: SuiteConfig, log: Callable[[str], None] | None = None
+) -> list[SuiteTask]:
     """Draw and classify tasks until the suite has `cfg.shape` shape and `cfg.push` push tasks."""
     rng = np.random.default_rng([cfg.seed, 0x5017E])
     want = {"shape": cfg.shape, "push": cfg.push}

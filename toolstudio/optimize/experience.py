@@ -26,7 +26,7 @@ class Experience:
     """Executed moves, kept as (s_initial, tool, u, s_final) samples in RAM.
 
     Small by nature (a loop executes tens of moves, 50 samples each), so no file is needed to
-    fine-tune; `moves` counts what was executed, `samples` what it gave.
+    fine-tune; `moves` counts what was executed, `len()` the samples it gave.
     """
 
     c_seq: int = paper.C_seq
