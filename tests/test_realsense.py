@@ -118,6 +118,7 @@ def test_the_recorded_fixture_segments_to_the_simulated_object_positions() -> No
     truth = TRUTH["move"]["frames"]
     errors, pixel_diffs = [], []
     with RealSenseCamera(RealSenseConfig(playback_file=FIXTURES / "move.db3"), calibration) as cam:
+        time.sleep(0.3)  # a consumer late by 9 frame periods: the playback waits for it
         for t in truth:
             frame = cam.read()
             xy = locate_object(frame, cam.camera_from_world, rig, cam.thresholds)
@@ -146,18 +147,11 @@ def test_the_fixture_script_makes_playable_recordings(tmp_path: Path) -> None:
     report = json.loads(done.stdout)
     assert set(report["bytes"]) == {"move.db3", "markers.db3", "place.db3"}
     expected = len(json.loads((tmp_path / "fixture.json").read_text())["place"]["positions"])
-    # A starved process can lose the first frames of a *playback* (the pipeline runs in real time
-    # until set_real_time(False) lands, docs/camera.md); the recording itself is what is checked.
-    counts = []
-    for _ in range(3):
-        with playback(tmp_path / "place.db3") as cam:
-            n = 0
-            while cam.next_frame() is not None:
-                n += 1
-        counts.append(n)
-        if n == expected:
-            break
-    assert expected in counts, counts
+    with playback(tmp_path / "place.db3") as cam:
+        n = 0
+        while cam.next_frame() is not None:
+            n += 1
+    assert n == expected
 
 
 def test_real_time_playback_keeps_the_latest_frame(tmp_path: Path) -> None:

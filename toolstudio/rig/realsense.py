@@ -1,18 +1,23 @@
 """The Intel RealSense D435 colour stream as a `Camera`, live or played back from a recording.
 
-A background thread pulls framesets from `rs.pipeline` so `read()` never waits for the USB
-stream (the arm driver calls it at every frame of a move). Two ways of handing frames over:
+Frames arrive on a background thread so `read()` never waits for the USB stream (the arm driver
+calls it at every frame of a move). Two ways of handing frames over:
 
 * a live camera (and a recording played in real time) keeps only the *latest* frame: a slow
   consumer sees the present, never a backlog;
 * a recording played back *not* in real time (the default for playback) hands over *every*
-  recorded frame in order: the playback waits for the reader, so a replay is deterministic —
+  recorded frame in order: the playback waits for the consumer, so a replay is deterministic —
   each `read()` is the next recorded frame, and after the last one the last frame again.
 
 Facts the code relies on (pyrealsense2 2.59, `shared/notes/hardware.md`): recordings are ROS2
-`.db3` files; playback goes through the real pipeline with `enable_device_from_file` and the exact
-recorded stream (format, size, fps), then `set_real_time(False)`. The wheel links the system's
-libusb; where there is none we preload the copy shipped by the `libusb-package` wheel.
+`.db3` files. A live camera streams through `rs.pipeline`. A recording is played on the sensor
+API instead (`context.load_device`, `set_real_time` *before* `sensor.start(callback)`): the
+pipeline starts every playback in real time and only takes `set_real_time(False)` once `start()`
+has returned, so a process starved of CPU in that window lost the first frames. On the sensor
+API the playback calls the frame callback synchronously, so back-pressure in the callback holds
+the playback, and its status turns `stopped` only after the last frame's callback returned.
+The wheel links the system's libusb; where there is none we preload the copy shipped by the
+`libusb-package` wheel.
 
 Decisions: `serial` is ignored for playback (a recording is one camera); auto-exposure settling
 (dropping the first frames while exposure converges) applies to live cameras only, since a
@@ -221,12 +226,20 @@ class RealSenseCamera(Camera):
             self.set_calibration(calibration)
         self.serial = ""
         self._rs = load_pyrealsense2()
-        self._pipe: Any = None
-        self._playback: Any = None
+        self._pipe: Any = None  # live: the pipeline
+        self._playback: Any = None  # playback: the device, its colour sensor, and frames seen
+        self._sensor: Any = None
+        self._context: Any = None
+        self._played = 0
         self._stop = threading.Event()
         self._buffer = _FrameBuffer(ordered=self.is_playback and not config.real_time)
-        self._start()
-        self._thread = threading.Thread(target=self._reader, name="realsense-reader", daemon=True)
+        if self.is_playback:
+            self._start_playback()
+            target = self._watch_playback
+        else:
+            self._start_live()
+            target = self._reader
+        self._thread = threading.Thread(target=target, name="realsense-reader", daemon=True)
         self._thread.start()
 
     # -- calibration -----------------------------------------------------------------------------
@@ -254,30 +267,51 @@ class RealSenseCamera(Camera):
         """A recording played to its end (the last frame stays readable)."""
         return self._buffer.exhausted
 
-    def _start(self) -> None:
-        rs, cfg = self._rs, self._rs.config()
-        c = self.config
-        if self.is_playback:
-            path = self._check_recording(Path(c.playback_file))  # type: ignore[arg-type]
-            cfg.enable_device_from_file(str(path), repeat_playback=False)
-        else:
-            serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().devices]
-            cfg.enable_device(select_serial(serials, c.serial))
+    def _start_live(self) -> None:
+        rs, cfg, c = self._rs, self._rs.config(), self.config
+        serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().devices]
+        cfg.enable_device(select_serial(serials, c.serial))
         cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
         self._pipe = rs.pipeline()
         try:
             profile = self._pipe.start(cfg)
         except RuntimeError as exc:
-            raise CameraError(self._explain_start_failure(exc)) from exc
+            raise CameraError(self._explain_start_failure(str(exc))) from exc
         device = profile.get_device()
         self.serial = device.get_info(rs.camera_info.serial_number)
-        if self.is_playback:
-            self._playback = device.as_playback()
-            self._playback.set_real_time(c.real_time)
-        else:
-            sensor = device.first_color_sensor()
-            if sensor.supports(rs.option.enable_auto_exposure):
-                sensor.set_option(rs.option.enable_auto_exposure, 1.0 if c.auto_exposure else 0.0)
+        sensor = device.first_color_sensor()
+        if sensor.supports(rs.option.enable_auto_exposure):
+            sensor.set_option(rs.option.enable_auto_exposure, 1.0 if c.auto_exposure else 0.0)
+
+    def _start_playback(self) -> None:
+        rs, c = self._rs, self.config
+        path = self._check_recording(Path(c.playback_file))  # type: ignore[arg-type]
+        self._context = rs.context()  # kept: the device it loads lives as long as we play
+        try:
+            device = self._context.load_device(str(path))
+        except RuntimeError as exc:
+            raise CameraError(
+                f"cannot play recording {path}: it is unreadable or not a RealSense recording "
+                f"({exc})"
+            ) from exc
+        self._playback = device.as_playback()
+        self._playback.set_real_time(c.real_time)
+        self.serial = device.get_info(rs.camera_info.serial_number)
+        for sensor in device.query_sensors():
+            for profile in sensor.get_stream_profiles():
+                if self._is_wanted(profile):
+                    self._sensor = sensor
+                    sensor.open(profile)
+                    sensor.start(self._on_played_frame)
+                    return
+        raise CameraError(self._explain_start_failure("not in the recording", device))
+
+    def _is_wanted(self, profile: Any) -> bool:
+        rs, c = self._rs, self.config
+        if profile.stream_type() != rs.stream.color or profile.format() != rs.format.rgb8:
+            return False
+        v = profile.as_video_stream_profile()
+        return (v.width(), v.height(), profile.fps()) == (c.width, c.height, c.fps)
 
     def _check_recording(self, path: Path) -> Path:
         if not path.is_file():
@@ -294,15 +328,11 @@ class RealSenseCamera(Camera):
             raise CameraError(f"{path} is not a RealSense recording (expected a .db3 file)")
         return path
 
-    def _explain_start_failure(self, exc: RuntimeError) -> str:
+    def _explain_start_failure(self, reason: str, recording: Any = None) -> str:
         rs, c = self._rs, self.config
-        if self.is_playback:
+        if recording is not None:
             where = f"recording {c.playback_file}"
-            try:
-                device = rs.context().load_device(str(c.playback_file))
-                offered = _describe_profiles(device.query_sensors(), rs)
-            except RuntimeError:
-                return f"cannot play {where}: it is unreadable or not a RealSense recording ({exc})"
+            offered = _describe_profiles(recording.query_sensors(), rs)
         else:
             where = f"camera {c.serial or '(the connected one)'}"
             devices = [
@@ -312,27 +342,22 @@ class RealSenseCamera(Camera):
             ]
             offered = _describe_profiles(devices[0].query_sensors(), rs) if devices else "?"
         return (
-            f"{where} cannot give the colour stream {c.stream} ({exc}); it offers: {offered}. "
+            f"{where} cannot give the colour stream {c.stream} ({reason}); it offers: {offered}. "
             "Set width/height/fps to one of these."
         )
 
     def _reader(self) -> None:
-        c, rs = self.config, self._rs
-        poll_ms = 100
+        """Live: pull framesets from the pipeline; no frame for `frame_timeout_s` is an error."""
+        c = self.config
         received, last = 0, time.monotonic()
-        settle = 0 if self.is_playback else c.settle_frames
         while not self._stop.is_set():
             try:
-                ok, frames = self._pipe.try_wait_for_frames(poll_ms)
+                ok, frames = self._pipe.try_wait_for_frames(100)
             except RuntimeError as exc:
                 self._buffer.finish(CameraError(f"camera {self.serial} stopped streaming: {exc}"))
                 return
             if not ok:
-                if self._playback is not None:
-                    if self._playback.current_status() == rs.playback_status.stopped:
-                        self._buffer.finish()
-                        return
-                elif time.monotonic() - last > c.frame_timeout_s:
+                if time.monotonic() - last > c.frame_timeout_s:
                     self._buffer.finish(
                         CameraError(
                             f"no frame from camera {self.serial} for {c.frame_timeout_s:.0f} s: "
@@ -346,13 +371,28 @@ class RealSenseCamera(Camera):
             if not color:
                 continue
             received += 1
-            if received <= settle:
-                continue
-            rgb = np.asanyarray(color.get_data()).reshape(c.height, c.width, 3).copy()
-            frame = CameraFrame(
-                rgb, color.get_frame_number(), color.get_timestamp(), received - 1 - settle
-            )
-            self._buffer.put(frame, self._stop)
+            if received > c.settle_frames:
+                self._buffer.put(self._frame(color, received - 1 - c.settle_frames), self._stop)
+
+    def _on_played_frame(self, frame: Any) -> None:
+        """The playback's frame callback: blocking here (ordered buffer full) holds the playback."""
+        if self._stop.is_set():
+            return
+        self._buffer.put(self._frame(frame, self._played), self._stop)
+        self._played += 1
+
+    def _watch_playback(self) -> None:
+        """The end of a recording: the playback stopped after at least one frame was handed over."""
+        stopped = self._rs.playback_status.stopped
+        while not self._stop.wait(0.02):
+            if self._played and self._playback.current_status() == stopped:
+                self._buffer.finish()
+                return
+
+    def _frame(self, color: Any, index: int) -> CameraFrame:
+        c = self.config
+        rgb = np.asanyarray(color.get_data()).reshape(c.height, c.width, 3).copy()
+        return CameraFrame(rgb, color.get_frame_number(), color.get_timestamp(), index)
 
     def next_frame(self, timeout: float | None = None) -> CameraFrame | None:
         """The next frame not yet handed out (in order for a playback); None after the last."""
@@ -376,14 +416,19 @@ class RealSenseCamera(Camera):
         return c.frame_timeout_s + (0 if self.is_playback else c.settle_frames / c.fps)
 
     def close(self) -> None:
-        if self._pipe is None:
+        if self._pipe is None and self._sensor is None:
             return
-        self._stop.set()
+        self._stop.set()  # first, so a callback waiting on a full buffer returns
         self._thread.join(timeout=2.0)
         self._buffer.finish(CameraError("the RealSense camera is closed"))
         with contextlib.suppress(RuntimeError):  # already stopped by the SDK (device gone)
-            self._pipe.stop()
-        self._pipe = None
+            if self._pipe is not None:
+                self._pipe.stop()
+            if self._sensor is not None:
+                self._sensor.stop()
+                self._sensor.close()
+        # Drop the SDK objects now: a playback destroyed at interpreter exit calls back into Python.
+        self._pipe = self._sensor = self._playback = self._context = None
 
     def __enter__(self) -> RealSenseCamera:
         return self
