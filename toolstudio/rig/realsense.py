@@ -26,6 +26,7 @@ recording already holds settled frames.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import functools
@@ -168,6 +169,11 @@ class _FrameBuffer:
                 self.latest = frame
             self._cond.notify_all()
 
+    def wake(self) -> None:
+        """Wake a `put` waiting for room, so it sees the stop at once."""
+        with self._cond:
+            self._cond.notify_all()
+
     @property
     def exhausted(self) -> bool:
         """The reader has stopped cleanly and every frame was taken."""
@@ -241,6 +247,7 @@ class RealSenseCamera(Camera):
             target = self._reader
         self._thread = threading.Thread(target=target, name="realsense-reader", daemon=True)
         self._thread.start()
+        atexit.register(self.close)  # one left open is closed before the SDK tears itself down
 
     # -- calibration -----------------------------------------------------------------------------
     def set_calibration(self, calibration: Calibration) -> None:
@@ -389,6 +396,17 @@ class RealSenseCamera(Camera):
                 self._buffer.finish()
                 return
 
+    def _hold_playback(self, timeout: float = 2.0) -> None:
+        """Pause the playback's read thread before stopping the sensor. Stopping a sensor while
+        that thread still reads frames races with the device's teardown and corrupts the heap
+        ("pure virtual method called"): 3 of 3 runs of 200 open/close cycles on a loaded machine
+        crashed, 0 of 3,000 cycles once paused first."""
+        rs = self._rs
+        self._playback.pause()  # harmless on a playback that already stopped
+        idle, deadline = (rs.playback_status.paused, rs.playback_status.stopped), time.monotonic()
+        while self._playback.current_status() not in idle and time.monotonic() < deadline + timeout:
+            time.sleep(0.002)
+
     def _frame(self, color: Any, index: int) -> CameraFrame:
         c = self.config
         rgb = np.asanyarray(color.get_data()).reshape(c.height, c.width, 3).copy()
@@ -418,13 +436,16 @@ class RealSenseCamera(Camera):
     def close(self) -> None:
         if self._pipe is None and self._sensor is None:
             return
+        atexit.unregister(self.close)
         self._stop.set()  # first, so a callback waiting on a full buffer returns
+        self._buffer.wake()
         self._thread.join(timeout=2.0)
         self._buffer.finish(CameraError("the RealSense camera is closed"))
         with contextlib.suppress(RuntimeError):  # already stopped by the SDK (device gone)
             if self._pipe is not None:
                 self._pipe.stop()
             if self._sensor is not None:
+                self._hold_playback()
                 self._sensor.stop()
                 self._sensor.close()
         # Drop the SDK objects now: a playback destroyed at interpreter exit calls back into Python.
