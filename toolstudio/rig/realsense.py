@@ -233,10 +233,10 @@ class RealSenseCamera(Camera):
         self.serial = ""
         self._rs = load_pyrealsense2()
         self._pipe: Any = None  # live: the pipeline
-        self._playback: Any = None  # playback: the device, its colour sensor, and frames seen
-        self._sensor: Any = None
-        self._context: Any = None
-        self._played = 0
+        self._playback: Any = None  # playback: the device's playback interface,
+        self._sensor: Any = None  # its colour sensor,
+        self._context: Any = None  # the context that loaded it,
+        self._played = 0  # and the frames handed over so far
         self._stop = threading.Event()
         self._buffer = _FrameBuffer(ordered=self.is_playback and not config.real_time)
         if self.is_playback:
