@@ -12,7 +12,7 @@ targets (issue 3):
 
 A task "succeeds" when at least half of its executed trials end below 100 px.
 
-    python benchmarks/task_suite.py [--seed 2] [--shape 8] [--push 4] [--rounds 3]
+    python benchmarks/task_suite.py [--seed 3] [--shape 8] [--push 4] [--rounds 3]
                                     [--suite FILE.json] [--out DIR] [--model PATH]
 """
 
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if args.suite:
-        tasks = load_suite(args.suite)
+        tasks, cfg = load_suite(args.suite)
     else:
         cfg = SuiteConfig(shape=args.shape, push=args.push, seed=args.seed)
         tasks = build_suite(DEFAULT_RIG, cfg, log=lambda m: print(m, file=sys.stderr))
@@ -81,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
                 "optimized_success": opt["success"],
                 "best_random": round(best_random["mean"], 1),
                 "best_random_success": best_random["success"],
+                "any_random_succeeds": any(r["success"] >= 0.5 for r in rand),
                 "beats_random": opt["mean"] < best_random["mean"],
                 "succeeds": opt["success"] >= 0.5,
                 "sim_calls": opt.get("sim_calls"),
@@ -91,24 +92,26 @@ def main(argv: list[str] | None = None) -> int:
     summary = {}
     for kind in ("shape", "push"):
         k = [r for r in rows if r["kind"] == kind]
-        if not k:
-            continue
         summary[kind] = {
+            "requested": getattr(cfg, kind),
             "tasks": len(k),
             "beats_random": sum(r["beats_random"] for r in k),
             "succeeds": sum(r["succeeds"] for r in k),
-            "random_succeeds": sum(r["best_random_success"] >= 0.5 for r in k),
+            "random_succeeds": sum(r["any_random_succeeds"] for r in k),
         }
-    if "shape" in summary:
-        s = summary["shape"]
-        s["target_met"] = s["beats_random"] >= 0.75 * s["tasks"] and s["succeeds"] >= s["tasks"] / 2
-    if "push" in summary:
-        p = summary["push"]
-        p["target_met"] = p["succeeds"] == p["tasks"]
+    s, p = summary["shape"], summary["push"]
+    # A kind with fewer tasks than asked for (or none) is no evidence: the target is then not met.
+    s["target_met"] = bool(
+        s["tasks"] >= max(s["requested"], 1)
+        and s["beats_random"] >= 0.75 * s["tasks"]
+        and s["succeeds"] >= s["tasks"] / 2
+    )
+    p["target_met"] = bool(p["tasks"] >= max(p["requested"], 1) and p["succeeds"] == p["tasks"])
     print(
         json.dumps(
             {
-                "suite_seed": args.seed if not args.suite else str(args.suite),
+                "suite_seed": cfg.seed,
+                "suite_file": str(args.suite or out / "suite.json"),
                 "rounds": args.rounds,
                 "model": Path(model_path).name,
                 "summary": summary,

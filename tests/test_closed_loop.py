@@ -5,6 +5,8 @@ Real components: the pymunk rig executes the moves, a real (untrained) Tool-Net 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -15,7 +17,7 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.execute import execute_task
 from toolstudio.imaging import blur, chamfer
 from toolstudio.layout import Layout, Task
-from toolstudio.optimize.closed_loop import LoopConfig, closed_loop, fine_tune
+from toolstudio.optimize.closed_loop import LoopConfig, _rank, closed_loop, fine_tune
 from toolstudio.optimize.experience import Experience
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError, Problem, optimize
 from toolstudio.rig.base import MoveRecord
@@ -141,3 +143,46 @@ def test_optimize_runs_the_loop_only_where_it_can_learn(problem: Problem) -> Non
         OptimizeConfig(rounds=0)
     with pytest.raises(OptimizeError, match="verify"):
         closed_loop(model, problem, OptimizeConfig(verify=0))
+
+
+def test_physics_glitches_teach_nothing_but_a_flung_object_does(experience) -> None:
+    exp = Experience(seed=0)
+    image = rasterize(BLADE, DEFAULT_RIG)
+    move = MOVES[0]  # recorded by the experience fixture
+    for glitch in ("pinched", "ejected", "overlap"):
+        exp.add(image, MoveRecord(move.thetas, move.images, ["contact", glitch]))
+    assert exp.moves == 0 and len(exp) == 0
+    # pushed out of the view: the failure the loop must learn about
+    gone = MoveRecord(move.thetas, [*move.images[:-1], np.zeros_like(move.images[-1])], [])
+    exp.add(image, gone)
+    assert exp.moves == 1 and len(exp) == 2 * (1 + paper.C_seq)
+
+
+def test_an_answer_passing_every_task_beats_one_with_a_smaller_sum_that_fails_one() -> None:
+    rounds = {"fails task 2": [0.0, 120.0], "passes both": [90.0, 90.0], "fails both": [101, 101]}
+    ranked = sorted(rounds, key=lambda k: _rank(rounds[k], 100.0))
+    assert ranked == ["passes both", "fails task 2", "fails both"]
+
+
+def test_a_cancel_seen_after_a_check_starts_no_fine_tuning_and_no_round(problem: Problem) -> None:
+    cfg = OptimizeConfig(mode="both", batch=4, iters=1, starts=2, verify=2, rounds=3)
+    res = closed_loop(
+        untrained_toolnet(),
+        problem,
+        cfg,
+        LoopConfig(success_chamfer=-1.0),
+        should_stop=lambda: True,
+    )
+    assert len(res.rounds) == 1 and res.rounds[0].fine_tune_loss is None
+    assert res.solution.cancelled and res.executions == 2 * 2
+
+
+def test_a_fixed_tool_image_has_nothing_to_execute_so_one_round(problem: Problem) -> None:
+    cfg = OptimizeConfig(mode="trajectory", batch=4, iters=1, starts=2, verify=2, rounds=3)
+    image = rasterize(BLADE, DEFAULT_RIG)
+    res = closed_loop(
+        untrained_toolnet(), problem, cfg, LoopConfig(success_chamfer=-1.0), tool=image
+    )
+    assert len(res.rounds) == 1 and res.executions == 0
+    doc = json.dumps(res.to_json(), allow_nan=False)  # strict JSON: no distance is written as inf
+    assert json.loads(doc)["rounds"][0]["verified_chamfer"] == [None]

@@ -26,6 +26,8 @@ from toolstudio.evaluate.reproduce import ReproduceConfig, reproduce
 from toolstudio.evaluate.sim_objective import do_nothing_chamfer
 from toolstudio.evaluate.task_suite import (
     SuiteConfig,
+    SuiteError,
+    SuiteTask,
     build_suite,
     classify,
     load_suite,
@@ -252,7 +254,33 @@ def test_a_task_suite_is_seeded_classified_and_saved(tmp_path) -> None:
             assert t.p_tool >= cfg.push_p_tool and t.p_pair > 0
     assert build_suite(DEFAULT_RIG, cfg) == tasks  # seeded: the same suite every time
     save_suite(tasks, cfg, tmp_path / "suite.json")
-    assert load_suite(tmp_path / "suite.json") == tasks
+    assert load_suite(tmp_path / "suite.json") == (tasks, cfg)
+    # asking for more than the draws can find is refused, not judged on a short suite
+    with pytest.raises(SuiteError, match=r"only 0 of 1 shape, 0 of 1 push tasks after 0 draws"):
+        build_suite(DEFAULT_RIG, replace(cfg, max_draws=0))
     # a task no search achieves is dropped: it would test nothing about the optimiser
     strict = replace(cfg, achievable=1.01)
     assert classify(DEFAULT_RIG, tasks[0].task, strict, np.random.default_rng(0), "x") is None
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: d["tasks"][0].update(kind="Shape"), r"kind 'Shape' is not one of"),
+        (lambda d: d["tasks"][0].update(start=[0.1, float("nan")]), r"not two finite numbers"),
+        (lambda d: d["tasks"][0].update(target=[0.1, 0.2, 0.3]), r"not two finite numbers"),
+        (lambda d: d["tasks"][0].update(p_tool="often"), r"corrupt"),
+        (lambda d: d["tasks"].append(dict(d["tasks"][0])), r"repeats a name"),
+        (lambda d: d.pop("config"), r"corrupt.*rebuild it"),
+        (lambda d: d.update(tasks=[]), r"no tasks"),
+        (lambda d: d.update(schema="other/1"), r"not a toolstudio task suite"),
+    ],
+)
+def test_a_malformed_suite_file_is_refused_naming_the_problem(tmp_path, edit, message) -> None:
+    task = SuiteTask("shape-00", "shape", (0.0, 0.3), (0.05, 0.35), 0.0, 0.0, 20.0, 1.0)
+    save_suite([task], SuiteConfig(), tmp_path / "suite.json")
+    doc = json.loads((tmp_path / "suite.json").read_text())
+    edit(doc)
+    (tmp_path / "suite.json").write_text(json.dumps(doc))
+    with pytest.raises(SuiteError, match=message):
+        load_suite(tmp_path / "suite.json")

@@ -298,6 +298,15 @@ def test_a_cancelled_run_says_so(tmp_path, model, problem):
     np.testing.assert_array_equal(tile(mosaic, 1, 2), problem.images.s_target[1])
 
 
+def test_a_run_known_complete_is_finished_not_cancelled(tmp_path, model, problem):
+    """A closed loop that succeeds in round 1 ends short of the rounds' iteration count."""
+    with RunRecorder(LAYOUT, tmp_path / "c.rrd") as rec:
+        run(model, problem, rec, iters=5, batch=2, stop_at=2)
+        rec.finished(complete=True)
+    assert events(rec.path)[-1].startswith("finish: best L=")
+    assert events(rec.path)[-1].endswith("after 2 iterations (the closed loop succeeded early)")
+
+
 def test_a_failed_run_keeps_its_recording(tmp_path, model, problem):
     def boom(state: IterationState) -> None:
         rec(state)

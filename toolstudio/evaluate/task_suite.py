@@ -35,13 +35,20 @@ from toolstudio.optimize.chain import random_chain
 from toolstudio.optimize.reach import check_task
 
 KINDS = ("shape", "push")
+SCHEMA = "toolstudio-suite/1"
+
+
+class SuiteError(ValueError):
+    """A task suite that cannot be built as asked, or a suite file that cannot be trusted."""
 
 
 @dataclass(frozen=True)
 class SuiteConfig:
     shape: int = 8  # shape tasks wanted
     push: int = 4  # push tasks wanted
-    seed: int = 2  # the development tasks came from other seeds: these are unseen
+    # Development used seed 1; seed 2's run led to two changes; seed 3 was the clean check of the
+    # final code (docs/evaluation.md), so the default reproduces that table.
+    seed: int = 3
     random_wires: int = 30
     trajectories: int = 6  # contact-aware random moves tried per random wire
     oracle_budget: int = 400
@@ -146,23 +153,57 @@ def build_suite(
                 f"({found.target[0]:.3f}, {found.target[1]:.3f}), random tools {found.p_tool:.0%}, "
                 f"oracle {found.oracle_chamfer:.0f} px"
             )
+    short = {k: (sum(t.kind == k for t in out), want[k]) for k in KINDS}
+    if any(have < wanted for have, wanted in short.values()):
+        counts = ", ".join(f"{have} of {wanted} {k}" for k, (have, wanted) in short.items())
+        raise SuiteError(
+            f"only {counts} tasks after {cfg.max_draws} draws (seed {cfg.seed}): raise "
+            "max_draws, or ask for fewer tasks; a short suite would judge the target on too few"
+        )
     return out
 
 
 def save_suite(tasks: list[SuiteTask], cfg: SuiteConfig, path: Path) -> None:
     doc = {
-        "schema": "toolstudio-suite/1",
+        "schema": SCHEMA,
         "config": dataclasses.asdict(cfg),
         "tasks": [dataclasses.asdict(t) for t in tasks],
     }
     path.write_text(json.dumps(doc, indent=2))
 
 
-def load_suite(path: Path) -> list[SuiteTask]:
-    doc = json.loads(Path(path).read_text())
-    if doc.get("schema") != "toolstudio-suite/1":
-        raise ValueError(f"{path} is not a toolstudio task suite (schema toolstudio-suite/1)")
-    return [
-        SuiteTask(**{**t, "start": tuple(t["start"]), "target": tuple(t["target"])})
-        for t in doc["tasks"]
-    ]
+def load_suite(path: Path) -> tuple[list[SuiteTask], SuiteConfig]:
+    """A saved suite and the config that built it; anything malformed is refused, naming it."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise SuiteError(f"cannot read task suite {path}: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
+        raise SuiteError(f"{path} is not a toolstudio task suite (schema {SCHEMA})")
+    try:
+        raw = dict(doc["config"])
+        for key in ("distance", "start_x", "start_y"):
+            raw[key] = tuple(raw[key])
+        cfg = SuiteConfig(**raw)
+        tasks = [_task_from_dict(t) for t in doc["tasks"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SuiteError(
+            f"task suite {path} is corrupt ({exc!r}); rebuild it with benchmarks/task_suite.py"
+        ) from exc
+    names = [t.name for t in tasks]
+    if not tasks or len(set(names)) != len(names):
+        raise SuiteError(f"task suite {path} has no tasks or repeats a name: {names}")
+    return tasks, cfg
+
+
+def _task_from_dict(t: dict) -> SuiteTask:
+    if t["kind"] not in KINDS:
+        raise ValueError(f"task {t.get('name')!r}: kind {t['kind']!r} is not one of {KINDS}")
+    xy = {}
+    for key in ("start", "target"):
+        v = tuple(float(x) for x in t[key])
+        if len(v) != 2 or not np.all(np.isfinite(v)):
+            raise ValueError(f"task {t.get('name')!r}: {key} {t[key]!r} is not two finite numbers")
+        xy[key] = v
+    numbers = {k: float(t[k]) for k in ("p_tool", "p_pair", "oracle_chamfer", "oracle_success")}
+    return SuiteTask(name=str(t["name"]), kind=t["kind"], **xy, **numbers)

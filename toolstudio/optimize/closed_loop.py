@@ -93,8 +93,11 @@ class LoopResult:
         return sum(r.executions for r in self.rounds)
 
     def to_json(self) -> dict:
+        rounds = [dataclasses.asdict(r) for r in self.rounds]
+        for r in rounds:  # a task nothing was executed for has no distance (strict JSON: no inf)
+            r["verified_chamfer"] = [c if math.isfinite(c) else None for c in r["verified_chamfer"]]
         return {
-            "rounds": [dataclasses.asdict(r) for r in self.rounds],
+            "rounds": rounds,
             "executions": self.executions,
             "best_round": int(self.solution.stats.get("loop_round", 0)),
         }
@@ -132,6 +135,11 @@ def _verified(sol: Solution) -> list[float]:
     return [float("inf")] * len(sol.task_losses) if v is None else [float(c) for c in v]
 
 
+def _rank(verified: list[float], success: float) -> tuple[int, float]:
+    """Answers compared: fewer failing tasks first, then the smaller summed distance."""
+    return sum(c >= success for c in verified), sum(verified)
+
+
 def _round_callback(
     callback: IterationCallback | None, r: int, config: OptimizeConfig
 ) -> IterationCallback | None:
@@ -164,8 +172,14 @@ def closed_loop(
     callback: IterationCallback | None = None,
     on_execution: ExecutionCallback | None = None,
     log: Callable[[str], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> LoopResult:
-    """Up to `config.rounds` runs of the toolstudio variant, fine-tuning between them."""
+    """Up to `config.rounds` runs of the toolstudio variant, fine-tuning between them.
+
+    The iteration callback can cancel only while a round optimises; `should_stop` (e.g. the
+    studio's Cancel) is also asked after each round's check, so a cancel pressed during the check
+    starts neither a fine-tuning nor another round's executions (on a real rig, real pushes).
+    """
     loop = loop or LoopConfig()
     if config.variant != "toolstudio" or config.verify <= 0:
         raise OptimizeError(
@@ -205,8 +219,12 @@ def closed_loop(
         sol.model = None if current is model else current
         verified = _verified(sol)
         ok = all(c < loop.success_chamfer for c in verified)
+        if should_stop is not None and should_stop():
+            sol.cancelled = True
+        learned = experience.moves > before  # nothing executed (e.g. a fixed tool image): done
         ft_loss = None
-        if not (ok or sol.cancelled or r == config.rounds - 1) and len(experience) and loop.steps:
+        last = ok or sol.cancelled or not learned or r == config.rounds - 1
+        if not last and len(experience) and loop.steps:
             current = copy.deepcopy(current).to(dev)  # earlier answers keep their own model
             ft_loss = fine_tune(current, experience, loop, rng, dev)
         rounds.append(
@@ -226,9 +244,11 @@ def closed_loop(
             f"{experience.moves - before} executed moves"
             + ("" if ft_loss is None else f"; fine-tuned on {len(experience)} samples")
         )
-        if best is None or sum(verified) < sum(_verified(best)):
+        if best is None or _rank(verified, loop.success_chamfer) < _rank(
+            _verified(best), loop.success_chamfer
+        ):
             best = sol
-        if ok or sol.cancelled:
+        if last:
             break
     assert best is not None
     result = LoopResult(best, rounds, best.model)

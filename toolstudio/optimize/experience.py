@@ -3,7 +3,11 @@
 An execution is a push like any collected move, so it is turned into samples the way collection
 does (paper, "Data Collection for Tool-Net"): the whole move (s_start → s_end) plus C_seq random
 sub-moves F_from < F_to of its frames, each also mirrored (Mirror(s), Mirror(t), −u), i.e.
-2(1 + C_seq) samples per move. The closed loop (`closed_loop.py`) fine-tunes on them: exactly
+2(1 + C_seq) samples per move. Physics glitches that collection discards (pinched,
+ejected, an overlapping placement) are skipped here too. Unlike collection, a move that pushes
+the object out of the view is kept: it is exactly what the loop must learn, that the candidate
+the model believed in flings the object away (the unseen-suite results were measured so). The
+closed loop (`closed_loop.py`) fine-tunes on them: exactly
 the moves the optimiser believed in, with what happened instead.
 """
 
@@ -15,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio import paper
+from toolstudio.data.collect import PATHOLOGICAL
 from toolstudio.data.sampling import draw_pairs
 from toolstudio.imaging import blur_batch, chamfer, mirror
 from toolstudio.rig.base import MoveRecord
@@ -55,6 +60,8 @@ class Experience:
         n = len(record.thetas)
         if n < 2 or len(record.images) != n:
             return  # nothing was recorded (e.g. an infeasible start): nothing to learn
+        if any(e in PATHOLOGICAL for e in record.events):
+            return  # a physics glitch (pinched, tunnelled): collection discards these too
         rng = np.random.default_rng([self.seed, self.moves])
         self.moves += 1
         frames = np.stack([np.asarray(s, dtype=np.uint8) for s in record.images])

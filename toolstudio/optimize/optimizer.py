@@ -199,6 +199,7 @@ def optimize(
     callback: IterationCallback | None = None,
     on_execution: ExecutionCallback | None = None,
     log: Callable[[str], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> Solution:
     """Run the optimisation phase; `tool` for mode trajectory, `trajectory` (T, 2n) for mode tool.
 
@@ -211,14 +212,17 @@ def optimize(
     simulator check of the answer fails, it fine-tunes a copy of the model on what the checked
     candidates really did and optimises again; `Solution.model` is then that copy, and
     `stats["loop"]` says how many rounds and executions it took. `log` hears one line per round.
-    `on_execution(tool_image, move)` receives every move the check executes.
+    `on_execution(tool_image, move)` receives every move the check executes. `should_stop()`
+    is asked between rounds (the callback's cancel is seen only while a round optimises).
     """
     common = {"tool": tool, "trajectory": trajectory, "callback": callback}
     common["on_execution"] = on_execution
     if config.variant == "toolstudio" and config.rounds > 1 and config.verify > 0:
         from toolstudio.optimize.closed_loop import closed_loop
 
-        return closed_loop(model, problem, config, log=log, **common).solution
+        return closed_loop(
+            model, problem, config, log=log, should_stop=should_stop, **common
+        ).solution
     return optimize_once(model, problem, config, init_tools=init_tools, **common)
 
 

@@ -598,6 +598,7 @@ class StudioController:
                     trajectory,
                     on_iteration,
                     directory,
+                    should_stop=self._cancel.is_set,
                 )
             except BaseException as exc:
                 if recorder is not None:
@@ -609,9 +610,13 @@ class StudioController:
                     recorder.warning(w)
                 if cancelled:
                     recorder.cancelled()
+                else:  # a closed loop that succeeds early ends short of its last round's iterations
+                    recorder.finished(complete=True)
                 recorder.close()
             with self._lock:
                 self._status = "fabricating"
+                if not cancelled:  # finished: its length is what ran (a loop may stop early)
+                    self._progress = replace(self._progress, iterations=self._progress.iteration)
             self._notify("run")
             fab = runs.fabricate_run(directory, result)
             if fab.summary:

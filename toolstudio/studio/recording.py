@@ -616,10 +616,11 @@ class RunRecorder:
         """Log that the run was stopped early (the studio's Cancel, Ctrl-C)."""
         self._finish(f"cancel: {reason}{self._where()}", "WARN")
 
-    def finished(self, text: str | None = None) -> None:
+    def finished(self, text: str | None = None, *, complete: bool = False) -> None:
         """Log the finish event (`close()` does it when nobody did).
 
-        A run whose last recorded iteration is short of its C_iter is logged as cancelled.
+        A run whose last recorded iteration is short of its C_iter is logged as cancelled, unless
+        the caller knows it is `complete` (a closed loop that succeeded before its last round).
         """
         with self._lock:
             last = self._last
@@ -627,13 +628,18 @@ class RunRecorder:
                 self._finish(text if text.startswith("finish") else f"finish: {text}", "INFO")
             elif last is None:
                 self._finish("finish: no iteration was recorded", "WARN")
-            elif last.iteration < last.iterations:
+            elif last.iteration < last.iterations and not complete:
                 self.cancelled(f"stopped at iteration {last.iteration} of {last.iterations}")
             else:
                 b = last.best
+                ran = (
+                    f"{last.iteration} of {last.iterations} iterations"
+                    if last.iteration >= last.iterations
+                    else f"{last.iteration} iterations (the closed loop succeeded early)"
+                )
                 self._finish(
                     f"finish: best L={b.loss:.6g} at iteration {b.iteration} (candidate "
-                    f"{b.index}) after {last.iteration} of {last.iterations} iterations",
+                    f"{b.index}) after {ran}",
                     "INFO",
                 )
 

@@ -44,6 +44,7 @@ def run_optimiser(
     trajectory: NDArray | None,
     callback: Callable[[IterationState], bool],
     directory: Path,
+    should_stop: Callable[[], bool] | None = None,
 ) -> tuple[OptimizeResult, NDArray[np.uint8], bool]:
     """The one call into the optimiser; writes result.json etc. into `directory`.
 
@@ -60,7 +61,15 @@ def run_optimiser(
         seed=settings.seed,
         rounds=settings.rounds,
     )
-    sol = optimize(model, problem, config, tool=tool, trajectory=trajectory, callback=callback)
+    sol = optimize(
+        model,
+        problem,
+        config,
+        tool=tool,
+        trajectory=trajectory,
+        callback=callback,
+        should_stop=should_stop,
+    )
     result = write_result(directory, problem, layout, config, sol, model_name)
     return result, np.asarray(sol.tool, dtype=np.uint8), bool(sol.cancelled)
 
