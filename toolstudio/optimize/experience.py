@@ -3,12 +3,13 @@
 An execution is a push like any collected move, so it is turned into samples the way collection
 does (paper, "Data Collection for Tool-Net"): the whole move (s_start → s_end) plus C_seq random
 sub-moves F_from < F_to of its frames, each also mirrored (Mirror(s), Mirror(t), −u), i.e.
-2(1 + C_seq) samples per move. Physics glitches that collection discards (pinched,
-ejected, an overlapping placement) are skipped here too. Unlike collection, a move that pushes
-the object out of the view is kept: it is exactly what the loop must learn, that the candidate
-the model believed in flings the object away (the unseen-suite results were measured so). The
-closed loop (`closed_loop.py`) fine-tunes on them: exactly
+2(1 + C_seq) samples per move. The closed loop (`closed_loop.py`) fine-tunes on them: exactly
 the moves the optimiser believed in, with what happened instead.
+
+Physics glitches that collection discards (pinched, ejected, an overlapping placement) are
+skipped here too. Unlike collection, a move that pushes the object out of the view is kept: it
+is exactly what the loop must learn, that the candidate the model believed in flings the object
+away (the unseen-suite results were measured so).
 """
 
 from __future__ import annotations
