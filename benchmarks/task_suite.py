@@ -21,6 +21,7 @@ the trajectory step's checks); the 5 trials that judge the answer are not counte
 
     python benchmarks/task_suite.py [--seed 3] [--shape 8] [--push 4] [--hard 0] [--kind all]
                                     [--rounds 3] [--suite FILE.json] [--out DIR] [--model PATH]
+                                    [--workers N] [--build-only]
 """
 
 from __future__ import annotations
@@ -61,9 +62,15 @@ def main(argv: list[str] | None = None) -> int:
         help="build only this kind (with --kind hard and no --hard: 8 hard tasks)",
     )
     ap.add_argument("--rounds", type=int, default=3, help="closed-loop rounds (1: loop off)")
+    ap.add_argument(
+        "--build-only", action="store_true", help="build and save the suite, evaluate nothing"
+    )
     ap.add_argument("--suite", type=Path, help="a suite.json to run instead of building one")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--model")
+    ap.add_argument(
+        "--workers", type=int, default=1, help="processes classifying hard candidates side by side"
+    )
     args = ap.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="task-suite-"))
     out.mkdir(parents=True, exist_ok=True)
@@ -76,8 +83,18 @@ def main(argv: list[str] | None = None) -> int:
             want = {k: (v if k == args.kind else 0) for k, v in want.items()}
             want[args.kind] = want[args.kind] or 8
         cfg = SuiteConfig(seed=args.seed, **want)
-        tasks = build_suite(DEFAULT_RIG, cfg, log=lambda m: print(m, file=sys.stderr))
+        # The journal in --out keeps each verdict: the same command again resumes a stopped build.
+        tasks = build_suite(
+            DEFAULT_RIG,
+            cfg,
+            log=lambda m: print(m, file=sys.stderr, flush=True),
+            journal=out / "suite.journal.jsonl",
+            workers=args.workers,
+        )
         save_suite(tasks, cfg, out / "suite.json")
+        if args.build_only:
+            print(json.dumps({"suite_file": str(out / "suite.json"), "tasks": len(tasks)}))
+            return 0
     build_s = time.perf_counter() - t0
     model_path = args.model or str(shipped_model_path())
     model = load_model(model_path, rig=DEFAULT_RIG)[0]

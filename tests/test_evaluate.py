@@ -300,6 +300,28 @@ def test_hard_tasks_are_possible_only_for_the_long_search(tmp_path) -> None:
     assert not is_hard(0.0, 0.2, 0.4, cfg)  # nothing achieves it: dropped
 
 
+def test_a_hard_suite_builds_alike_on_workers_and_resumes_from_its_journal(tmp_path) -> None:
+    cfg = SuiteConfig(
+        shape=0, push=0, hard=2, seed=5, random_wires=4, trajectories=2, oracle_budget=4,
+        hard_budget=80, achievable=0.6, max_draws=30,
+    )  # fmt: skip
+    alone = build_suite(DEFAULT_RIG, cfg)
+    journal = tmp_path / "suite.journal.jsonl"
+    assert build_suite(DEFAULT_RIG, cfg, journal=journal, workers=2) == alone
+    kept = journal.read_text().splitlines()
+    assert json.loads(kept[0])["schema"] == "toolstudio-suite-journal/1"
+    draws = [json.loads(line)["draw"] for line in kept[1:]]
+    assert len(draws) == len(set(draws)) >= 2  # every verdict once, as it came
+    # a stopped build resumes: nothing classified again, the same suite
+    journal.write_text("\n".join(kept) + '\n{"draw": 99, "ta')  # a line cut short by a kill
+    lines: list[str] = []
+    assert build_suite(DEFAULT_RIG, cfg, log=lines.append, journal=journal) == alone
+    assert lines[0].startswith(f"resuming: {len(draws)} draws already classified")
+    # a journal of another build is refused, not mixed in
+    with pytest.raises(SuiteError, match="journal of another suite build"):
+        build_suite(DEFAULT_RIG, replace(cfg, seed=6), journal=journal)
+
+
 @pytest.mark.parametrize(
     ("edit", "message"),
     [

@@ -85,7 +85,7 @@ def run_inline(
         cv2.setNumThreads(threads)
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
@@ -100,7 +100,7 @@ def _worker(
 ) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     parent = os.getppid()  # the collector (fork or spawn): die with it
-    _die_with_parent()
+    die_with_parent()
     cv2.setNumThreads(1)
     try:
         while (job := jobs.get()) is not None:

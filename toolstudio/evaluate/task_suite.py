@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,7 @@ import numpy as np
 
 from toolstudio.config import RigConfig
 from toolstudio.evaluate.oracle import OracleConfig, run_oracle
+from toolstudio.evaluate.pool import ordered_map
 from toolstudio.evaluate.sim_objective import SimObjective, contact_trajectory
 from toolstudio.execute import SUCCESS_CHAMFER, execute_task
 from toolstudio.layout import Layout, Task
@@ -186,39 +188,79 @@ def classify(
 
 
 def classify_hard(
-    rig: RigConfig,
-    task: Task,
-    cfg: SuiteConfig,
-    rng: np.random.Generator,
-    name: str,
-    log: Callable[[str], None] | None = None,
-) -> SuiteTask | None:
-    """The task as a hard SuiteTask, or None; the cheap tests run first, the long search last."""
+    rig: RigConfig, task: Task, cfg: SuiteConfig, rng: np.random.Generator, name: str
+) -> tuple[SuiteTask | None, str]:
+    """The task as a hard SuiteTask (or None) and why; the cheap tests run first, the long last."""
     p_tool, p_pair = random_tool_rates(rig, task, cfg, rng)
     if p_tool > cfg.shape_p_tool:
-        return None
-    small, _, _ = oracle_success(rig, task, cfg.oracle_budget, cfg.seed)
+        return None, f"random tools do it ({p_tool:.0%})"
+    small, small_chamfer, _ = oracle_success(rig, task, cfg.oracle_budget, cfg.seed)
     if small >= cfg.achievable:
-        return None  # a shape task: the short search already does it
+        return None, f"the {cfg.oracle_budget}-call oracle does it ({small_chamfer:.0f} px)"
     best: tuple[float, float, dict] = (0.0, float("inf"), {})
     for k in range(cfg.hard_seeds):
-        if log:
-            log(f"  {name}: large-budget oracle, seed {k + 1} of {cfg.hard_seeds} …")
         got = oracle_success(rig, task, cfg.hard_budget, cfg.seed + k)
         best = max(best, got, key=lambda sc: (sc[0], -sc[1]))
         if got[0] >= cfg.achievable:
             break
     if not is_hard(p_tool, small, best[0], cfg):
-        return None
-    return SuiteTask(
+        return None, f"not achieved ({cfg.hard_budget}-call oracle: {best[1]:.0f} px)"
+    found = SuiteTask(
         name, "hard", task.start, task.target, p_tool, p_pair, best[1], best[0], best[2]
+    )
+    return found, (
+        f"hard: random tools {p_tool:.0%}, {cfg.oracle_budget}-call oracle {small_chamfer:.0f} px, "
+        f"{cfg.hard_budget}-call oracle {best[1]:.0f} px ({best[0]:.0%} of trials)"
     )
 
 
+@dataclass(frozen=True)
+class HardCandidate:
+    """One draw of the hard stream and its verdict (what the journal keeps per draw)."""
+
+    draw: int
+    task: SuiteTask | None  # None: not a hard task
+    note: str
+    start: tuple[float, float] | None = None  # None: the draw failed the reach check
+    target: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class _HardJob:
+    rig: RigConfig
+    cfg: SuiteConfig
+    draw: int
+    cached: HardCandidate | None = None
+
+
+def hard_candidate(rig: RigConfig, cfg: SuiteConfig, draw: int) -> HardCandidate:
+    """Draw `draw` of the hard stream, classified; it depends on (seed, draw) alone, so draws can
+    run in any order, on any worker, and a resumed build continues with the same stream."""
+    rng = np.random.default_rng([cfg.seed, 0x4A2D, draw])  # its own stream: central tasks unchanged
+    task = _draw_anywhere(rng, cfg, rig)
+    if task is None:
+        return HardCandidate(draw, None, "outside the reach check")
+    found, note = classify_hard(rig, task, cfg, rng, "hard")
+    return HardCandidate(draw, found, note, task.start, task.target)
+
+
+def _run_hard_job(job: _HardJob) -> HardCandidate:
+    return job.cached or hard_candidate(job.rig, job.cfg, job.draw)
+
+
 def build_suite(
-    rig: RigConfig, cfg: SuiteConfig, log: Callable[[str], None] | None = None
+    rig: RigConfig,
+    cfg: SuiteConfig,
+    log: Callable[[str], None] | None = None,
+    journal: Path | None = None,
+    workers: int = 1,
 ) -> list[SuiteTask]:
-    """Draw and classify tasks until the suite has the `cfg.shape`, `cfg.push` and `cfg.hard` asked for."""
+    """Draw and classify tasks until the suite has the `cfg.shape`, `cfg.push` and `cfg.hard` asked for.
+
+    Hard candidates take minutes each: `workers` classify them side by side, and `journal` (a
+    JSON-lines file) keeps every verdict as it comes, so a build that is stopped resumes where it
+    was. Neither changes the suite: it depends on the seed alone.
+    """
     rng = np.random.default_rng([cfg.seed, 0x5017E])
     want = {"shape": cfg.shape, "push": cfg.push, "hard": cfg.hard}
     out: list[SuiteTask] = []
@@ -239,7 +281,7 @@ def build_suite(
                 f"({found.target[0]:.3f}, {found.target[1]:.3f}), random tools {found.p_tool:.0%}, "
                 f"oracle {found.oracle_chamfer:.0f} px"
             )
-    out += _build_hard(rig, cfg, log)
+    out += _build_hard(rig, cfg, log, journal, workers)
     short = {k: (sum(t.kind == k for t in out), want[k]) for k in KINDS if want[k]}
     if any(have < wanted for have, wanted in short.values()):
         counts = ", ".join(f"{have} of {wanted} {k}" for k, (have, wanted) in short.items())
@@ -251,30 +293,87 @@ def build_suite(
 
 
 def _build_hard(
-    rig: RigConfig, cfg: SuiteConfig, log: Callable[[str], None] | None
+    rig: RigConfig,
+    cfg: SuiteConfig,
+    log: Callable[[str], None] | None,
+    journal: Path | None,
+    workers: int,
 ) -> list[SuiteTask]:
-    rng = np.random.default_rng([cfg.seed, 0x4A2D])  # its own stream: central tasks unchanged
+    if not cfg.hard:
+        return []
+    cached = read_journal(journal, cfg) if journal is not None else {}
+    if cached and log:
+        log(f"resuming: {len(cached)} draws already classified in {journal}")
+    lock = threading.Lock()
+
+    def keep(job: _HardJob, got: HardCandidate) -> None:
+        if journal is not None and job.cached is None:
+            with lock, journal.open("a") as f:
+                f.write(json.dumps(dataclasses.asdict(got)) + "\n")
+
+    if journal is not None and not journal.exists():
+        journal.write_text(json.dumps(_journal_header(cfg)) + "\n")
+    elif journal is not None and not journal.read_bytes().endswith(b"\n"):
+        with journal.open("a") as f:
+            f.write("\n")  # a line cut short by a kill stays alone (and is skipped)
+    jobs = (_HardJob(rig, cfg, d, cached.get(d)) for d in range(cfg.max_draws))
     out: list[SuiteTask] = []
-    for draw in range(cfg.max_draws if cfg.hard else 0):
-        if len(out) >= cfg.hard:
-            break
-        task = _draw_anywhere(rng, cfg, rig)
-        if task is None:
-            continue
-        if log:
-            log(
-                f"hard draw {draw}: ({task.start[0]:.3f}, {task.start[1]:.3f}) → "
-                f"({task.target[0]:.3f}, {task.target[1]:.3f}), {len(out)} of {cfg.hard} found"
-            )
-        found = classify_hard(rig, task, cfg, rng, f"hard-{len(out):02d}", log)
-        if found is not None:
-            out.append(found)
-            if log:
+    results = ordered_map(_run_hard_job, jobs, workers, on_done=keep)
+    try:
+        for got in results:
+            if got.start is not None and got.target is not None and log:
+                (sx, sy), (tx, ty) = got.start, got.target
                 log(
-                    f"{found.name}: random tools {found.p_tool:.0%}, large-budget oracle "
-                    f"{found.oracle_chamfer:.0f} px ({found.oracle_success:.0%} of trials)"
+                    f"hard draw {got.draw}: ({sx:.3f}, {sy:.3f}) → ({tx:.3f}, {ty:.3f}): {got.note}"
                 )
+            if got.task is not None:
+                out.append(dataclasses.replace(got.task, name=f"hard-{len(out):02d}"))
+                if log:
+                    log(f"{out[-1].name} found ({len(out)} of {cfg.hard})")
+                if len(out) >= cfg.hard:
+                    break
+    finally:
+        results.close()
     return out
+
+
+JOURNAL_SCHEMA = "toolstudio-suite-journal/1"
+
+
+def _journal_header(cfg: SuiteConfig) -> dict:
+    return {"schema": JOURNAL_SCHEMA, "config": dataclasses.asdict(cfg)}
+
+
+def read_journal(path: Path, cfg: SuiteConfig) -> dict[int, HardCandidate]:
+    """The draws a stopped build already classified; a journal of another config is refused."""
+    if not path.exists():
+        return {}
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    try:
+        header = json.loads(lines[0]) if lines else {}
+    except ValueError:
+        header = {}
+    # JSON turns tuples into lists: compare through the same round trip
+    if header != json.loads(json.dumps(_journal_header(cfg))):
+        raise SuiteError(
+            f"{path} is a journal of another suite build (its config differs); "
+            "delete it or build into another --out"
+        )
+    done: dict[int, HardCandidate] = {}
+    for ln in lines[1:]:
+        try:
+            raw = json.loads(ln)
+        except ValueError:
+            continue  # a line cut short by a kill: that draw runs again
+        task = raw.get("task")
+        done[int(raw["draw"])] = HardCandidate(
+            int(raw["draw"]),
+            None if task is None else _task_from_dict(task),
+            str(raw["note"]),
+            None if raw.get("start") is None else (raw["start"][0], raw["start"][1]),
+            None if raw.get("target") is None else (raw["target"][0], raw["target"][1]),
+        )
+    return done
 
 
 def save_suite(tasks: list[SuiteTask], cfg: SuiteConfig, path: Path) -> None:
