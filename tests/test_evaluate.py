@@ -18,6 +18,7 @@ from toolstudio.checkpoint import save_checkpoint
 from toolstudio.cli import main
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.evaluate.baselines import random_tools
+from toolstudio.evaluate.move_metric import score_move, summarize
 from toolstudio.evaluate.oracle import OracleConfig, decode, run_oracle
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout, reexecute_entry
 from toolstudio.evaluate.random_search import run_random_search
@@ -298,6 +299,22 @@ def test_hard_tasks_are_possible_only_for_the_long_search(tmp_path) -> None:
     assert not is_hard(0.1, 0.2, 0.8, cfg)  # random tools do it too often
     assert not is_hard(0.0, 0.8, 1.0, cfg)  # the short search already does it: a shape task
     assert not is_hard(0.0, 0.2, 0.4, cfg)  # nothing achieves it: dropped
+
+
+def test_the_hard_move_metric_scores_a_kept_solution_as_the_suite_executed_it() -> None:
+    cfg = SuiteConfig(
+        shape=0, push=0, hard=1, seed=5, random_wires=4, trajectories=2, oracle_budget=4,
+        hard_budget=80, achievable=0.6, max_draws=30,
+    )  # fmt: skip
+    (task,) = build_suite(DEFAULT_RIG, cfg)
+    score = score_move(ToolNet().eval(), DEFAULT_RIG, task.task, task.solution, task.name)
+    # the executed half re-runs the suite's own 5 perturbed trials: the same figures
+    assert score.executed == pytest.approx(task.oracle_chamfer)
+    assert score.executed_success == task.oracle_success
+    assert 0 <= score.predicted < float("inf")
+    summary = summarize([score, replace(score, predicted=SUCCESS_CHAMFER + 1)])
+    assert summary["moves"] == 2
+    assert summary["predicted_success"] == int(score.predicted < SUCCESS_CHAMFER)
 
 
 def test_a_hard_suite_builds_alike_on_workers_and_resumes_from_its_journal(tmp_path) -> None:

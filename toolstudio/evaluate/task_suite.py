@@ -307,9 +307,18 @@ def _build_hard(
     lock = threading.Lock()
 
     def keep(job: _HardJob, got: HardCandidate) -> None:
-        if journal is not None and job.cached is None:
-            with lock, journal.open("a") as f:
-                f.write(json.dumps(dataclasses.asdict(got)) + "\n")
+        """Every verdict as it comes (in any order): into the journal, and said."""
+        if job.cached is not None:
+            return
+        with lock:
+            if journal is not None:
+                with journal.open("a") as f:
+                    f.write(json.dumps(dataclasses.asdict(got)) + "\n")
+            if got.start is not None and got.target is not None and log:
+                (sx, sy), (tx, ty) = got.start, got.target
+                log(
+                    f"hard draw {got.draw}: ({sx:.3f}, {sy:.3f}) → ({tx:.3f}, {ty:.3f}): {got.note}"
+                )
 
     if journal is not None and not journal.exists():
         journal.write_text(json.dumps(_journal_header(cfg)) + "\n")
@@ -321,15 +330,10 @@ def _build_hard(
     results = ordered_map(_run_hard_job, jobs, workers, on_done=keep)
     try:
         for got in results:
-            if got.start is not None and got.target is not None and log:
-                (sx, sy), (tx, ty) = got.start, got.target
-                log(
-                    f"hard draw {got.draw}: ({sx:.3f}, {sy:.3f}) → ({tx:.3f}, {ty:.3f}): {got.note}"
-                )
             if got.task is not None:
                 out.append(dataclasses.replace(got.task, name=f"hard-{len(out):02d}"))
                 if log:
-                    log(f"{out[-1].name} found ({len(out)} of {cfg.hard})")
+                    log(f"{out[-1].name} is draw {got.draw} ({len(out)} of {cfg.hard} found)")
                 if len(out) >= cfg.hard:
                     break
     finally:
