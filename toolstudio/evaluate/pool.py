@@ -17,7 +17,7 @@ import multiprocessing as mp
 import signal
 from collections import deque
 from collections.abc import Callable, Generator, Iterable
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import TypeVar
 
 from toolstudio.data.workers import die_with_parent
@@ -44,12 +44,16 @@ def ordered_map(
     items: Iterable[T],
     workers: int = 1,
     on_done: Callable[[T, R], None] | None = None,
+    lookahead: int | None = None,
 ) -> Generator[R, None, None]:
     """fn(item) for each item, yielded in item order; `workers` > 1 runs them in processes.
 
     `fn` and the items must be picklable (a module-level function, plain data) when workers > 1.
-    Closing the iterator early cancels what has not started and stops the workers.
+    Closing the iterator early cancels what has not started and stops the workers. While the
+    oldest item runs, later ones keep the other workers busy, up to `lookahead` items (default
+    4 × workers) past it: what an early stop may waste.
     """
+    lookahead = max(lookahead or 4 * workers, workers)
     if workers <= 1:
         for item in items:
             result = fn(item)
@@ -58,26 +62,34 @@ def ordered_map(
             yield result
         return
     source = iter(items)
-    pending: deque[tuple[T, Future[R]]] = deque()
+    pending: deque[tuple[T, Future[R]]] = deque()  # in item order, done or not
     pool = ProcessPoolExecutor(
         workers, mp_context=mp.get_context("spawn"), initializer=_worker_init
     )
     try:
 
-        def submit() -> None:
-            for item in source:
-                future = pool.submit(fn, item)
-                if on_done is not None:
-                    future.add_done_callback(_report(on_done, item))
-                pending.append((item, future))
-                return
+        def fill() -> None:
+            """Keep every worker busy, looking at most `lookahead` items past the oldest."""
+            while sum(not f.done() for _, f in pending) < workers and len(pending) < lookahead:
+                for item in source:
+                    future = pool.submit(fn, item)
+                    if on_done is not None:
+                        future.add_done_callback(_report(on_done, item))
+                    pending.append((item, future))
+                    break
+                else:
+                    return  # no items left
 
-        for _ in range(workers):
-            submit()
+        fill()
         while pending:
-            _, future = pending.popleft()
+            future = pending[0][1]
+            if not future.done():
+                wait([f for _, f in pending if not f.done()], return_when=FIRST_COMPLETED)
+                fill()
+                continue
+            pending.popleft()
             result = future.result()  # a worker's exception is raised here, in the parent
-            submit()
+            fill()
             yield result
     finally:
         for _, future in pending:
