@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import multiprocessing
 
 import pytest
 
@@ -26,4 +27,5 @@ def test_a_failing_item_is_raised_in_the_caller_not_dropped() -> None:
 def test_stopping_early_takes_only_what_was_asked() -> None:
     results = ordered_map(math.factorial, range(10_000), workers=2)
     assert [next(results) for _ in range(3)] == [1, 1, 2]
-    results.close()  # the workers are stopped; nothing is left running
+    results.close()
+    assert multiprocessing.active_children() == []  # the workers are stopped, none left
