@@ -3,6 +3,8 @@ held-out successful hard moves (each hard suite task keeps the move the large-bu
 
     python benchmarks/hard_moves.py --suite SUITE.json [--suite ...] [--model PATH ...]
 
+(`--suite DIR/suite.journal.jsonl` reads the tasks a build in progress has found so far.)
+
 Prints JSON: per model, every move's predicted and executed d_chamfer, and a summary (median
 predicted, median executed, how many moves the model predicts to succeed). See docs/model.md.
 """
@@ -12,12 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
 from toolstudio.checkpoint import load_model, shipped_model_path
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.evaluate.move_metric import score_move, summarize
-from toolstudio.evaluate.task_suite import load_suite
+from toolstudio.evaluate.task_suite import journal_config, load_suite, read_journal
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,7 +30,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     moves = []
     for path in args.suite:
-        tasks, cfg = load_suite(path)
+        if path.suffix == ".jsonl":  # a build in progress: the hard tasks found so far
+            cfg = journal_config(path)
+            done = sorted(read_journal(path, cfg).items())
+            tasks = [replace(c.task, name=f"draw{d}") for d, c in done if c.task is not None]
+        else:
+            tasks, cfg = load_suite(path)
         moves += [(f"seed{cfg.seed}/{t.name}", t) for t in tasks if t.solution]
     out = {}
     for model_path in args.model or [str(shipped_model_path())]:

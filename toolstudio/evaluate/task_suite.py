@@ -348,6 +348,15 @@ def _journal_header(cfg: SuiteConfig) -> dict:
     return {"schema": JOURNAL_SCHEMA, "config": dataclasses.asdict(cfg)}
 
 
+def journal_config(path: Path) -> SuiteConfig:
+    """The config a journal was written for (to read a build still in progress)."""
+    try:
+        header = json.loads(Path(path).read_text().splitlines()[0])
+        return _config_from_dict(header["config"])
+    except (OSError, ValueError, IndexError, KeyError, TypeError) as exc:
+        raise SuiteError(f"{path} is not a readable suite journal ({exc})") from exc
+
+
 def read_journal(path: Path, cfg: SuiteConfig) -> dict[int, HardCandidate]:
     """The draws a stopped build already classified; a journal of another config is refused."""
     if not path.exists():
@@ -398,11 +407,7 @@ def load_suite(path: Path) -> tuple[list[SuiteTask], SuiteConfig]:
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         raise SuiteError(f"{path} is not a toolstudio task suite (schema {SCHEMA})")
     try:
-        raw = dict(doc["config"])
-        for key in ("distance", "start_x", "start_y", "hard_distance"):
-            if key in raw:
-                raw[key] = tuple(raw[key])
-        cfg = SuiteConfig(**raw)
+        cfg = _config_from_dict(doc["config"])
         tasks = [_task_from_dict(t) for t in doc["tasks"]]
     except (KeyError, TypeError, ValueError) as exc:
         raise SuiteError(
@@ -412,6 +417,14 @@ def load_suite(path: Path) -> tuple[list[SuiteTask], SuiteConfig]:
     if not tasks or len(set(names)) != len(names):
         raise SuiteError(f"task suite {path} has no tasks or repeats a name: {names}")
     return tasks, cfg
+
+
+def _config_from_dict(config: dict) -> SuiteConfig:
+    raw = dict(config)
+    for key in ("distance", "start_x", "start_y", "hard_distance"):
+        if key in raw:
+            raw[key] = tuple(raw[key])
+    return SuiteConfig(**raw)
 
 
 def _task_from_dict(t: dict) -> SuiteTask:
