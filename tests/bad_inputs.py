@@ -409,6 +409,31 @@ BAD_INPUTS: list[BadInput] = [
         lambda p: _optimize(p, str(LAYOUT), "--variant", "paper", "--data", p.file("d.tsd", "x")),
         "d.tsd",
     ),
+    BadInput(
+        "optimize-config-missing",
+        lambda p: _optimize(p, str(LAYOUT), "--config", str(p.dir / "s.toml")),
+        "s.toml",
+    ),
+    BadInput(
+        "optimize-config-unknown-key",
+        lambda p: _optimize(p, str(LAYOUT), "--config", p.file("s.toml", "iterations = 3\n")),
+        "iterations",
+    ),
+    BadInput(
+        "optimize-config-wrong-type",
+        lambda p: _optimize(p, str(LAYOUT), "--config", p.file("s.toml", 'seed = "one"\n')),
+        "seed",
+    ),
+    BadInput(
+        "optimize-config-not-toml",
+        lambda p: _optimize(p, str(LAYOUT), "--config", p.file("s.toml", "iters = = 3\n")),
+        "s.toml",
+    ),
+    BadInput(
+        "optimize-config-without-layout",
+        lambda p: ["optimize", "--config", p.file("s.toml", f'out = "{p.dir / "run"}"\n')],
+        "LAYOUT is required",
+    ),
     # -- fabricate ------------------------------------------------------------------------------
     BadInput("fabricate-result-missing", lambda p: _fabricate(p, "no-run"), "no-run"),
     BadInput(

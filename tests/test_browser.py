@@ -214,3 +214,45 @@ def test_two_tabs_agree_on_every_setting(studio) -> None:
             assert "batch must be" in studio.c.messages[-1][1]
         finally:
             browser.close()
+
+
+def _plotted(page) -> list[float]:
+    """The x values (iterations) the page's loss chart holds, as uPlot has them."""
+    return page.evaluate(
+        "() => { const u = Object.values(window.__viserTestpoints?.uplots ?? {})[0];"
+        " return u ? Array.from(u.chart.data[0]) : []; }"
+    )
+
+
+def test_a_tab_that_joins_mid_run_gets_the_whole_loss_history(studio) -> None:
+    sync_api = _playwright()
+    studio.c.set_settings(iterations=5000)  # long enough to join while it runs
+    with sync_api.sync_playwright() as p:
+        browser = _launch(p)
+        try:
+            first = browser.new_context(viewport={"width": 1400, "height": 850}).new_page()
+            first.goto(studio.url)
+            _connected(first)
+            job = studio.c.start_optimise()
+            first.wait_for_function(
+                "() => Object.values(window.__viserTestpoints?.uplots ?? {})[0]"
+                "?.chart.data[0].length >= 20",
+                timeout=120_000,
+            )
+            joined_at = studio.c.progress.iteration
+            late = browser.new_context(viewport={"width": 1400, "height": 850}).new_page()
+            late.goto(studio.url)
+            _connected(late)
+            late.wait_for_function(
+                "() => Object.values(window.__viserTestpoints?.uplots ?? {})[0]"
+                f"?.chart.data[0].length > {joined_at}",
+                timeout=60_000,
+            )
+            xs = _plotted(late)
+            assert studio.c.status == "optimising"  # it joined a run still going
+            # Every iteration from the first, not only those since it joined.
+            assert xs[: joined_at + 1] == list(range(joined_at + 1))
+        finally:
+            studio.c.cancel()
+            browser.close()
+    assert job.result(timeout=120).cancelled

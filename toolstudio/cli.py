@@ -162,16 +162,51 @@ def one_line_warnings(command: str) -> Iterator[None]:
         yield
 
 
-@contextlib.contextmanager
-def progress_log(desc: str, unit: str, *, quiet: bool = False) -> Iterator[Callable[[str], None]]:
-    """A `log(line)` for long runs: each line is printed and counts as one step of a tqdm bar.
+class Progress:
+    """Where a long run is, and the lines it prints: above a tqdm bar on a terminal, else plain.
 
-    The bar (on stderr, only on a terminal and without --quiet) shows the steps done and the
-    time since the start, refreshed every second, so a long silent step still shows the run is
-    alive. Without a bar the lines are printed as they come.
+    One object for both, so a line never tears the bar and a run without a terminal (a log
+    file, CI, --quiet) prints exactly its lines and no bar.
     """
+
+    def __init__(self, bar: Any = None) -> None:
+        self._bar = bar
+
+    def at(self, done: int, total: int | None = None, note: str = "") -> None:
+        """`done` of `total` steps (the total may grow: a closed loop adds rounds), and a note."""
+        if self._bar is None:
+            return
+        if total is not None:
+            self._bar.total = total
+        self._bar.n = done
+        if note:
+            self._bar.set_postfix_str(note, refresh=False)
+        self._bar.refresh()
+
+    def finish(self) -> None:
+        """All steps done: a run that ended early on success (a closed loop's first round)."""
+        if self._bar is not None and self._bar.total is not None:
+            self.at(self._bar.total)
+
+    def step(self) -> None:
+        if self._bar is not None:
+            self.at(self._bar.n + 1)
+
+    def say(self, line: str, *, err: bool = False) -> None:
+        file = sys.stderr if err else sys.stdout
+        if self._bar is None:
+            print(line, file=file, flush=True)
+        else:
+            self._bar.write(line, file=file)
+
+
+@contextlib.contextmanager
+def progress(desc: str, unit: str, *, quiet: bool = False) -> Iterator[Progress]:
+    """A `Progress` whose bar (on stderr, only on a terminal and without --quiet) shows the
+    steps done and the time since the start, refreshed every second, so a long silent step
+    still shows the run is alive."""
     if quiet or not sys.stderr.isatty():
-        yield print
+        yield Progress()
         return
     from tqdm import tqdm
 
@@ -184,17 +219,24 @@ def progress_log(desc: str, unit: str, *, quiet: bool = False) -> Iterator[Calla
 
     ticker = threading.Thread(target=tick, name=f"{desc}-progress", daemon=True)
     ticker.start()
-
-    def log(line: str) -> None:
-        bar.write(line, file=sys.stdout)
-        bar.update(1)
-
     try:
-        yield log
+        yield Progress(bar)
     finally:
         stop.set()
         ticker.join()
         bar.close()
+
+
+@contextlib.contextmanager
+def progress_log(desc: str, unit: str, *, quiet: bool = False) -> Iterator[Callable[[str], None]]:
+    """A `log(line)` for long runs: each line is printed and counts as one step of the bar."""
+    with progress(desc, unit, quiet=quiet) as bar:
+
+        def log(line: str) -> None:
+            bar.say(line)
+            bar.step()
+
+        yield log
 
 
 # -- outputs ---------------------------------------------------------------------------------------
@@ -338,15 +380,21 @@ def _convert(action: argparse.Action, value: Any, path: Path) -> Any:
 
 def write_settings(args: argparse.Namespace, path: str | Path, *, exclude: tuple = ()) -> Path:
     """Record the run's effective settings as TOML, so `--config PATH` replays the run."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(settings_text(args, path.name, exclude=exclude))
+    return path
+
+
+def settings_text(args: argparse.Namespace, name: str, *, exclude: tuple = ()) -> str:
+    """The TOML `write_settings` writes, for a command that writes its outputs itself (a result
+    directory is written whole, so its settings file goes in with the rest)."""
     skip = {"command", "config", "_run", "_parser", *exclude}
-    lines = [f"# toolstudio {args.command} {__version__}: replay with --config {Path(path).name}"]
+    lines = [f"# toolstudio {args.command} {__version__}: replay with --config {name}"]
     for key, value in sorted(vars(args).items()):
         if key not in skip and value is not None:
             lines.append(f"{key} = {_toml_value(value)}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return "\n".join(lines) + "\n"
 
 
 def _toml_value(value: Any) -> str:

@@ -9,6 +9,10 @@ The default variant ("toolstudio") searches manufacturable wires; "paper" is the
 optimisation exactly as written. --batch defaults to 10 for the paper, 24 wires for toolstudio
 (`toolstudio.run.RunSettings`, the defaults every face shares).
 
+DIR/settings.toml records the run's effective settings: `--config DIR/settings.toml` replays it
+(with --force into the same DIR, or with --out elsewhere; flags on the command line win). A bar
+on a terminal shows the iterations of every round (--quiet: none).
+
 The directory is written whole or not at all (an existing result needs --force). The last line
 is the verdict: success (exit 0), failed_check (3), out_of_reach (4); --allow-failure exits 0
 for those two. Ctrl-C stops the optimisation, writes the best answer so far marked cancelled
@@ -26,11 +30,15 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from toolstudio import paper
-from toolstudio.cli import UserError
+from toolstudio.cli import SETTINGS_FILE, UserError, add_config_argument, progress, settings_text
+
+# How this invocation treats an existing DIR or the terminal, not what the run is.
+_NOT_SETTINGS = ("force", "quiet")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("layout", help="layout TOML (see layouts/)")
+    add_config_argument(p)
+    p.add_argument("layout", nargs="?", help="layout TOML (see layouts/) (required)")
     p.add_argument("--mode", choices=("tool", "trajectory", "both"), default="both")
     p.add_argument("--variant", choices=("toolstudio", "paper"), default="toolstudio")
     p.add_argument("--tool", help="fixed tool for --mode trajectory: a 64×64 PNG or a WIRE.json")
@@ -66,13 +74,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "the checked candidates did and optimise again (default 3; 1: off)",
     )
     p.add_argument("--rrd", help="also record the run to this Rerun .rrd file")
-    p.add_argument("--out", required=True, help="result directory (written whole, or not at all)")
+    p.add_argument("--out", help="result directory, written whole or not at all (required)")
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
     p.add_argument(
         "--allow-failure",
         action="store_true",
         help="exit 0 even when the verdict is failed_check (3) or out_of_reach (4)",
     )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _device(name: str) -> str:
@@ -124,6 +133,9 @@ def run(args: argparse.Namespace) -> int:
     from toolstudio.results import check_writable as check_result_dir
     from toolstudio.run import RunSettings, exit_code, run_layout, verdict_line
 
+    for name, flag in (("layout", "LAYOUT"), ("out", "--out")):
+        if getattr(args, name) is None:
+            raise UserError(f"{flag} is required (on the command line or in --config)")
     try:
         layout = Layout.load(args.layout)
     except LayoutError as exc:
@@ -176,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    with _ctrl_c_stops() as stop:
+    recorded = {SETTINGS_FILE: settings_text(args, SETTINGS_FILE, exclude=_NOT_SETTINGS)}
+    with _ctrl_c_stops() as stop, progress("optimize", "it", quiet=args.quiet) as bar:
         try:
             outcome = run_layout(
                 layout,
@@ -186,17 +199,21 @@ def run(args: argparse.Namespace) -> int:
                 name=model_name,
                 recorder=recorder,
                 should_stop=stop.is_set,
-                on_warning=lambda w: print(f"warning: {w}", file=sys.stderr),
-                log=lambda line: print(f"  closed loop {line}", file=sys.stderr),
+                on_iteration=lambda state: bar.at(*_position(state)),
+                on_warning=lambda w: bar.say(f"warning: {w}", err=True),
+                log=lambda line: bar.say(f"  closed loop {line}", err=True),
                 tool=tool,
                 trajectory=trajectory,
                 init_tools=init_tools,
                 force=args.force,
+                files=recorded,
             )
         except ValueError as exc:  # OptimizeError, ResultError, ModelError, a bad tool
             raise UserError(str(exc)) from exc
         except OSError as exc:
             raise UserError(f"cannot write {args.out}: {exc}") from exc
+        if not outcome.cancelled:
+            bar.finish()
     _report(outcome, args)
     print(verdict_line(outcome.result))
     return exit_code(outcome.verdict, args.allow_failure)
@@ -216,6 +233,12 @@ def _recorder_factory(args: argparse.Namespace, layout, settings, model_name: st
     return lambda images: RunRecorder(
         layout, args.rrd, task_images=images, meta=meta, check_reach=False
     )
+
+
+def _position(state) -> tuple[int, int, str]:
+    """The bar's steps done and in all (iteration 0, the start, is a step), and its note."""
+    rounds = f"round {state.round + 1} · " if state.round else ""
+    return state.iteration + 1, state.iterations + 1, f"{rounds}best L {state.best.loss:.5f}"
 
 
 @contextmanager

@@ -43,7 +43,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from toolstudio.cli import UserError, read_toml
+from toolstudio.cli import UserError, progress, read_toml
 
 
 @dataclass(frozen=True)
@@ -121,6 +121,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="exit 0 even when an optimise step's verdict is failed_check or out_of_reach",
     )
+    p.add_argument("--quiet", action="store_true", help="no progress bar for optimise steps")
 
 
 def load_script(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -197,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
         for i, step in enumerate(steps, 1):
             t0 = time.perf_counter()
             try:
-                out = run_step(controller, step)
+                out = run_step(controller, step, args.quiet)
             except StudioError as exc:
                 raise UserError(f"step {i} ({step['action']}): {exc}") from exc
             out = {
@@ -246,7 +247,7 @@ def confine_outputs(args: argparse.Namespace, steps: list[dict[str, Any]]) -> No
             )
 
 
-def run_step(c: Any, step: dict[str, Any]) -> dict[str, Any]:
+def run_step(c: Any, step: dict[str, Any], quiet: bool = False) -> dict[str, Any]:
     """One action on the controller; returns what a person would want to read about it."""
     kw = {k: v for k, v in step.items() if k != "action"}
     handlers: dict[str, Callable[[], dict[str, Any]]] = {
@@ -273,7 +274,7 @@ def run_step(c: Any, step: dict[str, Any]) -> dict[str, Any]:
         },
         "settings": lambda: {"settings": asdict(c.set_settings(**kw))},
         "mount_tool": lambda: _mount(c, kw),
-        "optimise": lambda: _optimise(c, kw.get("cancel_after")),
+        "optimise": lambda: _optimise(c, kw.get("cancel_after"), quiet),
         "execute": lambda: {"tasks": c.execute().summary()},
         "export": lambda: {"path": str(c.export_to(kw["path"]))},
         "snapshot": lambda: _snapshot(c, Path(kw["path"])),
@@ -320,23 +321,29 @@ def _mount(c: Any, kw: dict[str, Any]) -> dict[str, Any]:
     return {"wire": wire.family, "length_m": round(wire.length, 4)}
 
 
-def _optimise(c: Any, cancel_after: int | None) -> dict[str, Any]:
-    stop = None
-    if cancel_after is not None:
-        cancel_after = int(cancel_after)
-        done = threading.Event()
+def _optimise(c: Any, cancel_after: int | None, quiet: bool = False) -> dict[str, Any]:
+    """One optimisation on the controller, its iterations on a bar (a terminal, not --quiet)."""
+    cancel_at = None if cancel_after is None else int(cancel_after)
+    done = threading.Event()
+    with progress("optimise", "it", quiet=quiet) as bar:
 
         def watch(topic: str) -> None:
-            if topic == "progress" and c.progress.iteration >= cancel_after and not done.is_set():
+            if topic != "progress":
+                return
+            p = c.progress
+            note = "" if p.best_loss is None else f"best L {p.best_loss:.5f}"
+            bar.at(p.iteration + 1, p.iterations + 1, note)
+            if cancel_at is not None and p.iteration >= cancel_at and not done.is_set():
                 done.set()
                 c.cancel()
 
         stop = c.subscribe(watch)
-    try:
-        run = c.optimise()
-    finally:
-        if stop is not None:
+        try:
+            run = c.optimise()
+        finally:
             stop()
+        if not run.cancelled:
+            bar.finish()
     return {
         "directory": str(run.directory),
         "loss": run.loss,

@@ -158,6 +158,7 @@ def run_layout(
     init_tools: NDArray | None = None,
     fabricate: bool = False,
     force: bool = False,
+    files: Mapping[str, str] | None = None,
 ) -> RunOutcome:
     """Optimise `layout` with `settings` and write the result to `out` (None: write nothing).
 
@@ -167,6 +168,8 @@ def run_layout(
         far, marked cancelled. on_warning hears each unreachable task before optimising.
         fabricate: also fabricate the answer into `out/fabrication`. force: replace an
         existing result in `out`. tool / trajectory / init_tools: as `optimize.optimize`.
+        files: name → text of more files for `out` (the CLI's settings.toml), written with the
+        rest of the directory so they can never belong to another run.
     """
     settings = settings or RunSettings()
     if out is not None:
@@ -214,6 +217,8 @@ def run_layout(
 
             title = result_title(title_name, config.mode, config.variant)
             also = _write_fabrication(fab, sol, layout, title)
+        if files:
+            also = _with_files(also, files)
         result = write_result(out, problem, layout, config, sol, name, force=force, also=also)
     except KeyboardInterrupt:
         if rec is not None:
@@ -232,6 +237,18 @@ def run_layout(
     if rec is not None:
         _finish_recording(rec, outcome)
     return outcome
+
+
+def _with_files(also: Callable | None, files: Mapping[str, str]) -> Callable:
+    """`also` (or nothing), then the given text files, into the run's temporary directory."""
+
+    def write(tmp: Path, result: OptimizeResult) -> None:
+        if also is not None:
+            also(tmp, result)
+        for file_name, text in files.items():
+            (tmp / file_name).write_text(text)
+
+    return write
 
 
 def _finish_recording(rec: Any, outcome: RunOutcome) -> None:
