@@ -11,6 +11,7 @@ import fcntl
 import json
 import os
 import pty
+import re
 import struct
 import subprocess
 import sys
@@ -127,3 +128,18 @@ def test_a_terminal_shows_the_iterations_on_a_bar_and_quiet_or_a_log_does_not(
     assert main([*argv, "--out", str(tmp_path / "log")]) == 0  # stderr is not a terminal here
     out = capsys.readouterr()
     assert "it/s" not in out.err and "\r" not in out.err and "verdict:" in out.out
+
+
+def test_a_script_shows_each_optimise_step_on_a_bar(tmp_path: Path) -> None:
+    script = tmp_path / "s.toml"
+    script.write_text(
+        f'[studio]\nlayout = "{LAYOUT}"\nrecord = false\n'
+        '[[step]]\naction = "settings"\nbatch = 4\niterations = 3\n'
+        '[[step]]\naction = "optimise"\n'
+    )
+    argv = ["script", str(script), "--recordings", "rec", "--allow-failure"]
+    code, seen = _on_a_terminal(argv, tmp_path)
+    assert code == 0, seen
+    full = re.findall(r"optimise: 100%\|[^|]*\| (\d+)/(\d+) \[", seen)
+    assert full and full[-1][0] == full[-1][1]  # the bar ends full, then the step's JSON line
+    assert '"action": "optimise"' in seen.split("optimise: 100%")[-1]
