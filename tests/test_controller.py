@@ -129,9 +129,9 @@ def test_script_writes_every_output_of_the_studio(scripted) -> None:
     # execute: the nominal run and the perturbed trials, kept in the run directory too
     executed = steps[3]["tasks"]["a"]
     assert len(executed["trials"]["trials"]) == 2 and np.isfinite(executed["final_chamfer"])
-    assert json.loads((run_dir / "execution.json").read_text())["a"][
-        "final_chamfer"
-    ] == pytest.approx(executed["final_chamfer"])
+    execution = json.loads((run_dir / "execution.json").read_text())
+    assert execution["schema_version"] == 1
+    assert execution["tasks"]["a"]["final_chamfer"] == pytest.approx(executed["final_chamfer"])
     names = set(zipfile.ZipFile(out / "guide.zip").namelist())
     assert FABRICATION | {"result.json"} <= names
     assert (out / "before.png").is_file() and (out / "before-task.png").is_file()

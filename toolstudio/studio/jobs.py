@@ -26,6 +26,8 @@ from toolstudio.studio.execution import perturbed_trials, replay_task
 from toolstudio.studio.state import ExecutionReport, RunSummary, Settings
 from toolstudio.wire import Wire
 
+EXECUTION_SCHEMA_VERSION = 1  # of the run directory's execution.json (task name → results)
+
 Say = Callable[[str, str], None]  # (text, level)
 
 
@@ -149,7 +151,8 @@ def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> Executi
             rig, rig.config, wire, tr, task, settings.trials, settings.seed
         )
     report = ExecutionReport(tuple(replays), summaries, wire, run.directory)
-    (run.directory / "execution.json").write_text(json.dumps(report.summary(), indent=2))
+    doc = {"schema_version": EXECUTION_SCHEMA_VERSION, "tasks": report.summary()}
+    (run.directory / "execution.json").write_text(json.dumps(doc, indent=2))
     return report
 
 
