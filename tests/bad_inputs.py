@@ -143,6 +143,32 @@ def _evaluate(p: Place, layout: str, *extra: str) -> list[str]:
     return ["evaluate", layout, *quick, *extra]
 
 
+def _experience(p: Place, rig=DEFAULT_RIG, **header: object) -> str:
+    """An experience file of one (still) move for `rig`, its header changed by `header`."""
+    from toolstudio.optimize.experience_file import ExecutedMove, ExperienceFile
+    from toolstudio.rig.base import MoveRecord
+
+    path = p.dir / "experience.npz"
+    still = np.zeros((SIZE, SIZE), np.uint8)
+    move = MoveRecord([np.zeros(2), np.zeros(2)], [still, still], [], [None, None])
+    ExperienceFile.open(path, rig).append([ExecutedMove(still, move)])
+    if header:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        doc = json.loads(arrays["header"].tobytes()) | header
+        arrays["header"] = np.frombuffer(json.dumps(doc).encode(), np.uint8)
+        np.savez_compressed(path, **arrays)
+    return str(path)
+
+
+def _foreign_rig():
+    import dataclasses
+
+    from toolstudio.config import ArmConfig
+
+    return dataclasses.replace(DEFAULT_RIG, arm=ArmConfig(link_lengths=(0.16, 0.10)))
+
+
 def _pickle_model(p: Place) -> str:
     import torch
 
@@ -181,6 +207,21 @@ BAD_INPUTS: list[BadInput] = [
     BadInput("train-val-fraction", lambda p: _train(p, "--val-fraction", "1.5"), "--val-fraction"),
     BadInput("train-threads-zero", lambda p: _train(p, "--threads", "0"), "--threads"),
     BadInput("train-c-add-negative", lambda p: _train(p, "--c-add", "-3"), "--c-add"),
+    BadInput(
+        "train-experience-other-rig",
+        lambda p: _train(p, "--experience", _experience(p, _foreign_rig())),
+        "another rig",
+    ),
+    BadInput(
+        "train-experience-missing",
+        lambda p: _train(p, "--experience", str(p.dir / "none.npz")),
+        "none.npz",
+    ),
+    BadInput(
+        "train-experience-schema",
+        lambda p: _train(p, "--experience", _experience(p, schema="other")),
+        "not an experience file",
+    ),
     BadInput(
         "train-config-missing", lambda p: _train(p, "--config", str(p.dir / "s.toml")), "s.toml"
     ),
@@ -408,6 +449,33 @@ BAD_INPUTS: list[BadInput] = [
         "optimize-data-not-a-dataset",
         lambda p: _optimize(p, str(LAYOUT), "--variant", "paper", "--data", p.file("d.tsd", "x")),
         "d.tsd",
+    ),
+    BadInput(
+        "optimize-experience-other-rig",
+        lambda p: _optimize(p, str(LAYOUT), "--experience", _experience(p, _foreign_rig())),
+        "another rig",
+    ),
+    BadInput(
+        "optimize-experience-other-version",
+        lambda p: _optimize(p, str(LAYOUT), "--experience", _experience(p, version=99)),
+        "version 99",
+    ),
+    BadInput(
+        "optimize-experience-corrupt",
+        lambda p: _optimize(p, str(LAYOUT), "--experience", p.file("e.npz", "hello\n")),
+        "e.npz",
+    ),
+    BadInput(
+        "optimize-experience-folder",
+        lambda p: _optimize(p, str(LAYOUT), "--experience", p.folder("e.npz")),
+        "folder",
+    ),
+    BadInput(
+        "optimize-experience-paper-variant",
+        lambda p: _optimize(
+            p, str(LAYOUT), "--variant", "paper", "--experience", str(p.dir / "e.npz")
+        ),
+        "--variant toolstudio",
     ),
     # -- fabricate ------------------------------------------------------------------------------
     BadInput("fabricate-result-missing", lambda p: _fabricate(p, "no-run"), "no-run"),

@@ -65,6 +65,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="toolstudio: closed-loop rounds; when the simulator check fails, fine-tune on what "
         "the checked candidates did and optimise again (default 3; 1: off)",
     )
+    p.add_argument(
+        "--experience",
+        metavar="FILE",
+        help="toolstudio: experience file; start from the model fine-tuned on its earlier "
+        "executions and append this run's (created if missing; docs/optimizer.md)",
+    )
     p.add_argument("--rrd", help="also record the run to this Rerun .rrd file")
     p.add_argument("--out", required=True, help="result directory (written whole, or not at all)")
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
@@ -104,6 +110,20 @@ def load_model_for(path: str | None, rig, device: str, variant: str = "toolstudi
         raise UserError(str(exc)) from exc
 
 
+def check_experience(path: str, rig, variant: str) -> None:
+    """Refuse a foreign, corrupt or unwritable experience file before anything runs."""
+    from toolstudio.cli import check_writable
+    from toolstudio.optimize.experience_file import ExperienceError, ExperienceFile
+
+    if variant != "toolstudio":
+        raise UserError("--experience learns from executed wires: use it with --variant toolstudio")
+    check_writable(path, "--experience")
+    try:
+        ExperienceFile.open(path, rig)
+    except ExperienceError as exc:
+        raise UserError(str(exc)) from exc
+
+
 def init_tools_from(path: str | None):
     if path is None:
         return None
@@ -131,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.out, "--out", folder=True)
     if args.rrd:
         check_output(args.rrd, "--rrd")
+    if args.experience:
+        check_experience(args.experience, layout.rig, args.variant)
     rig = layout.rig
     if args.mode == "trajectory" and not args.tool:
         raise UserError("--mode trajectory needs --tool PNG|WIRE.json (the fixed tool)")
@@ -156,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
             rounds=args.rounds,
             device=_device(args.device),
             model=args.model,
+            experience=args.experience,
         )
         trajectory = (
             parse_trajectory(args.trajectory, len(layout.tasks), rig.arm.n_joints)

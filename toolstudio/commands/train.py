@@ -5,6 +5,7 @@ Examples:
   toolstudio train --data recordings/sim.tsd --out recordings/toolnet.pt --epochs 400 --resume
   toolstudio train --data recordings/sim.tsd --out recordings/light.pt --noise light
   toolstudio train --data recordings/sim.tsd --out recordings/toolnet.pt --ddp 2
+  toolstudio train --data recordings/sim.tsd --out recordings/v2.pt --experience runs/exp.npz
   torchrun --nproc_per_node=2 -m toolstudio.cli train --data recordings/sim.tsd --out x.pt
 
 Writes OUT (the model with the lowest validation loss, on tools that never train), OUT's .json
@@ -12,7 +13,8 @@ metadata, a .curve.png training curve, and a resumable .last.pt state after ever
 busy machine, --threads 1 is often faster than 2 (threads wait on each other). Samples stream
 from the dataset file (blurred targets cached beside it as <data>.blur-<C_blur>.tgt); --in-ram
 holds them in RAM instead (same result). --ddp N trains on N local processes (torch DDP:
-gloo on CPU, NCCL on GPUs; the batch is split over them), as torchrun does.
+gloo on CPU, NCCL on GPUs; the batch is split over them), as torchrun does. --experience folds
+the moves that `optimize --experience` executed into the training split (docs/optimizer.md).
 """
 
 from __future__ import annotations
@@ -42,6 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(required)",
     )
     parser.add_argument("--out", help="checkpoint to write (.pt) (required)")
+    parser.add_argument(
+        "--experience",
+        nargs="+",
+        metavar="FILE",
+        help="experience files of `optimize --experience`: their executed moves join the "
+        "training split (never validation), counted in the checkpoint's metadata",
+    )
     parser.add_argument(
         "--epochs", type=int, default=paper.C_epoch, help="C_epoch (paper: %(default)s)"
     )
@@ -101,6 +110,8 @@ def _rank_argv(args: argparse.Namespace) -> list[str]:
     argv += ["--lr", repr(args.lr), "--val-fraction", repr(args.val_fraction)]
     argv += ["--seed", str(args.seed), "--device", args.device, "--precision", args.precision]
     argv += ["--ddp-timeout", repr(args.ddp_timeout)]
+    if args.experience:
+        argv += ["--experience", *map(str, _listed(args.experience))]
     for flag, value in (("--c-add", args.c_add), ("--c-del", args.c_del)):
         if value is not None:
             argv += [flag, str(value)]
@@ -177,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 precision=args.precision,
             )
+            extra = experience_samples(_listed(args.experience), data, args.seed, cfg.c_blur)
             if rank == 0:  # also for an interrupted run; the ranks of a DDP run write nothing
                 write_settings(args, settings, exclude=_NOT_SETTINGS)
             result = train(
@@ -190,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
                 progress=not args.quiet,
                 in_ram=args.in_ram,
                 ddp_timeout_s=args.ddp_timeout,
+                experience=extra,
             )
         except (TrainError, TrainingDataError, DatasetError, CheckpointError, ValueError) as exc:
             if fresh and rank == 0:  # a refused run leaves nothing behind
@@ -210,6 +223,43 @@ _NOT_SETTINGS = ("force", "resume", "quiet")
 def settings_path(out: Path) -> Path:
     """`<out stem>.settings.toml` beside the checkpoint: several models share a folder."""
     return out.with_name(f"{out.stem}.{SETTINGS_FILE}")
+
+
+def _listed(value: str | list[str] | None) -> list[str]:
+    """A flag of several files, from the command line (a list) or --config (a string or list)."""
+    return [] if not value else [value] if isinstance(value, str) else list(value)
+
+
+def experience_samples(paths: list[str], data: list[str], seed: int, c_blur: float):
+    """The executed moves of the experience files as training samples, for the dataset's rig
+    (a file from another rig, of another version or corrupt is refused by name)."""
+    if not paths:
+        return None
+    from toolstudio.data.shards import open_dataset
+    from toolstudio.optimize.experience import Experience
+    from toolstudio.optimize.experience_file import ExperienceError, ExperienceFile
+    from toolstudio.training.data import ExtraSamples
+
+    ds = open_dataset(data)
+    rig = ds.rig
+    ds.close()
+    exp = Experience(seed=seed)
+    files = []
+    for path in paths:
+        if not Path(path).is_file():
+            raise UserError(f"--experience {path} does not exist; give a file `optimize` wrote")
+        try:
+            moves = ExperienceFile.open(path, rig).moves
+        except ExperienceError as exc:
+            raise UserError(f"--experience {exc}") from exc
+        for m in moves:
+            exp.add(m.tool, m.record)
+        files.append({"path": path, "moves": len(moves)})
+    if not len(exp):
+        raise UserError(
+            f"--experience {', '.join(paths)} holds no usable executed move; drop the flag"
+        )
+    return ExtraSamples(exp.arrays(c_blur), {"files": files, "moves": exp.moves})
 
 
 def _check_dataset(path: str, accept_truncated: bool) -> None:

@@ -130,6 +130,18 @@ def fine_tune(
     return total / max(steps, 1)
 
 
+def learned_from(
+    model: ToolNet, experience: Experience, cfg: LoopConfig, seed: int, device: str
+) -> tuple[ToolNet, float]:
+    """A copy of `model` fine-tuned on earlier runs' executions (an experience file), and the
+    fine-tuning's mean loss: the same steps as between two rounds, so a run given the file
+    starts where an earlier run's loop would have gone on."""
+    dev = torch.device(device)
+    tuned = copy.deepcopy(model).to(dev)
+    loss = fine_tune(tuned, experience, cfg, np.random.default_rng([seed, 0xE4]), dev)
+    return tuned, loss
+
+
 def _verified(sol: Solution) -> list[float]:
     v = sol.stats.get("verified_chamfer")
     return [float("inf")] * len(sol.task_losses) if v is None else [float(c) for c in v]

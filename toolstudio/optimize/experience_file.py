@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 import time
 import zipfile
 from collections.abc import Iterable
@@ -256,13 +256,17 @@ def _moves(path: Path, header: dict[str, Any], a: dict[str, NDArray]) -> list[Ex
 
 def _write_atomic(path: Path, arrays: dict[str, NDArray]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    # A new file gets the umask's permissions (mkstemp's would be owner-only), a replaced one its own.
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
             f.flush()
             os.fsync(f.fileno())
+        if path.exists():
+            os.chmod(tmp, path.stat().st_mode & 0o777)
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise

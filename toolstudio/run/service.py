@@ -10,7 +10,9 @@ Order of work, and why:
 1. the output directory is checked before anything runs (an existing result needs `force`);
 2. the task images are rendered once (`Problem.from_layout`) and handed to the recorder too;
 3. reach is screened, and each unreachable task is a warning before the minutes of optimising;
+   an experience file is opened (a foreign one refused) and the model fine-tuned on it;
 4. optimise; a cancel (the studio's button, Ctrl-C in the CLI) returns the best answer so far;
+   with an experience file, the run's executions are appended to it, cancelled or not;
 5. fabricate from the answer in memory (not from its files), when asked;
 6. write the directory whole (`results.write_directory`, result.json last), then tell the
    recorder the warnings, the verdict and how the run ended.
@@ -33,6 +35,7 @@ from toolstudio.optimize.optimizer import Problem, Solution, optimize, write_res
 from toolstudio.optimize.reach import Reach, check_task
 from toolstudio.optimize.state import ExecutionCallback, IterationState
 from toolstudio.results import SUCCESS, OptimizeResult, check_writable
+from toolstudio.run.experience import RunExperience
 from toolstudio.run.models import load_run_model, model_device, model_name, resolve_device
 from toolstudio.run.settings import RunSettings
 from toolstudio.wire import Wire
@@ -179,6 +182,11 @@ def run_layout(
         model = load_run_model(settings.model, layout.rig, device, settings.variant)
         name = name or model_name(settings.model, settings.variant)
     name = name or "given model"
+    kept, given = None, model
+    if settings.experience is not None:
+        kept = RunExperience.open(settings.experience, layout, config.variant)
+        model = kept.prepare(model, config)
+        on_execution = kept.recorder(on_execution)
     rec = recorder(problem.images) if recorder is not None else None
     for task, why in unreachable(reach).items():
         text = f"task '{task}' is out of reach: {why}"
@@ -193,19 +201,28 @@ def run_layout(
         stop = bool(on_iteration(state)) if on_iteration is not None else False
         return stop or (should_stop is not None and bool(should_stop()))
 
+    answer: Solution | None = None
     try:
-        sol = optimize(
-            model,
-            problem,
-            config,
-            tool=tool,
-            trajectory=trajectory,
-            init_tools=init_tools,
-            callback=callback,
-            on_execution=on_execution,
-            log=log,
-            should_stop=should_stop,
-        )
+        try:
+            sol = answer = optimize(
+                model,
+                problem,
+                config,
+                tool=tool,
+                trajectory=trajectory,
+                init_tools=init_tools,
+                callback=callback,
+                on_execution=on_execution,
+                log=log,
+                should_stop=should_stop,
+            )
+        finally:  # also cancelled or interrupted: every push made is kept
+            if kept is not None:
+                kept.save(config, cancelled=answer is None or answer.cancelled)
+        if kept is not None:
+            sol.stats["experience"] = kept.stats
+            if sol.model is None and model is not given:  # found with the fine-tuned model
+                sol.model = model
         fab, also = None, None
         if fabricate:
             fab = fabricate_solution(sol, layout)

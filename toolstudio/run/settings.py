@@ -13,6 +13,8 @@ Why these defaults:
   toolstudio variant is evaluated with. Loading the default model for `--variant paper` (as the
   studio once did) silently mixed the two.
 - device "auto": CUDA where there is one, else the CPU (the answer is the same up to float noise).
+- experience None: a run learns from no earlier run and keeps nothing, so the same settings give
+  the same answer; with a file, answers depend on what the file held when the run started.
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ class RunSettings:
     rounds: int | None = None  # toolstudio: closed-loop rounds (None: 3; 1: off)
     device: str = "auto"  # "auto" | "cpu" | "cuda"
     model: str | Path | None = None  # a checkpoint, "A.pt,B.pt" (ensemble); None: shipped
+    # An experience file: start from the model fine-tuned on its earlier executions, append
+    # this run's (`toolstudio.run.experience`); None: nothing is kept, as before.
+    experience: str | Path | None = None
 
     def __post_init__(self) -> None:
         self.optimize_config("cpu")  # refuses a bad mode, variant, batch, ... now

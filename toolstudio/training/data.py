@@ -172,3 +172,97 @@ def as_batch(
     if t is None:
         t = arrays.tools[arrays.tool_key[idx]]
     return to_tensors(arrays.s_initial[idx], t, arrays.u[idx], arrays.target[idx], device)
+
+
+@dataclass
+class ExtraSamples:
+    """Samples from outside the dataset (an experience file's executed moves) for training.
+
+    They join the training split only: a model is still judged on dataset tools it never saw.
+    """
+
+    arrays: SplitArrays
+    source: dict  # what they are (files, moves), for the checkpoint's metadata
+
+
+class JoinedSplit:
+    """A dataset's training split (streamed or in RAM) followed by extra samples in RAM.
+
+    Rows 0..N-1 are the split's, N.. the extra samples'; the extra tools get keys after the
+    split's, so `ToolNoise` draws for them like for any tool. A batch mixing both comes back in
+    the order asked for.
+    """
+
+    def __init__(self, first, extra: SplitArrays) -> None:
+        self.first, self.extra, self.n = first, extra, len(first)
+        self.tools = np.concatenate([first.tools, extra.tools])
+        self.tool_key = np.concatenate([first.tool_key, extra.tool_key + len(first.tools)])
+        self.changed = np.concatenate([first.changed, extra.changed])
+        self.index = np.concatenate([first.index, -1 - np.arange(len(extra))])  # < 0: extra
+
+    def __len__(self) -> int:
+        return self.n + len(self.extra)
+
+    @property
+    def nbytes(self) -> int:
+        return self.first.nbytes + self.extra.nbytes
+
+    def _parts(self, idx: NDArray[np.int64]) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+        lo = np.asarray(idx) < self.n
+        order = np.concatenate([np.flatnonzero(lo), np.flatnonzero(~lo)])
+        return lo, np.argsort(order, kind="stable")
+
+    def take(self, idx: NDArray[np.int64]) -> tuple[NDArray[np.uint8], NDArray[np.float16]]:
+        idx = np.asarray(idx, dtype=np.int64)
+        lo, back = self._parts(idx)
+        if lo.all() or not lo.any():  # one side only (the file reader wants rows to read)
+            return self.first.take(idx) if lo.all() else self.extra.take(idx - self.n)
+        a, b = self.first.take(idx[lo]), self.extra.take(idx[~lo] - self.n)
+        return np.concatenate([a[0], b[0]])[back], np.concatenate([a[1], b[1]])[back]
+
+    def batch(
+        self, idx: NDArray[np.int64], t: NDArray[np.uint8] | None, device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        idx = np.asarray(idx, dtype=np.int64)
+        if t is None:
+            t = self.tools[self.tool_key[idx]]
+        lo, back = self._parts(idx)
+        if lo.all() or not lo.any():
+            return (
+                self.first.batch(idx, t, device)
+                if lo.all()
+                else self.extra.batch(idx - self.n, t, device)
+            )
+        a = self.first.batch(idx[lo], t[lo], device)
+        b = self.extra.batch(idx[~lo] - self.n, t[~lo], device)
+        order = torch.from_numpy(back).to(device)
+        joined = tuple(torch.cat([x, y])[order] for x, y in zip(a, b, strict=True))
+        return joined[0], joined[1], joined[2], joined[3]
+
+
+def split_tools(ds: AnyDataset, indices: NDArray[np.int64]) -> NDArray[np.uint8]:
+    """The tool images (each key's: tool × mirrored) of the samples `indices` of `ds`."""
+    _, first = tool_keys(ds.sample_tool_ids()[indices], ds.sample_mirrored()[indices])
+    size_t = ds.tool_image_size
+    return ds.get(indices[first]).t if len(first) else np.zeros((0, size_t, size_t), np.uint8)
+
+
+def without_tools(extra: SplitArrays, tools: NDArray[np.uint8]) -> tuple[SplitArrays, int]:
+    """`extra` without the samples whose tool is one of `tools` (the validation tools), and how
+    many were dropped: a validation tool never trains, whichever file it comes from."""
+    held = {np.packbits(t > 0).tobytes() for t in tools}
+    bad_key = np.array([np.packbits(t > 0).tobytes() in held for t in extra.tools], dtype=bool)
+    keep = ~bad_key[extra.tool_key] if len(extra.tools) else np.ones(len(extra), bool)
+    if keep.all():
+        return extra, 0
+    rows = np.flatnonzero(keep)
+    kept = SplitArrays(
+        index=extra.index[rows],
+        s_initial=extra.s_initial[rows],
+        target=extra.target[rows],
+        tool_key=extra.tool_key[rows],
+        u=extra.u[rows],
+        changed=extra.changed[rows],
+        tools=extra.tools,
+    )
+    return kept, int(len(extra) - len(rows))

@@ -22,6 +22,7 @@ continues from it with the same optimiser, RNG and history (more epochs may be a
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -52,7 +53,15 @@ from toolstudio.noise import ToolNoise
 from toolstudio.training import distributed
 from toolstudio.training.config import TrainConfig, TrainError, last_path, resolve_precision
 from toolstudio.training.curve import curve_path, plot_training_curve
-from toolstudio.training.data import TrainingDataError, split_by_tool
+from toolstudio.training.data import (
+    ExtraSamples,
+    JoinedSplit,
+    SplitArrays,
+    TrainingDataError,
+    split_by_tool,
+    split_tools,
+    without_tools,
+)
 from toolstudio.training.evaluation import no_change_loss, spread, validate
 from toolstudio.training.stream import Prefetcher, open_split
 from toolstudio.training.targets import TargetCache
@@ -174,6 +183,14 @@ def _load_resume(path: Path, ds_hash: str, cfg: TrainConfig) -> dict[str, Any]:
     return raw
 
 
+def extra_hash(extra: SplitArrays) -> str:
+    """What the extra samples are, for resuming only with the same ones."""
+    h = hashlib.sha256()
+    for a in (extra.s_initial, extra.target, extra.u, extra.tool_key, extra.tools):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
 def _check_out(out: Path, resume: bool, overwrite: bool) -> None:
     if out.suffix != ".pt":
         raise TrainError(f"--out should be a .pt file, got {out}")
@@ -221,6 +238,7 @@ def train(
     in_ram: bool = False,
     read_ahead: int = READ_AHEAD,
     ddp_timeout_s: float = distributed.DEFAULT_TIMEOUT_S,
+    experience: ExtraSamples | None = None,
 ) -> TrainResult:
     """Train on the dataset `data` (a file, or a list of shard files), keep the best model
     (lowest validation MSE) at `out`.
@@ -248,7 +266,18 @@ def train(
     backend = distributed.init(ranks, dev, ddp_timeout_s) if ranks is not None else None
     try:
         return _train(
-            data, out, cfg, dev, ranks, backend, resume, progress and main, log, in_ram, read_ahead
+            data,
+            out,
+            cfg,
+            dev,
+            ranks,
+            backend,
+            resume,
+            progress and main,
+            log,
+            in_ram,
+            read_ahead,
+            experience,
         )
     except RuntimeError as exc:
         if ranks is not None and not isinstance(exc, TrainError):
@@ -271,6 +300,7 @@ def _train(
     log: Callable[[str], None],
     in_ram: bool,
     read_ahead: int,
+    experience: ExtraSamples | None,
 ) -> TrainResult:
     main = ranks is None or ranks.is_main
     last = last_path(out)
@@ -286,7 +316,25 @@ def _train(
     if len(train_idx) < 2:
         raise TrainingDataError(f"{data}: only {len(train_idx)} training samples; collect more")
     cache = _open_cache(ds, cfg, ds_hash, in_ram, ranks, log)
-    train_split = open_split(ds, train_idx, cache, cfg.c_blur, progress)
+    train_split: Any = open_split(ds, train_idx, cache, cfg.c_blur, progress)
+    joined = None
+    if experience is not None:
+        kept, dropped = without_tools(experience.arrays, split_tools(ds, val_idx))
+        joined = {
+            **experience.source,
+            "samples": len(kept),
+            "dropped_validation_tool_samples": dropped,
+            "content_hash": extra_hash(kept),
+        }
+        if len(kept):
+            train_split = JoinedSplit(train_split, kept)
+    if raw_resume is not None:
+        before = (raw_resume["metadata"].get("experience") or {}).get("content_hash")
+        if before != (joined or {}).get("content_hash"):
+            raise TrainError(
+                f"cannot resume: {last} was trained with other --experience samples; give the "
+                "same --experience files, or start a new training without --resume"
+            )
     val_split = open_split(ds, val_idx, cache, cfg.c_blur, progress) if main else None
     changed_val = np.flatnonzero(ds.sample_changed()[val_idx])
     epoch_chamfer = spread(changed_val, cfg.val_chamfer_samples)
@@ -296,7 +344,9 @@ def _train(
     log(
         f"{data_name(data)}: {len(ds)} samples, {ds.n_tools} tools → train {len(train_split)} samples "
         f"({len(train_tools)} tools), validation {len(val_idx)} ({len(val_tools)} tools, "
-        f"{len(changed_val)} changed); {where}, {held / 1e9:.2f} GB held, "
+        f"{len(changed_val)} changed)"
+        + ("" if joined is None else f", + {joined['samples']} experience samples")
+        + f"; {where}, {held / 1e9:.2f} GB held, "
         f"ready in {time.perf_counter() - t_open:.1f} s; device {dev}, {precision}, "
         f"{torch.get_num_threads()} threads"
         + (f", {ranks.world} ranks ({backend})" if ranks is not None else "")
@@ -345,9 +395,11 @@ def _train(
             "split": {
                 "val_tool_ids": val_tools.tolist(),
                 "train_samples": len(train_split),
+                "experience_samples": 0 if joined is None else joined["samples"],
                 "val_samples": len(val_idx),
                 "val_changed_samples": len(changed_val),
             },
+            "experience": joined,
             "train_config": cfg.to_dict(),
             "epochs_done": epochs_done,
             "best_epoch": best_epoch,
