@@ -154,3 +154,19 @@ def test_a_joined_split_gives_every_row_its_own_sample(tiny_dataset: Path, two_r
             torch.testing.assert_close(a[k : k + 1], b)
         np.testing.assert_array_equal(s0[k], part.take(np.array([i]))[0][0])
         np.testing.assert_array_equal(y0[k], part.take(np.array([i]))[1][0])
+
+
+def test_a_script_step_sets_the_experience_file_for_the_studios_runs(tmp_path: Path) -> None:
+    path = tmp_path / "experience.npz"
+    script = tmp_path / "run.toml"
+    script.write_text(
+        f'[studio]\nlayout = "{LATERAL}"\n\n[[step]]\naction = "settings"\nbatch = 2\n'
+        f'iterations = 1\nrounds = 1\nexperience = "{path}"\n\n[[step]]\naction = "optimise"\n'
+    )
+    summary = tmp_path / "summary.json"
+    args = ["script", str(script), "--no-record", "--summary", str(summary), "--allow-failure"]
+    assert main([*args, "--output-dir", str(tmp_path), "--recordings", str(tmp_path / "r")]) == 0
+    step = json.loads(summary.read_text())[1]
+    stats = OptimizeResult.load(Path(step["directory"])).extra["stats"]
+    assert stats["executions"] > 0
+    assert len(ExperienceFile.open(path, Layout.load(LATERAL).rig)) == stats["executions"]

@@ -76,6 +76,7 @@ ACTIONS: dict[str, Action] = {
             "tool_file",
             "trials",
             "rounds",
+            "experience",
         ),
         "change optimisation settings",
     ),

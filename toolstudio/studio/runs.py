@@ -34,6 +34,7 @@ def run_settings(settings: Settings) -> RunSettings:
         iters=settings.iterations,
         seed=settings.seed,
         rounds=settings.rounds,
+        experience=settings.experience or None,
     )
 
 

@@ -57,6 +57,7 @@ class Settings:
     tool_file: str = ""
     trials: int = paper.C_trials  # executions per task behind the reported mean d_chamfer
     rounds: int = 3  # toolstudio: closed-loop rounds (optimise, check, fine-tune); 1 = off
+    experience: str = ""  # toolstudio: experience file to learn from and append to ("": none)
 
     def updated(self, **changes: Any) -> Settings:
         """A copy with `changes` applied and checked; unknown names are refused by name."""
