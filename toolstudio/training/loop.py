@@ -15,6 +15,9 @@ stays at indices and tools, whatever the dataset's size) or held in RAM (`in_ram
 give the same batches. Under torchrun or `--ddp N` each rank trains on its slice of every global
 batch (`toolstudio.training.distributed`) and rank 0 writes the files.
 
+Extra samples (`experience`: the moves `optimize --experience` executed) join the training split
+only (`training.data.JoinedSplit`); validation stays on the dataset's unseen tools.
+
 A "training-state" checkpoint (`x.last.pt` beside `x.pt`) is written after every epoch; `resume`
 continues from it with the same optimiser, RNG and history (more epochs may be asked for).
 """
