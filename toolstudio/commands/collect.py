@@ -6,19 +6,36 @@ Examples:
   toolstudio collect --out recordings/sim.tsd --preview recordings/sim.png
   toolstudio collect --preview-only recordings/sim.tsd recordings/sim.png
   toolstudio collect --out parts/sim-1.tsd --tools 480 --shard 1/4   # then `toolstudio merge`
+  toolstudio collect --out recordings/sim.tsd --tools 480 --workers 16 --ray HEAD:6379
 
 Each kept move is written and flushed at once: after a crash or Ctrl-C, --resume continues
 without losing or duplicating anything. A summary goes to <out>.summary.json.
+
+With --ray, --workers is the number of parts: one Ray task per `--shard I/N` part (written to
+<out>.parts/, which every node must be able to write), merged into --out when all have finished,
+the same file one process writes for the same seed. A part that failed keeps its moves:
+--resume continues the parts and merges.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import shutil
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 from toolstudio.cli import UserError, check_writable, one_line_warnings
+from toolstudio.scale.ray_pool import (
+    PoolError,
+    RaySettings,
+    RayUnavailable,
+    add_ray_arguments,
+    ray_settings,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,6 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="I/N",
         help="collect only tools k with k mod N = I (one part of N; join them with `merge`)",
     )
+    add_ray_arguments(p)
 
 
 def _parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -97,6 +115,15 @@ def run(args: argparse.Namespace) -> int:
     if args.backend != "sim" and workers != 1:
         raise UserError(f"--backend {args.backend} is one rig: --workers must be 1")
     try:
+        on_ray = ray_settings(args)
+    except (ValueError, RayUnavailable) as exc:
+        raise UserError(str(exc)) from exc
+    if on_ray is not None and (args.backend != "sim" or args.shard):
+        raise UserError(
+            "--ray collects on the simulator in --workers parts of its own: drop "
+            + ("--shard" if args.shard else f"--backend {args.backend}")
+        )
+    try:
         rig = RigConfig.load(args.rig) if args.rig else RigConfig()
     except ConfigError as exc:
         raise UserError(str(exc)) from exc
@@ -110,6 +137,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = CollectConfig(**{k: v for k, v in overrides.items() if v is not None})
     except ValueError as exc:
         raise UserError(str(exc)) from exc
+    if on_ray is not None:
+        return _collect_on_ray(args, rig, cfg, workers, on_ray)
     from toolstudio.rig.real import OperatorAbort, RealRigError
 
     physical = None
@@ -186,6 +215,99 @@ def _collect(args: argparse.Namespace, rig, cfg, workers: int, physical) -> int:
     print(f"summary      {summary_path(args.out)}")
     if args.preview:
         _preview(args.out, args.preview)
+    return 0
+
+
+def parts_dir(out: Path) -> Path:
+    """Where `--ray` keeps the parts of `out` until they are merged."""
+    return out.with_name(out.name + ".parts")
+
+
+def _collect_part(item: tuple[str, tuple[int, int]], **kw: Any) -> dict[str, Any]:
+    """One Ray task: one `--shard I/N` part, collected by one process (runs on any node)."""
+    from toolstudio.data.session import collect_dataset
+
+    path, shard = item
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    summary = collect_dataset(
+        path, workers=1, progress=False, write_summary=False, shard=shard, **kw
+    )
+    return summary.to_json()
+
+
+def _collect_on_ray(args: argparse.Namespace, rig, cfg, n: int, on_ray: RaySettings) -> int:
+    """--workers parts as Ray tasks, then their merge into --out (the one-process file)."""
+    from toolstudio.data.fileformat import DatasetError
+    from toolstudio.data.merge import merge
+    from toolstudio.data.session import CollectSummary, dataset_stats, summary_path
+
+    t0 = time.perf_counter()
+    out, folder = args.out, parts_dir(args.out)
+    if args.force:
+        shutil.rmtree(folder, ignore_errors=True)
+    elif out.exists() and not args.resume:
+        raise UserError(f"{out} exists; pass --resume to continue it or --force to replace it")
+    elif out.exists() and not folder.exists():
+        raise UserError(f"{out} is merged already: continue it without --ray (--resume)")
+    elif folder.exists() and not args.resume:
+        raise UserError(
+            f"{folder} holds the parts of an unfinished --ray run: pass --resume to continue "
+            "them or --force to start again"
+        )
+    parts: list[str | Path] = [folder / f"part-{i}-of-{n}.tsd" for i in range(n)]
+    job = functools.partial(
+        _collect_part,
+        tools=args.tools,
+        seed=args.seed,
+        rig=rig,
+        cfg=cfg,
+        resume=args.resume,
+        force=args.force,
+    )
+    log = None if not args.no_progress else (lambda _line: None)
+    try:
+        with on_ray.pool(log) as pool:
+            runs = pool.map(
+                job,
+                [(str(p), (i, n)) for i, p in enumerate(parts)],
+                [f"shard {i}/{n}" for i in range(n)],
+            )
+    except RayUnavailable as exc:
+        raise UserError(str(exc)) from exc
+    except PoolError as exc:
+        print(
+            f"toolstudio collect: error: {exc}; the other parts are kept in {folder}: "
+            "continue with --resume",
+            file=sys.stderr,
+        )
+        return 1
+    try:
+        with merge(parts, out, force=True) as ds:
+            stats = dataset_stats(ds)
+            content = ds.content_hash()
+    except DatasetError as exc:
+        raise UserError(str(exc)) from exc
+    shutil.rmtree(folder)
+    this_run = {
+        k: sum(r["this_run"][k] for r in runs)
+        for k in ("tools", "moves_tried", "kept_moves", "samples")
+    }
+    summary = CollectSummary(
+        path=str(out),
+        wall_s=round(time.perf_counter() - t0, 4),
+        workers=n,
+        seed=args.seed,
+        resumed=any(r["resumed"] for r in runs),
+        content_hash=content,
+        this_run=this_run,
+        **stats,
+    )
+    summary_path(out).write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+    for line in summary.lines():
+        print(line)
+    print(f"summary      {summary_path(out)}")
+    if args.preview:
+        _preview(out, args.preview)
     return 0
 
 

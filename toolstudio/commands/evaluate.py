@@ -11,11 +11,17 @@ Writes DIR/evaluate.json, DIR/report.md, DIR/optimize-eval.png (+ DIR/multitask.
 artefact the numbers come from (tools/, tasks/<task>/<method>/wire.json + execution.json).
 The last line is the verdict (a task succeeds when its optimised tool succeeds on more than half
 of its trials): exit 0, or 3 (failed_check) / 4 (out_of_reach) unless --allow-failure.
+
+--ray [ADDRESS] runs the protocol's independent steps as Ray tasks: each tool's optimisation,
+then each (task, method) — trajectory, execution, or the oracle's and random search's answer.
+evaluate.json holds the same numbers as without it (only the wall times differ); --out must
+be a folder every node can write.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from toolstudio import paper
@@ -27,6 +33,12 @@ from toolstudio.cli import (
     check_writable,
     progress_log,
     write_settings,
+)
+from toolstudio.scale.ray_pool import (
+    PoolError,
+    RayUnavailable,
+    add_ray_arguments,
+    ray_settings,
 )
 
 
@@ -61,6 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="exit 0 even when a task's verdict is failed_check (3) or out_of_reach (4)",
     )
+    add_ray_arguments(p, gpus=True)
 
 
 def variants_of(name: str) -> tuple[str, ...]:
@@ -75,6 +88,10 @@ def run(args: argparse.Namespace) -> int:
     from toolstudio.layout import Layout, LayoutError
     from toolstudio.run import exit_code
 
+    try:  # first: a layout path after a bare --ray is taken for its ADDRESS
+        on_ray = ray_settings(args, _device(args.device))
+    except (ValueError, RayUnavailable) as exc:
+        raise UserError(str(exc)) from exc
     for name, flag in (("layout", "LAYOUT"), ("out", "--out")):
         if getattr(args, name) is None:
             raise UserError(f"{flag} is required (on the command line or in --config)")
@@ -116,7 +133,17 @@ def run(args: argparse.Namespace) -> int:
     model, model_name = load_model_for(args.model, layout.rig, config.device, config.primary)
     write_settings(args, out / SETTINGS_FILE, exclude=("quiet",))
     with progress_log("evaluate", "step", quiet=args.quiet) as log:
-        doc = evaluate_layout(model, layout, config, out, model_name, log=log)
+        if on_ray is None:
+            doc = evaluate_layout(model, layout, config, out, model_name, log=log)
+        else:
+            try:
+                with on_ray.pool(log) as pool:
+                    doc = evaluate_layout(model, layout, config, out, model_name, log, pool.map)
+            except RayUnavailable as exc:
+                raise UserError(str(exc)) from exc
+            except PoolError as exc:
+                print(f"toolstudio evaluate: error: {exc}", file=sys.stderr)
+                return 1
     report = write_report(doc, out)
     print(f"wrote {out / 'evaluate.json'} and {report} ({doc['wall_s']:.0f} s)")
     print(f"verdict: {doc['verdict']}")

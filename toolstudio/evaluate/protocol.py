@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -62,6 +62,10 @@ SCHEMA = "toolstudio-evaluate/1"
 ALL = "all"  # scope name of the tool optimised for every task of a multi-task layout
 
 Log = Callable[[str], None]
+# One step of the protocol: an `Evaluation` method's name, its arguments and keyword arguments.
+Step = tuple[str, tuple, dict[str, Any]]
+# map(fn, items, labels) → [fn(item) ...] in the items' order, wherever each runs.
+OrderedMap = Callable[[Callable[[Step], Any], Sequence[Step], Sequence[str]], list[Any]]
 
 
 class EvaluateError(ValueError):
@@ -165,7 +169,9 @@ class Evaluation:
         out: str | Path,
         model_name: str,
         log: Log | None = None,
+        parallel: OrderedMap | None = None,
     ) -> None:
+        self.parallel = parallel
         self.model = model
         self.layout = layout
         self.rig: RigConfig = layout.rig
@@ -300,6 +306,30 @@ class Evaluation:
             d, search.wire, search.u[0, :n], search.u[0, n:], task, search.wall_s, search.calls
         )
 
+    def oracle_entry(self, task: Task) -> dict:
+        """The CMA-ES oracle's answer for `task`, executed on the evaluation's seeds."""
+        cfg = self.cfg
+        oracle = run_oracle(
+            self.rig,
+            (task,),
+            OracleConfig(budget=cfg.oracle_budget, seed=cfg.seed),
+            cfg.perturbation,
+        )
+        return self.search_entry(oracle, task)
+
+    def random_search_entry(self, task: Task) -> dict:
+        """Random search's answer for `task` (the oracle's budget), executed the same way."""
+        cfg = self.cfg
+        search = run_random_search(self.rig, (task,), cfg.oracle_budget, cfg.seed, cfg.perturbation)
+        return self.search_entry(search, task)
+
+    def _steps(self, jobs: list[Step], labels: list[str]) -> list[Any]:
+        """The protocol's independent steps, in order: here, or through `parallel` (e.g. Ray tasks)."""
+        if self.parallel is None:
+            return [getattr(self, name)(*args, **kw) for name, args, kw in jobs]
+        step = EvaluationStep(self.model, self.layout, self.cfg, str(self.out), self.model_name)
+        return self.parallel(step, jobs, labels)
+
     def _execute(self, d: Path, wire: Wire, th_s, th_e, task: Task, wall: float, calls: int):
         (d / "wire.json").write_text(json.dumps(wire.to_json(), indent=2))
         t0 = time.perf_counter()
@@ -381,50 +411,63 @@ class Evaluation:
                     "length_m": w.length,
                 }
             )
-        # steps 1–2 per variant and scope
-        tools: dict[str, ToolRecord] = {}
-        for variant in cfg.variants:
-            for task in layout.tasks:
-                rec = self.optimize_tool(variant, task.name, (task,))
-                tools[rec.key] = rec
-            if multi:
-                rec = self.optimize_tool(variant, ALL, layout.tasks)
-                tools[rec.key] = rec
+        # steps 1–2 per variant and scope: independent optimisations, one step each
+        scopes = [
+            (variant, scope, tasks)
+            for variant in cfg.variants
+            for scope, tasks in [(t.name, (t,)) for t in layout.tasks]
+            + ([(ALL, layout.tasks)] if multi else [])
+        ]
+        recs = self._steps(
+            [("optimize_tool", s, {}) for s in scopes], [f"tool {v}:{s}" for v, s, _ in scopes]
+        )
+        tools: dict[str, ToolRecord] = {rec.key: rec for rec in recs}
+        # steps 3–4 per (task, method), then the simulator-in-the-loop baselines: one step each
+        initials = {t.name: do_nothing_chamfer(self.rig, t) for t in layout.tasks}
+        jobs: list[Step] = []
+        labels: list[str] = []
+        for task in layout.tasks:
+            initial = initials[task.name]
+            for key, rec in tools.items():
+                if multi or rec.scope == task.name:
+                    extra = {
+                        "tool": key,
+                        "fabrication_error": rec.fabrication_error,
+                        "loop": rec.loop,
+                    }
+                    args = (
+                        key,
+                        rec.wire,
+                        task,
+                        rec.variant,
+                        rec.optimize_wall_s + rec.fabricate_wall_s,
+                        rec.sim_calls,
+                        initial,
+                        extra,
+                    )
+                    jobs.append(
+                        ("run_entry", args, {"model": rec.model, "guess": rec.u.get(task.name)})
+                    )
+                    labels.append(f"{task.name} {key}")
+            for label, w in rand:
+                kw = {"initial_chamfer": initial, "extra": {"label": label}}
+                jobs.append(("run_entry", (f"random:{label}", w, task, cfg.primary), kw))
+                labels.append(f"{task.name} random:{label}")
+            if cfg.oracle_budget > 0:
+                for method in ("oracle", "random_search"):
+                    jobs.append((f"{method}_entry", (task,), {}))
+                    labels.append(f"{task.name} {method}")
+        done = iter(self._steps(jobs, labels))
         tasks_out = []
         for task in layout.tasks:
-            initial = do_nothing_chamfer(self.rig, task)
+            initial = initials[task.name]
             reach = check_task(self.rig, task)
             self.log(
                 f"task {task.name}: do-nothing {initial:.0f} px"
                 + ("" if reach.reachable else f" — OUT OF REACH: {reach.reason}")
             )
-            entries: dict[str, dict] = {}
-            for key, rec in tools.items():
-                if not multi and rec.scope != task.name:
-                    continue
-                entries[key] = self.run_entry(
-                    key,
-                    rec.wire,
-                    task,
-                    rec.variant,
-                    rec.optimize_wall_s + rec.fabricate_wall_s,
-                    rec.sim_calls,
-                    initial,
-                    {"tool": key, "fabrication_error": rec.fabrication_error, "loop": rec.loop},
-                    model=rec.model,
-                    guess=rec.u.get(task.name),
-                )
-            random_entries = [
-                self.run_entry(
-                    f"random:{label}",
-                    w,
-                    task,
-                    cfg.primary,
-                    initial_chamfer=initial,
-                    extra={"label": label},
-                )
-                for label, w in rand
-            ]
+            entries = {k: next(done) for k, rec in tools.items() if multi or rec.scope == task.name}
+            random_entries = [next(done) for _ in rand]
             pick = model_pick(random_entries)
             t_out: dict[str, Any] = {
                 "name": task.name,
@@ -449,17 +492,8 @@ class Evaluation:
                 t_out["optimized_alone"] = entries[f"{cfg.primary}:{task.name}"]
                 t_out["cross"] = {k: e for k, e in entries.items()}
             if cfg.oracle_budget > 0:
-                oracle = run_oracle(
-                    self.rig,
-                    (task,),
-                    OracleConfig(budget=cfg.oracle_budget, seed=cfg.seed),
-                    cfg.perturbation,
-                )
-                search = run_random_search(
-                    self.rig, (task,), cfg.oracle_budget, cfg.seed, cfg.perturbation
-                )
-                t_out["oracle"] = self.search_entry(oracle, task)
-                t_out["random_search"] = self.search_entry(search, task)
+                t_out["oracle"] = next(done)
+                t_out["random_search"] = next(done)
             tasks_out.append(t_out)
             self.log("  " + _line(t_out))
         doc: dict[str, Any] = {
@@ -484,6 +518,26 @@ class Evaluation:
         doc["wall_s"] = time.perf_counter() - t_all
         (self.out / "evaluate.json").write_text(json.dumps(doc, indent=2))
         return doc
+
+
+@dataclass
+class EvaluationStep:
+    """One protocol step run anywhere (a Ray worker): the evaluation rebuilt from what defines it.
+
+    The steps share nothing but the files under `out`, and each draws its randomness from the
+    evaluation's seed, so where and in what order they run does not change a number.
+    """
+
+    model: ToolNet
+    layout: Layout
+    config: EvaluateConfig
+    out: str
+    model_name: str
+
+    def __call__(self, job: Step) -> Any:
+        name, args, kw = job
+        ev = Evaluation(self.model, self.layout, self.config, self.out, self.model_name)
+        return getattr(ev, name)(*args, **kw)
 
 
 def task_verdict(t: dict) -> str:
@@ -530,9 +584,13 @@ def evaluate_layout(
     out: str | Path,
     model_name: str,
     log: Log | None = None,
+    parallel: OrderedMap | None = None,
 ) -> dict:
-    """Run the protocol and write `out/evaluate.json`; returns its content."""
-    return Evaluation(model, layout, config, out, model_name, log).run()
+    """Run the protocol and write `out/evaluate.json`; returns its content.
+
+    `parallel`: how the independent steps run (None: one after another in this process).
+    """
+    return Evaluation(model, layout, config, out, model_name, log, parallel).run()
 
 
 def reexecute_entry(out: str | Path, entry: dict) -> TaskExecution:

@@ -1,0 +1,1 @@
+"""Running the work of one command on many machines (Ray)."""
