@@ -21,12 +21,17 @@ the trajectory step's checks); the 5 trials that judge the answer are not counte
 
     python benchmarks/task_suite.py [--seed 3] [--shape 8] [--push 4] [--hard 0] [--kind all]
                                     [--rounds 3] [--suite FILE.json] [--out DIR] [--model PATH]
-                                    [--workers N] [--build-only]
+                                    [--workers N] [--build-only] [--ray [ADDRESS]]
+
+--ray [ADDRESS] (a local Ray cluster, or the one at ADDRESS): each task's evaluation is one Ray
+task, and the hard candidates are Ray tasks too (--workers of them ahead, default one per
+cluster CPU); the numbers are those of the run without it.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -40,10 +45,19 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout
 from toolstudio.evaluate.task_suite import (
     SuiteConfig,
+    SuiteTask,
     build_suite,
     load_suite,
     oracle_success,
     save_suite,
+)
+from toolstudio.model import ToolNet
+from toolstudio.scale.ray_pool import (
+    PoolError,
+    RayPool,
+    RayUnavailable,
+    add_ray_arguments,
+    ray_settings,
 )
 
 HARD_TARGET = {"succeeds": 5 / 8, "executions": 150, "wall_s": 90.0}
@@ -71,7 +85,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--workers", type=int, default=1, help="processes classifying hard candidates side by side"
     )
+    add_ray_arguments(ap)
     args = ap.parse_args(argv)
+    try:
+        on_ray = ray_settings(args)
+    except (ValueError, RayUnavailable) as exc:
+        ap.error(str(exc))
+    if on_ray is None:
+        return run(args, None)
+    with on_ray.pool() as pool:
+        return run(args, pool)
+
+
+def run(args: argparse.Namespace, pool: RayPool | None) -> int:
+    """The suite built (hard candidates: --workers at a time) and evaluated, on `pool` if any."""
     out = args.out or Path(tempfile.mkdtemp(prefix="task-suite-"))
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -89,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg,
             log=lambda m: print(m, file=sys.stderr, flush=True),
             journal=out / "suite.journal.jsonl",
-            workers=args.workers,
+            workers=args.workers if pool is None or args.workers > 1 else pool.slots(),
+            ray=pool,
         )
         save_suite(tasks, cfg, out / "suite.json")
         if args.build_only:
@@ -100,57 +128,25 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model(model_path, rig=DEFAULT_RIG)[0]
     ecfg = EvaluateConfig(random_tools=4, trials=5, oracle_budget=0, seed=0, rounds=args.rounds)
     hard_cfg = replace(ecfg, variants=("toolstudio", "paper"))
-    rows = []
-    for st in tasks:
-        t1 = time.perf_counter()
-        doc = evaluate_layout(
-            model,
-            st.layout(DEFAULT_RIG),
-            hard_cfg if st.kind == "hard" else ecfg,
-            out / st.name,
-            Path(model_path).name,
-            log=lambda _m: None,
-        )
-        t = doc["tasks"][0]
-        opt, rand = t["optimized"], t["random"]
-        executions = int(opt["sim_calls"]) - ecfg.trials
-        extra = {}
-        if st.kind == "hard":
-            # The fair black-box rival: the oracle allowed exactly as many pushes as we used.
-            same, same_chamfer, _ = oracle_success(
-                DEFAULT_RIG, st.task, max(executions, 1), ecfg.seed
-            )
-            paper_row = t["variants"].get("paper")
-            extra = {
-                "oracle_same_executions": round(same_chamfer, 1),
-                "oracle_same_executions_success": same,
-                "oracle_large_budget": round(st.oracle_chamfer, 1),
-                "paper": None if paper_row is None else round(paper_row["mean"], 1),
-            }
-        best_random = min(rand, key=lambda r: r["mean"])
-        rows.append(
-            {
-                "name": st.name,
-                "kind": st.kind,
-                "start": st.start,
-                "target": st.target,
-                "p_random_tool": st.p_tool,
-                "oracle": round(st.oracle_chamfer, 1),
-                "optimized": round(opt["mean"], 1),
-                "optimized_success": opt["success"],
-                "best_random": round(best_random["mean"], 1),
-                "best_random_success": best_random["success"],
-                "any_random_succeeds": any(r["success"] >= 0.5 for r in rand),
-                "beats_random": opt["mean"] < best_random["mean"],
-                "succeeds": opt["success"] >= 0.5,
-                "sim_calls": opt.get("sim_calls"),
-                "executions": executions,
-                "optimize_wall_s": round(float(opt["wall_s"]), 1),
-                "wall_s": round(time.perf_counter() - t1, 1),
-                **extra,
-            }
-        )
-        print(json.dumps(rows[-1]), file=sys.stderr)
+    row_of = functools.partial(
+        task_row,
+        model=model,
+        model_name=Path(model_path).name,
+        out=out,
+        ecfg=ecfg,
+        hard_cfg=hard_cfg,
+    )
+    if pool is None:
+        rows = []
+        for st in tasks:
+            rows.append(row_of(st))
+            print(json.dumps(rows[-1]), file=sys.stderr)
+    else:
+        try:
+            rows = pool.map(row_of, tasks, [st.name for st in tasks])
+        except PoolError as exc:
+            print(f"task_suite: {exc}", file=sys.stderr)
+            return 1
     summary = {}
     for kind in ("shape", "push", "hard"):
         k = [r for r in rows if r["kind"] == kind]
@@ -191,12 +187,69 @@ def main(argv: list[str] | None = None) -> int:
                 "suite_build_s": round(build_s, 1),
                 "wall_s": round(time.perf_counter() - t0, 1),
                 "out": str(out),
+                "ray": None if pool is None else {"address": args.ray, "slots": pool.slots()},
                 "load_avg": os.getloadavg(),
             },
             indent=2,
         )
     )
     return 0
+
+
+def task_row(
+    st: SuiteTask,
+    *,
+    model: ToolNet,
+    model_name: str,
+    out: Path,
+    ecfg: EvaluateConfig,
+    hard_cfg: EvaluateConfig,
+) -> dict:
+    """One suite task's evaluation and row (a Ray task with --ray: it depends on nothing else)."""
+    t1 = time.perf_counter()
+    doc = evaluate_layout(
+        model,
+        st.layout(DEFAULT_RIG),
+        hard_cfg if st.kind == "hard" else ecfg,
+        out / st.name,
+        model_name,
+        log=lambda _m: None,
+    )
+    t = doc["tasks"][0]
+    opt, rand = t["optimized"], t["random"]
+    executions = int(opt["sim_calls"]) - ecfg.trials
+    extra = {}
+    if st.kind == "hard":
+        # The fair black-box rival: the oracle allowed exactly as many pushes as we used.
+        same, same_chamfer, _ = oracle_success(DEFAULT_RIG, st.task, max(executions, 1), ecfg.seed)
+        paper_row = t["variants"].get("paper")
+        extra = {
+            "oracle_same_executions": round(same_chamfer, 1),
+            "oracle_same_executions_success": same,
+            "oracle_large_budget": round(st.oracle_chamfer, 1),
+            "paper": None if paper_row is None else round(paper_row["mean"], 1),
+        }
+    best_random = min(rand, key=lambda r: r["mean"])
+    return {
+        "name": st.name,
+        "kind": st.kind,
+        "start": st.start,
+        "target": st.target,
+        "p_random_tool": st.p_tool,
+        "oracle": round(st.oracle_chamfer, 1),
+        "optimized": round(opt["mean"], 1),
+        "optimized_success": opt["success"],
+        "best_random": round(best_random["mean"], 1),
+        "best_random_success": best_random["success"],
+        "any_random_succeeds": any(r["success"] >= 0.5 for r in rand),
+        "beats_random": opt["mean"] < best_random["mean"],
+        "succeeds": opt["success"] >= 0.5,
+        "sim_calls": opt.get("sim_calls"),
+        "executions": executions,
+        "optimize_wall_s": round(float(opt["wall_s"]), 1),
+        "wall_s": round(time.perf_counter() - t1, 1),
+        **extra,
+    }
 
 
 if __name__ == "__main__":

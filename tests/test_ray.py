@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,7 @@ from toolstudio.checkpoint import save_checkpoint  # noqa: E402
 from toolstudio.cli import main  # noqa: E402
 from toolstudio.config import DEFAULT_RIG  # noqa: E402
 from toolstudio.data.dataset import Dataset  # noqa: E402
+from toolstudio.evaluate.pool import ordered_map  # noqa: E402
 from toolstudio.scale.ray_pool import PoolError, RayPool, Resources  # noqa: E402
 
 SMALL = ["--c-changed", "2", "--c-unchanged", "1", "--c-seq", "2", "--max-attempts", "60"]
@@ -94,7 +96,7 @@ def test_evaluate_on_ray_writes_the_local_evaluate_json(
     layout = tmp_path / "tiny.toml"
     layout.write_text(LATERAL)
     argv = ["evaluate", str(layout), "--model", str(model), "--random-tools", "2"]
-    argv += ["--trials", "2", "--seed", "3", "--variant", "both", "--batch", "4", "--iters", "2"]
+    argv += ["--trials", "2", "--seed", "3", "--batch", "4", "--iters", "2"]
     argv += ["--rounds", "1", "--verify", "1", "--oracle-budget", "6", "--device", "cpu"]
     argv += ["--allow-failure", "--quiet"]
     assert main([*argv, "--out", str(tmp_path / "local")]) == 0
@@ -102,7 +104,7 @@ def test_evaluate_on_ray_writes_the_local_evaluate_json(
     local = json.loads((tmp_path / "local" / "evaluate.json").read_text())
     on_ray = json.loads((tmp_path / "ray" / "evaluate.json").read_text())
     assert [e["method"] for e in on_ray["tasks"][0]["random"]] == ["random:a", "random:b"]
-    assert "oracle" in on_ray["tasks"][0] and len(on_ray["tools"]) == 2
+    assert "oracle" in on_ray["tasks"][0] and list(on_ray["tools"]) == ["toolstudio:a"]
     assert _no_walls(on_ray) == _no_walls(local)
 
 
@@ -133,6 +135,24 @@ def test_a_task_that_raises_is_retried_then_reported_not_dropped(cluster, tmp_pa
     assert err.value.failures == [("thirteen", "ValueError: item 13 is unlucky")]
     assert "1 of 3 Ray task(s) failed after 1 retry" in str(err.value)
     assert any("thirteen: FAILED (ValueError: item 13 is unlucky)" in line for line in lines)
+
+
+def _square_slowly(x: int) -> int:
+    time.sleep(0.05 * (x % 3))  # finish out of order
+    return x * x
+
+
+def test_the_ordered_map_on_ray_keeps_the_item_order_and_stops_early(cluster) -> None:
+    pool = RayPool(cluster, log=lambda _line: None)
+    seen: list[int] = []
+    got = ordered_map(_square_slowly, range(7), 3, on_done=lambda x, _r: seen.append(x), ray=pool)
+    assert list(got) == [x * x for x in range(7)] and sorted(seen) == list(range(7))
+    # a consumer that stops early (a full suite) starts no more than `workers` items ahead
+    seen.clear()
+    stream = ordered_map(_square_slowly, iter(range(1000)), 2, lambda x, _r: seen.append(x), pool)
+    assert [next(stream) for _ in range(3)] == [0, 1, 4]
+    stream.close()
+    assert max(seen) <= 4
 
 
 def test_ray_options_refused_before_any_work(tmp_path, capsys) -> None:

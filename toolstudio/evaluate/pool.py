@@ -6,6 +6,7 @@ workers built it. So results come back in item order whatever order they finish 
 `workers` items are in flight at a time: a consumer that stops early (the suite is full) wastes at
 most the items already started. `on_done` sees every result the moment it exists, in any order,
 so a journal written there loses nothing a crash interrupts except the items still running.
+On a Ray cluster (`ray`: a `RayPool`) the items are Ray tasks instead, `workers` of them ahead.
 
 Workers are spawned (not forked: the parent may hold torch's or Rerun's threads), ignore Ctrl-C
 (the parent stops them) and die with their parent, so a killed build leaves no orphans.
@@ -21,6 +22,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from typing import TypeVar
 
 from toolstudio.data.workers import die_with_parent
+from toolstudio.scale.ray_pool import RayPool
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -44,12 +46,18 @@ def ordered_map(
     items: Iterable[T],
     workers: int = 1,
     on_done: Callable[[T, R], None] | None = None,
+    ray: RayPool | None = None,
+    label: Callable[[T], str] = str,
 ) -> Generator[R, None, None]:
     """fn(item) for each item, yielded in item order; `workers` > 1 runs them in processes.
 
     `fn` and the items must be picklable (a module-level function, plain data) when workers > 1.
     Closing the iterator early cancels what has not started and stops the workers.
+    `ray`: run them as Ray tasks on that pool's cluster (`label` names an item in its progress).
     """
+    if ray is not None:
+        yield from ray.imap(fn, items, workers, on_done, label)
+        return
     if workers <= 1:
         for item in items:
             result = fn(item)

@@ -45,6 +45,7 @@ from toolstudio.execute import SUCCESS_CHAMFER, execute_task
 from toolstudio.layout import Layout, Task
 from toolstudio.optimize.chain import random_chain
 from toolstudio.optimize.reach import check_task
+from toolstudio.scale.ray_pool import RayPool
 
 KINDS = ("shape", "push", "hard")
 SCHEMA = "toolstudio-suite/1"
@@ -254,12 +255,14 @@ def build_suite(
     log: Callable[[str], None] | None = None,
     journal: Path | None = None,
     workers: int = 1,
+    ray: RayPool | None = None,
 ) -> list[SuiteTask]:
     """Draw and classify tasks until the suite has the `cfg.shape`, `cfg.push` and `cfg.hard` asked for.
 
     Hard candidates take minutes each: `workers` classify them side by side, and `journal` (a
     JSON-lines file) keeps every verdict as it comes, so a build that is stopped resumes where it
-    was. Neither changes the suite: it depends on the seed alone.
+    was. `ray`: the candidates are Ray tasks on that cluster instead, `workers` at a time.
+    Neither changes the suite: it depends on the seed alone.
     """
     rng = np.random.default_rng([cfg.seed, 0x5017E])
     want = {"shape": cfg.shape, "push": cfg.push, "hard": cfg.hard}
@@ -281,7 +284,7 @@ def build_suite(
                 f"({found.target[0]:.3f}, {found.target[1]:.3f}), random tools {found.p_tool:.0%}, "
                 f"oracle {found.oracle_chamfer:.0f} px"
             )
-    out += _build_hard(rig, cfg, log, journal, workers)
+    out += _build_hard(rig, cfg, log, journal, workers, ray)
     short = {k: (sum(t.kind == k for t in out), want[k]) for k in KINDS if want[k]}
     if any(have < wanted for have, wanted in short.values()):
         counts = ", ".join(f"{have} of {wanted} {k}" for k, (have, wanted) in short.items())
@@ -298,6 +301,7 @@ def _build_hard(
     log: Callable[[str], None] | None,
     journal: Path | None,
     workers: int,
+    ray: RayPool | None = None,
 ) -> list[SuiteTask]:
     if not cfg.hard:
         return []
@@ -327,7 +331,9 @@ def _build_hard(
             f.write("\n")  # a line cut short by a kill stays alone (and is skipped)
     jobs = (_HardJob(rig, cfg, d, cached.get(d)) for d in range(cfg.max_draws))
     out: list[SuiteTask] = []
-    results = ordered_map(_run_hard_job, jobs, workers, on_done=keep)
+    results = ordered_map(
+        _run_hard_job, jobs, workers, on_done=keep, ray=ray, label=lambda j: f"hard draw {j.draw}"
+    )
     try:
         for got in results:
             if got.task is not None:

@@ -19,13 +19,18 @@ only when a pool starts (the optional extra `toolstudio[ray]`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 LOCAL = "local"  # `--ray` with no address: a Ray cluster on this machine (`ray.init()`)
 ADDRESS_HELP = (
@@ -184,22 +189,30 @@ class RayPool:
     max_retries: int = 2
     log: Callable[[str], None] | None = None  # one line per finished task (None: stderr)
 
+    def _remote(self) -> Any:
+        return self.ray.remote(_call).options(
+            num_cpus=self.resources.num_cpus,
+            num_gpus=self.resources.num_gpus,
+            max_retries=self.max_retries,
+            retry_exceptions=True,
+        )
+
+    def slots(self) -> int:
+        """How many of these tasks the cluster runs at once (its CPUs over each task's)."""
+        cpus = float(self.ray.cluster_resources().get("CPU", 1.0))
+        return max(1, int(cpus // self.resources.num_cpus))
+
     def map(
         self, fn: Callable[[Any], Any], items: Sequence[Any], labels: Sequence[str] | None = None
     ) -> list[Any]:
         """fn(item) for every item as one Ray task each; PoolError if any fails for good.
 
         `fn` is sent to the object store once (a model bound into it is not copied per task).
+        Every task runs to its end before a failure is raised, so none is lost with another.
         """
         ray, log = self.ray, self.log or _stderr
         labels = list(labels) if labels is not None else [f"item {i}" for i in range(len(items))]
-        remote = ray.remote(_call).options(
-            num_cpus=self.resources.num_cpus,
-            num_gpus=self.resources.num_gpus,
-            max_retries=self.max_retries,
-            retry_exceptions=True,
-        )
-        fn_ref = ray.put(fn)
+        remote, fn_ref = self._remote(), ray.put(fn)
         refs = [remote.remote(fn_ref, item) for item in items]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list[Any] = [None] * len(refs)
@@ -222,6 +235,65 @@ class RayPool:
             failures.sort()
             raise PoolError([(labels[i], err) for i, err in failures], len(refs), self.max_retries)
         return results
+
+    def imap(
+        self,
+        fn: Callable[[T], R],
+        items: Iterable[T],
+        in_flight: int,
+        on_done: Callable[[T, R], None] | None = None,
+        label: Callable[[T], str] = str,
+    ) -> Generator[R, None, None]:
+        """fn(item) yielded in item order with at most `in_flight` tasks started ahead.
+
+        For long or endless item streams that a consumer may stop early (closing the generator
+        cancels the tasks still running). `on_done(item, result)` sees each result as it
+        comes, in any order. A task that fails for good raises PoolError when its turn comes.
+        """
+        ray, log = self.ray, self.log or _stderr
+        remote, fn_ref = self._remote(), ray.put(fn)
+        source = iter(items)
+        pending: deque[tuple[T, Any]] = deque()
+        finished: dict[Any, tuple[bool, Any]] = {}
+        done, t0 = 0, time.perf_counter()
+
+        def submit() -> None:
+            for item in source:
+                pending.append((item, remote.remote(fn_ref, item)))
+                return
+
+        for _ in range(max(1, in_flight)):
+            submit()
+        try:
+            while pending:
+                item, ref = pending[0]
+                if ref not in finished:
+                    waiting = {r: it for it, r in pending if r not in finished}
+                    ready, _ = ray.wait(list(waiting), num_returns=1)
+                    for r in ready:
+                        done += 1
+                        try:
+                            finished[r] = (True, ray.get(r))
+                        except Exception as exc:  # a task's own error, after its retries
+                            finished[r] = (False, _error_line(exc))
+                        ok, value = finished[r]
+                        if ok and on_done is not None:
+                            on_done(waiting[r], value)
+                        state = "done" if ok else f"FAILED ({value})"
+                        log(
+                            f"ray {done} {label(waiting[r])}: {state} ({time.perf_counter() - t0:.0f} s)"
+                        )
+                    continue
+                pending.popleft()
+                ok, value = finished.pop(ref)
+                if not ok:
+                    raise PoolError([(label(item), value)], done, self.max_retries)
+                submit()
+                yield value
+        finally:
+            for _, r in pending:
+                with contextlib.suppress(Exception):
+                    ray.cancel(r, force=True)
 
 
 def _stderr(line: str) -> None:
