@@ -155,6 +155,18 @@ def test_the_ordered_map_on_ray_keeps_the_item_order_and_stops_early(cluster) ->
     assert max(seen) <= 4
 
 
+def test_a_task_no_node_could_run_is_refused_not_waited_for(cluster, tmp_path, capsys) -> None:
+    out = tmp_path / "x.tsd"
+    assert _collect(out, "--ray", "--ray-cpus", "3") == 2  # the cluster's one node has 2
+    assert "asks for 3 CPU(s) (--ray-cpus) but its largest node has 2" in capsys.readouterr().err
+    layout = tmp_path / "tiny.toml"
+    layout.write_text(LATERAL)
+    argv = ["evaluate", str(layout), "--out", str(tmp_path / "e"), "--device", "cpu"]
+    assert main([*argv, "--ray", "--ray-gpus", "0.5"]) == 2
+    assert "GPU(s) (--ray-gpus) but it has none" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "e" / "evaluate.json").exists()
+
+
 def test_ray_options_refused_before_any_work(tmp_path, capsys) -> None:
     layout = tmp_path / "tiny.toml"
     layout.write_text(LATERAL)

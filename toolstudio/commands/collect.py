@@ -42,7 +42,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("recordings/sim.tsd"), help="dataset file")
     p.add_argument("--tools", type=int, default=48, help="random tools to collect (paper: 48)")
     p.add_argument(
-        "--workers", type=int, help="worker processes (same data for any; default 2, real/twin 1)"
+        "--workers",
+        type=int,
+        help="worker processes, with --ray the parts (Ray tasks); the same data for any "
+        "(default 2, real/twin 1)",
     )
     p.add_argument("--seed", type=int, default=0)
     mode = p.add_mutually_exclusive_group()

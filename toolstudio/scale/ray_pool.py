@@ -102,7 +102,28 @@ class RaySettings:
     @contextmanager
     def pool(self, log: Callable[[str], None] | None = None) -> Iterator[RayPool]:
         with cluster(self.address) as ray:
+            check_fits(ray, self.resources)
             yield RayPool(ray, self.resources, self.max_retries, log)
+
+
+def check_fits(ray: Any, res: Resources) -> None:
+    """RayUnavailable when no node could run a task: Ray would wait for such a node forever."""
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    for unit, want, flag in (
+        ("CPU", res.num_cpus, "--ray-cpus"),
+        ("GPU", res.num_gpus, "--ray-gpus"),
+    ):
+        most = max((float(n.get(unit, 0.0)) for n in nodes), default=0.0)
+        if want > 0 and want > most:
+            have = f"its largest node has {most:g}" if most else "it has none"
+            raise RayUnavailable(
+                f"each task asks for {want:g} {unit}(s) ({flag}) but {have}: "
+                + (
+                    "ask for fewer"
+                    if most
+                    else f"drop {flag} (and --device cuda) or add {unit} nodes"
+                )
+            )
 
 
 def add_ray_arguments(p: argparse.ArgumentParser, gpus: bool = False) -> None:
@@ -310,6 +331,7 @@ __all__ = [
     "Resources",
     "add_ray_arguments",
     "check_address",
+    "check_fits",
     "cluster",
     "gpu_share",
     "ray_settings",
