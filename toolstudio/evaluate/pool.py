@@ -46,9 +46,9 @@ def ordered_map(
     items: Iterable[T],
     workers: int = 1,
     on_done: Callable[[T, R], None] | None = None,
-    lookahead: int | None = None,
     ray: RayPool | None = None,
     label: Callable[[T], str] = str,
+    lookahead: int | None = None,
 ) -> Generator[R, None, None]:
     """fn(item) for each item, yielded in item order; `workers` > 1 runs them in processes.
 
