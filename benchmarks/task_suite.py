@@ -40,7 +40,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from toolstudio.checkpoint import load_model, shipped_model_path
+from toolstudio.checkpoint import load_model, shipped_model_for, shipped_model_path
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout
 from toolstudio.evaluate.task_suite import (
@@ -128,9 +128,15 @@ def run(args: argparse.Namespace, pool: RayPool | None) -> int:
     model = load_model(model_path, rig=DEFAULT_RIG)[0]
     ecfg = EvaluateConfig(random_tools=4, trials=5, oracle_budget=0, seed=0, rounds=args.rounds)
     hard_cfg = replace(ecfg, variants=("toolstudio", "paper"))
+    # The paper variant's row uses its own shipped model, as `optimize --variant paper` does.
+    paper_model = None
+    if args.model is None:
+        paper_path = shipped_model_for("paper")
+        paper_model = (load_model(paper_path, rig=DEFAULT_RIG)[0], paper_path.name)
     row_of = functools.partial(
         task_row,
         model=model,
+        paper_model=paper_model,
         model_name=Path(model_path).name,
         out=out,
         ecfg=ecfg,
@@ -200,6 +206,7 @@ def task_row(
     st: SuiteTask,
     *,
     model: ToolNet,
+    paper_model: tuple[ToolNet, str] | None,
     model_name: str,
     out: Path,
     ecfg: EvaluateConfig,
@@ -214,6 +221,7 @@ def task_row(
         out / st.name,
         model_name,
         log=lambda _m: None,
+        variant_models=None if paper_model is None else {"paper": paper_model},
     )
     t = doc["tasks"][0]
     opt, rand = t["optimized"], t["random"]

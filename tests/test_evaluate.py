@@ -101,10 +101,29 @@ def _entries(task: dict) -> list[dict]:
     return out
 
 
+def test_without_a_model_each_variant_optimises_with_its_own_shipped_model(tmp_path) -> None:
+    layout = tmp_path / "tiny.toml"
+    layout.write_text(LATERAL)
+    out = tmp_path / "eval"
+    argv = ["evaluate", str(layout), "--random-tools", "0", "--trials", "1", "--variant", "both"]
+    argv += ["--batch", "2", "--iters", "1", "--rounds", "1", "--verify", "0"]
+    argv += ["--oracle-budget", "0", "--out", str(out), "--allow-failure"]
+    assert main(argv) == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    assert doc["variant_models"] == {
+        "toolstudio": "shipped (toolnet-default.pt)",
+        "paper": "shipped (toolnet-paper.pt)",
+    }
+    for variant, name in doc["variant_models"].items():  # and the runs really used them
+        (result,) = out.glob(f"tools/{variant}-*/optimize/result.json")
+        assert json.loads(result.read_text())["model"] == name
+
+
 def test_evaluate_json_is_well_formed(single: Path) -> None:
     doc = json.loads((single / "evaluate.json").read_text())
     assert doc["seed"] == 3 and doc["model"].endswith("random.pt")
     assert doc["variants"] == ["toolstudio", "paper"]
+    assert set(doc["variant_models"].values()) == {doc["model"]}  # --model serves every variant
     (task,) = doc["tasks"]
     assert task["name"] == "a" and task["reachable"] and task["scored"]
     for key in ("mean", "var", "success"):

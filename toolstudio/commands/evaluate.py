@@ -131,14 +131,22 @@ def run(args: argparse.Namespace) -> int:
     except EvaluateError as exc:
         raise UserError(str(exc)) from exc
     model, model_name = load_model_for(args.model, layout.rig, config.device, config.primary)
+    # --model serves every variant; without it each variant gets its own shipped model
+    others = {
+        v: load_model_for(None, layout.rig, config.device, v)
+        for v in config.variants[1:]
+        if args.model is None
+    }
     write_settings(args, out / SETTINGS_FILE, exclude=("quiet",))
     with progress_log("evaluate", "step", quiet=args.quiet) as log:
         if on_ray is None:
-            doc = evaluate_layout(model, layout, config, out, model_name, log=log)
+            doc = evaluate_layout(model, layout, config, out, model_name, log, None, others)
         else:
             try:
                 with on_ray.pool(log) as pool:
-                    doc = evaluate_layout(model, layout, config, out, model_name, log, pool.map)
+                    doc = evaluate_layout(
+                        model, layout, config, out, model_name, log, pool.map, others
+                    )
             except RayUnavailable as exc:
                 raise UserError(str(exc)) from exc
             except PoolError as exc:

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -170,9 +170,12 @@ class Evaluation:
         model_name: str,
         log: Log | None = None,
         parallel: OrderedMap | None = None,
+        variant_models: Mapping[str, tuple[ToolNet, str]] | None = None,
     ) -> None:
         self.parallel = parallel
         self.model = model
+        # each variant optimises with its own model (its shipped one unless --model says so)
+        self.variant_models = dict(variant_models or {})
         self.layout = layout
         self.rig: RigConfig = layout.rig
         self.cfg = config
@@ -286,12 +289,13 @@ class Evaluation:
         self, layout: Layout, settings: RunSettings, out: Path, model: ToolNet | None = None, **kw
     ) -> RunOutcome:
         """One optimisation through the run service (a re-run evaluation replaces its files)."""
+        own, name = self.variant_models.get(settings.variant, (self.model, self.model_name))
         return run_layout(
             layout,
             settings,
             out,
-            model=model or self.model,
-            name=self.model_name,
+            model=model or own,
+            name=name,
             force=True,
             **kw,
         )
@@ -327,7 +331,9 @@ class Evaluation:
         """The protocol's independent steps, in order: here, or through `parallel` (e.g. Ray tasks)."""
         if self.parallel is None:
             return [getattr(self, name)(*args, **kw) for name, args, kw in jobs]
-        step = EvaluationStep(self.model, self.layout, self.cfg, str(self.out), self.model_name)
+        step = EvaluationStep(
+            self.model, self.layout, self.cfg, str(self.out), self.model_name, self.variant_models
+        )
         return self.parallel(step, jobs, labels)
 
     def _execute(self, d: Path, wire: Wire, th_s, th_e, task: Task, wall: float, calls: int):
@@ -500,6 +506,9 @@ class Evaluation:
             "schema": SCHEMA,
             "layout": layout_to_dict(layout),
             "model": self.model_name,
+            "variant_models": {
+                v: self.variant_models.get(v, (None, self.model_name))[1] for v in cfg.variants
+            },
             "seed": cfg.seed,
             "trials": cfg.trials,
             "variants": list(cfg.variants),
@@ -533,10 +542,18 @@ class EvaluationStep:
     config: EvaluateConfig
     out: str
     model_name: str
+    variant_models: Mapping[str, tuple[ToolNet, str]] | None = None
 
     def __call__(self, job: Step) -> Any:
         name, args, kw = job
-        ev = Evaluation(self.model, self.layout, self.config, self.out, self.model_name)
+        ev = Evaluation(
+            self.model,
+            self.layout,
+            self.config,
+            self.out,
+            self.model_name,
+            variant_models=self.variant_models,
+        )
         return getattr(ev, name)(*args, **kw)
 
 
@@ -585,12 +602,15 @@ def evaluate_layout(
     model_name: str,
     log: Log | None = None,
     parallel: OrderedMap | None = None,
+    variant_models: Mapping[str, tuple[ToolNet, str]] | None = None,
 ) -> dict:
     """Run the protocol and write `out/evaluate.json`; returns its content.
 
     `parallel`: how the independent steps run (None: one after another in this process).
+    `variant_models`: variant → (model, name) for variants that do not use `model` (e.g. the
+    paper variant's own shipped model when no --model was given).
     """
-    return Evaluation(model, layout, config, out, model_name, log, parallel).run()
+    return Evaluation(model, layout, config, out, model_name, log, parallel, variant_models).run()
 
 
 def reexecute_entry(out: str | Path, entry: dict) -> TaskExecution:
