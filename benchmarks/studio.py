@@ -5,7 +5,7 @@ ToolNet: the cost of a forward/backward does not depend on the weights) runs thr
 - `bare_s`: `optimize()` with no callback;
 - `controller_s`: through `StudioController` with no recording (progress copied every iteration);
 - `studio_s`: through the controller with a live `StudioApp` (viser server, render thread) and
-  the Rerun recording, i.e. what a user pressing Optimise gets.
+  the Rerun recording, i.e. what a user pressing Optimize gets.
 Times are the optimiser's own wall time (`stats.wall_s`), so fabrication after the run is not in
 them. During the studio run a GUI widget is changed every 50 ms from another thread (as a click
 is) and `panel_latency_ms` is how long the change took to reach the controller (median, max).
@@ -77,7 +77,7 @@ def bench(b: int, iters: int) -> dict:
         tmp = Path(tmp)
         c = _controller(tmp, model, False, b, iters)
         try:
-            controller_s = c.optimise().result.extra["stats"]["wall_s"]
+            controller_s = c.optimize().result.extra["stats"]["wall_s"]
         finally:
             c.close()
         c = _controller(tmp, model, True, b, iters)
@@ -86,7 +86,7 @@ def bench(b: int, iters: int) -> dict:
         stop, latencies = threading.Event(), []
         poker = threading.Thread(target=_poke, args=(app, stop, latencies), daemon=True)
         try:
-            job = c.start_optimise()
+            job = c.start_optimize()
             poker.start()
             run = job.result()
             stop.set()

@@ -68,7 +68,7 @@ def main() -> int:
                 timeout=120_000,
             )
             page.add_style_tag(content=".mantine-Notifications-root { display: none !important; }")
-            c.start_optimise()
+            c.start_optimize()
             if not half.wait(600):
                 raise SystemExit("the optimisation did not reach half way in 10 minutes")
             app.wait_drawn()

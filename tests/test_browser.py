@@ -1,6 +1,6 @@
 """One end-to-end test in a real browser: Debian's chromium driven by Playwright.
 
-The page loads, the arm is in the scene, Optimise leads to a finished run, Export downloads the
+The page loads, the arm is in the scene, Optimize leads to a finished run, Export downloads the
 bend-template zip, a screenshot is left in test-artifacts/ (git-ignored) for a person to look at,
 and after the tab is closed a new one shows the same run. Never a downloaded browser: `.ci/run` installs Debian's `chromium` with apt.
 """
@@ -63,7 +63,7 @@ def _connected(page) -> None:
     )
 
 
-def test_page_loads_optimises_and_exports_in_chromium(studio, tmp_path) -> None:
+def test_page_loads_optimizes_and_exports_in_chromium(studio, tmp_path) -> None:
     sync_api = _playwright()
     with sync_api.sync_playwright() as p:
         browser = _launch(p)
@@ -75,7 +75,7 @@ def test_page_loads_optimises_and_exports_in_chromium(studio, tmp_path) -> None:
             page = context.new_page()
             page.goto(studio.url)
             _connected(page)
-            page.get_by_role("button", name="Optimise").click()
+            page.get_by_role("button", name="Optimize").click()
             page.wait_for_function(
                 "() => document.body.innerText.includes('L of the answer')", timeout=120_000
             )

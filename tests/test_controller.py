@@ -84,7 +84,7 @@ action = "snapshot"
 path = "{out}/before.png"
 
 [[step]]
-action = "optimise"
+action = "optimize"
 
 [[step]]
 action = "execute"
@@ -119,7 +119,7 @@ def scripted(tmp_path_factory, checkpoint) -> dict:
 
 def test_script_writes_every_output_of_the_studio(scripted) -> None:
     out, steps = scripted["out"], scripted["steps"]
-    assert [s["action"] for s in steps] == ["settings", "snapshot", "optimise", "execute", "export"]
+    assert [s["action"] for s in steps] == ["settings", "snapshot", "optimize", "execute", "export"]
     opt = steps[2]
     run_dir = Path(opt["directory"])
     assert (run_dir / "result.json").is_file() and (run_dir / "tool.png").is_file()
@@ -147,7 +147,7 @@ def test_script_lowers_the_loss_with_the_shipped_model(scripted) -> None:
 
 def test_script_refuses_bad_files_before_running_anything(tmp_path, capsys) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text('[[step]]\naction = "optimse"\n')  # a typo; "optimize" is the CLI's spelling
+    bad.write_text('[[step]]\naction = "optimse"\n')  # a typo of both spellings
     assert main(["script", str(bad)]) == 2
     assert "unknown; actions: load_layout" in capsys.readouterr().err
     bad.write_text('[[step]]\naction = "set_start"\ntask = "a"\n')
@@ -166,7 +166,7 @@ def test_cancel_stops_within_one_iteration_and_keeps_the_run(studio) -> None:
     studio.subscribe(
         lambda topic: topic == "progress" and studio.progress.iteration >= 1 and seen.set()
     )
-    job = studio.start_optimise()
+    job = studio.start_optimize()
     assert seen.wait(60)
     assert studio.cancel()
     asked_at = studio.progress.iteration  # read after asking: the run may be one further
@@ -181,7 +181,7 @@ def test_cancel_stops_within_one_iteration_and_keeps_the_run(studio) -> None:
 def test_two_runs_write_two_recordings(studio, tmp_path) -> None:
     from rerun.chunk import RrdReader
 
-    a, b = studio.optimise(), studio.optimise()
+    a, b = studio.optimize(), studio.optimize()
     assert a.recording != b.recording and a.directory != b.directory
     recordings = sorted((tmp_path / "recordings").glob("*.rrd"))
     assert recordings == sorted([a.recording, b.recording])
@@ -204,7 +204,7 @@ def test_poses_are_clamped_and_a_start_on_the_arm_is_refused(studio) -> None:
     assert studio.object_position() == pytest.approx(before)  # the object stays where it was
 
 
-def test_an_out_of_reach_target_is_flagged_before_optimising(studio) -> None:
+def test_an_out_of_reach_target_is_flagged_before_optimizing(studio) -> None:
     studio.set_target((0.0, 0.03))
     assert "a" in studio.unreachable_tasks()
     level, text = studio.messages[-1]
@@ -268,10 +268,10 @@ def test_the_camera_and_task_image_show_the_object_at_start(studio) -> None:
 def test_trajectory_mode_keeps_the_mounted_tool_and_tool_mode_the_trajectory(studio) -> None:
     wire = studio.random_tool(3)
     studio.set_settings(mode="trajectory", fixed_tool="current")
-    first = studio.optimise()
+    first = studio.optimize()
     assert np.array_equal(first.tool, rasterize(wire, DEFAULT_RIG))
     studio.set_settings(mode="tool")
-    second = studio.optimise()  # same task name: the last run's trajectory is kept fixed
+    second = studio.optimize()  # same task name: the last run's trajectory is kept fixed
     a, b = first.result.tasks[0], second.result.tasks[0]
     assert b.theta_start + b.theta_end == pytest.approx(a.theta_start + a.theta_end)
     # with no earlier run, joint 1 sweeps its whole range towards the target (here CCW)
@@ -284,10 +284,10 @@ def test_busy_actions_are_refused_and_observers_see_the_run(studio) -> None:
     studio.subscribe(topics.append)
     studio.subscribe(lambda _t: 1 / 0)  # a broken view never breaks an action
     studio.set_settings(iterations=60)
-    job = studio.start_optimise()
-    with pytest.raises(StudioError, match="while optimising"):
-        studio.start_optimise()
-    with pytest.raises(StudioError, match="while optimising"):
+    job = studio.start_optimize()
+    with pytest.raises(StudioError, match="while optimizing"):
+        studio.start_optimize()
+    with pytest.raises(StudioError, match="while optimizing"):
         studio.start_execute()
     run = job.result(60)
     assert {"run", "progress", "settings", "message"} <= set(topics)
@@ -340,7 +340,7 @@ def test_paths_from_a_browser_stay_in_the_studio_folders(studio, tmp_path) -> No
     assert studio.layout.name == "studio"  # nothing was loaded
     studio.set_settings(mode="trajectory", fixed_tool="file", tool_file=str(secret))
     with pytest.raises(StudioError, match=r"tool file .* is outside"):
-        studio.start_optimise()
+        studio.start_optimize()
     assert studio.status == "idle"
 
 
@@ -359,13 +359,13 @@ def test_a_rig_waiting_for_a_person_never_blocks_the_caller(studio) -> None:
     assert studio.object_position() == pytest.approx((0.13, 0.36), abs=1e-6)
 
 
-def test_a_script_may_spell_the_step_as_the_cli_does(tmp_path: Path) -> None:
+def test_a_script_may_keep_the_british_spelling_of_the_step(tmp_path: Path) -> None:
     from toolstudio.commands.script import load_script
 
     path = tmp_path / "s.toml"
-    path.write_text('[[step]]\naction = "optimize"\niterations = 2\n')
-    with pytest.raises(UserError, match="iterations"):  # checked as the optimise step is
+    path.write_text('[[step]]\naction = "optimise"\niterations = 2\n')
+    with pytest.raises(UserError, match="iterations"):  # checked as the optimize step is
         load_script(path)
-    path.write_text('[[step]]\naction = "optimize"\ncancel_after = 1\n')
+    path.write_text('[[step]]\naction = "optimise"\ncancel_after = 1\n')
     _, steps = load_script(path)
-    assert [s["action"] for s in steps] == ["optimise"]
+    assert [s["action"] for s in steps] == ["optimize"]

@@ -46,7 +46,7 @@ def executed(tmp_path_factory):
     return nb, work
 
 
-def test_the_notebook_runs_and_optimises(executed):
+def test_the_notebook_runs_and_optimizes(executed):
     nb, work = executed
     errors = [o for c in nb.cells for o in outputs(c) if o.get("output_type") == "error"]
     assert not errors, errors

@@ -258,7 +258,7 @@ def test_cli_toolstudio_writes_the_wire_and_refuses_bad_input(tmp_path, checkpoi
 
 
 @pytest.mark.skipif(not shipped_model_path().exists(), reason="no shipped model yet")
-def test_with_the_shipped_model_the_optimiser_lowers_l_and_the_predicted_chamfer(one) -> None:
+def test_with_the_shipped_model_the_optimizer_lowers_l_and_the_predicted_chamfer(one) -> None:
     from toolstudio.checkpoint import load_model
 
     trained, _ = load_model(None, rig=DEFAULT_RIG)

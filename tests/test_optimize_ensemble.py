@@ -46,7 +46,7 @@ def test_members_for_different_arms_are_refused() -> None:
 
 
 @pytest.mark.parametrize("variant", ["paper", "toolstudio"])
-def test_both_variants_optimise_with_an_ensemble(members, variant) -> None:
+def test_both_variants_optimize_with_an_ensemble(members, variant) -> None:
     problem = Problem.from_layout(Layout.from_dict(ONE))
     ens = Ensemble(members).eval()
     cfg = OptimizeConfig(variant=variant, batch=4, iters=2, verify=0)

@@ -82,7 +82,7 @@ def test_an_isolated_pixel_with_a_strong_gradient_can_still_appear() -> None:
     assert whites(out) == {(10, 10), (50, 50)}
 
 
-def test_batch_members_are_optimised_independently() -> None:
+def test_batch_members_are_optimized_independently() -> None:
     rng = np.random.default_rng(1)
     t = torch.as_tensor((rng.random((4, 64, 64)) < 0.05).astype(np.float32))
     g = torch.as_tensor(rng.normal(0, 1e-3, (4, 64, 64)).astype(np.float32))

@@ -37,7 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 # The CLI binary of the rerun-sdk wheel (run directly, not via its Python wrapper, so that
 # terminate() stops the process itself).
 RERUN = str(Path(rerun_cli.__file__).parent / "rerun")
-COMMITTED_BLUEPRINT = REPO / "layouts" / "optimisation.rbl"
+COMMITTED_BLUEPRINT = REPO / "layouts" / "optimization.rbl"
 B, ITERS = 6, 4
 
 LAYOUT = Layout.from_dict(
@@ -256,10 +256,10 @@ def test_rerun_cli_verifies_the_files(recorded):
 
 
 def test_regenerating_the_layout_matches_the_committed_file(tmp_path):
-    fresh = blueprint.write_blueprint(tmp_path / "optimisation.rbl")
+    fresh = blueprint.write_blueprint(tmp_path / "optimization.rbl")
     assert blueprint.blueprint_contents(fresh) == blueprint.blueprint_contents(
         COMMITTED_BLUEPRINT
-    ), "layouts/optimisation.rbl is out of date: python -m toolstudio.record.blueprint"
+    ), "layouts/optimization.rbl is out of date: python -m toolstudio.record.blueprint"
     assert blueprint.main(["--check", str(COMMITTED_BLUEPRINT)]) == 0
     assert blueprint.main(["--check", str(tmp_path / "missing.rbl")]) == 1
 

@@ -81,14 +81,14 @@ def test_cli_studio_and_script_give_the_same_answer(tmp_path) -> None:
         studio.set_settings(
             batch=SMALL["batch"], iterations=SMALL["iters"], seed=SMALL["seed"], rounds=1
         )
-        run = studio.optimise()
+        run = studio.optimize()
     assert answer(run.directory) == from_cli
     assert (run.directory / "fabrication" / "wire.json").is_file()
 
     script = tmp_path / "run.toml"
     script.write_text(
         f'[studio]\nlayout = "{LATERAL}"\n\n[[step]]\naction = "settings"\nbatch = 4\n'
-        'iterations = 3\nseed = 1\nrounds = 1\n\n[[step]]\naction = "optimise"\n'
+        'iterations = 3\nseed = 1\nrounds = 1\n\n[[step]]\naction = "optimize"\n'
     )
     summary = tmp_path / "summary.json"
     args = ["script", script, "--no-record", "--summary", summary, "--output-dir", tmp_path]
@@ -228,7 +228,7 @@ def test_a_script_target_outside_the_workspace_is_refused(tmp_path, capsys) -> N
     script = tmp_path / "far.toml"
     script.write_text(
         f'[studio]\nlayout = "{LATERAL}"\n\n[[step]]\naction = "set_target"\nxy = [0.9, 0.38]\n'
-        '\n[[step]]\naction = "optimise"\n'
+        '\n[[step]]\naction = "optimize"\n'
     )
     assert cli("script", script, "--no-record", "--recordings", tmp_path / "rec") == 2
     err = capsys.readouterr().err
@@ -256,7 +256,7 @@ def test_ctrl_c_writes_the_best_answer_so_far_marked_cancelled(tmp_path) -> None
     seen = []
     while not seen or "Ctrl-C keeps the best so far" not in seen[-1]:  # printed before iterating
         seen.append(proc.stderr.readline())
-        assert seen[-1], f"the run ended before optimising: {seen}"
+        assert seen[-1], f"the run ended before optimizing: {seen}"
     time.sleep(2.0)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)

@@ -97,10 +97,10 @@ def test_dropping_handles_moves_the_object_or_snaps_back(app) -> None:
     assert "out of reach" in app.panel.reach_md.content
 
 
-def test_optimise_execute_export_through_the_buttons(app) -> None:
+def test_optimize_execute_export_through_the_buttons(app) -> None:
     p, c = app.panel, app.c
     c.set_settings(variant="paper", batch=4, iterations=4, trials=1)
-    p.optimise_btn.value = True
+    p.optimize_btn.value = True
     c.wait(60)
     assert app.wait_drawn(30)
     run = c.last_run

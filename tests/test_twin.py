@@ -147,7 +147,7 @@ def test_commands_outside_the_limits_from_any_entry_point_never_reach_the_emulat
     assert LIMIT_TICKS[0] <= min(ticks) and max(ticks) <= LIMIT_TICKS[1]
 
 
-def test_collect_optimise_execute_end_to_end_on_the_twin(
+def test_collect_optimize_execute_end_to_end_on_the_twin(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     twin_dir = tmp_path / "twin"

@@ -14,7 +14,7 @@ Rerun recordings, exports). The whole file is checked before the first step runs
     iterations = 10
 
     [[step]]
-    action = "optimise"
+    action = "optimize"
 
     [[step]]
     action = "execute"
@@ -26,9 +26,9 @@ Rerun recordings, exports). The whole file is checked before the first step runs
 Actions: see `ACTIONS` below (or `examples/script.toml`).
 
 A START or TARGET outside the workspace is refused (exit 2), as `toolstudio optimize` refuses
-such a layout, rather than clamped as a drag in the panel is. Each `optimise` step prints its
+such a layout, rather than clamped as a drag in the panel is. Each `optimize` step prints its
 verdict; the script exits 3 (failed_check) or 4 (out_of_reach) after its last step when any
-optimise step's verdict was that, unless --allow-failure (a `cancel_after` cancel is asked for,
+optimize step's verdict was that, unless --allow-failure (a `cancel_after` cancel is asked for,
 not a failure).
 """
 
@@ -77,17 +77,17 @@ ACTIONS: dict[str, Action] = {
             "trials",
             "rounds",
         ),
-        "change optimisation settings",
+        "change optimization settings",
     ),
     "mount_tool": Action((), ("file", "random"), "mount a wire .json, or a random tool (seed)"),
-    "optimise": Action(
-        (), ("cancel_after",), "optimise (cancel_after = N stops after iteration N)"
+    "optimize": Action(
+        (), ("cancel_after",), "optimize (cancel_after = N stops after iteration N)"
     ),
     "execute": Action((), (), "execute the last run's fabricated tool and trajectories"),
     "export": Action(("path",), (), "write the bend-template zip of the last run"),
     "snapshot": Action(("path",), (), "write the camera frame (PNG) and the task image beside it"),
 }
-ALIASES = {"optimize": "optimise"}
+ALIASES = {"optimise": "optimize"}  # the British spelling, accepted as older scripts use it
 _STUDIO_KEYS = {"layout", "backend", "model", "record"}
 
 
@@ -119,7 +119,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--allow-failure",
         action="store_true",
-        help="exit 0 even when an optimise step's verdict is failed_check or out_of_reach",
+        help="exit 0 even when an optimize step's verdict is failed_check or out_of_reach",
     )
 
 
@@ -139,10 +139,10 @@ def load_script(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         )
     steps = data.get("step", [])
     if not steps:
-        raise UserError(f'{path}: no [[step]]; add e.g. [[step]] action = "optimise"')
+        raise UserError(f'{path}: no [[step]]; add e.g. [[step]] action = "optimize"')
     for i, step in enumerate(steps, 1):
         name = step.get("action")
-        if name in ALIASES:  # the CLI's spelling (`toolstudio optimize`) names the same step
+        if name in ALIASES:
             name = step["action"] = ALIASES[name]
         if name not in ACTIONS:
             raise UserError(
@@ -273,7 +273,7 @@ def run_step(c: Any, step: dict[str, Any]) -> dict[str, Any]:
         },
         "settings": lambda: {"settings": asdict(c.set_settings(**kw))},
         "mount_tool": lambda: _mount(c, kw),
-        "optimise": lambda: _optimise(c, kw.get("cancel_after")),
+        "optimize": lambda: _optimize(c, kw.get("cancel_after")),
         "execute": lambda: {"tasks": c.execute().summary()},
         "export": lambda: {"path": str(c.export_to(kw["path"]))},
         "snapshot": lambda: _snapshot(c, Path(kw["path"])),
@@ -320,7 +320,7 @@ def _mount(c: Any, kw: dict[str, Any]) -> dict[str, Any]:
     return {"wire": wire.family, "length_m": round(wire.length, 4)}
 
 
-def _optimise(c: Any, cancel_after: int | None) -> dict[str, Any]:
+def _optimize(c: Any, cancel_after: int | None) -> dict[str, Any]:
     stop = None
     if cancel_after is not None:
         cancel_after = int(cancel_after)
@@ -333,7 +333,7 @@ def _optimise(c: Any, cancel_after: int | None) -> dict[str, Any]:
 
         stop = c.subscribe(watch)
     try:
-        run = c.optimise()
+        run = c.optimize()
     finally:
         if stop is not None:
             stop()

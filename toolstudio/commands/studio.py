@@ -1,7 +1,7 @@
 """Open the studio: a viser app in a browser tab on the simulated (or real) rig with Tool-Net.
 
 `toolstudio` with no command is `toolstudio studio`. Open the printed address in a browser; drag
-START / TARGET on the table, press Optimise, then Execute and Export bend template. Several tabs
+START / TARGET on the table, press Optimize, then Execute and Export bend template. Several tabs
 may be open at once: they all show the same studio. Ctrl-C stops it.
 """
 
@@ -114,7 +114,7 @@ def _start(args: argparse.Namespace):
         rig_options={"real_config": args.rig_config} if args.backend == "real" else None,
     )
     try:
-        controller.load_model()  # a wrong checkpoint is refused now, not at the first Optimise
+        controller.load_model()  # a wrong checkpoint is refused now, not at the first Optimize
         app = StudioApp(
             controller,
             args.host,

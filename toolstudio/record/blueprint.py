@@ -1,9 +1,9 @@
 """The Rerun layout (blueprint) of an optimisation recording, built by code.
 
-The Python here is the source of truth; `layouts/optimisation.rbl` is generated from it
+The Python here is the source of truth; `layouts/optimization.rbl` is generated from it
 (`python -m toolstudio.record.blueprint`) and the same blueprint is embedded in every recording as
 its default, so `rerun recordings/<run>.rrd` opens these views in a stock viewer and
-`rerun layouts/optimisation.rbl <run>.rrd` does too. A blueprint applies to recordings of the same
+`rerun layouts/optimization.rbl <run>.rrd` does too. A blueprint applies to recordings of the same
 application id, hence `APPLICATION_ID` is shared with `toolstudio.record.recorder`.
 
 The views name entity paths only (never task names or batch sizes), so one committed `.rbl` fits
@@ -28,7 +28,7 @@ import rerun.blueprint as rrb
 import rerun_bindings
 
 APPLICATION_ID = "toolstudio"
-DEFAULT_PATH = Path("layouts/optimisation.rbl")
+DEFAULT_PATH = Path("layouts/optimization.rbl")
 
 # Entity paths written by `RunRecorder` (kept here because the views are built on them).
 TABLE = "/table"
@@ -68,7 +68,7 @@ def _table_view() -> rrb.Spatial3DView:
     )
 
 
-def optimisation_blueprint() -> rrb.Blueprint:
+def optimization_blueprint() -> rrb.Blueprint:
     """Table and losses on the left; tools, task images, events and settings on the right."""
     left = rrb.Vertical(
         _table_view(),
@@ -110,7 +110,7 @@ def optimisation_blueprint() -> rrb.Blueprint:
         name="tools and tasks",
     )
     bp = rrb.Blueprint(
-        rrb.Horizontal(left, right, column_shares=[1, 1], name="optimisation"),
+        rrb.Horizontal(left, right, column_shares=[1, 1], name="optimization"),
         # "following": a live run shows its latest iteration, a finished one opens at its end.
         rrb.TimePanel(timeline="iteration", play_state="following", state="collapsed"),
         # The views need the room more than the entity tree and the selection details do.
@@ -153,7 +153,7 @@ def blueprint_storage() -> Iterator[Any]:
     )
     try:
         stream.set_time("blueprint", sequence=0)
-        optimisation_blueprint()._log_to_stream(stream)
+        optimization_blueprint()._log_to_stream(stream)
         yield stream.memory_recording().storage
     finally:
         stream.disconnect()
@@ -163,7 +163,7 @@ def write_blueprint(path: str | Path = DEFAULT_PATH) -> Path:
     """Write the optimisation blueprint as an `.rbl` (no viewer needed)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    optimisation_blueprint().save(APPLICATION_ID, path)
+    optimization_blueprint().save(APPLICATION_ID, path)
     return path
 
 
@@ -176,7 +176,7 @@ def blueprint_contents(path: str | Path) -> dict[str, Any]:
 
     Returns {"application_id": ..., "entities": {entity_path: {column: values}}}; timestamps and
     the store's random recording id are left out, so two writes of the same layout compare equal
-    and a recording's embedded default blueprint compares equal to `layouts/optimisation.rbl`.
+    and a recording's embedded default blueprint compares equal to `layouts/optimization.rbl`.
     Raises ValueError when the file holds no blueprint.
     """
     from rerun.chunk import RrdReader  # the catalog extra: only needed to read files back
@@ -201,7 +201,7 @@ def blueprint_contents(path: str | Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m toolstudio.record.blueprint",
-        description="Write the Rerun layout of optimisation recordings (layouts/optimisation.rbl).",
+        description="Write the Rerun layout of optimisation recordings (layouts/optimization.rbl).",
     )
     parser.add_argument("path", nargs="?", default=str(DEFAULT_PATH), help="where to write")
     parser.add_argument(

@@ -194,7 +194,7 @@ class StudioApp:
             elif "camera" in topics and self.c.status not in ("executing",):
                 self.scene.update_camera()
             if topics & {"progress", "images", "run"}:
-                self._progress_images(final=self.c.status != "optimising")
+                self._progress_images(final=self.c.status != "optimizing")
             self.panel.sync(topics)
         self.server.flush()
         if "execution" in topics and self.animate:

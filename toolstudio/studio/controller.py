@@ -72,7 +72,7 @@ class StudioController(RunActions):
         c = StudioController()
         c.load_layout("layouts/push.toml")
         c.set_settings(batch=24, iterations=30)
-        run = c.optimise()          # blocks; start_optimise() returns a Future instead
+        run = c.optimize()          # blocks; start_optimize() returns a Future instead
         print(c.execute().summary())
     """
 
@@ -114,13 +114,13 @@ class StudioController(RunActions):
 
         self._lock = threading.RLock()
         self._observers: list[Observer] = []
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="studio-optimise")
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="studio-optimize")
         self._job: Future | None = None
         self._cancel = threading.Event()
         self._closed = False
 
         self._settings = Settings()
-        self._status = "idle"  # idle | optimising | fabricating | executing
+        self._status = "idle"  # idle | optimizing | fabricating | executing
         self._progress = Progress()
         self._last_run: RunSummary | None = None
         self._last_execution: ExecutionReport | None = None

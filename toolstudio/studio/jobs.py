@@ -1,4 +1,4 @@
-"""What the studio's workers do for Optimise and Execute, apart from the controller's state.
+"""What the studio's workers do for Optimize and Execute, apart from the controller's state.
 
 Each job is a function of plain values (layout, settings, the model, the rig), so the controller
 only decides *when* one runs and what its outcome means for the views. Optimisation never
@@ -30,8 +30,8 @@ Say = Callable[[str, str], None]  # (text, level)
 
 
 @dataclass(frozen=True)
-class OptimiseJob:
-    """Everything one optimisation needs, fixed when Optimise is pressed."""
+class OptimizeJob:
+    """Everything one optimisation needs, fixed when Optimize is pressed."""
 
     layout: Layout
     settings: Settings
@@ -74,8 +74,8 @@ def make_recorder(
     )
 
 
-def optimise(
-    job: OptimiseJob,
+def optimize(
+    job: OptimizeJob,
     rrd: Path | None,
     recorder: Callable[[Any], Any] | None,
     on_iteration: Callable[[IterationState], None],
@@ -101,7 +101,7 @@ def optimise(
         on_iteration(state)
         return should_stop()
 
-    outcome = runs.run_optimiser(
+    outcome = runs.run_optimizer(
         job.model,
         job.model_name,
         job.layout,
@@ -153,11 +153,11 @@ def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> Executi
     return report
 
 
-def optimise_summary(run: RunSummary, counter: str) -> list[tuple[str, str]]:
+def optimize_summary(run: RunSummary, counter: str) -> list[tuple[str, str]]:
     """The log lines of a finished run: its verdict and loss first, then what the loop did."""
     lines = [
         (
-            f"optimisation {run.verdict}: L = {run.loss:.5f} · {counter} ({run.seconds:.1f} s); "
+            f"optimization {run.verdict}: L = {run.loss:.5f} · {counter} ({run.seconds:.1f} s); "
             f"files in {run.directory}",
             "info" if run.verdict == "success" else "warning",
         )

@@ -102,7 +102,7 @@ class ControlPanel:
             control_width="large", dark_mode=True, show_logo=False, show_share_button=False
         )
         gui.main_panel.dock_right()
-        self.headline = gui.add_html(headline_html("idle", "no run yet: press Optimise"))
+        self.headline = gui.add_html(headline_html("idle", "no run yet: press Optimize"))
         self.status = gui.add_markdown("**toolstudio** · a robot designs its own tool")
         self._build_run()
         self._build_settings()
@@ -162,7 +162,7 @@ class ControlPanel:
                 "Mode",
                 MODES,
                 initial_value=s.mode,
-                hint="what is optimised: the tool, the trajectory, or both",
+                hint="what is optimized: the tool, the trajectory, or both",
             )
             self.variant = gui.add_dropdown(
                 "Variant",
@@ -178,7 +178,7 @@ class ControlPanel:
                 min=1,
                 max=MAX_ROUNDS,
                 step=1,
-                hint="toolstudio: when the simulator check fails, learn from it and optimise again",
+                hint="toolstudio: when the simulator check fails, learn from it and optimize again",
             )
             self.seed = gui.add_number("Seed", s.seed, min=0, step=1)
             self.fixed_tool = gui.add_dropdown(
@@ -206,9 +206,9 @@ class ControlPanel:
 
     def _build_run(self) -> None:
         gui, c = self.gui, self.c
-        with gui.add_folder("Optimise & execute"):
-            self.optimise_btn = gui.add_button(
-                "Optimise", icon=viser.Icon.PLAYER_PLAY, color="green"
+        with gui.add_folder("Optimize & execute"):
+            self.optimize_btn = gui.add_button(
+                "Optimize", icon=viser.Icon.PLAYER_PLAY, color="green"
             )
             self.cancel_btn = gui.add_button(
                 "Cancel", icon=viser.Icon.PLAYER_STOP, color="red", disabled=True
@@ -229,7 +229,7 @@ class ControlPanel:
             self.legend = gui.add_html(PLAN_LEGEND, visible=False)
             size = c.config.tool.image_size
             self.best_tool = gui.add_image(
-                np.zeros((size * 2, size * 2, 3), np.uint8), label="best tool t (during Optimise)"
+                np.zeros((size * 2, size * 2, 3), np.uint8), label="best tool t (during Optimize)"
             )
             self.answer_md = gui.add_markdown("")
             self.execute_btn = gui.add_button("Execute", icon=viser.Icon.ROBOT, disabled=True)
@@ -239,7 +239,7 @@ class ControlPanel:
             )
             if self.rerun_url:
                 gui.add_markdown(f"[Open the live Rerun viewer]({self.rerun_url})")
-        self._click(self.optimise_btn, lambda _e: c.start_optimise())
+        self._click(self.optimize_btn, lambda _e: c.start_optimize())
         self._click(self.cancel_btn, lambda _e: c.cancel())
         self._click(self.execute_btn, lambda _e: c.start_execute())
         self._click(self.export_btn, self.on_export)
@@ -296,14 +296,14 @@ class ControlPanel:
     def _sync_run(self) -> None:
         c = self.c
         status, p, run = c.status, c.progress, c.last_run
-        optimising = status == "optimising"
-        self.optimise_btn.disabled = c.busy
-        self.cancel_btn.disabled = not optimising
+        optimizing = status == "optimizing"
+        self.optimize_btn.disabled = c.busy
+        self.cancel_btn.disabled = not optimizing
         good = run is not None and run.verdict == "success"
         self.execute_btn.disabled = c.busy or run is None or run.wire is None
         self.export_btn.disabled = c.busy or run is None or run.fabrication is None
         self.execute_btn.color = self.export_btn.color = None if good or run is None else "orange"
-        self.progress_bar.animated = optimising
+        self.progress_bar.animated = optimizing
         self.progress_bar.value = 100.0 * p.fraction  # type: ignore[misc]
         self.legend.visible = p.best_u is not None
         if p.best_losses:
@@ -326,7 +326,7 @@ class ControlPanel:
         else:
             self.progress_md.content = "no run yet"
             self.headline.content = headline_html(
-                "ready", "no run yet: set the task, press Optimise"
+                "ready", "no run yet: set the task, press Optimize"
             )
         self.answer_md.content = (
             ""

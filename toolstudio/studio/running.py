@@ -1,4 +1,4 @@
-"""The studio's run actions: Optimise, Cancel, Execute, Export, as part of `StudioController`.
+"""The studio's run actions: Optimize, Cancel, Execute, Export, as part of `StudioController`.
 
 Kept apart from the layout and tool editing of `controller.py`, which they share the state and
 the lock of: the controller inherits them. Optimisation runs on its own worker (it never uses
@@ -30,7 +30,7 @@ TOP_K = 8  # candidate tools shown per iteration (the Rerun recording shows as m
 
 
 class RunActions:
-    """Optimise / Cancel / Execute / Export; the state they use is set up by the controller."""
+    """Optimize / Cancel / Execute / Export; the state they use is set up by the controller."""
 
     _lock: threading.RLock
     _executor: ThreadPoolExecutor
@@ -66,7 +66,7 @@ class RunActions:
         def _fixed_trajectory(self, layout: Layout) -> NDArray[np.float64]: ...
 
     # == optimise ==================================================================================
-    def start_optimise(self) -> Future:
+    def start_optimize(self) -> Future:
         """Start an optimisation of the current layout on the worker; returns its Future.
 
         The Future's result is a `RunSummary`; progress arrives through observers ("progress")
@@ -75,12 +75,12 @@ class RunActions:
         they belong to the run before.
         """
         with self._lock:
-            self._refuse_if_busy("optimise")
+            self._refuse_if_busy("optimize")
             layout, settings = self.layout, self._settings
             tool = self._fixed_tool() if settings.mode == "trajectory" else None
             trajectory = self._fixed_trajectory(layout) if settings.mode == "tool" else None
             self._cancel.clear()
-            self._status = "optimising"
+            self._status = "optimizing"
             self._last_execution = None
             rounds = settings.rounds if settings.variant == "toolstudio" else 1
             self._progress = Progress(
@@ -89,24 +89,24 @@ class RunActions:
                 task_names=tuple(t.name for t in layout.tasks),
             )
             self._job = self._executor.submit(
-                self._optimise_job, layout, settings, tool, trajectory
+                self._optimize_job, layout, settings, tool, trajectory
             )
         for name, reason in self.unreachable_tasks().items():
             self._say(f"task '{name}' is out of reach: {reason}", "warning")
         self._notify("run", "progress", "execution")
         return self._job
 
-    def optimise(self, timeout: float | None = None) -> RunSummary:
+    def optimize(self, timeout: float | None = None) -> RunSummary:
         """Optimise and wait for the result (scripts, notebooks, tests)."""
-        return self.start_optimise().result(timeout)
+        return self.start_optimize().result(timeout)
 
     def cancel(self) -> bool:
         """Stop the running optimisation after its current iteration; False if none runs."""
         with self._lock:
-            if self._status != "optimising":
+            if self._status != "optimizing":
                 return False
             self._cancel.set()
-        self._say("cancelling: the optimisation stops after this iteration")
+        self._say("cancelling: the optimization stops after this iteration")
         return True
 
     def _refuse_if_busy(self, what: str) -> None:
@@ -115,10 +115,10 @@ class RunActions:
         if self._status != "idle":
             raise StudioError(
                 f"cannot {what} while {self._status}; wait for it to finish"
-                + (" or Cancel it" if self._status == "optimising" else "")
+                + (" or Cancel it" if self._status == "optimizing" else "")
             )
 
-    def _optimise_job(
+    def _optimize_job(
         self,
         layout: Layout,
         settings: Settings,
@@ -128,7 +128,7 @@ class RunActions:
         try:
             model = self.load_model(settings.variant)
             name = self._model_names[settings.variant]
-            job = jobs.OptimiseJob(layout, settings, tool, trajectory, self.runs_dir, model, name)
+            job = jobs.OptimizeJob(layout, settings, tool, trajectory, self.runs_dir, model, name)
             rrd = jobs.recording_path(layout, self.recordings_dir) if self.record else None
 
             def recorder(images: Any) -> Any:
@@ -137,7 +137,7 @@ class RunActions:
                     layout, settings, rrd, name, TOP_K, self.rerun_web, images
                 )
 
-            run = jobs.optimise(
+            run = jobs.optimize(
                 job,
                 rrd,
                 recorder if rrd is not None else None,
@@ -148,11 +148,11 @@ class RunActions:
             with self._lock:
                 self._last_run = run
                 self._progress = replace(self._progress, done=True)
-            for text, level in jobs.optimise_summary(run, self._progress.counter):
+            for text, level in jobs.optimize_summary(run, self._progress.counter):
                 self._say(text, level)
             return run
         except Exception as exc:
-            self._say(f"optimisation failed: {exc}", "error")
+            self._say(f"optimization failed: {exc}", "error")
             raise
         finally:
             with self._lock:
@@ -234,7 +234,7 @@ class RunActions:
     def _require_run(self, what: str) -> RunSummary:
         run = self._last_run
         if run is None:
-            raise StudioError(f"nothing to {what} yet: press Optimise first")
+            raise StudioError(f"nothing to {what} yet: press Optimize first")
         return run
 
     # == execute ===================================================================================

@@ -37,7 +37,7 @@ def run_settings(settings: Settings) -> RunSettings:
     )
 
 
-def run_optimiser(
+def run_optimizer(
     model: Any,
     model_name: str,
     layout: Layout,

@@ -40,8 +40,8 @@ Z_LINK = 0.012  # link boxes are this thick, standing on the table
 HANDLE_SCALE = 0.11  # START/TARGET arrows [m]: large enough to grab before the camera turns
 # Views that stay empty until an optimisation runs say so; then they carry their titles.
 EMPTY_HINTS = {
-    "candidates": "best candidates of the batch: they appear here during Optimise",
-    "prediction": "predicted s of the best: appears during Optimise",
+    "candidates": "best candidates of the batch: they appear here during Optimize",
+    "prediction": "predicted s of the best: appears during Optimize",
 }
 VIEW_TITLES = {"candidates": "best candidates of the batch", "prediction": "predicted s (best)"}
 
