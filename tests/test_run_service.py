@@ -70,16 +70,31 @@ def snapshot(directory: Path) -> dict[str, bytes]:
 
 
 # --- one answer from every face -------------------------------------------------------------
-def test_cli_studio_and_script_give_the_same_answer(tmp_path) -> None:
-    assert optimize_cli(LATERAL, tmp_path / "cli") == 0
+# Each variant: the paper variant is where the faces once drifted (the studio used the default
+# model for it); this short paper run fails its check, so the exit codes are compared too.
+@pytest.mark.parametrize(
+    ("variant", "model", "code"),
+    [
+        ("toolstudio", "shipped (toolnet-default.pt)", 0),
+        ("paper", "shipped (toolnet-paper.pt)", 3),  # failed_check
+    ],
+)
+def test_cli_studio_and_script_give_the_same_answer(
+    tmp_path, variant: str, model: str, code: int
+) -> None:
+    assert optimize_cli(LATERAL, tmp_path / "cli", "--variant", variant) == code
     from_cli = answer(tmp_path / "cli")
-    assert from_cli["model"] == "shipped (toolnet-default.pt)" and from_cli["batch"] == 4
+    assert from_cli["model"] == model and from_cli["batch"] == 4
 
     with StudioController(
         layout=LATERAL, recordings_dir=tmp_path / "studio", record=False
     ) as studio:
         studio.set_settings(
-            batch=SMALL["batch"], iterations=SMALL["iters"], seed=SMALL["seed"], rounds=1
+            variant=variant,
+            batch=SMALL["batch"],
+            iterations=SMALL["iters"],
+            seed=SMALL["seed"],
+            rounds=1,
         )
         run = studio.optimize()
     assert answer(run.directory) == from_cli
@@ -87,12 +102,13 @@ def test_cli_studio_and_script_give_the_same_answer(tmp_path) -> None:
 
     script = tmp_path / "run.toml"
     script.write_text(
-        f'[studio]\nlayout = "{LATERAL}"\n\n[[step]]\naction = "settings"\nbatch = 4\n'
-        'iterations = 3\nseed = 1\nrounds = 1\n\n[[step]]\naction = "optimize"\n'
+        f'[studio]\nlayout = "{LATERAL}"\n\n[[step]]\naction = "settings"\n'
+        f'variant = "{variant}"\nbatch = 4\niterations = 3\nseed = 1\nrounds = 1\n\n'
+        '[[step]]\naction = "optimize"\n'
     )
     summary = tmp_path / "summary.json"
     args = ["script", script, "--no-record", "--summary", summary, "--output-dir", tmp_path]
-    assert cli(*args, "--recordings", tmp_path / "script") == 0
+    assert cli(*args, "--recordings", tmp_path / "script") == code
     step = json.loads(summary.read_text())[1]
     assert step["verdict"] == from_cli["verdict"]
     assert answer(Path(step["directory"])) == from_cli

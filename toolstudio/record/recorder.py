@@ -34,7 +34,7 @@ Rules:
 Example::
 
     with RunRecorder(layout, meta={"mode": "both", "batch": 1000}) as rec:
-        optimise(..., callback=rec)
+        optimize(..., callback=rec)
     print(rec.path)
 """
 
