@@ -161,7 +161,7 @@ def test_a_script_step_sets_the_experience_file_for_the_studios_runs(tmp_path: P
     script = tmp_path / "run.toml"
     script.write_text(
         f'[studio]\nlayout = "{LATERAL}"\n\n[[step]]\naction = "settings"\nbatch = 2\n'
-        f'iterations = 1\nrounds = 1\nexperience = "{path}"\n\n[[step]]\naction = "optimise"\n'
+        f'iterations = 1\nrounds = 1\nexperience = "{path}"\n\n[[step]]\naction = "optimize"\n'
     )
     summary = tmp_path / "summary.json"
     args = ["script", str(script), "--no-record", "--summary", str(summary), "--allow-failure"]

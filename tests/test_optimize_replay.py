@@ -130,16 +130,16 @@ def test_a_terminal_shows_the_iterations_on_a_bar_and_quiet_or_a_log_does_not(
     assert "it/s" not in out.err and "\r" not in out.err and "verdict:" in out.out
 
 
-def test_a_script_shows_each_optimise_step_on_a_bar(tmp_path: Path) -> None:
+def test_a_script_shows_each_optimize_step_on_a_bar(tmp_path: Path) -> None:
     script = tmp_path / "s.toml"
     script.write_text(
         f'[studio]\nlayout = "{LAYOUT}"\nrecord = false\n'
         '[[step]]\naction = "settings"\nbatch = 4\niterations = 3\n'
-        '[[step]]\naction = "optimise"\n'
+        '[[step]]\naction = "optimize"\n'
     )
     argv = ["script", str(script), "--recordings", "rec", "--allow-failure"]
     code, seen = _on_a_terminal(argv, tmp_path)
     assert code == 0, seen
-    full = re.findall(r"optimise: 100%\|[^|]*\| (\d+)/(\d+) \[", seen)
+    full = re.findall(r"optimize: 100%\|[^|]*\| (\d+)/(\d+) \[", seen)
     assert full and full[-1][0] == full[-1][1]  # the bar ends full, then the step's JSON line
-    assert '"action": "optimise"' in seen.split("optimise: 100%")[-1]
+    assert '"action": "optimize"' in seen.split("optimize: 100%")[-1]
