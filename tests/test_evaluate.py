@@ -101,7 +101,7 @@ def _entries(task: dict) -> list[dict]:
     return out
 
 
-def test_without_a_model_each_variant_optimises_with_its_own_shipped_model(tmp_path) -> None:
+def test_without_a_model_each_variant_optimizes_with_its_own_shipped_model(tmp_path) -> None:
     layout = tmp_path / "tiny.toml"
     layout.write_text(LATERAL)
     out = tmp_path / "eval"
