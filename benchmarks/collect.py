@@ -9,7 +9,9 @@ similar load; `cpu_ms_per_move` (parent + workers) much less depends on it.
 
 Goal on a 2-core machine: the paper size in ≤ 3 s and 10× in ≤ 30 s wall on 2 workers.
 Workers are forked (spawning them costs ≈0.5 s of imports each); the dataset is bit-identical
-to what earlier versions collected for the same seed (`content_hash`).
+for the same seed whatever the number of workers (`content_hash`). Across versions it changed
+once: since tool records carry the wire JSON's `schema_version`, the same seed hashes differently
+from files collected before (the move records themselves are byte-identical).
 
     python benchmarks/collect.py            # 48 tools on 1 and 2 workers, then 10× on 2
     python benchmarks/collect.py --scale 0  # skip the 10× run

@@ -249,7 +249,7 @@ def test_a_tab_that_joins_mid_run_gets_the_whole_loss_history(studio) -> None:
                 timeout=60_000,
             )
             xs = _plotted(late)
-            assert studio.c.status == "optimising"  # it joined a run still going
+            assert studio.c.status == "optimizing"  # it joined a run still going
             # Every iteration from the first, not only those since it joined.
             assert xs[: joined_at + 1] == list(range(joined_at + 1))
         finally:
