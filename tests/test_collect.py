@@ -241,6 +241,7 @@ def test_resume_after_sigkill_loses_and_duplicates_nothing(tmp_path: Path) -> No
     assert b.n_moves == a.n_moves and len(b) == len(a)
     assert b.content_hash() == a.content_hash()
     summary = json.loads(summary_path(out).read_text())
+    assert summary["schema_version"] == 1
     assert summary["resumed"] is True and summary["tools"] == tools
     assert summary["moves_tried"] == json.loads(summary_path(reference).read_text())["moves_tried"]
 

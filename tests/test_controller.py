@@ -114,7 +114,9 @@ def scripted(tmp_path_factory, checkpoint) -> dict:
     if not SHIPPED:
         args += ["--model", str(checkpoint)]
     assert main(args) == 0
-    return {"out": out, "steps": json.loads((out / "summary.json").read_text())}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["schema_version"] == 1
+    return {"out": out, "steps": summary["steps"]}
 
 
 def test_script_writes_every_output_of_the_studio(scripted) -> None:

@@ -88,6 +88,7 @@ ACTIONS: dict[str, Action] = {
     "export": Action(("path",), (), "write the bend-template zip of the last run"),
     "snapshot": Action(("path",), (), "write the camera frame (PNG) and the task image beside it"),
 }
+SUMMARY_SCHEMA_VERSION = 1  # of the --summary JSON: {"schema_version", "steps": [...]}
 ALIASES = {"optimise": "optimize"}  # the British spelling, accepted as older scripts use it
 _STUDIO_KEYS = {"layout", "backend", "model", "record"}
 
@@ -213,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if args.summary is not None:
             args.summary.parent.mkdir(parents=True, exist_ok=True)
-            args.summary.write_text(json.dumps(results, indent=2))
+            summary = {"schema_version": SUMMARY_SCHEMA_VERSION, "steps": results}
+            args.summary.write_text(json.dumps(summary, indent=2))
         if app is not None:
             app.stop()
         controller.close()

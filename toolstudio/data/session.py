@@ -43,6 +43,9 @@ class DatasetExistsError(DatasetError):
     """The output exists and neither resuming nor replacing it was asked for."""
 
 
+SUMMARY_SCHEMA_VERSION = 1  # of the collection summary JSON written beside a dataset
+
+
 def summary_path(out: str | Path) -> Path:
     out = Path(out)
     return out.with_name(out.name + ".summary.json")
@@ -190,7 +193,7 @@ class CollectSummary:
     this_run: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        return {"schema_version": SUMMARY_SCHEMA_VERSION, **asdict(self)}
 
     def lines(self) -> list[str]:
         d = {k: v for k, v in self.discarded.items() if v}

@@ -422,6 +422,7 @@ def reproduce(
     (out / "reproduce.json").write_text(
         json.dumps(
             {
+                "schema": "toolstudio-reproduce/1",
                 "wall_s": wall,
                 "quick": cfg.quick,
                 "samples": losses,
