@@ -166,7 +166,7 @@ def test_a_script_step_sets_the_experience_file_for_the_studios_runs(tmp_path: P
     summary = tmp_path / "summary.json"
     args = ["script", str(script), "--no-record", "--summary", str(summary), "--allow-failure"]
     assert main([*args, "--output-dir", str(tmp_path), "--recordings", str(tmp_path / "r")]) == 0
-    step = json.loads(summary.read_text())[1]
+    step = json.loads(summary.read_text())["steps"][1]
     stats = OptimizeResult.load(Path(step["directory"])).extra["stats"]
     assert stats["executions"] > 0
     assert len(ExperienceFile.open(path, Layout.load(LATERAL).rig)) == stats["executions"]

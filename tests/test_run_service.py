@@ -109,7 +109,7 @@ def test_cli_studio_and_script_give_the_same_answer(
     summary = tmp_path / "summary.json"
     args = ["script", script, "--no-record", "--summary", summary, "--output-dir", tmp_path]
     assert cli(*args, "--recordings", tmp_path / "script") == code
-    step = json.loads(summary.read_text())[1]
+    step = json.loads(summary.read_text())["steps"][1]
     assert step["verdict"] == from_cli["verdict"]
     assert answer(Path(step["directory"])) == from_cli
 
