@@ -1,7 +1,7 @@
 """Streamed vs in-RAM training data: peak memory and training samples/s; prints one JSON object.
 
     python benchmarks/train_stream.py DATA.tsd [DATA2.tsd ...] [--steps 60] [--threads 1]
-                                      [--read-ahead 2] [--repeats 2]
+                                      [--read-ahead 2] [--repeats 2] [--stream-only DATA ...]
 
 Per dataset and per path ("ram": `load_split`, today's copy of the splits; "stream": samples
 from the memory-mapped file, targets from the on-disk cache), one fresh process each: it opens
@@ -10,6 +10,8 @@ the dataset, prepares the training and validation splits as `toolstudio train` d
 those steps, the time to get ready (reading into RAM, or building / opening the target cache)
 and its peak resident memory (VmHWM: file pages it mapped count too). Paths alternate and the
 best of `--repeats` is kept, since the machine is shared (`load_avg` says how busy it was).
+A dataset named after `--stream-only` is measured streamed only: the in-RAM copy of a set that
+outgrows RAM would be killed (a 100× set needs ≈ 45 GB), which is the point of streaming.
 """
 
 from __future__ import annotations
@@ -93,6 +95,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--read-ahead", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--stream-only", nargs="*", default=[], metavar="DATA")
     ap.add_argument("--one", nargs=2, metavar=("DATA", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
@@ -106,10 +109,11 @@ def main() -> None:
         "load_avg_before": round(os.getloadavg()[0], 2),
         "datasets": {},
     }
-    for data in args.data:
-        runs: dict[str, list[dict]] = {"ram": [], "stream": []}
+    for data in [*args.data, *args.stream_only]:
+        modes = ("stream",) if data in args.stream_only else ("stream", "ram")
+        runs: dict[str, list[dict]] = {m: [] for m in modes}
         for _ in range(args.repeats):
-            for mode in ("stream", "ram"):
+            for mode in modes:
                 cmd = [sys.executable, __file__, "--one", data, mode, "--steps", str(args.steps)]
                 cmd += ["--threads", str(args.threads), "--read-ahead", str(args.read_ahead)]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -117,9 +121,10 @@ def main() -> None:
         best = {m: max(r, key=lambda x: x["samples_per_s"]) for m, r in runs.items()}
         for m in best:
             best[m]["samples_per_s_all"] = [r["samples_per_s"] for r in runs[m]]
-        best["stream_vs_ram"] = round(
-            best["stream"]["samples_per_s"] / best["ram"]["samples_per_s"], 3
-        )
+        if "ram" in best:
+            best["stream_vs_ram"] = round(
+                best["stream"]["samples_per_s"] / best["ram"]["samples_per_s"], 3
+            )
         result["datasets"][data] = best
     result["load_avg_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(result, indent=2))

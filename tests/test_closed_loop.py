@@ -98,6 +98,36 @@ def test_fine_tuning_learns_the_moves_and_keeps_batchnorm_statistics(
             torch.testing.assert_close(v, bn[k])
 
 
+def test_fine_tuning_runs_on_one_thread_and_restores_the_callers_threads(
+    untrained_toolnet, experience: Experience
+) -> None:
+    """A batch of 64 on two OpenMP threads was 8× slower than on one on a busy machine."""
+    model = untrained_toolnet(seed=1)
+    seen: list[int] = []
+    model.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        fine_tune(
+            model, experience, LoopConfig(steps=3), np.random.default_rng(0), torch.device("cpu")
+        )
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+        seen.clear()
+        model.register_forward_hook(lambda *_: (_ for _ in ()).throw(RuntimeError("boom")))
+        with pytest.raises(RuntimeError, match="boom"):
+            fine_tune(
+                model,
+                experience,
+                LoopConfig(steps=3),
+                np.random.default_rng(0),
+                torch.device("cpu"),
+            )
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_rounds_fine_tune_until_the_check_succeeds(untrained_toolnet, problem: Problem) -> None:
     model = untrained_toolnet(seed=2)
     weights = {k: v.clone() for k, v in model.state_dict().items()}

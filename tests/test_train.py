@@ -142,6 +142,48 @@ def test_resume_continues_where_training_stopped(dataset, tmp_path) -> None:
     np.testing.assert_allclose(h1["val_loss"], straight.metadata["history"]["val_loss"], rtol=1e-5)
 
 
+def test_init_starts_from_a_trained_models_weights_and_says_so(dataset, trained, tmp_path) -> None:
+    """Fine-tuning: --init's weights are the start (lr ≈ 0 leaves them), not random ones."""
+    torch.set_num_threads(1)
+    src, src_result = trained
+    cfg = TrainConfig(epochs=1, **{**TINY, "lr": 1e-12})
+    tuned = train(dataset, tmp_path / "ft.pt", cfg, device="cpu", progress=False, init=src)
+    fresh = train(dataset, tmp_path / "fresh.pt", cfg, device="cpu", progress=False)
+    a, b, c = (
+        load_model(p)[0].state_dict() for p in (src, tmp_path / "ft.pt", tmp_path / "fresh.pt")
+    )
+    weights = [k for k in a if k.endswith("weight")]
+    for k in weights:
+        torch.testing.assert_close(b[k], a[k], atol=1e-8, rtol=0)
+    assert any(not torch.allclose(c[k], a[k]) for k in weights)
+    # a trained start validates like the trained model, a random one does not
+    assert tuned.best_val_loss == pytest.approx(src_result.best_val_loss, rel=0.05)
+    assert tuned.best_val_loss < 0.8 * fresh.best_val_loss
+    init = tuned.metadata["init"]
+    assert init["path"] == str(src) and len(init["sha256"]) == 64
+    assert init["epochs_done"] == src_result.metadata["epochs_done"]
+    assert fresh.metadata["init"] is None
+
+
+def test_init_refuses_another_architecture_and_the_cli_refuses_init_with_resume(
+    dataset, trained, tmp_path, capsys
+) -> None:
+    from toolstudio.checkpoint import save_checkpoint
+    from toolstudio.model import ToolNetConfig
+
+    src, _ = trained
+    odd = save_checkpoint(
+        tmp_path / "odd.pt", ToolNet(ToolNetConfig(n_joints=2, latent=64)), DEFAULT_RIG, {}
+    )
+    with pytest.raises(TrainError, match="architecture"):
+        train(dataset, tmp_path / "x.pt", TrainConfig(epochs=1, **TINY), progress=False, init=odd)
+    args = ["train", "--data", str(dataset), "--out", str(tmp_path / "y.pt"), "--init", str(src)]
+    assert main([*args, "--resume"]) == 2
+    assert "--init and --resume" in capsys.readouterr().err
+    assert main([*args[:-1], str(tmp_path / "none.pt")]) == 2
+    assert "--init" in capsys.readouterr().err and not (tmp_path / "y.pt").exists()
+
+
 def test_what_training_refuses(dataset, trained, tmp_path) -> None:
     out, _ = trained
     with pytest.raises(TrainError, match=r"exists; pass --resume.*--force"):

@@ -52,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "training split (never validation), counted in the checkpoint's metadata",
     )
     parser.add_argument(
+        "--init",
+        metavar="MODEL.pt",
+        help="start from this checkpoint's weights (e.g. the shipped model) instead of random "
+        "ones: fine-tuning on new data or experience; same architecture and rig",
+    )
+    parser.add_argument(
         "--epochs", type=int, default=paper.C_epoch, help="C_epoch (paper: %(default)s)"
     )
     parser.add_argument(
@@ -112,6 +118,8 @@ def _rank_argv(args: argparse.Namespace) -> list[str]:
     argv += ["--ddp-timeout", repr(args.ddp_timeout)]
     if args.experience:
         argv += ["--experience", *map(str, _listed(args.experience))]
+    if args.init:
+        argv += ["--init", str(args.init)]
     for flag, value in (("--c-add", args.c_add), ("--c-del", args.c_del)):
         if value is not None:
             argv += [flag, str(value)]
@@ -144,6 +152,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix != ".pt":
         raise UserError(f"--out should be a .pt file, got {out}")
+    if args.init and args.resume:
+        raise UserError(
+            "--init and --resume both say where the weights come from: --resume continues "
+            f"{out}'s training, drop --init"
+        )
+    if args.init and not Path(args.init).is_file():
+        raise UserError(f"--init {args.init} does not exist; give a checkpoint (.pt) to start from")
     rank = int(os.environ.get("RANK", "0"))
     if out.exists() and not (args.resume or args.force) and rank == 0:
         raise UserError(
@@ -203,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
                 in_ram=args.in_ram,
                 ddp_timeout_s=args.ddp_timeout,
                 experience=extra,
+                init=args.init,
             )
         except (TrainError, TrainingDataError, DatasetError, CheckpointError, ValueError) as exc:
             if fresh and rank == 0:  # a refused run leaves nothing behind

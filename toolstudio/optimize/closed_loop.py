@@ -39,6 +39,7 @@ from toolstudio.optimize.problem import (
     Problem,
     Solution,
 )
+from toolstudio.optimize.rows import torch_threads
 from toolstudio.optimize.state import (
     Checked,
     ExecutionCallback,
@@ -109,8 +110,25 @@ def fine_tune(
     cfg: LoopConfig,
     rng: np.random.Generator,
     device: torch.device,
+    threads: int = 1,
 ) -> float:
-    """Adam steps on the experience, BatchNorm statistics frozen; returns the mean loss."""
+    """Adam steps on the experience, BatchNorm statistics frozen; returns the mean loss.
+
+    On the CPU it runs on `threads` intra-op threads (default one): a batch of 64 is too small
+    to split, and with a second thread waiting at every barrier on a busy two-core machine a step
+    took 1.35 s instead of 0.16 s (measured), which made fine-tuning most of a run's wall time.
+    """
+    with torch_threads(threads if device.type == "cpu" else torch.get_num_threads()):
+        return _fine_tune(model, experience, cfg, rng, device)
+
+
+def _fine_tune(
+    model: ToolNet,
+    experience: Experience,
+    cfg: LoopConfig,
+    rng: np.random.Generator,
+    device: torch.device,
+) -> float:
     arrays = experience.arrays()
     steps = cfg.steps_for(len(arrays))
     noise = ToolNoise(arrays.tools, cfg.noise, cfg.c_noise, cfg.c_noise)
@@ -239,7 +257,8 @@ def closed_loop(
         last = ok or sol.cancelled or not learned or r == config.rounds - 1
         if not last and len(experience) and loop.steps:
             current = copy.deepcopy(current).to(dev)  # earlier answers keep their own model
-            ft_loss = fine_tune(current, experience, loop, rng, dev)
+            threads = config.cpu_threads(loop.batch)
+            ft_loss = fine_tune(current, experience, loop, rng, dev, threads)
         rounds.append(
             LoopRound(
                 round=r,

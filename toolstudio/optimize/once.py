@@ -8,7 +8,6 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
 from toolstudio.model import ToolNet
@@ -20,6 +19,7 @@ from toolstudio.optimize.problem import (
     Solution,
     check_trajectory_limits,
 )
+from toolstudio.optimize.rows import torch_threads
 from toolstudio.optimize.state import Checked, ExecutionCallback, IterationCallback
 from toolstudio.optimize.toolstudio_variant import run_toolstudio
 from toolstudio.wire import Wire
@@ -60,9 +60,7 @@ def optimize_once(
         check_trajectory_limits(problem.rig, trajectory)
     t0 = time.perf_counter()
     rows = config.batch_size * problem.n_tasks * (config.starts if config.variant != "paper" else 1)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.cpu_threads(rows))
-    try:
+    with torch_threads(config.cpu_threads(rows)):
         if config.variant == "paper":
             sol = run_paper(
                 model, problem, config, tool, trajectory, init_tools, callback, should_stop
@@ -71,7 +69,5 @@ def optimize_once(
             sol = run_toolstudio(
                 model, problem, config, tool, trajectory, callback, on_execution, seeds, should_stop
             )
-    finally:
-        torch.set_num_threads(threads)
     sol.stats["wall_s"] = time.perf_counter() - t0
     return sol

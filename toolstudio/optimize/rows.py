@@ -24,6 +24,7 @@ the same run.
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import threading
 from collections.abc import Callable, Iterator
@@ -86,6 +87,18 @@ def _pool(workers: int) -> ThreadPoolExecutor:
         return pool
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """PyTorch's intra-op threads set to `n` inside the block and restored after it (also on an
+    exception): small batches run on one thread for the barrier reason above."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
+
+
 def row_slices(n: int, size: int) -> list[slice]:
     size = max(1, size)
     return [slice(i, min(i + size, n)) for i in range(0, n, size)]
@@ -118,10 +131,6 @@ def for_rows(fn: Callable[[slice], None], n: int, size: int, workers: int = 1) -
         for sl in slices:
             run(sl)
         return
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         for _ in _pool(min(workers, len(slices))).map(run, slices):
             pass
-    finally:
-        torch.set_num_threads(prev)

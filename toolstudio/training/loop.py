@@ -44,12 +44,14 @@ from toolstudio.checkpoint import (
     build_model,
     code_version,
     info_from_raw,
+    load_model,
     now_iso,
     read_checkpoint,
     resolve_device,
     save_checkpoint,
     write_metadata_json,
 )
+from toolstudio.config import RigConfig
 from toolstudio.data.shards import AnyDataset, data_name, open_dataset
 from toolstudio.model import ToolNet, ToolNetConfig
 from toolstudio.noise import ToolNoise
@@ -152,6 +154,24 @@ def _set_rng_state(rng: np.random.Generator, state: dict[str, Any], device: torc
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
+def _initial_weights(
+    path: str | Path, rig: RigConfig, fresh: ToolNet
+) -> tuple[ToolNet, dict[str, Any]]:
+    """The checkpoint's model (for `rig`, same architecture as `fresh`) and how it is named."""
+    model, info = load_model(path, rig=rig)
+    if model.cfg != fresh.cfg:
+        raise TrainError(
+            f"--init {path}: its architecture ({model.cfg}) is not this training's "
+            f"({fresh.cfg}); train from scratch without --init"
+        )
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return model.train(), {
+        "path": str(path),
+        "sha256": digest,
+        "epochs_done": info.metadata.get("epochs_done"),
+    }
+
+
 def _load_resume(path: Path, ds_hash: str, cfg: TrainConfig) -> dict[str, Any]:
     if not path.is_file():
         raise TrainError(
@@ -242,9 +262,14 @@ def train(
     read_ahead: int = READ_AHEAD,
     ddp_timeout_s: float = distributed.DEFAULT_TIMEOUT_S,
     experience: ExtraSamples | None = None,
+    init: str | Path | None = None,
 ) -> TrainResult:
     """Train on the dataset `data` (a file, or a list of shard files), keep the best model
     (lowest validation MSE) at `out`.
+
+    `init` starts from a checkpoint's weights instead of random ones (its architecture, and the
+    rig the dataset was collected on, must match): fine-tuning a trained model on new data costs
+    a few epochs instead of a training from scratch. Its BatchNorm statistics are the start too.
 
     Writes `out` (the best model, after each improvement and at the end with the full
     validation figures), `out.json` (its metadata), `x.last.pt` (resumable state, each epoch)
@@ -281,6 +306,7 @@ def train(
             in_ram,
             read_ahead,
             experience,
+            init,
         )
     except RuntimeError as exc:
         if ranks is not None and not isinstance(exc, TrainError):
@@ -304,6 +330,7 @@ def _train(
     in_ram: bool,
     read_ahead: int,
     experience: ExtraSamples | None,
+    init: str | Path | None,
 ) -> TrainResult:
     main = ranks is None or ranks.is_main
     last = last_path(out)
@@ -359,6 +386,10 @@ def _train(
     rng = np.random.default_rng(cfg.seed + 1)
     model = ToolNet(ToolNetConfig(n_joints=ds.rig.arm.n_joints))
     init_output_bias(model, target_mean(train_split))
+    started_from = None if raw_resume is None else raw_resume["metadata"].get("init")
+    if init is not None and raw_resume is None:
+        model, started_from = _initial_weights(init, ds.rig, model)
+        log(f"starting from {init}'s weights ({started_from['sha256'][:12]}…)")
     history: dict[str, list] = {k: [] for k in HISTORY_KEYS}
     best_val, best_epoch, best_state = math.inf, -1, None
     start_epoch, wall_before = 0, 0.0
@@ -403,6 +434,7 @@ def _train(
                 "val_changed_samples": len(changed_val),
             },
             "experience": joined,
+            "init": started_from,
             "train_config": cfg.to_dict(),
             "epochs_done": epochs_done,
             "best_epoch": best_epoch,
