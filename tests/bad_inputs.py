@@ -207,6 +207,13 @@ BAD_INPUTS: list[BadInput] = [
     BadInput("train-val-fraction", lambda p: _train(p, "--val-fraction", "1.5"), "--val-fraction"),
     BadInput("train-threads-zero", lambda p: _train(p, "--threads", "0"), "--threads"),
     BadInput("train-c-add-negative", lambda p: _train(p, "--c-add", "-3"), "--c-add"),
+    BadInput("train-init-missing", lambda p: _train(p, "--init", str(p.dir / "no.pt")), "no.pt"),
+    BadInput("train-init-text", lambda p: _train(p, "--init", p.file("i.pt", "hello\n")), "i.pt"),
+    BadInput(
+        "train-init-with-resume",
+        lambda p: _train(p, "--init", p.file("i.pt", "x"), "--resume"),
+        "--init and --resume",
+    ),
     BadInput(
         "train-experience-other-rig",
         lambda p: _train(p, "--experience", _experience(p, _foreign_rig())),

@@ -155,14 +155,15 @@ def _set_rng_state(rng: np.random.Generator, state: dict[str, Any], device: torc
 
 
 def _initial_weights(
-    path: str | Path, rig: RigConfig, fresh: ToolNet
+    path: str | Path, rig: RigConfig, arch: ToolNetConfig
 ) -> tuple[ToolNet, dict[str, Any]]:
-    """The checkpoint's model (for `rig`, same architecture as `fresh`) and how it is named."""
+    """The checkpoint's model (for `rig`, architecture `arch`) and how it is named; checked
+    before anything is read or written, so a bad --init leaves no target cache behind."""
     model, info = load_model(path, rig=rig)
-    if model.cfg != fresh.cfg:
+    if model.cfg != arch:
         raise TrainError(
             f"--init {path}: its architecture ({model.cfg}) is not this training's "
-            f"({fresh.cfg}); train from scratch without --init"
+            f"({arch}); train from scratch without --init"
         )
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
     return model.train(), {
@@ -339,6 +340,8 @@ def _train(
     ds = open_dataset(data)
     ds_hash = ds.content_hash()
     raw_resume = _load_resume(last, ds_hash, cfg) if resume else None
+    arch = ToolNetConfig(n_joints=ds.rig.arm.n_joints)
+    start = _initial_weights(init, ds.rig, arch) if init and raw_resume is None else None
     tool_ids = ds.sample_tool_ids()
     train_tools, val_tools = split_by_tool(tool_ids, cfg.val_fraction, cfg.seed)
     train_idx = np.flatnonzero(np.isin(tool_ids, train_tools))
@@ -384,11 +387,11 @@ def _train(
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)
-    model = ToolNet(ToolNetConfig(n_joints=ds.rig.arm.n_joints))
+    model = ToolNet(arch)
     init_output_bias(model, target_mean(train_split))
     started_from = None if raw_resume is None else raw_resume["metadata"].get("init")
-    if init is not None and raw_resume is None:
-        model, started_from = _initial_weights(init, ds.rig, model)
+    if start is not None:
+        model, started_from = start
         log(f"starting from {init}'s weights ({started_from['sha256'][:12]}…)")
     history: dict[str, list] = {k: [] for k in HISTORY_KEYS}
     best_val, best_epoch, best_state = math.inf, -1, None
