@@ -7,6 +7,9 @@
   and sideways travel, and its regime (`toolstudio.evaluate.regime`);
 - per dataset: the regimes of its kept moves (first to last frame), i.e. how much of each the
   model trained on such data was shown;
+- per suite task with a kept solution (`--narrowness N`): how often that move still succeeds
+  with θ_start and θ_end perturbed (sd 1° and 3°) and with the wire's pieces changed (sd 3 mm,
+  bends and heading 15 mrad), N single trials each: whether a model could find it at all;
 - per model: on changed samples of tools ≥ `--unseen-from` (tools a model trained on the first
   tools of the same seed never saw), the share predicted within SUCCESS_CHAMFER of the real end
   state and the median predicted against true object travel, by true travel in pixels, also
@@ -48,6 +51,56 @@ def suite_regimes(path: Path) -> list[dict]:
                 "regime": d.regime,
             }
         )
+    return out
+
+
+def narrowness(path: Path, runs: int) -> list[dict]:
+    """Success rate of each kept solution under small changes of its move and of its wire."""
+    from toolstudio.execute import execute_task
+    from toolstudio.optimize.chain import Chain, chain_from_wire
+    from toolstudio.wire import Wire, WireError
+
+    tasks, _ = load_suite(path)
+    rng = np.random.default_rng(0)
+    lim = np.asarray(DEFAULT_RIG.arm.theta_max)
+    out = []
+    for t in tasks:
+        if not t.solution:
+            continue
+        task = t.layout(DEFAULT_RIG).tasks[0]
+        wire = Wire.from_json(t.solution["wire"])
+        ts, te = np.asarray(t.solution["theta_start"]), np.asarray(t.solution["theta_end"])
+
+        def ok(w: Wire, a: np.ndarray, b: np.ndarray, k: int, task=task) -> bool:
+            trial = execute_task(DEFAULT_RIG, w, a, b, task, trials=1, seed=k)
+            return bool(trial.chamfers[0] < SUCCESS_CHAMFER)
+
+        row: dict = {"name": t.name}
+        for deg in (1, 3):
+            sd = np.radians(deg)
+            hits = [
+                ok(
+                    wire,
+                    np.clip(ts + rng.normal(0, sd, 2), -lim, lim),
+                    np.clip(te + rng.normal(0, sd, 2), -lim, lim),
+                    k,
+                )
+                for k in range(runs)
+            ]
+            row[f"theta_sd_{deg}deg"] = round(float(np.mean(hits)), 2)
+        chain, hits = chain_from_wire(wire, DEFAULT_RIG), []
+        for k in range(runs):
+            bent = Chain(
+                chain.heading + rng.normal(0, 0.015),
+                tuple(max(0.01, x + rng.normal(0, 0.003)) for x in chain.lengths),
+                tuple(x + rng.normal(0, 0.015) for x in chain.turns),
+            )
+            try:
+                hits.append(ok(bent.wire(), ts, te, k))
+            except WireError:  # a change the rig's rules refuse counts as a miss
+                hits.append(False)
+        row["wire_sd_3mm"] = round(float(np.mean(hits)), 2)
+        out.append(row)
     return out
 
 
@@ -120,11 +173,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", action="append", help="checkpoint(s); default: the shipped model")
     ap.add_argument("--unseen-from", type=int, default=200)
     ap.add_argument("--samples", type=int, default=3000)
+    ap.add_argument("--narrowness", type=int, default=0, metavar="N", help="runs per change")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     out: dict = {"suites": {}, "data": {}, "models": {}}
     for path in args.suite:
         out["suites"][str(path)] = suite_regimes(path)
+        if args.narrowness:
+            out.setdefault("narrowness", {})[str(path)] = narrowness(path, args.narrowness)
     datasets = [Dataset.open(p) for p in args.data]
     for ds in datasets:
         out["data"][str(ds.path)] = data_regimes(ds)
