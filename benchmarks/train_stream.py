@@ -2,6 +2,7 @@
 
     python benchmarks/train_stream.py DATA.tsd [DATA2.tsd ...] [--steps 60] [--threads 1]
                                       [--read-ahead 2] [--repeats 2] [--stream-only DATA ...]
+                                      [--allocator kept|glibc]
 
 Per dataset and per path ("ram": `load_split`, today's copy of the splits; "stream": samples
 from the memory-mapped file, targets from the on-disk cache), one fresh process each: it opens
@@ -10,8 +11,10 @@ the dataset, prepares the training and validation splits as `toolstudio train` d
 those steps, the time to get ready (reading into RAM, or building / opening the target cache)
 and its peak resident memory (VmHWM: file pages it mapped count too). Paths alternate and the
 best of `--repeats` is kept, since the machine is shared (`load_avg` says how busy it was).
-A dataset named after `--stream-only` is measured streamed only: the in-RAM copy of a set that
-outgrows RAM would be killed (a 100× set needs ≈ 45 GB), which is the point of streaming.
+`--allocator glibc` leaves glibc's malloc thresholds at their defaults (which made streaming
+≈ 20 % slower than in-RAM; `toolstudio/training/allocator.py`). A dataset named after
+`--stream-only` is measured streamed only: the in-RAM copy of a set that outgrows RAM would be
+killed (a 100× set needs ≈ 45 GB), which is the point of streaming.
 """
 
 from __future__ import annotations
@@ -32,13 +35,16 @@ def _peak_rss_mb() -> float:
     return float("nan")
 
 
-def one_run(data: str, mode: str, steps: int, threads: int, read_ahead: int) -> dict:
+def one_run(
+    data: str, mode: str, steps: int, threads: int, read_ahead: int, allocator: str = "kept"
+) -> dict:
     import numpy as np
     import torch
 
     from toolstudio.data.dataset import Dataset
     from toolstudio.model import ToolNet
     from toolstudio.noise import ToolNoise
+    from toolstudio.training.allocator import keep_freed_memory
     from toolstudio.training.config import TrainConfig
     from toolstudio.training.data import split_by_tool
     from toolstudio.training.loop import make_optimizer, train_step
@@ -46,6 +52,8 @@ def one_run(data: str, mode: str, steps: int, threads: int, read_ahead: int) -> 
     from toolstudio.training.targets import TargetCache
 
     torch.set_num_threads(threads)
+    if allocator == "kept":  # as `toolstudio train` sets it up
+        keep_freed_memory()
     cfg = TrainConfig(precision="fp32")
     cpu = torch.device("cpu")
     t0 = time.perf_counter()
@@ -96,16 +104,25 @@ def main() -> None:
     ap.add_argument("--read-ahead", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--stream-only", nargs="*", default=[], metavar="DATA")
+    ap.add_argument(
+        "--allocator",
+        choices=("kept", "glibc"),
+        default="kept",
+        help="kept: glibc's thresholds fixed as `toolstudio train` does; glibc: its defaults",
+    )
     ap.add_argument("--one", nargs=2, metavar=("DATA", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
-        print(json.dumps(one_run(*args.one, args.steps, args.threads, args.read_ahead)))
+        data, mode = args.one
+        one = one_run(data, mode, args.steps, args.threads, args.read_ahead, args.allocator)
+        print(json.dumps(one))
         return
     result: dict = {
         "machine": f"{os.cpu_count()} CPUs",
         "steps": args.steps,
         "threads": args.threads,
         "read_ahead": args.read_ahead,
+        "allocator": args.allocator,
         "load_avg_before": round(os.getloadavg()[0], 2),
         "datasets": {},
     }
@@ -116,6 +133,7 @@ def main() -> None:
             for mode in modes:
                 cmd = [sys.executable, __file__, "--one", data, mode, "--steps", str(args.steps)]
                 cmd += ["--threads", str(args.threads), "--read-ahead", str(args.read_ahead)]
+                cmd += ["--allocator", args.allocator]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
                 runs[mode].append(json.loads(out.strip().splitlines()[-1]))
         best = {m: max(r, key=lambda x: x["samples_per_s"]) for m, r in runs.items()}

@@ -56,6 +56,7 @@ from toolstudio.data.shards import AnyDataset, data_name, open_dataset
 from toolstudio.model import ToolNet, ToolNetConfig
 from toolstudio.noise import ToolNoise
 from toolstudio.training import distributed
+from toolstudio.training.allocator import keep_freed_memory
 from toolstudio.training.config import TrainConfig, TrainError, last_path, resolve_precision
 from toolstudio.training.curve import curve_path, plot_training_curve
 from toolstudio.training.data import (
@@ -290,6 +291,7 @@ def train(
             "choose --batch divisible by the number of ranks"
         )
     dev = _device(device, ranks)
+    keep_freed_memory()  # streamed and in-RAM training at the same speed (allocator.py)
     if threads:
         torch.set_num_threads(int(threads))
     backend = distributed.init(ranks, dev, ddp_timeout_s) if ranks is not None else None
