@@ -69,6 +69,9 @@ def start_driver(emu, tmp_path: Path, mode: str, watchdog_ms: float = 500.0) -> 
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONPATH": str(REPO)},
+        # a driver started from a terminal: under `nohup pytest` it would inherit SIGHUP
+        # ignored, and an ignored hangup stays ignored by design (tested below)
+        preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL),
     )
     assert proc.stdout is not None
     line = proc.stdout.readline()
