@@ -31,7 +31,7 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.data.dataset import Dataset
 from toolstudio.evaluate.regime import displacement, regime_counts
 from toolstudio.evaluate.task_suite import load_suite
-from toolstudio.imaging import SUCCESS_CHAMFER
+from toolstudio.imaging import SUCCESS_CHAMFER, centroid_px
 from toolstudio.training.scoring import binarize_prediction, predicted_chamfer
 
 BUCKETS_PX = ((0, 3), (3, 7), (7, 13), (13, 1000))
@@ -115,10 +115,8 @@ def data_regimes(ds: Dataset) -> dict:
 
 
 def _centroids(images: np.ndarray) -> np.ndarray:
-    flat = images.reshape(len(images), -1).astype(np.float64)
-    ys, xs = np.divmod(np.arange(flat.shape[1]), images.shape[-1])
-    w = np.maximum(flat.sum(1), 1.0)
-    return np.stack([(flat * xs).sum(1) / w, (flat * ys).sum(1) / w], axis=1)
+    """(col, row) per image; NaN where nothing is white (an empty binarised prediction)."""
+    return np.array([centroid_px(a) or (np.nan, np.nan) for a in images])
 
 
 def push_accuracy(model: torch.nn.Module, ds: Dataset, unseen_from: int, n: int) -> dict:
@@ -160,7 +158,9 @@ def push_accuracy(model: torch.nn.Module, ds: Dataset, unseen_from: int, n: int)
                     "samples": int(k.sum()),
                     "predicted_success": round(float(np.mean(chamfer[k] < SUCCESS_CHAMFER)), 3),
                     "median_true_travel_px": round(float(np.median(travel[k])), 1),
-                    "median_predicted_travel_px": round(float(np.median(predicted_travel[k])), 1),
+                    "median_predicted_travel_px": round(
+                        float(np.nanmedian(predicted_travel[k])), 1
+                    ),
                 }
             )
     return {"samples": len(idx), "unseen_from_tool": unseen_from, "by_travel": rows}
@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     datasets = [Dataset.open(p) for p in args.data]
     for ds in datasets:
         out["data"][str(ds.path)] = data_regimes(ds)
-    for model_path in args.model or [str(shipped_model_path())]:
+    for model_path in (args.model or [str(shipped_model_path())]) if datasets else []:
         model = load_model(model_path, rig=DEFAULT_RIG)[0].eval()
         out["models"][Path(model_path).name] = {
             str(ds.path): push_accuracy(model, ds, args.unseen_from, args.samples)

@@ -23,6 +23,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -128,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args(argv)
     if args.out.exists():
-        raise SystemExit(f"{args.out} exists; choose another --out (nothing was written)")
+        print(f"radial_harvest: {args.out} exists; choose another --out", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     jobs = [(p, args.workers, args.tools, args.budget, args.seed) for p in range(args.workers)]
     with mp.get_context("spawn").Pool(args.workers) as pool:
