@@ -20,14 +20,12 @@ data, not executions of a task. What it bought is in docs/evaluation.md ("The ha
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
-import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from harvest_io import print_report, refuse_existing
 
 from toolstudio import paper
 from toolstudio.collision import clearance
@@ -128,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args(argv)
-    if args.out.exists():
-        print(f"radial_harvest: {args.out} exists; choose another --out", file=sys.stderr)
+    if refuse_existing(args.out, "radial_harvest"):
         return 2
     t0 = time.perf_counter()
     jobs = [(p, args.workers, args.tools, args.budget, args.seed) for p in range(args.workers)]
@@ -141,21 +138,17 @@ def main(argv: list[str] | None = None) -> int:
         moves, {"layout": "radial harvest (no task)", "tools": args.tools, "seed": args.seed}
     )
     regimes = [regime for _, _, regime in kept]
-    print(
-        json.dumps(
-            {
-                "out": str(args.out),
-                "tools": args.tools,
-                "executions": sum(p["executions"] for p in parts),
-                "radial_moves": len(kept),
-                "pulls": regimes.count("pull"),
-                "pushes_out": regimes.count("push out"),
-                "wall_s": round(time.perf_counter() - t0, 1),
-                "workers": args.workers,
-                "load_avg": [round(x, 2) for x in os.getloadavg()],
-            },
-            indent=2,
-        )
+    print_report(
+        {
+            "out": str(args.out),
+            "tools": args.tools,
+            "executions": sum(p["executions"] for p in parts),
+            "radial_moves": len(kept),
+            "pulls": regimes.count("pull"),
+            "pushes_out": regimes.count("push out"),
+        },
+        t0,
+        args.workers,
     )
     return 0
 

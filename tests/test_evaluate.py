@@ -224,6 +224,26 @@ def test_oracle_improves_over_its_initial_guess() -> None:
     assert rs.calls == 30 and rs.best <= rs.initial
 
 
+def test_oracle_hands_every_executed_candidate_to_on_call() -> None:
+    """A search's history is pre-training data (benchmarks/design_harvest.py): on_call must see
+    each executed candidate once, with the score the search used, and no screened one."""
+    layout = Layout.load(Path(__file__).resolve().parents[1] / "layouts" / "pull-hook.toml")
+    seen: list[tuple[float, np.ndarray]] = []
+    res = run_oracle(
+        layout.rig,
+        layout.tasks,
+        OracleConfig(budget=20, seed=1),
+        on_call=lambda wire, u, value: seen.append((value, np.array(u))),
+    )
+    assert len(seen) == res.calls == 20  # one task: one call per executed candidate
+    assert min(v for v, _ in seen) == pytest.approx(res.best)
+    best_u = min(seen, key=lambda s: s[0])[1]
+    np.testing.assert_allclose(best_u, res.u)
+    # the same search without the hook gives the same answer
+    again = run_oracle(layout.rig, layout.tasks, OracleConfig(budget=20, seed=1))
+    assert again.best == res.best and again.calls == res.calls
+
+
 def test_oracle_decodes_only_rule_abiding_wires() -> None:
     rng = np.random.default_rng(0)
     for _ in range(50):

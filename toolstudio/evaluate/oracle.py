@@ -24,6 +24,7 @@ leave the tool frame or start on the object cost none (scored as worse than not 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,6 +42,7 @@ from toolstudio.evaluate.sim_objective import (
 from toolstudio.execute import Perturbation
 from toolstudio.layout import Task
 from toolstudio.optimize.chain import Chain, fits, repair
+from toolstudio.wire import Wire
 
 PIECES = 3
 HEADING_RANGE = 0.8  # [rad] the first piece within ±46° of straight ahead
@@ -120,13 +122,20 @@ def run_oracle(
     tasks: tuple[Task, ...],
     config: OracleConfig | None = None,
     perturbation: Perturbation | None = None,
+    on_call: Callable[[Wire, NDArray[np.float64], float], None] | None = None,
 ) -> SearchResult:
-    """CMA-ES over (wire, u) until `config.budget` simulator calls are spent."""
+    """CMA-ES over (wire, u) until `config.budget` simulator calls are spent; `on_call` sees
+    every executed candidate (`SimObjective.on_call`)."""
     config = config or OracleConfig()
     t0 = time.perf_counter()
     rng = np.random.default_rng([config.seed, 0x0AC1E])
     obj = SimObjective(
-        rig, tuple(tasks), config.budget, config.seed, perturbation or Perturbation()
+        rig,
+        tuple(tasks),
+        config.budget,
+        config.seed,
+        perturbation or Perturbation(),
+        on_call=on_call,
     )
     n_tasks = len(tasks)
     out_of_frame = OUT_OF_FRAME * float(obj.do_nothing.sum())

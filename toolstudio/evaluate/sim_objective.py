@@ -14,6 +14,7 @@ search never saw, so a search that over-fits one lucky start pose is caught.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +59,8 @@ class SimObjective:
     calls: int = 0
     screened: int = 0
     wall_s: float = 0.0
+    # every executed candidate (wire, u, summed d_chamfer): a search's history is data too
+    on_call: Callable[[Wire, NDArray[np.float64], float], None] | None = None
 
     def __post_init__(self) -> None:
         if self.budget < 1:
@@ -78,6 +81,7 @@ class SimObjective:
         shape = ToolShape(self.rig, wire=wire)
         n = u.shape[1] // 2
         total = 0.0
+        calls_before = self.calls
         for k, task in enumerate(self.tasks):
             _, infeasible, _ = penalties(
                 shape, u[k : k + 1], np.asarray(task.start), True, START_MARGIN, 1.0
@@ -103,6 +107,8 @@ class SimObjective:
             self.wall_s += time.perf_counter() - t0
             self.calls += 1
             total += float(ex.chamfers[0])
+        if self.on_call is not None and self.calls > calls_before:
+            self.on_call(wire, u, total)
         return total
 
 

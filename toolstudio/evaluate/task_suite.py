@@ -113,7 +113,7 @@ def _draw(rng: np.random.Generator, cfg: SuiteConfig, rig: RigConfig) -> Task | 
     return task if inside and check_task(rig, task).reachable else None
 
 
-def _draw_anywhere(rng: np.random.Generator, cfg: SuiteConfig, rig: RigConfig) -> Task | None:
+def draw_anywhere(rng: np.random.Generator, cfg: SuiteConfig, rig: RigConfig) -> Task | None:
     """A start → target anywhere the object is fully in view and the reach check admits it."""
     frame, margin = rig.workspace, 1.5 * rig.object.radius
 
@@ -238,7 +238,7 @@ def hard_candidate(rig: RigConfig, cfg: SuiteConfig, draw: int) -> HardCandidate
     """Draw `draw` of the hard stream, classified; it depends on (seed, draw) alone, so draws can
     run in any order, on any worker, and a resumed build continues with the same stream."""
     rng = np.random.default_rng([cfg.seed, 0x4A2D, draw])  # its own stream: central tasks unchanged
-    task = _draw_anywhere(rng, cfg, rig)
+    task = draw_anywhere(rng, cfg, rig)
     if task is None:
         return HardCandidate(draw, None, "outside the reach check")
     found, note = classify_hard(rig, task, cfg, rng, "hard")
