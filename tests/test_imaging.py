@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 import pytest
 
 from toolstudio import paper
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.geometry import task_frame
-from toolstudio.imaging import blur, centroid_px, chamfer, distance_to_white, mirror
+from toolstudio.imaging import blur, blur_batch, centroid_px, chamfer, distance_to_white, mirror
 from toolstudio.rig.sim import SimRig
 
 
@@ -100,3 +102,32 @@ def test_segmentation_ignores_arm_and_wire_and_survives_camera_noise() -> None:
     col, row = centroid_px(rig.task_image())
     true_col, true_row = task_frame(noisy).to_pixel((0.15, 0.45))
     assert abs(col - true_col) <= 1.0 and abs(row - true_row) <= 1.0
+
+
+def _discs(n: int, rng: np.random.Generator) -> np.ndarray:
+    yy, xx = np.mgrid[:64, :64]
+    c = rng.uniform(8, 56, (n, 2))
+    return ((yy - c[:, :1, None]) ** 2 + (xx - c[:, 1:, None]) ** 2 < 36).astype(np.uint8)
+
+
+def test_blur_batch_is_blur_of_each_image_in_the_asked_dtype() -> None:
+    s = _discs(6, np.random.default_rng(0)).reshape(2, 3, 64, 64)
+    s[1, 2] = 0  # an empty image blurs to zeros
+    for dtype in (np.float32, np.float16):
+        out = blur_batch(s, paper.C_blur, dtype)
+        assert out.shape == s.shape and out.dtype == dtype
+        for idx in np.ndindex(2, 3):
+            np.testing.assert_allclose(out[idx], blur(s[idx]).astype(dtype), rtol=0, atol=0)
+
+
+def test_blur_batch_holds_only_its_output() -> None:
+    """Training targets of many executed moves: building them once held four copies of the stack
+    (the OOM of `train --experience` with 9,400 moves); now the peak is the output itself."""
+    s = _discs(2000, np.random.default_rng(1))
+    tracemalloc.start()
+    try:
+        out = blur_batch(s, paper.C_blur, np.float16)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 1.5 * out.nbytes  # one float16 stack (16 MB) and a few per-image buffers

@@ -159,10 +159,22 @@ def blur(s: NDArray, c_blur: float = paper.C_blur) -> NDArray[np.float32]:
     return (1.0 - np.tanh(c_blur * distance_to_white(s))).astype(np.float32)
 
 
-def blur_batch(s: NDArray, c_blur: float = paper.C_blur) -> NDArray[np.float32]:
+def blur_batch(
+    s: NDArray, c_blur: float = paper.C_blur, dtype: type[np.floating] = np.float32
+) -> NDArray[np.floating]:
+    """blur() of every image of a stack, written straight into an array of `dtype`.
+
+    Why not stack and cast: for 470,000 images (the samples of 9,400 executed moves) the list of
+    float32 images, their stack and each cast's copy held 7.7 GB apiece, and `toolstudio train
+    --experience` was killed for memory on a 24 GB machine. Filled in place, the stack costs
+    only its own `dtype` array (float16 for training targets: 8 KB an image).
+    """
     s = np.asarray(s)
     flat = s.reshape(-1, *s.shape[-2:])
-    return np.stack([blur(x, c_blur) for x in flat]).reshape(s.shape).astype(np.float32)
+    out = np.empty(flat.shape, dtype=dtype)
+    for i, x in enumerate(flat):
+        out[i] = blur(x, c_blur)
+    return out.reshape(s.shape)
 
 
 def mirror(img: NDArray) -> NDArray:

@@ -89,7 +89,7 @@ class Experience:
         return SplitArrays(
             index=np.arange(len(self.u)),
             s_initial=s_initial,
-            target=blur_batch(s_final, c_blur).astype(np.float16),
+            target=blur_batch(s_final, c_blur, np.float16),
             tool_key=np.asarray(self.tool_key, dtype=np.int64),
             u=np.stack(self.u).astype(np.float32),
             changed=changed,
