@@ -40,6 +40,7 @@ from toolstudio.evaluate.regime import displacement
 from toolstudio.evaluate.sim_objective import do_nothing_chamfer
 from toolstudio.evaluate.task_suite import SuiteConfig, draw_anywhere
 from toolstudio.execute import Perturbation, execute_task
+from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.layout import Task
 from toolstudio.optimize.experience_file import ExecutedMove, ExperienceFile
 from toolstudio.rig.base import MoveRecord
@@ -70,7 +71,7 @@ def _distinct(
 ) -> list[tuple[float, Wire, NDArray]]:
     picked: list[tuple[float, Wire, NDArray]] = []
     for cand in sorted(found, key=lambda c: c[0]):
-        same = [p for p in picked if p[1] is cand[1] or np.array_equal(p[1].points, cand[1].points)]
+        same = [p for p in picked if np.array_equal(p[1].points, cand[1].points)]
         if all(np.max(np.abs(cand[2] - p[2])) >= DISTINCT for p in same):
             picked.append(cand)
             if len(picked) == keep:
@@ -97,7 +98,8 @@ def harvest(job: tuple[int, int, int, int]) -> dict:
     better = [c for c in found if c[0] < nothing]
     sim = SimRig(RIG)
     moves: list[tuple[NDArray[np.uint8], MoveRecord]] = []
-    for _, wire, u in _distinct(better, keep):
+    picked = _distinct(better, keep)
+    for _, wire, u in picked:
         image = rasterize(wire, RIG)
         execute_task(
             RIG,
@@ -117,7 +119,7 @@ def harvest(job: tuple[int, int, int, int]) -> dict:
         "do_nothing": round(nothing, 1),
         "best": round(result.best, 1),
         "moves": moves,
-        "executions": result.calls + min(len(better), keep),
+        "executions": result.calls + len(picked),
     }
 
 
@@ -164,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             "budget": args.budget,
             "moves": len(moves),
             "executions": sum(d["executions"] for d in done),
-            "oracle_success": int(np.sum(best < 100)),
+            "oracle_success": int(np.sum(best < SUCCESS_CHAMFER)),
             "oracle_median_px": round(float(np.median(best)), 1),
             "regimes": {
                 r: sum(d["regime"] == r for d in done)
