@@ -16,9 +16,10 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.execute import execute_task
 from toolstudio.imaging import blur, chamfer
 from toolstudio.layout import Layout, Task
-from toolstudio.optimize.closed_loop import LoopConfig, _rank, closed_loop, fine_tune
+from toolstudio.optimize.closed_loop import LoopConfig, closed_loop, fine_tune
 from toolstudio.optimize.experience import Experience
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError, Problem, optimize
+from toolstudio.optimize.toolstudio_variant import CONFIRM_TRIALS, VERIFY_TRIALS
 from toolstudio.rig.base import MoveRecord
 from toolstudio.rig.sim import render_object_image
 from toolstudio.wire import Wire, rasterize
@@ -141,11 +142,12 @@ def test_rounds_fine_tune_until_the_check_succeeds(untrained_toolnet, problem: P
         callback=lambda s: seen.append((s.round, s.iteration)) and None,
     )
     assert [r.round for r in res.rounds] == [0, 1, 2]
+    moves = 2 * VERIFY_TRIALS + 2 * CONFIRM_TRIALS  # per round: verify 2, both confirmed
     assert [r.samples for r in res.rounds] == [
-        k * 2 * 2 * 2 * (1 + paper.C_seq) for k in (1, 2, 3)
-    ]  # verify × trials moves per round, 2(1 + C_seq) samples each
+        k * moves * 2 * (1 + paper.C_seq) for k in (1, 2, 3)
+    ]  # 2(1 + C_seq) samples per move
     assert [r.fine_tune_loss is not None for r in res.rounds] == [True, True, False]
-    assert res.executions == 3 * 2 * 2 == res.solution.stats["executions"]
+    assert res.executions == 3 * moves == res.solution.stats["executions"]
     best = min(res.rounds, key=lambda r: sum(r.verified_chamfer))
     assert res.solution.stats["loop_round"] == best.round
     assert (res.model is None) == (best.round == 0)
@@ -188,12 +190,6 @@ def test_physics_glitches_teach_nothing_but_a_flung_object_does(experience) -> N
     gone = MoveRecord(move.thetas, [*move.images[:-1], np.zeros_like(move.images[-1])], [])
     exp.add(image, gone)
     assert exp.moves == 1 and len(exp) == 2 * (1 + paper.C_seq)
-
-
-def test_an_answer_passing_every_task_beats_one_with_a_smaller_sum_that_fails_one() -> None:
-    rounds = {"fails task 2": [0.0, 120.0], "passes both": [90.0, 90.0], "fails both": [101, 101]}
-    ranked = sorted(rounds, key=lambda k: _rank(rounds[k], 100.0))
-    assert ranked == ["passes both", "fails task 2", "fails both"]
 
 
 def test_a_cancel_starts_no_check_no_fine_tuning_and_no_round(

@@ -26,6 +26,9 @@ def result_with(directory: Path, **changes) -> Path:
     for key, value in changes.items():
         if key == "verified_chamfer":
             data["extra"] = {"stats": {"verified_chamfer": value}}
+        elif key == "verified_trials":  # every trial's d_chamfer, its mean beside it
+            means = [sum(t) / len(t) for t in value]
+            data["extra"] = {"stats": {"verified_chamfer": means, "verified_trials": value}}
         elif key == "reachable":
             data["tasks"][0]["reachable"] = value
         else:
@@ -71,6 +74,9 @@ def test_a_failed_answer_is_fabricated_with_its_verdict_everywhere(tmp_path: Pat
         ({"warnings": ["cancelled after iteration 12"]}, "cancelled"),
         ({"reachable": False}, "out_of_reach"),
         ({"verified_chamfer": [SUCCESS_CHAMFER]}, "failed_check"),  # at the threshold: a failure
+        # 80 px on average, but 3 of 5 trials below the threshold: fails (CHECK_SUCCESS_RATE 0.8)
+        ({"verified_trials": [[20.0, 20.0, 60.0, 150.0, 150.0]]}, "failed_check"),
+        ({"verified_trials": [[20.0, 20.0, 60.0, 90.0, 150.0]]}, "success"),  # 4 of 5
         ({}, "unchecked"),  # no check recorded (paper variant, --verify 0)
         # A verdict result.json records itself wins over what the check data would say.
         ({"verdict": "out_of_reach", "verified_chamfer": [10.0]}, "out_of_reach"),

@@ -31,6 +31,7 @@ from toolstudio.optimize.optimizer import (
 from toolstudio.optimize.pixels import optimize_tool
 from toolstudio.optimize.reach import check_task
 from toolstudio.optimize.state import IterationState
+from toolstudio.optimize.toolstudio_variant import CONFIRM_TRIALS, VERIFY_TRIALS
 from toolstudio.results import OptimizeResult
 from toolstudio.wire import Wire, rasterize
 
@@ -183,7 +184,9 @@ def test_toolstudio_candidates_are_wires_and_the_answer_starts_clear(model, two)
     np.testing.assert_array_equal(sol.tool, rasterize(sol.wire, DEFAULT_RIG))
     rounds = len(sol.stats["loop"]["rounds"])  # the closed loop ran 1 to `rounds` rounds
     assert 1 <= rounds <= cfg.rounds
-    assert sol.stats["executions"] == rounds * 2 * 2 * 2  # rounds × verify × tasks × trials
+    per_round = 2 * (2 * VERIFY_TRIALS + 2 * CONFIRM_TRIALS)  # tasks × (verify + confirm) trials
+    assert sol.stats["executions"] == rounds * per_round
+    assert [len(t) for t in sol.stats["verified_trials"]] == [VERIFY_TRIALS + CONFIRM_TRIALS] * 2
     for s in keep.states:
         assert s.tools.shape == (8, 64, 64) and s.u.shape == (8, 2, 4)
     results = judge(two, sol)

@@ -99,8 +99,12 @@ def execute_task(
     perturbation: Perturbation | None = None,
     rig: Rig | None = None,
     on_move: Callable[[MoveRecord], None] | None = None,
+    first_trial: int = 0,
 ) -> TaskExecution:
     """Run one task `trials` times; trial k uses seed (seed, k), so results are reproducible.
+
+    `first_trial` numbers the trials on from an earlier call on the same seed: a check that
+    wants three more trials of a candidate gets new perturbations, not the first ones again.
 
     `on_move` receives every feasible trial's move with θ and s at each frame: an execution is
     a data point like a collected move, which is how the closed loop (`optimize/closed_loop.py`)
@@ -115,7 +119,7 @@ def execute_task(
     rig.attach_tool(wire)
     target = render_object_image(rig_config, task.target)
     out = []
-    for k in range(trials):
+    for k in range(first_trial, first_trial + trials):
         rng = np.random.default_rng([seed, k])
         r = perturbation.position * np.sqrt(rng.uniform())
         a = rng.uniform(0, 2 * np.pi)

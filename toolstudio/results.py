@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio.config import RigConfig
-from toolstudio.imaging import Image
+from toolstudio.imaging import SUCCESS_CHAMFER, Image
 from toolstudio.layout import Layout
 
 SCHEMA_VERSION = 1
@@ -79,6 +79,61 @@ def verdict_of(
     if not all(passed):
         return FAILED_CHECK
     return SUCCESS
+
+
+CHECK_SUCCESS_RATE = 0.8  # fraction of a task's check trials that must end below SUCCESS_CHAMFER
+
+
+@dataclass(frozen=True)
+class TaskCheck:
+    """One task of the simulator check: its mean executed d_chamfer [px] and, where recorded,
+    every trial's.
+
+    A task passes when the trials end below `SUCCESS_CHAMFER` on average *and* on at least
+    `CHECK_SUCCESS_RATE` of them. Why both: an evaluation calls a tool successful when 3 of its 5
+    judging trials succeed, and a check that passed on the mean alone (one trial at 20 px, one
+    at 170) let the closed loop stop on tools that then succeeded 1 time in 5. The optimiser's
+    pick, the loop's stop, result.json's verdict, the studio and fabrication all ask this one
+    rule. Results written before trials were recorded are judged on their mean.
+    """
+
+    mean: float
+    trials: tuple[float, ...] | None = None
+
+    def passed(
+        self, success_chamfer: float = SUCCESS_CHAMFER, rate: float = CHECK_SUCCESS_RATE
+    ) -> bool:
+        if not self.mean < success_chamfer:
+            return False
+        if self.trials is None:
+            return True
+        return bool(self.trials) and bool(
+            np.mean(np.asarray(self.trials) < success_chamfer) >= rate
+        )
+
+    def describe(self) -> str:
+        """Why it failed, in the words of the check."""
+        out = f"executed d_chamfer {self.mean:.0f} px"
+        if self.trials:
+            below = sum(c < SUCCESS_CHAMFER for c in self.trials)
+            out += f", {below} of {len(self.trials)} trials below {SUCCESS_CHAMFER:.0f} px"
+        return out
+
+
+def task_checks(stats: dict[str, Any] | None) -> list[TaskCheck] | None:
+    """The simulator check recorded in a Solution's stats (or result.json's extra.stats), or
+    None where nothing was checked."""
+    means = (stats or {}).get("verified_chamfer")
+    if not means:
+        return None
+    trials = (stats or {}).get("verified_trials") or [None] * len(means)
+    return [
+        TaskCheck(
+            float("inf") if m is None else float(m),
+            None if t is None else tuple(float(c) for c in t),
+        )
+        for m, t in zip(means, trials, strict=False)
+    ]
 
 
 def write_image(path: Path, image: NDArray) -> None:

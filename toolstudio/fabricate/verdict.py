@@ -7,7 +7,8 @@ export's README, and leaves a file named after it (`FAILED-CHECK.txt`, ...) besi
 
 result.json's own `"verdict"` is used where it has one; older results are judged from what they
 record of the check: a cancel warning, a task out of reach, the simulator check's executed
-d_chamfer per task (`extra.stats.verified_chamfer`) against the success threshold. A result with
+d_chamfer per task (`extra.stats.verified_chamfer`, and each trial's in `verified_trials`) by the
+check's rule (`results.TaskCheck`). A result with
 no check recorded (the paper variant, `--verify 0`) is "unchecked": not a failure, not a success.
 """
 
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from toolstudio.imaging import SUCCESS_CHAMFER
+from toolstudio.results import TaskCheck, task_checks
 
 VERDICTS = ("success", "failed_check", "out_of_reach", "cancelled", "unchecked")
 FAILED = ("failed_check", "out_of_reach", "cancelled")
@@ -82,8 +84,10 @@ def verdict_of(result_dir: str | Path) -> Verdict:
 def verdict_of_record(data: dict) -> Verdict:
     """The verdict of a result's record (result.json's content), recorded or judged from its check."""
     recorded = _from_record(data)
-    checked = (data.get("extra", {}).get("stats", {}) or {}).get("verified_chamfer") or [
-        t["checked_chamfer"] for t in data.get("tasks", []) if t.get("checked_chamfer") is not None
+    checked = task_checks(data.get("extra", {}).get("stats")) or [
+        TaskCheck(float(t["checked_chamfer"]))
+        for t in data.get("tasks", [])
+        if t.get("checked_chamfer") is not None
     ]
     # result.json calls a prediction-only answer (the paper variant, --verify 0) a success when
     # the model predicts one; nothing executed it, so its wire is fabricated as unchecked.
@@ -97,12 +101,12 @@ def verdict_of_record(data: dict) -> Verdict:
     if far:
         return Verdict("out_of_reach", f"task(s) {', '.join(far)} out of the arm's reach")
     names = [t["name"] for t in data.get("tasks", [])]
-    failed = [(n, c) for n, c in zip(names, checked, strict=False) if c >= SUCCESS_CHAMFER]
+    failed = [(n, c) for n, c in zip(names, checked, strict=False) if not c.passed()]
     if failed:
-        worst = ", ".join(f"task {n}: {c:.0f} px" for n, c in failed)
+        worst = ", ".join(f"task {n}: {c.describe()}" for n, c in failed)
         return Verdict(
             "failed_check",
-            f"the answer failed its simulator check (executed d_chamfer {worst} ≥ "
+            f"the answer failed its simulator check ({worst}; a pass needs < "
             f"{SUCCESS_CHAMFER:.0f} px); this wire is not expected to do its task",
         )
     if checked:

@@ -6,8 +6,8 @@ when executed). The toolstudio variant already executes its `verify` best distin
 before answering; here every one of those executions also becomes training data
 (`Experience`: the whole move, C_seq sub-moves, mirrored, like collection), the model is
 fine-tuned on them, and the optimiser runs again with the corrected model. It stops as soon as
-the answer's own check succeeds on every task, or after `rounds` rounds, and returns the best
-verified answer of all rounds. On a real rig the same loop runs unchanged: each execution is a
+the answer's own check passes on every task (`optimize/check.py`), or after `rounds` rounds,
+and returns the best verified answer of all rounds. On a real rig the same loop runs unchanged: each execution is a
 real push, and the report says how many it took.
 
 Fine-tuning keeps BatchNorm's statistics frozen (a few hundred samples of one task would
@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.model import ToolNet
 from toolstudio.noise import ToolNoise
+from toolstudio.optimize.check import check_rank
 from toolstudio.optimize.experience import Experience
 from toolstudio.optimize.once import optimize_once
 from toolstudio.optimize.problem import (
@@ -46,6 +47,7 @@ from toolstudio.optimize.state import (
     IterationCallback,
     IterationState,
 )
+from toolstudio.results import CHECK_SUCCESS_RATE, TaskCheck, task_checks
 from toolstudio.rig.base import MoveRecord
 from toolstudio.training.data import as_batch
 from toolstudio.wire import Wire
@@ -62,6 +64,7 @@ class LoopConfig:
     noise: str = "light"  # tool noise while fine-tuning: the shipped default model's
     c_noise: int = 5  # pixels added and removed by that noise
     success_chamfer: float = SUCCESS_CHAMFER  # stop when the check ends below this on every task
+    success_rate: float = CHECK_SUCCESS_RATE  # … on average and on this fraction of its trials
     seeds: int = 4  # best checked candidates of earlier rounds that start the next one
 
     def __post_init__(self) -> None:
@@ -165,9 +168,10 @@ def _verified(sol: Solution) -> list[float]:
     return [float("inf")] * len(sol.task_losses) if v is None else [float(c) for c in v]
 
 
-def _rank(verified: list[float], success: float) -> tuple[int, float]:
-    """Answers compared: fewer failing tasks first, then the smaller summed distance."""
-    return sum(c >= success for c in verified), sum(verified)
+def _rank(sol: Solution, loop: LoopConfig) -> tuple[int, float]:
+    """Answers compared by their check (`optimize/check.py`); one never checked fails every task."""
+    checks = task_checks(sol.stats) or [TaskCheck(float("inf"), ()) for _ in sol.task_losses]
+    return check_rank(checks, loop.success_chamfer, loop.success_rate)
 
 
 def _round_callback(
@@ -249,7 +253,7 @@ def closed_loop(
         sol.stats["loop_round"] = r
         sol.model = None if current is model else current
         verified = _verified(sol)
-        ok = all(c < loop.success_chamfer for c in verified)
+        ok = _rank(sol, loop)[0] == 0
         if should_stop is not None and should_stop():
             sol.cancelled = True
         learned = experience.moves > before  # nothing executed (e.g. a fixed tool image): done
@@ -276,9 +280,7 @@ def closed_loop(
             f"{experience.moves - before} executed moves"
             + ("" if ft_loss is None else f"; fine-tuned on {len(experience)} samples")
         )
-        if best is None or _rank(verified, loop.success_chamfer) < _rank(
-            _verified(best), loop.success_chamfer
-        ):
+        if best is None or _rank(sol, loop) < _rank(best, loop):
             best = sol
         if last:
             break

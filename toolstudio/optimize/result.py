@@ -22,7 +22,9 @@ from toolstudio.optimize.problem import OptimizeConfig, Problem, Solution
 from toolstudio.optimize.reach import Reach, check_task
 from toolstudio.results import (
     OptimizeResult,
+    TaskCheck,
     TaskResult,
+    task_checks,
     verdict_of,
     write_directory,
     write_image,
@@ -75,11 +77,11 @@ def judge(problem: Problem, sol: Solution) -> list[TaskResult]:
 
 def warnings_for(tasks: list[TaskResult], sol: Solution) -> list[str]:
     out = [f"task '{t.name}': {n}" for t in tasks for n in t.notes]
-    for t, c in zip(tasks, sol.stats.get("verified_chamfer") or [], strict=False):
-        if c >= SUCCESS_CHAMFER:
+    for t, c in zip(tasks, task_checks(sol.stats) or [], strict=False):
+        if not c.passed():
             out.append(
-                f"task '{t.name}': the answer failed its simulator check (executed d_chamfer "
-                f"{c:.0f} px ≥ {SUCCESS_CHAMFER:.0f} px): no candidate found that does the task"
+                f"task '{t.name}': the answer failed its simulator check ({c.describe()}): "
+                "no candidate found that does the task"
             )
     if sol.cancelled:
         out.append(f"cancelled after iteration {sol.stats.get('iterations_run', '?')}")
@@ -104,12 +106,13 @@ def write_result(
     last file. `directory` None writes nothing: the result only.
     """
     tasks = judge(problem, sol)
-    checked = sol.stats.get("verified_chamfer") or [None] * len(tasks)
-    for t, c in zip(tasks, checked, strict=False):
-        t.checked_chamfer = None if c is None else float(c)
+    recorded = task_checks(sol.stats)
+    checks: list[TaskCheck | None] = [None] * len(tasks) if recorded is None else list(recorded)
+    for t, c in zip(tasks, checks, strict=False):
+        t.checked_chamfer = None if c is None else c.mean
     passed = [
-        t.predicted_success if t.checked_chamfer is None else t.checked_chamfer < SUCCESS_CHAMFER
-        for t in tasks
+        t.predicted_success if c is None else c.passed()
+        for t, c in zip(tasks, checks, strict=False)
     ]
     wire_name = None if sol.wire is None else "wire.json"
     stats = {k: v for k, v in sol.stats.items() if _jsonable(v)}

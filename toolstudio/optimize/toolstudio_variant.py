@@ -17,10 +17,12 @@ executed effect is measured in `benchmarks/optimize_executed.py` (figures in doc
 - **Objects do not vanish** (`keep_object`, `Objective.lost_object`): a prediction that loses
   the object's mass (flung out of view) pays for it, in the trajectory gradient and the score;
   without it, moves collapsed to full sweeps at the joint limits on radial tasks.
-- **A final check**: the `verify` best distinct candidates are executed in the simulator
-  (`VERIFY_TRIALS` trials with the usual start / friction perturbations, on seeds an evaluation
-  does not use), and the one that ends closest to the target on average is the answer; their count is reported (`stats.executions`) — on a real rig these are real trials,
-  and each one is a data point for closing the loop. `verify = 0` trusts the model alone.
+- **A final check** (`check.py`): the `verify` best distinct candidates are executed in the
+  simulator (`VERIFY_TRIALS` trials with the usual start / friction perturbations, on seeds an
+  evaluation does not use), the `CONFIRM` closest get `CONFIRM_TRIALS` more, and the confirmed
+  one that passes on most tasks, then ends closest, is the answer. Every trial is counted
+  (`stats.executions`) — on a real rig these are real trials, and each one is a data point for
+  closing the loop. `verify = 0` trusts the model alone.
 
 Multi-task: one wire per candidate, each task picks its best start; the wire's score is the sum.
 """
@@ -30,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -38,6 +40,7 @@ from numpy.typing import NDArray
 
 from toolstudio.model import ToolNet
 from toolstudio.optimize.chain import Chain, mutate, random_chain
+from toolstudio.optimize.check import CheckRun
 from toolstudio.optimize.checks import ToolShape, penalties
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.problem import OptimizeConfig, OptimizeError, Problem, Solution
@@ -59,6 +62,8 @@ from toolstudio.wire import Wire, rasterize
 
 INIT_DRAWS = 48  # random trajectories screened per wire and task for the contact-aware start
 VERIFY_TRIALS = 2  # perturbed simulator trials per verified candidate and task
+CONFIRM = 2  # best checked candidates that get CONFIRM_TRIALS more trials before one answers
+CONFIRM_TRIALS = 3  # … so the answer is judged on 5 trials, as an evaluation judges a tool
 DIVERSE_GAP = 0.1  # [rad] verified candidates differ by at least this in some joint angle
 
 
@@ -288,7 +293,7 @@ def run_toolstudio(
     answer, executed, verified, checked = _final_pick(problem, archive, pick_cfg, on_execution)
     stats["executions"] = executed
     if verified is not None:
-        stats["verified_chamfer"] = verified
+        stats.update(verified.stats())
     stats["score"] = answer.score
     stats["distinct_wires"] = len(archive)
     rows = max(stats["rows_scored"], 1)
@@ -353,48 +358,32 @@ def _final_pick(
 ):
     """The lowest score, or among the `verify` lowest the one that executes best in the sim.
 
-    Returns (record, executions, executed d_chamfer per task of the record or None, every
-    checked candidate with its summed executed d_chamfer).
+    Every checked candidate gets `VERIFY_TRIALS` trials per task; the `CONFIRM` best of them get
+    `CONFIRM_TRIALS` more, and the answer is the confirmed one that passes on most tasks
+    (`results.TaskCheck`), then ends closest. Why: two trials let a candidate that succeeds one
+    time in three pass for a solution (measured on the hard tier: checks of 2 trials passed, and
+    the answers then succeeded on 1 and 2 of 5 judging trials); judging the finalists on as many
+    trials as an evaluation does costs `CONFIRM` × `CONFIRM_TRIALS` executions per task and
+    keeps the closed loop from stopping on a lucky draw.
+
+    Returns (record, executions, the record's check per task or None, every checked candidate
+    with its summed executed d_chamfer).
     """
     ranked = sorted(archive.values(), key=lambda r: r.score)
     if cfg.verify <= 0 or ranked[0].member.wire is None:
         return ranked[0], 0, None, []
     ranked = _diverse(ranked, cfg.verify)
-    from toolstudio.execute import Perturbation, execute_task
-    from toolstudio.rig.sim import SimRig
-
-    rig = SimRig(problem.rig)
-    best, best_c, best_tasks, executed = ranked[0], np.inf, None, 0
-    checked: list[Checked] = []
-    n = ranked[0].u.shape[-1] // 2
-    for rec in ranked:
-        per_task = []
-        on_move = None
-        if on_execution is not None:
-            image = rec.member.image
-
-            def on_move(move, image=image):
-                on_execution(image, move)
-
-        for k, task in enumerate(problem.tasks):
-            ex = execute_task(
-                problem.rig,
-                cast(Wire, rec.member.wire),  # this variant's candidates are wires
-                rec.u[k, :n],
-                rec.u[k, n:],
-                task,
-                trials=VERIFY_TRIALS,
-                seed=cfg.seed + 7919,  # never the evaluation's seeds
-                perturbation=Perturbation(),
-                rig=rig,
-                on_move=on_move,
-            )
-            per_task.append(float(ex.chamfers.mean()))
-            executed += VERIFY_TRIALS
-        checked.append(Checked(rec.member.chain, rec.u.copy(), sum(per_task)))
-        if sum(per_task) < best_c:
-            best, best_c, best_tasks = rec, sum(per_task), per_task
-    return best, executed, best_tasks, checked
+    run = CheckRun(problem, cfg.seed + 7919, on_execution)  # never the evaluation's seeds
+    trials = [run.trials(rec, VERIFY_TRIALS) for rec in ranked]
+    order = sorted(range(len(ranked)), key=lambda i: trials[i].total)
+    for i in order[:CONFIRM]:
+        trials[i] = trials[i].extend(run.trials(ranked[i], CONFIRM_TRIALS, first=VERIFY_TRIALS))
+    best = min(order[:CONFIRM], key=lambda i: trials[i].rank())
+    checked = [
+        Checked(rec.member.chain, rec.u.copy(), t.total)
+        for rec, t in zip(ranked, trials, strict=True)
+    ]
+    return ranked[best], run.executed, trials[best], checked
 
 
 def _diverse(ranked: list[Record], k: int, min_gap: float = DIVERSE_GAP) -> list[Record]:

@@ -15,9 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio import paper
-from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.optimize.optimizer import DEFAULT_BATCH
-from toolstudio.results import OptimizeResult
+from toolstudio.results import OptimizeResult, task_checks
 from toolstudio.wire import Wire
 
 MODES = ("tool", "trajectory", "both")
@@ -168,10 +167,9 @@ class RunSummary:
             return "cancelled"
         if any(not t.reachable for t in self.result.tasks):
             return "out of reach"
-        checked = self.result.extra.get("stats", {}).get("verified_chamfer")
+        checked = task_checks(self.result.extra.get("stats"))
         if checked:
-            ok = all(c is not None and c < SUCCESS_CHAMFER for c in checked)
-            return "success" if ok else "failed check"
+            return "success" if all(c.passed() for c in checked) else "failed check"
         return "not checked"
 
 
