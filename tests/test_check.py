@@ -101,3 +101,35 @@ def test_the_loop_stops_only_when_the_check_passes_on_enough_trials(
     loop = LoopConfig(steps=2, success_chamfer=1e9, success_rate=rate)
     res = closed_loop(untrained_toolnet(), problem, cfg, loop)
     assert len(res.rounds) == rounds
+
+
+def test_result_json_the_studio_and_fabrication_give_the_checks_one_verdict(tmp_path) -> None:
+    """80 px on average but 3 of 5 trials below: every reader says the check failed."""
+    from toolstudio.fabricate import verdict_of
+    from toolstudio.optimize.problem import Solution
+    from toolstudio.optimize.result import write_result
+    from toolstudio.studio.state import RunSummary
+
+    layout = Layout.from_dict(
+        {"name": "p", "task": [{"name": "a", "start": [-0.08, 0.38], "target": [0.08, 0.38]}]}
+    )
+    problem = Problem.from_layout(layout)
+    image = rasterize(BLADE, DEFAULT_RIG)
+    trials = [20.0, 20.0, 60.0, 150.0, 150.0]
+    sol = Solution(
+        tool=image,
+        u=SWEEP[None].copy(),
+        loss=0.01,
+        task_losses=np.array([0.01]),
+        predictions=np.zeros((1, *image.shape), dtype=np.float32),
+        iteration=0,
+        index=0,
+        wire=BLADE,
+        stats={"verified_chamfer": [float(np.mean(trials))], "verified_trials": [trials]},
+    )
+    result = write_result(tmp_path / "r", problem, layout, OptimizeConfig(), sol, "test")
+    assert result.verdict == "failed_check"
+    assert any("3 of 5 trials below 100 px" in w for w in result.warnings)
+    assert verdict_of(tmp_path / "r").value == "failed_check"
+    summary = RunSummary(tmp_path / "r", result, image, cancelled=False, seconds=1.0)
+    assert summary.verdict == "failed check"
