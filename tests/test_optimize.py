@@ -318,3 +318,17 @@ def test_a_given_trajectory_is_one_start_of_a_trajectory_run(model, one) -> None
     assert not np.allclose(m.u[1], guess)  # the other starts are drawn as usual
     sol = optimize(model, one, cfg, tool=wire, trajectory=guess)
     assert sol.u.shape == (1, 4) and sol.wire is wire
+
+
+def test_the_check_of_a_trajectory_run_executes_the_given_move_as_it_came(model, one) -> None:
+    """The evaluation re-optimises a fabricated wire's move from the one its check executed:
+    that move is checked again unrefined, whatever the model now scores it."""
+    wire = Wire(np.array([[0.0, 0.0], [0.0, 0.2]]))
+    guess = np.radians([[30.0, 0.0, -10.0, 0.0]])
+    cfg = OptimizeConfig(mode="trajectory", batch=8, iters=3, starts=3, verify=2, rounds=1)
+    sol = optimize(model, one, cfg, tool=wire, trajectory=guess)
+    assert len(sol.checked) == 2
+    np.testing.assert_allclose(sol.checked[0].u, guess)  # checked first, unrefined
+    assert not np.allclose(sol.checked[1].u, guess)
+    per_task = VERIFY_TRIALS * 2 + CONFIRM_TRIALS * 2
+    assert sol.stats["executions"] == per_task

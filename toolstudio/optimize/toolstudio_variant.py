@@ -65,6 +65,7 @@ VERIFY_TRIALS = 2  # perturbed simulator trials per verified candidate and task
 CONFIRM = 2  # best checked candidates that get CONFIRM_TRIALS more trials before one answers
 CONFIRM_TRIALS = 3  # … so the answer is judged on 5 trials, as an evaluation judges a tool
 DIVERSE_GAP = 0.1  # [rad] verified candidates differ by at least this in some joint angle
+GIVEN = -1  # archive key of a given trajectory as it came (mode 'trajectory')
 
 
 @dataclass
@@ -144,6 +145,9 @@ def run_toolstudio(
     u_min, u_max = limits(rig, dev)
     moves = _moves(problem)
     fixed_u = None if trajectory is None else np.asarray(trajectory, dtype=float)
+    # mode 'trajectory' with a given move (the evaluation's re-optimisation of a fabricated
+    # wire): that move, already checked with the optimised wire, is checked again as it came
+    given = fixed_u if not opt_tool and opt_u else None
 
     def new_member(chain: Chain, u: NDArray | None = None) -> Member:
         if fixed_u is not None:
@@ -247,6 +251,17 @@ def run_toolstudio(
             pred_np = pred.cpu().numpy()
             best_pred = pred_np[idx, task_idx]  # (p, T, H, W)
             best_tl = task_l[idx, task_idx]  # (p, T)
+            if it == 0 and given is not None:  # the given trajectory as it came, unrefined
+                archive[GIVEN] = Record(
+                    population[0],
+                    u_np[0].copy(),
+                    float(task_l[0].sum()),
+                    task_l[0].copy(),
+                    float(score_rows[0, 0].sum()),
+                    pred_np[0],
+                    0,
+                    0,
+                )
             for i, m in enumerate(population):
                 key = id(m) if m.chain is None else hash(m.chain)
                 rec = archive.get(key)
@@ -290,7 +305,9 @@ def run_toolstudio(
     # A cancelled run is not checked: the check executes candidates (on a real rig, pushes a
     # person resets), and Cancel means stop now. Its answer is the model's best, marked cancelled.
     pick_cfg = dataclasses.replace(cfg, verify=0) if cancelled else cfg
-    answer, executed, verified, checked = _final_pick(problem, archive, pick_cfg, on_execution)
+    answer, executed, verified, checked = _final_pick(
+        problem, archive, pick_cfg, on_execution, pinned=archive.get(GIVEN)
+    )
     stats["executions"] = executed
     if verified is not None:
         stats.update(verified.stats())
@@ -355,8 +372,13 @@ def _final_pick(
     archive: dict[int, Record],
     cfg: OptimizeConfig,
     on_execution: ExecutionCallback | None = None,
+    pinned: Record | None = None,
 ):
     """The lowest score, or among the `verify` lowest the one that executes best in the sim.
+
+    `pinned` is checked whatever the model scores it, beside the `verify` − 1 best others: the
+    given move of a trajectory re-optimisation did what its check saw with the optimised wire,
+    and refining it through the model must not drop it unexecuted for the fabricated wire.
 
     Every checked candidate gets `VERIFY_TRIALS` trials per task; the `CONFIRM` best of them get
     `CONFIRM_TRIALS` more, and the answer is the confirmed one that passes on most tasks
@@ -372,7 +394,10 @@ def _final_pick(
     ranked = sorted(archive.values(), key=lambda r: r.score)
     if cfg.verify <= 0 or ranked[0].member.wire is None:
         return ranked[0], 0, None, []
-    ranked = _diverse(ranked, cfg.verify)
+    if pinned is None:
+        ranked = _diverse(ranked, cfg.verify)
+    else:
+        ranked = [pinned, *_diverse([r for r in ranked if r is not pinned], cfg.verify - 1)]
     run = CheckRun(problem, cfg.seed + 7919, on_execution)  # never the evaluation's seeds
     trials = [run.trials(rec, VERIFY_TRIALS) for rec in ranked]
     order = sorted(range(len(ranked)), key=lambda i: trials[i].total)
@@ -394,6 +419,8 @@ def _diverse(ranked: list[Record], k: int, min_gap: float = DIVERSE_GAP) -> list
     fail every check. Checking distinct moves makes the check find the model's mistakes.
     """
     picked: list[Record] = []
+    if k <= 0:
+        return picked
     for rec in ranked:
         if all(np.max(np.abs(rec.u - p.u)) >= min_gap for p in picked):
             picked.append(rec)
