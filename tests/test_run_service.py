@@ -168,7 +168,8 @@ def test_an_existing_result_needs_force(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert "already holds a result" in err and "--force" in err
     assert snapshot(out) == before
-    assert optimize_cli(LATERAL, out, "--seed", "2", "--force") == 0
+    # the replacement is what is tested, not whether this tiny run's answer passes its check
+    assert optimize_cli(LATERAL, out, "--seed", "2", "--force", "--allow-failure") == 0
     assert json.loads((out / "result.json").read_text())["seed"] == 2
 
 
