@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -43,6 +44,7 @@ def problem() -> Problem:
 def test_a_task_passes_on_its_mean_and_on_most_of_its_trials(trials, passes) -> None:
     mean = float(np.mean(trials)) if trials else float("inf")
     assert TaskCheck(mean, trials).passed() is passes
+    assert not TaskCheck(50.0, ()).passed()  # a mean with no trial behind it is no pass
 
 
 def test_a_result_without_trials_is_judged_on_its_mean_and_nothing_checked_is_none() -> None:
@@ -130,6 +132,11 @@ def test_result_json_the_studio_and_fabrication_give_the_checks_one_verdict(tmp_
     result = write_result(tmp_path / "r", problem, layout, OptimizeConfig(), sol, "test")
     assert result.verdict == "failed_check"
     assert any("3 of 5 trials below 100 px" in w for w in result.warnings)
+    assert verdict_of(tmp_path / "r").value == "failed_check"
+    path = tmp_path / "r" / "result.json"  # fabrication's own judgement, no recorded verdict
+    data = json.loads(path.read_text())
+    data.pop("verdict")
+    path.write_text(json.dumps(data))
     assert verdict_of(tmp_path / "r").value == "failed_check"
     summary = RunSummary(tmp_path / "r", result, image, cancelled=False, seconds=1.0)
     assert summary.verdict == "failed check"

@@ -51,6 +51,8 @@ class TaskTrials:
         return [TaskCheck(float(c.mean()), tuple(float(x) for x in c)) for c in self.chamfers]
 
     def rank(self) -> tuple[int, float]:
+        """By the rule's defaults: `LoopConfig.success_chamfer` / `success_rate` decide when the
+        closed loop stops and which round's answer it keeps, not a round's own pick."""
         return check_rank(self.checks())
 
     def stats(self) -> dict[str, Any]:

@@ -5,6 +5,7 @@ task panels.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -109,7 +110,7 @@ def write_result(
     recorded = task_checks(sol.stats)
     checks: list[TaskCheck | None] = [None] * len(tasks) if recorded is None else list(recorded)
     for t, c in zip(tasks, checks, strict=False):
-        t.checked_chamfer = None if c is None else c.mean
+        t.checked_chamfer = None if c is None or not math.isfinite(c.mean) else c.mean
     passed = [
         t.predicted_success if c is None else c.passed()
         for t, c in zip(tasks, checks, strict=False)

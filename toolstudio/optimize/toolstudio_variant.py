@@ -312,7 +312,7 @@ def run_toolstudio(
     if verified is not None:
         stats.update(verified.stats())
     stats["score"] = answer.score
-    stats["distinct_wires"] = len(archive)
+    stats["distinct_wires"] = len(archive) - (GIVEN in archive)  # the given move is no wire
     rows = max(stats["rows_scored"], 1)
     stats["infeasible_fraction"] = stats["infeasible_starts"] / rows
     stats["no_contact_fraction"] = stats["no_contact"] / rows
@@ -400,6 +400,8 @@ def _final_pick(
         ranked = [pinned, *_diverse([r for r in ranked if r is not pinned], cfg.verify - 1)]
     run = CheckRun(problem, cfg.seed + 7919, on_execution)  # never the evaluation's seeds
     trials = [run.trials(rec, VERIFY_TRIALS) for rec in ranked]
+    # Finalists by their mean over 2 trials: one trial's pass or miss decides little (the rule's
+    # 4 of 5 needs the finalists' 5), while the mean says which candidates are near a solution.
     order = sorted(range(len(ranked)), key=lambda i: trials[i].total)
     for i in order[:CONFIRM]:
         trials[i] = trials[i].extend(run.trials(ranked[i], CONFIRM_TRIALS, first=VERIFY_TRIALS))
