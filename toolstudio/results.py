@@ -34,6 +34,7 @@ from toolstudio.imaging import SUCCESS_CHAMFER, Image
 from toolstudio.layout import Layout
 
 SCHEMA_VERSION = 1
+CHECK_SUCCESS_RATE = 0.8  # fraction of a task's check trials that must end below SUCCESS_CHAMFER
 # The verdicts, best first: the answer did its tasks (the simulator check, or the model's
 # prediction where nothing was checked), failed that check, has a task no tool can reach, or
 # was stopped before the optimisation finished (the best answer so far).
@@ -79,9 +80,6 @@ def verdict_of(
     if not all(passed):
         return FAILED_CHECK
     return SUCCESS
-
-
-CHECK_SUCCESS_RATE = 0.8  # fraction of a task's check trials that must end below SUCCESS_CHAMFER
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,8 @@ export's README, and leaves a file named after it (`FAILED-CHECK.txt`, ...) besi
 result.json's own `"verdict"` is used where it has one; older results are judged from what they
 record of the check: a cancel warning, a task out of reach, the simulator check's executed
 d_chamfer per task (`extra.stats.verified_chamfer`, and each trial's in `verified_trials`) by the
-check's rule (`results.TaskCheck`). A result with
-no check recorded (the paper variant, `--verify 0`) is "unchecked": not a failure, not a success.
+check's rule (`results.TaskCheck`). A result with no check recorded (the paper variant,
+`--verify 0`) is "unchecked": not a failure, not a success.
 """
 
 from __future__ import annotations

@@ -7,8 +7,8 @@ before answering; here every one of those executions also becomes training data
 (`Experience`: the whole move, C_seq sub-moves, mirrored, like collection), the model is
 fine-tuned on them, and the optimiser runs again with the corrected model. It stops as soon as
 the answer's own check passes on every task (`optimize/check.py`), or after `rounds` rounds,
-and returns the best verified answer of all rounds. On a real rig the same loop runs unchanged: each execution is a
-real push, and the report says how many it took.
+and returns the best verified answer of all rounds. On a real rig the same loop runs unchanged:
+each execution is a real push, and the report says how many it took.
 
 Fine-tuning keeps BatchNorm's statistics frozen (a few hundred samples of one task would
 otherwise re-centre every layer on them) and uses the light tool noise the default model was
