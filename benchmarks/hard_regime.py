@@ -96,7 +96,7 @@ def narrowness(path: Path, runs: int) -> list[dict]:
                 tuple(x + rng.normal(0, 0.015) for x in chain.turns),
             )
             try:
-                hits.append(ok(bent.wire(), ts, te, k))
+                hits.append(ok(bent.wire(DEFAULT_RIG), ts, te, k))
             except WireError:  # a change the rig's rules refuse counts as a miss
                 hits.append(False)
         row["wire_sd_3mm"] = round(float(np.mean(hits)), 2)

@@ -73,7 +73,7 @@ def probe(rig: RigConfig, task: Task, wires: int = 150, per_wire: int = 4, seed:
     sim = SimRig(rig)
     hits = n = 0
     for _ in range(wires):
-        w = random_chain(rng, rig).wire()
+        w = random_chain(rng, rig).wire(rig)
         u = random_trajectories(rng, rig, (100,))
         pen, _, _ = penalties(ToolShape(rig, wire=w), u, np.asarray(task.start), True, 0.003, 1.0)
         for uu in u[pen == 0][:per_wire]:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from toolstudio.config import DEFAULT_RIG
-from toolstudio.execute import SUCCESS_CHAMFER, execute_task
+from toolstudio.execute import SUCCESS_CHAMFER, Stream, execute_task
 from toolstudio.layout import Layout, Task
 from toolstudio.optimize.check import CheckRun, check_rank
 from toolstudio.optimize.closed_loop import LoopConfig, closed_loop
@@ -86,7 +85,9 @@ def test_more_trials_go_on_where_the_first_ones_stopped_and_every_one_is_counted
     both = run.trials(rec, 2).extend(run.trials(rec, 3, first=2))
     assert run.executed == 5
     assert len(seen) == 5 and all(im is image for im, _ in seen)
-    at_once = execute_task(DEFAULT_RIG, BLADE, SWEEP[:2], SWEEP[2:], PUSH, trials=5, seed=5)
+    at_once = execute_task(
+        DEFAULT_RIG, BLADE, SWEEP[:2], SWEEP[2:], PUSH, trials=5, seed=5, stream=Stream.CHECK
+    )
     np.testing.assert_allclose(both.chamfers[0], at_once.chamfers)  # not the first two again
     assert len(set(np.round(both.chamfers[0], 6))) > 2  # the trials differ
     stats = both.stats()
@@ -132,11 +133,6 @@ def test_result_json_the_studio_and_fabrication_give_the_checks_one_verdict(tmp_
     result = write_result(tmp_path / "r", problem, layout, OptimizeConfig(), sol, "test")
     assert result.verdict == "failed_check"
     assert any("3 of 5 trials below 100 px" in w for w in result.warnings)
-    assert verdict_of(tmp_path / "r").value == "failed_check"
-    path = tmp_path / "r" / "result.json"  # fabrication's own judgement, no recorded verdict
-    data = json.loads(path.read_text())
-    data.pop("verdict")
-    path.write_text(json.dumps(data))
-    assert verdict_of(tmp_path / "r").value == "failed_check"
+    assert verdict_of(tmp_path / "r").value == "failed_check"  # read, never re-derived
     summary = RunSummary(tmp_path / "r", result, image, cancelled=False, seconds=1.0)
-    assert summary.verdict == "failed check"
+    assert summary.verdict == "failed_check" and summary.sentence == result.sentence

@@ -13,13 +13,13 @@ import torch
 
 from toolstudio import paper
 from toolstudio.config import DEFAULT_RIG
-from toolstudio.execute import execute_task
+from toolstudio.execute import Perturbation, execute_task
 from toolstudio.imaging import blur, chamfer
 from toolstudio.layout import Layout, Task
 from toolstudio.optimize.closed_loop import LoopConfig, closed_loop, fine_tune
 from toolstudio.optimize.experience import Experience
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError, Problem, optimize
-from toolstudio.optimize.toolstudio_variant import CONFIRM_TRIALS, VERIFY_TRIALS
+from toolstudio.optimize.toolstudio_variant import FINALIST_TRIALS, VERIFY_TRIALS
 from toolstudio.rig.base import MoveRecord
 from toolstudio.rig.sim import render_object_image
 from toolstudio.wire import Wire, rasterize
@@ -41,7 +41,15 @@ def experience() -> Experience:
         MOVES.append(move)
         exp.add(image, move)
 
-    execute_task(DEFAULT_RIG, BLADE, *SWEEP, PUSH, trials=2, on_move=record)
+    execute_task(
+        DEFAULT_RIG,
+        BLADE,
+        *SWEEP,
+        PUSH,
+        trials=2,
+        on_move=record,
+        perturbation=Perturbation.nominal(),
+    )
     return exp
 
 
@@ -142,7 +150,7 @@ def test_rounds_fine_tune_until_the_check_succeeds(untrained_toolnet, problem: P
         callback=lambda s: seen.append((s.round, s.iteration)) and None,
     )
     assert [r.round for r in res.rounds] == [0, 1, 2]
-    moves = 2 * VERIFY_TRIALS + 2 * CONFIRM_TRIALS  # per round: verify 2, both confirmed
+    moves = 2 * VERIFY_TRIALS + 2 * FINALIST_TRIALS  # per round: verify 2, both confirmed
     assert [r.samples for r in res.rounds] == [
         k * moves * 2 * (1 + paper.C_seq) for k in (1, 2, 3)
     ]  # 2(1 + C_seq) samples per move

@@ -17,7 +17,7 @@ from toolstudio.cli import main
 from toolstudio.data.dataset import Dataset
 from toolstudio.layout import Layout
 from toolstudio.optimize.experience_file import ExperienceFile, load
-from toolstudio.optimize.toolstudio_variant import CONFIRM_TRIALS, VERIFY_TRIALS
+from toolstudio.optimize.toolstudio_variant import FINALIST_TRIALS, VERIFY_TRIALS
 from toolstudio.results import OptimizeResult
 from toolstudio.run import RunSettings, run_layout
 from toolstudio.run.models import load_run_model
@@ -25,7 +25,7 @@ from toolstudio.training.data import JoinedSplit, as_batch, load_split
 
 ROOT = Path(__file__).resolve().parents[1]
 LATERAL = ROOT / "layouts" / "push-lateral.toml"
-# One iteration of 2 candidates, the best checked and confirmed: VERIFY_TRIALS + CONFIRM_TRIALS
+# One iteration of 2 candidates, the best checked and confirmed: VERIFY_TRIALS + FINALIST_TRIALS
 # executions a round (and so few samples that a fine-tuning is a few steps).
 SMALL = {"batch": 2, "iters": 1, "verify": 1, "rounds": 1, "device": "cpu"}
 
@@ -48,7 +48,7 @@ def two_runs(layout: Layout, tmp_path_factory):
 def test_a_run_appends_exactly_its_executions(layout: Layout, two_runs) -> None:
     path, first, second, after_first = two_runs
     executed = int(first.solution.stats["executions"])
-    assert executed == VERIFY_TRIALS + CONFIRM_TRIALS and after_first == executed
+    assert executed == VERIFY_TRIALS + FINALIST_TRIALS and after_first == executed
     assert first.solution.stats["experience"]["appended"] == executed
     file = ExperienceFile.open(path, layout.rig)
     assert len(file) == executed + int(second.solution.stats["executions"])
@@ -60,7 +60,7 @@ def test_a_later_run_starts_from_the_model_fine_tuned_on_the_file(layout: Layout
     path, first, second, _ = two_runs
     assert first.solution.stats["experience"]["fine_tune_steps"] == 0  # nothing earlier
     stats = second.solution.stats["experience"]
-    assert stats["earlier_moves"] == VERIFY_TRIALS + CONFIRM_TRIALS
+    assert stats["earlier_moves"] == VERIFY_TRIALS + FINALIST_TRIALS
     assert stats["fine_tune_steps"] > 0
     tuned = second.solution.model
     assert tuned is not None
@@ -106,7 +106,7 @@ def test_the_cli_flag_appends_and_reports_it(tmp_path: Path) -> None:
     argv = ["optimize", str(LATERAL), *quick, "--experience", str(path)]
     assert main([*argv, "--out", str(tmp_path / "run"), "--allow-failure"]) == 0
     stats = OptimizeResult.load(tmp_path / "run").extra["stats"]
-    executed = 2 * (VERIFY_TRIALS + CONFIRM_TRIALS)  # verify 2, both confirmed
+    executed = 2 * (VERIFY_TRIALS + FINALIST_TRIALS)  # verify 2, both confirmed
     assert stats["experience"]["appended"] == stats["executions"] == executed
     assert len(ExperienceFile.open(path, Layout.load(LATERAL).rig)) == executed
 

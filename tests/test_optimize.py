@@ -31,7 +31,7 @@ from toolstudio.optimize.optimizer import (
 from toolstudio.optimize.pixels import optimize_tool
 from toolstudio.optimize.reach import check_task
 from toolstudio.optimize.state import IterationState
-from toolstudio.optimize.toolstudio_variant import CONFIRM_TRIALS, VERIFY_TRIALS
+from toolstudio.optimize.toolstudio_variant import FINALIST_TRIALS, VERIFY_TRIALS
 from toolstudio.results import OptimizeResult
 from toolstudio.wire import Wire, rasterize
 
@@ -170,7 +170,7 @@ def test_chains_stay_manufacturable_under_mutation() -> None:
         c = random_chain(rng, DEFAULT_RIG)
         for _ in range(10):
             c = mutate(c, rng, DEFAULT_RIG)
-            c.wire().check_fits(DEFAULT_RIG)
+            c.wire(DEFAULT_RIG).check_fits(DEFAULT_RIG)
             assert min(c.lengths) >= tc.min_straight - 1e-12
             assert c.length <= tc.max_length + 1e-9
             assert all(abs(a) <= tc.max_bend_angle + 1e-12 for a in c.turns)
@@ -184,9 +184,9 @@ def test_toolstudio_candidates_are_wires_and_the_answer_starts_clear(model, two)
     np.testing.assert_array_equal(sol.tool, rasterize(sol.wire, DEFAULT_RIG))
     rounds = len(sol.stats["loop"]["rounds"])  # the closed loop ran 1 to `rounds` rounds
     assert 1 <= rounds <= cfg.rounds
-    per_round = 2 * (2 * VERIFY_TRIALS + 2 * CONFIRM_TRIALS)  # tasks × (verify + confirm) trials
+    per_round = 2 * (2 * VERIFY_TRIALS + 2 * FINALIST_TRIALS)  # tasks × (verify + confirm) trials
     assert sol.stats["executions"] == rounds * per_round
-    assert [len(t) for t in sol.stats["verified_trials"]] == [VERIFY_TRIALS + CONFIRM_TRIALS] * 2
+    assert [len(t) for t in sol.stats["verified_trials"]] == [VERIFY_TRIALS + FINALIST_TRIALS] * 2
     for s in keep.states:
         assert s.tools.shape == (8, 64, 64) and s.u.shape == (8, 2, 4)
     results = judge(two, sol)
@@ -330,5 +330,5 @@ def test_the_check_of_a_trajectory_run_executes_the_given_move_as_it_came(model,
     assert len(sol.checked) == 2
     np.testing.assert_allclose(sol.checked[0].u, guess)  # checked first, unrefined
     assert not np.allclose(sol.checked[1].u, guess)
-    per_task = VERIFY_TRIALS * 2 + CONFIRM_TRIALS * 2
+    per_task = VERIFY_TRIALS * 2 + FINALIST_TRIALS * 2
     assert sol.stats["executions"] == per_task

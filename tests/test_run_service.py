@@ -217,7 +217,7 @@ def test_success_is_the_last_line_and_exit_0(tmp_path, capsys) -> None:
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith(f"verdict: {SUCCESS}")
     data = json.loads((tmp_path / "ok" / "result.json").read_text())
-    assert data["verdict"] == SUCCESS and data["schema_version"] == 1
+    assert data["verdict"] == SUCCESS and data["schema_version"] == 2
     assert set(data["versions"]) == {"toolstudio", "torch", "viser", "rerun"}
     assert all(data["versions"].values())
 
@@ -286,4 +286,4 @@ def test_ctrl_c_writes_the_best_answer_so_far_marked_cancelled(tmp_path) -> None
     table = store.reader(index="log_time", contents="/events").to_arrow_table()
     texts = [row[0] for row in table.column("/events:TextLog:text").to_pylist()]
     assert any(t.startswith("cancel:") for t in texts), texts
-    assert "verdict: cancelled" in texts
+    assert any(t.startswith("verdict: cancelled") for t in texts), texts

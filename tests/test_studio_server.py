@@ -104,13 +104,15 @@ def test_optimize_execute_export_through_the_buttons(app) -> None:
     c.wait(60)
     assert app.wait_drawn(30)
     run = c.last_run
-    assert run is not None and run.verdict == "not checked"  # the paper variant has no check
-    assert "NOT CHECKED" in p.headline.content and "#f08c00" in p.headline.content
+    # the paper variant's traced wire is confirmed too: four iterations make no working tool
+    assert run is not None and run.verdict == "failed_check"
+    assert "FAILED CHECK" in p.headline.content and "#e03131" in p.headline.content
+    assert run.sentence.split(": ", 1)[1] in p.headline.content  # the result's own words
     # One loss figure and one counter: the panel's and the log's are the same.
     assert f"L of the answer {run.loss:.5f}" in p.progress_md.content
     assert "iteration 4 / 4" in p.progress_md.content
     assert any(f"L = {run.loss:.5f} · iteration 4 / 4" in t for _l, t in c.messages)
-    assert p.execute_btn.color == "orange" and "NOT-CHECKED" in c.export_name()
+    assert p.execute_btn.color == "orange" and "FAILED-CHECK" in c.export_name()
     assert len(p.loss_plot.data[0]) == 5 and np.isfinite(p.loss_plot.data[1]).all()
     assert p.progress_bar.value == pytest.approx(100.0)
     assert _node(app, "/views/candidates").visible and _node(app, "/views/prediction").visible
@@ -120,7 +122,8 @@ def test_optimize_execute_export_through_the_buttons(app) -> None:
     p.execute_btn.value = True
     c.wait(60)
     assert app.wait_drawn(30)
-    assert "final d_chamfer" in p.execution_md.content
+    # the Execute table states its fresh trials' rate as the verdict states its confirmation's
+    assert "0 of 1 fresh trials (0 %, 0–73 %)" in p.execution_md.content
     assert run.directory.name in p.execution_md.content  # labelled with its run
     assert _angle(app.scene.j1.wxyz) == pytest.approx(theta_end[0], abs=1e-6)
     assert _angle(app.scene.j2.wxyz) == pytest.approx(theta_end[1], abs=1e-6)

@@ -2,29 +2,38 @@
 
 The arm first goes to θ_start with no object on the table, then the object is placed at the
 task's start; if the arm or wire already covers that spot the trial is infeasible and counts as
-"object not moved" (d_chamfer of the start image to the target). Trials differ by small seeded
-perturbations (object start pose, friction), because one lucky execution proves nothing.
+"object not moved" (d_chamfer of the start image to the target).
+
+Trials differ by seeded perturbations (`Perturbation`) of what a real rig brings and the
+simulator leaves out: where the object is put, table and contact friction, the object's mass and
+size, the hand-bending error of the wire, and the arm's tracking error at θ_end. The check that
+chooses an answer, the confirmation trials that judge it and `toolstudio execute` all draw from
+this one model, each from its own random stream (`Stream`), so no trial that chose an answer
+ever judges it.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from enum import IntEnum
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from toolstudio.config import RigConfig
 from toolstudio.imaging import SUCCESS_CHAMFER, Image, chamfer
 from toolstudio.layout import Task
-from toolstudio.rig.base import JointLimitError, MoveRecord, Rig, check_limits
+from toolstudio.rig.base import JointLimitError, MoveRecord, ObjectVariation, Rig, check_limits
 from toolstudio.rig.sim import SimRig, render_object_image
-from toolstudio.wire import Wire, rasterize
+from toolstudio.wire import Wire, WireError, rasterize
 
 __all__ = [
     "SUCCESS_CHAMFER",
     "Perturbation",
+    "Stream",
     "TaskExecution",
     "Trial",
     "execute_result",
@@ -33,12 +42,129 @@ __all__ = [
 ]
 
 
+class Stream(IntEnum):
+    """Who draws a trial's perturbation: each has its own random stream, so the trials that
+    choose an answer (the check) and those that judge it (the confirmation, `execute`) share no
+    draw, whatever their seeds and trial numbers."""
+
+    CHECK = 0
+    CONFIRM = 1
+    EXECUTE = 2
+
+
 @dataclass(frozen=True)
 class Perturbation:
-    """How trials differ: object start offset (uniform in a disc) and friction scale."""
+    """The robust trial model: how one trial's world differs from the nominal simulator.
 
-    position: float = 0.003  # [m] radius of the start-pose perturbation
-    friction: float = 0.2  # ± fraction of table and contact friction
+    Why these ranges: they are what a person's rig brings (a hand-placed object ±5 mm, a
+    table and an object whose frictions, mass and size are not the simulator's, a wire bent by
+    hand, servos that stop within their tolerance). An answer chosen and judged over them says
+    how often it works on rigs like the simulator, not on the simulator alone. A physical rig
+    applies only the placement; the rest is what it really is.
+    """
+
+    position: float = 0.005  # [m] radius of the object's start offset (uniform in a disc)
+    friction: float = 0.4  # ± fraction of table friction, and independently of contact friction
+    mass: tuple[float, float] = (0.7, 1.5)  # × the object's mass (uniform)
+    diameter: float = 0.10  # ± fraction of the object's diameter
+    bend_deg: float = 4.0  # ± [°] on each bend of the wire (hand bending)
+    straight_mm: float = 2.0  # ± [mm] on each straight piece
+    springback: float = 0.05  # every bend opens by up to this fraction (one draw per trial)
+    tracking_deg: float = 0.5  # ± [°] on each joint at θ_end (the servos' tracking error)
+
+    def __post_init__(self) -> None:
+        lo, hi = self.mass
+        numbers = (self.position, self.friction, self.diameter, self.bend_deg, self.straight_mm)
+        if not all(math.isfinite(v) and v >= 0 for v in (*numbers, self.springback)):
+            raise ValueError("perturbation ranges must be finite and ≥ 0")
+        if not (0 < lo <= hi and math.isfinite(hi)) or self.friction >= 1 or self.diameter >= 1:
+            raise ValueError("perturbation: mass factors 0 < lo ≤ hi, friction and diameter < 1")
+        if not (0 <= self.springback < 1 and 0 <= self.tracking_deg < 10):
+            raise ValueError("perturbation: springback in [0, 1), tracking under 10°")
+
+    @classmethod
+    def nominal(cls) -> Perturbation:
+        """Placement and one friction factor only (the trials of toolstudio before the robust
+        model): the world that trained the model, jittered."""
+        return cls(0.003, 0.2, (1.0, 1.0), 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def bends_wire(self) -> bool:
+        return bool(self.bend_deg or self.straight_mm or self.springback)
+
+    def to_json(self) -> dict:
+        return asdict(self) | {"mass": list(self.mass)}
+
+    @classmethod
+    def from_json(cls, data: dict) -> Perturbation:
+        data = dict(data)
+        if "mass" in data:
+            data["mass"] = tuple(data["mass"])
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class TrialWorld:
+    """One trial's draw of the perturbation (what `execute_task` applied)."""
+
+    start: tuple[float, float]
+    variation: ObjectVariation
+    theta_offset: tuple[float, ...]  # [rad] added to θ_end
+    wire: Wire  # the wire as this trial's hand bent it
+
+
+def draw_trial(
+    perturbation: Perturbation,
+    rng: np.random.Generator,
+    start: ArrayLike,
+    wire: Wire,
+    rig_config: RigConfig,
+) -> TrialWorld:
+    """Every term of `perturbation` for one trial, drawn in a fixed order from `rng`."""
+    p = perturbation
+    r = p.position * np.sqrt(rng.uniform())
+    a = rng.uniform(0, 2 * np.pi)
+    xy = np.asarray(start, dtype=float) + r * np.array([np.cos(a), np.sin(a)])
+    table, contact = 1.0 + rng.uniform(-p.friction, p.friction, 2)
+    mass = rng.uniform(*p.mass)
+    diameter = 1.0 + rng.uniform(-p.diameter, p.diameter)
+    offset = np.radians(p.tracking_deg) * rng.uniform(-1, 1, rig_config.arm.n_joints)
+    variation = ObjectVariation(float(table), float(contact), float(mass), float(diameter))
+    bent = hand_bent(wire, p, rng, rig_config) if p.bends_wire else wire
+    return TrialWorld((float(xy[0]), float(xy[1])), variation, tuple(map(float, offset)), bent)
+
+
+def hand_bent(
+    wire: Wire, perturbation: Perturbation, rng: np.random.Generator, rig_config: RigConfig
+) -> Wire:
+    """The wire as a hand bends it: each bend off by ± `bend_deg` and opened by the springback,
+    each straight ± `straight_mm` (corner to corner). A wire with no bend plan (a foreign
+    polyline) or whose bent shape would leave the tool frame is used as designed."""
+    from toolstudio.fabricate.rules import BendPlan, BendRules
+
+    if wire.corners is None:
+        return wire
+    pts = wire.corners
+    seg = np.diff(pts, axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    headings = np.arctan2(seg[:, 1], seg[:, 0])
+    turns = np.angle(np.exp(1j * np.diff(headings)))
+    p = perturbation
+    spring = 1.0 - rng.uniform(0.0, p.springback)
+    turns = turns * spring + np.radians(p.bend_deg) * rng.uniform(-1, 1, len(turns))
+    lengths = np.maximum(lengths + p.straight_mm / 1000 * rng.uniform(-1, 1, len(lengths)), 1e-3)
+    h = headings[0] + np.concatenate([[0.0], np.cumsum(turns)])
+    corners = np.vstack([pts[:1], pts[0] + np.cumsum(lengths[:, None] * _unit(h), axis=0)])
+    bent = BendPlan(corners, BendRules.from_rig(rig_config)).wire(wire.family)
+    try:
+        bent.check_fits(rig_config)
+    except WireError:
+        return wire
+    return bent
+
+
+def _unit(angles: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
 
 
 @dataclass
@@ -100,8 +226,10 @@ def execute_task(
     rig: Rig | None = None,
     on_move: Callable[[MoveRecord], None] | None = None,
     first_trial: int = 0,
+    stream: Stream = Stream.EXECUTE,
 ) -> TaskExecution:
-    """Run one task `trials` times; trial k uses seed (seed, k), so results are reproducible.
+    """Run one task `trials` times; trial k draws from (seed, stream, k), so results are
+    reproducible and the streams never share a draw.
 
     `first_trial` numbers the trials on from an earlier call on the same seed: a check that
     wants three more trials of a candidate gets new perturbations, not the first ones again.
@@ -116,20 +244,41 @@ def execute_task(
     """
     perturbation = perturbation or Perturbation()
     rig = rig or SimRig(rig_config)
-    rig.attach_tool(wire)
+    simulated = rig.free_staging  # only a simulator can vary its object, friction and servos
     target = render_object_image(rig_config, task.target)
     out = []
+    attached: Wire | None = None
     for k in range(first_trial, first_trial + trials):
-        rng = np.random.default_rng([seed, k])
-        r = perturbation.position * np.sqrt(rng.uniform())
-        a = rng.uniform(0, 2 * np.pi)
-        start = np.asarray(task.start) + r * np.array([np.cos(a), np.sin(a)])
-        mu = 1.0 + rng.uniform(-perturbation.friction, perturbation.friction)
-        trial = run_trial(rig, theta_start, theta_end, start, target, mu, on_move is not None)
+        rng = np.random.default_rng([seed, int(stream), k])
+        world = draw_trial(perturbation, rng, task.start, wire, rig_config)
+        tool = world.wire if simulated else wire
+        if tool is not attached:
+            rig.attach_tool(tool)
+            attached = tool
+        end = np.asarray(theta_end, dtype=float)
+        if simulated:
+            end = _within_limits(rig_config, end + np.asarray(world.theta_offset))
+        trial = run_trial(
+            rig,
+            theta_start,
+            end,
+            world.start,
+            target,
+            variation=world.variation if simulated else None,
+            record=on_move is not None,
+        )
         if on_move is not None and trial.move is not None:
             on_move(trial.move)
         out.append(trial)
+    if attached is not wire:
+        rig.attach_tool(wire)
     return TaskExecution(task.name, out)
+
+
+def _within_limits(rig_config: RigConfig, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A tracking error never takes a joint past its limit (the driver would refuse it)."""
+    arm = rig_config.arm
+    return np.clip(theta, np.asarray(arm.theta_min), np.asarray(arm.theta_max))
 
 
 def run_trial(
@@ -140,6 +289,7 @@ def run_trial(
     target: Image,
     friction_scale: float = 1.0,
     record: bool = False,
+    variation: ObjectVariation | None = None,
 ) -> Trial:
     """One execution: the arm to θ_start over an empty table, the object at `start`, the move to
     θ_end, scored by d_chamfer of the final task image to `target`.
@@ -153,7 +303,7 @@ def run_trial(
     rig.go_to(theta_start)
     rig.take_events()
     start = np.asarray(start, dtype=float)
-    events = rig.place_object(start, friction_scale)
+    events = rig.place_object(start, friction_scale, variation)
     if "overlap" in events:
         s = rig.task_image()
         rig.take_events()

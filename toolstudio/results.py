@@ -9,18 +9,22 @@ that finds a complete, valid result.json knows every file it names is the same r
 failure part-way leaves an earlier result untouched. `OptimizeResult.load` refuses anything
 else with one line saying what is wrong and how to get a good one.
 
-Every result carries one `verdict` (`VERDICTS`), the same word the CLI prints last and the studio
-shows: what a person needs to know before bending a wire from it.
+Every result carries one `verdict` (`Verdict`), the same word the CLI prints last and the studio
+shows: what a person needs to know before bending a wire from it. It is decided on confirmation
+trials of the wire a person bends, trials that played no part in choosing the answer, and it
+says how often that wire worked there, with an interval (`Confirmation`, `verdict_sentence`).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields
+from enum import StrEnum
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -33,19 +37,120 @@ from toolstudio.config import RigConfig
 from toolstudio.imaging import SUCCESS_CHAMFER, Image
 from toolstudio.layout import Layout
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the confirmation (per task and run) and the wire's sha256
+READABLE_SCHEMAS = (1, 2)  # a version-1 result reads as one with no confirmation
 CHECK_SUCCESS_RATE = 0.8  # fraction of a task's check trials that must end below SUCCESS_CHAMFER
-# The verdicts, best first: the answer did its tasks (the simulator check, or the model's
-# prediction where nothing was checked), failed that check, has a task no tool can reach, or
-# was stopped before the optimisation finished (the best answer so far).
+CONFIRM_TRIALS = 10  # confirmation trials per task: fewer cannot tell 60 % from 95 %
+CONFIRM_SUCCESS_RATE = 0.8  # a task is confirmed when this share of them ends below SUCCESS_CHAMFER
+INTERVAL_Z = 1.645  # the success interval is Wilson's at 90 %
+
+
+class Verdict(StrEnum):
+    """The verdicts, best first: the made wire did its tasks on its confirmation trials, failed
+    them (or could not be made as checked), has a task no tool can reach, or was stopped before
+    the optimisation finished (the best answer so far, not confirmed)."""
+
+    SUCCESS = "success"
+    FAILED_CHECK = "failed_check"
+    OUT_OF_REACH = "out_of_reach"
+    CANCELLED = "cancelled"
+
+
 SUCCESS, FAILED_CHECK, OUT_OF_REACH, CANCELLED = (
-    "success",
-    "failed_check",
-    "out_of_reach",
-    "cancelled",
+    Verdict.SUCCESS,
+    Verdict.FAILED_CHECK,
+    Verdict.OUT_OF_REACH,
+    Verdict.CANCELLED,
 )
-VERDICTS = (SUCCESS, FAILED_CHECK, OUT_OF_REACH, CANCELLED)
+VERDICTS = tuple(v.value for v in Verdict)
 _WRITERS = {"toolstudio": "toolstudio", "torch": "torch", "viser": "viser", "rerun": "rerun-sdk"}
+
+
+def wilson_interval(successes: int, n: int, z: float = INTERVAL_Z) -> tuple[float, float]:
+    """Wilson's score interval of a success rate (90 % by default): honest at 0 and n of n,
+    where the plain ± interval collapses to a point."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    lo, hi = max(0.0, centre - half), min(1.0, centre + half)
+    return (0.0 if successes == 0 else lo), (1.0 if successes == n else hi)
+
+
+@dataclass(frozen=True)
+class Confirmation:
+    """One task's confirmation trials: the made wire executed on fresh perturbations that no
+    step of choosing the answer saw; executed d_chamfer [px] per trial.
+
+    Why separate from the check: the check picks the best of many candidates on its trials, so
+    the winner's score there is biased upwards (answers that passed 4–5 of 5 check trials
+    succeeded on 12 of 20 fresh ones). Only trials that chose nothing say how often it works.
+    """
+
+    chamfers: tuple[float, ...]
+
+    @property
+    def n(self) -> int:
+        return len(self.chamfers)
+
+    @property
+    def successes(self) -> int:
+        return int(sum(c < SUCCESS_CHAMFER for c in self.chamfers))
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.n if self.n else 0.0
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.n)
+
+    def passed(self, rate: float = CONFIRM_SUCCESS_RATE) -> bool:
+        return self.n > 0 and self.rate >= rate - 1e-12
+
+    def describe(self, what: str = "confirmation trials") -> str:
+        """The one wording of a success rate, e.g. `9 of 10 confirmation trials (90 %, 65–98 %)`
+        (Execute's fresh trials say it the same way, with `what` = "fresh trials")."""
+        lo, hi = self.interval
+        return (
+            f"{self.successes} of {self.n} {what} "
+            f"({100 * self.rate:.0f} %, {100 * lo:.0f}–{100 * hi:.0f} %)"
+        )
+
+
+@dataclass(frozen=True)
+class ConfirmationRun:
+    """What the confirmation of an answer hands to result.json (`run.confirm`).
+
+    tasks: each task's confirmation, None where nothing was confirmed (cancelled, a task out of
+    reach). problem: why the made wire fails whatever its trials say (it could not be made, or
+    it is not the wire that was checked), one line; None when it can be trusted.
+    """
+
+    tasks: tuple[Confirmation, ...] | None
+    wire_sha256: str | None
+    settings: dict[str, Any]
+    problem: str | None = None
+
+
+def verdict_sentence(verdict: str, tasks: Sequence[TaskResult], why: str | None = None) -> str:
+    """The one sentence of a verdict that the CLI, result.json, the studio, script, evaluate and
+    fabrication all show: the verdict, then how often the made wire worked per task."""
+    v = Verdict(verdict)
+    if v is CANCELLED:
+        return f"{v}: stopped early; the best answer so far, not confirmed"
+    if v is OUT_OF_REACH:
+        far = ", ".join(f"'{t.name}'" for t in tasks if not t.reachable) or "a task"
+        return f"{v}: task {far} is beyond any tool's reach"
+    confirmed = [(t.name, t.confirmation()) for t in tasks]
+    parts = [
+        (f"task '{name}' " if len(tasks) > 1 else "") + c.describe()
+        for name, c in confirmed
+        if c is not None
+    ]
+    body = "; ".join(parts) if parts else "no confirmation trials"
+    return f"{v}: {body}" + (f" ({why})" if why else "")
 
 
 class ResultError(ValueError):
@@ -67,8 +172,8 @@ def verdict_of(
     reachable: Sequence[bool],
     passed: Sequence[bool],
     cancelled: bool,
-) -> str:
-    """The one verdict of an answer from its per-task reach and check (see `VERDICTS`).
+) -> Verdict:
+    """The one verdict of an answer from its per-task reach and confirmation (see `Verdict`).
 
     Cancelled wins (the answer is only the best so far), then out of reach (no tool could do the
     task, whatever the check says), then a failed check.
@@ -108,6 +213,13 @@ class TaskCheck:
         return bool(self.trials) and bool(
             np.mean(np.asarray(self.trials) < success_chamfer) >= rate
         )
+
+    @property
+    def successes(self) -> int:
+        """Trials below `SUCCESS_CHAMFER` (the mean's pass where no trial was recorded)."""
+        if self.trials is None:
+            return int(self.mean < SUCCESS_CHAMFER)
+        return int(sum(c < SUCCESS_CHAMFER for c in self.trials))
 
     def describe(self) -> str:
         """Why it failed, in the words of the check."""
@@ -231,6 +343,22 @@ class TaskResult:
     predicted_success: bool = True  # the model predicts d_chamfer below the success threshold
     notes: list[str] = field(default_factory=list)
     checked_chamfer: float | None = None  # the simulator check's executed d_chamfer [px], if run
+    # The made wire on its confirmation trials (None: not confirmed): the share below
+    # SUCCESS_CHAMFER, its 90 % Wilson interval, and each trial's executed d_chamfer [px].
+    success_rate: float | None = None
+    success_interval: list[float] | None = None
+    confirmation_trials: list[float] | None = None
+
+    def confirmation(self) -> Confirmation | None:
+        if self.confirmation_trials is None:
+            return None
+        return Confirmation(tuple(float(c) for c in self.confirmation_trials))
+
+    def confirm(self, confirmation: Confirmation) -> None:
+        """Record a confirmation (rate and interval derived from the trials, never apart)."""
+        self.confirmation_trials = [float(c) for c in confirmation.chamfers]
+        self.success_rate = confirmation.rate
+        self.success_interval = list(confirmation.interval)
 
 
 @dataclass
@@ -250,6 +378,12 @@ class OptimizeResult:
     warnings: list[str] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
     verdict: str = SUCCESS  # one of VERDICTS
+    # The verdict in words (`verdict_sentence`): what the CLI prints last, the studio heads with.
+    verdict_text: str = ""
+    wire_sha256: str | None = None  # the made wire's geometry (`BendPlan.sha256`); None: no wire
+    # How the verdict was reached: trials per task, seed, stream, the perturbation model, the
+    # rate a task needs; None where nothing was confirmed (cancelled, out of reach, schema 1).
+    confirmation: dict[str, Any] | None = None
     schema_version: int = SCHEMA_VERSION
     versions: dict[str, str | None] = field(default_factory=writer_versions)
 
@@ -286,10 +420,10 @@ class OptimizeResult:
     def _from_dict(cls, data: Any, path: Path, fix: str) -> OptimizeResult:
         if not isinstance(data, dict):
             raise ResultError(f"{path} is not a toolstudio result.json: {fix}")
-        if data.get("schema_version") != SCHEMA_VERSION:
+        if data.get("schema_version") not in READABLE_SCHEMAS:
             raise ResultError(
-                f"{path} has schema_version {data.get('schema_version')!r}, not {SCHEMA_VERSION} "
-                f"(an older or foreign result): {fix}"
+                f"{path} has schema_version {data.get('schema_version')!r}, not one of "
+                f"{', '.join(map(str, READABLE_SCHEMAS))} (an older or foreign result): {fix}"
             )
         _check_keys(data, cls, path, fix)
         if data.get("verdict") not in VERDICTS:
@@ -321,6 +455,11 @@ class OptimizeResult:
     @property
     def succeeded(self) -> bool:
         return self.verdict == SUCCESS
+
+    @property
+    def sentence(self) -> str:
+        """`verdict_sentence` of this result (the recorded one; derived for schema 1)."""
+        return self.verdict_text or verdict_sentence(self.verdict, self.tasks)
 
 
 def _check_keys(data: Any, cls: type, path: Path, fix: str, what: str = "it") -> None:

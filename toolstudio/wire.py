@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -39,6 +39,9 @@ class Wire:
 
     points: NDArray[np.float64]
     family: str = "custom"
+    # The bend plan's corner points where the wire was designed as one (`points` is then its
+    # bent shape, arcs and all): fabrication bends exactly these, so it never re-reads a shape.
+    corners: NDArray[np.float64] | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=float)
@@ -47,21 +50,32 @@ class Wire:
         if not np.all(np.isfinite(pts)):
             raise WireError("a wire has non-finite coordinates")
         object.__setattr__(self, "points", pts)
+        if self.corners is not None:
+            corners = np.asarray(self.corners, dtype=float)
+            if corners.ndim != 2 or corners.shape[1] != 2 or len(corners) < 2:
+                raise WireError("a wire's corners must be at least two [x, y] pairs in metres")
+            if not np.all(np.isfinite(corners)):
+                raise WireError("a wire's corners hold NaN or infinity; give finite metres")
+            object.__setattr__(self, "corners", corners)
 
     @property
     def length(self) -> float:
         return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
 
     def mirrored(self) -> Wire:
-        return Wire(mirror_points(self.points), self.family)
+        corners = None if self.corners is None else mirror_points(self.corners)
+        return Wire(mirror_points(self.points), self.family, corners)
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "schema_version": WIRE_SCHEMA_VERSION,
             "points": self.points.round(6).tolist(),
             "length_m": self.length,
             "family": self.family,
         }
+        if self.corners is not None:
+            out["corners"] = self.corners.round(6).tolist()
+        return out
 
     @classmethod
     def from_json(cls, data: dict) -> Wire:
@@ -83,7 +97,15 @@ class Wire:
             )
         if not np.isfinite(points).all():
             raise WireError("wire JSON 'points' holds NaN or infinity; give finite metres")
-        return cls(points, str(data.get("family", "custom")))
+        corners = data.get("corners")
+        if corners is not None:
+            try:
+                corners = np.asarray(corners, dtype=float)
+            except (TypeError, ValueError):
+                raise WireError(
+                    "wire JSON 'corners' must be a list of [x, y] pairs in metres"
+                ) from None
+        return cls(points, str(data.get("family", "custom")), corners)
 
     @classmethod
     def load(cls, path: str | Path) -> Wire:

@@ -219,13 +219,20 @@ def run(args: argparse.Namespace) -> int:
         if app is not None:
             app.stop()
         controller.close()
-    verdicts = [r["verdict"] for r in results if "verdict" in r and r["verdict"] != "cancelled"]
-    if not verdicts:
+    runs = [r for r in results if "verdict" in r and r["verdict"] != "cancelled"]
+    if not runs:
         return 0
     from toolstudio.run.verdict import exit_code, worst_verdict
 
-    verdict = worst_verdict(verdicts)
-    print(f"verdict: {verdict}")
+    verdict = worst_verdict([r["verdict"] for r in runs])
+    worst = next(
+        r for r in reversed(runs) if r["verdict"] == verdict
+    )  # its own words, as the CLI's
+    print(
+        f"verdict: {worst['verdict_text']}"
+        if len(runs) == 1
+        else f"verdict: {verdict} (worst of {len(runs)} runs: {worst['verdict_text']})"
+    )
     return exit_code(verdict, args.allow_failure)
 
 
@@ -354,6 +361,7 @@ def _optimize(c: Any, cancel_after: int | None, quiet: bool = False) -> dict[str
         "iterations_run": c.progress.iteration,
         "cancelled": run.cancelled,
         "verdict": run.result.verdict,
+        "verdict_text": run.result.sentence,
         "recording": str(run.recording) if run.recording else None,
         "fabricated": run.fabrication is not None,
         "warnings": list(run.warnings),

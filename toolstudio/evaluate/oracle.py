@@ -99,7 +99,7 @@ def initial_guess(rng: np.random.Generator, rig: RigConfig, tasks: tuple[Task, .
     """A straight wire of PIECES equal pieces (16.5 cm) and a contact-aware u per task."""
     x_wire = np.zeros(_n_wire())  # heading 0, no bends, mid lengths
     chain, _ = decode(np.concatenate([x_wire, np.zeros(4 * len(tasks))]), rig, len(tasks))
-    wire = chain.wire()
+    wire = chain.wire(rig)
     u = np.stack([contact_trajectory(rng, rig, wire, t) for t in tasks])
     return np.concatenate([x_wire, encode_u(u, rig)])
 
@@ -112,7 +112,7 @@ def random_point(
     chain, _ = decode(np.concatenate([x_wire, np.zeros(4 * len(tasks))]), rig, len(tasks))
     if not fits(chain, rig):
         return None
-    wire = chain.wire()
+    wire = chain.wire(rig)
     u = np.stack([contact_trajectory(rng, rig, wire, t) for t in tasks])
     return np.concatenate([x_wire, encode_u(u, rig)])
 
@@ -148,7 +148,7 @@ def run_oracle(
             obj.screened += 1
             return out_of_frame
         before = obj.calls
-        value = obj(chain.wire(), u)
+        value = obj(chain.wire(rig), u)
         if value < best["value"]:
             best["value"], best["x"] = value, np.array(x, dtype=float)
         history.extend(
@@ -185,7 +185,7 @@ def run_oracle(
     chain, u = decode(best["x"], rig, n_tasks)
     return SearchResult(
         method="oracle",
-        wire=chain.wire("oracle"),
+        wire=chain.wire(rig, "oracle"),
         u=u,
         best=float(best["value"]),
         initial=float(initial),

@@ -43,7 +43,7 @@ def run_random_search(
         for _ in range(20 * budget):
             if obj.left <= 0:
                 break
-            wire = random_chain(rng, rig).wire("random-search")
+            wire = random_chain(rng, rig).wire(rig, "random-search")
             u = np.stack([contact_trajectory(rng, rig, wire, t) for t in tasks])
             before = obj.calls
             value = obj(wire, u)

@@ -164,7 +164,7 @@ def random_tool_rates(
     obj = SimObjective(rig, (task,), cfg.random_wires * cfg.trajectories, cfg.seed)
     wires_ok = pairs_ok = 0
     for _ in range(cfg.random_wires):
-        wire = random_chain(rng, rig).wire("random")
+        wire = random_chain(rng, rig).wire(rig, "random")
         hits = [
             obj(wire, contact_trajectory(rng, rig, wire, task)[None]) < SUCCESS_CHAMFER
             for _ in range(cfg.trajectories)

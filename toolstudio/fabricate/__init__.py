@@ -21,7 +21,7 @@ from toolstudio.fabricate.pipeline import (
 from toolstudio.fabricate.report import FabricationReport
 from toolstudio.fabricate.rules import BendPlan, BendRules
 from toolstudio.fabricate.trace import TraceConfig
-from toolstudio.fabricate.verdict import Verdict, verdict_of
+from toolstudio.fabricate.verdict import VerdictStamp, stamp_of, verdict_of
 
 __all__ = [
     "OUTPUTS",
@@ -33,11 +33,12 @@ __all__ = [
     "GuideLayout",
     "PrintOptions",
     "TraceConfig",
-    "Verdict",
+    "VerdictStamp",
     "fabricate",
     "image_to_wire",
     "lay_out",
     "plan_from_wire",
+    "stamp_of",
     "verdict_of",
     "wire_for_result",
     "write_outputs",

@@ -30,7 +30,7 @@ from toolstudio.fabricate.report import FabricationReport, measure
 from toolstudio.fabricate.rules import BendPlan, BendRules, deviation, enforce
 from toolstudio.fabricate.template_svg import PAPERS, write_template, write_template_pages
 from toolstudio.fabricate.trace import TraceConfig, binarize, trace
-from toolstudio.fabricate.verdict import Verdict, verdict_of
+from toolstudio.fabricate.verdict import VerdictStamp, stamp_of
 from toolstudio.results import OptimizeResult
 from toolstudio.wire import Wire, WireError
 
@@ -101,6 +101,8 @@ def plan_from_wire(
         wire.check_fits(rig)
     except WireError as exc:
         raise FabricationError(f"the result's wire cannot be fabricated: {exc}") from exc
+    if corners is None:
+        corners = wire.corners
     if corners is not None:
         pts = np.asarray(corners, dtype=float)
     else:
@@ -209,7 +211,7 @@ def write_outputs(
     springback: float = 1.0,
     title: str = "",
     options: PrintOptions | None = None,
-    verdict: Verdict | None = None,
+    verdict: VerdictStamp | None = None,
 ) -> dict[str, Path]:
     """wire.json, bend_table.csv, template pages, guide.stl, guide.3mf, preview.png, README.md.
 
@@ -227,8 +229,9 @@ def write_outputs(
     report.warnings += [w for w in layout.warnings if w not in report.warnings]
     body = {"schema_version": WIRE_SCHEMA_VERSION} | report.to_json()
     body |= {
-        "verdict": None if verdict is None else verdict.value,
-        "verdict_reason": None if verdict is None else verdict.reason,
+        "verdict": None if verdict is None else str(verdict.value),
+        "verdict_text": None if verdict is None else verdict.sentence,
+        "confirmed": None if verdict is None else verdict.confirmed,
         "springback": springback,
         "guide": layout.to_json(),
         "paper": opts.paper,
@@ -267,7 +270,7 @@ def fabricate(
     """
     check_springback(springback)
     report, result, rig = wire_for_result(result_dir)
-    verdict = verdict_of(result_dir)
+    verdict = stamp_of(result)
     title = result_title(Path(result_dir).name, result.mode, result.variant)
     write_outputs(
         report,

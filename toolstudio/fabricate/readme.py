@@ -12,7 +12,7 @@ from pathlib import Path
 from toolstudio.fabricate.bed_layout import GuideLayout
 from toolstudio.fabricate.report import FabricationReport
 from toolstudio.fabricate.template_svg import PAPER_NAMES
-from toolstudio.fabricate.verdict import MARKERS, Verdict
+from toolstudio.fabricate.verdict import MARKERS, VerdictStamp
 
 
 def _guide_line(layout: GuideLayout) -> str:
@@ -31,7 +31,7 @@ def _guide_line(layout: GuideLayout) -> str:
 def write_readme(
     directory: Path,
     report: FabricationReport,
-    verdict: Verdict | None,
+    verdict: VerdictStamp | None,
     layout: GuideLayout,
     pages: list[Path],
     paper: str,

@@ -37,7 +37,7 @@ class FabricationReport:
 
     @property
     def wire(self) -> Wire:
-        return Wire(self.plan.fillet(), "fabricated")
+        return self.plan.wire("fabricated")
 
     @property
     def length_m(self) -> float:

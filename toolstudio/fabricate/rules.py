@@ -18,6 +18,8 @@ Rules (decided here: the paper only names them):
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -29,6 +31,7 @@ from shapely.geometry import LineString
 
 from toolstudio.config import RigConfig
 from toolstudio.fabricate.errors import FabricationError
+from toolstudio.wire import Wire
 
 Points = NDArray[np.float64]
 
@@ -189,8 +192,21 @@ class BendPlan:
         out.append(pts[-1])
         return _dedupe(np.asarray(out))
 
+    def wire(self, family: str = "fabricated") -> Wire:
+        """The bent wire as the simulator executes it, carrying its corners (so fabrication
+        bends this plan again, not a re-reading of its shape)."""
+        return Wire(self.fillet(), family, self.points)
+
+    @property
+    def sha256(self) -> str:
+        """One fingerprint of the bent wire's geometry: corners (to the µm wire.json keeps),
+        bend radius and wire diameter. result.json, wire.json and the template carry it, so a
+        person can see that the wire they bend is the wire that was checked."""
+        return geometry_sha256(self.points, self.rules)
+
     def to_json(self) -> dict:
         return {
+            "sha256": self.sha256,
             "corners": self.points.round(6).tolist(),
             "straights_mm": (self.straights * 1000).round(2).tolist(),
             "bend_list": [b.to_json() for b in self.bends()],
@@ -243,6 +259,17 @@ class BendPlan:
         if not LineString(wire).is_simple:
             out.append(Violation("crossing", len(self.points) - 1, "crosses itself"))
         return out
+
+
+def geometry_sha256(corners: ArrayLike, rules: BendRules) -> str:
+    """`BendPlan.sha256` of a corner list (rounded to the µm, as every file stores it)."""
+    body = {
+        "corners": np.round(np.asarray(corners, dtype=float), 6).tolist(),
+        "centre_radius_mm": round(rules.centre_radius * 1000, 6),
+        "wire_diameter_mm": round(rules.wire_diameter * 1000, 6),
+    }
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 @dataclass(frozen=True)

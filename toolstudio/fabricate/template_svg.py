@@ -276,9 +276,11 @@ def _tiles(length: float, window: float) -> list[float]:
 
 
 def _page(
-    paper: tuple[float, float], heading: str, title: str, banner: str, tiled: bool
+    paper: tuple[float, float], heading: str, title: str, banner: str, tiled: bool, sha256: str
 ) -> etree._Element:
-    """An empty page: header (page number, title, verdict), window frame, scale bar."""
+    """An empty page: header (page number, title, verdict), window frame, scale bar, and in the
+    footer the wire's sha256: the same as in result.json and wire.json, so the page in a
+    person's hand is provably the wire that was checked."""
     page_w, page_h = paper
     root = etree.Element(f"{{{SVG_NS}}}svg", nsmap={None: SVG_NS})
     root.set("width", f"{page_w:.3f}mm")
@@ -297,6 +299,15 @@ def _page(
     _el(root, "text", heading, id="page-number", x=x, y=PAGE_MARGIN + 3, **style)
     right = {"x": page_w - PAGE_MARGIN, "text_anchor": "end", "font_family": "sans-serif"}
     _el(root, "text", title, y=page_h - PAGE_MARGIN - 4, font_size=2.5, **right)
+    _el(
+        root,
+        "text",
+        f"wire sha256 {sha256}",
+        id="wire-sha256",
+        y=page_h - PAGE_MARGIN - 0.8,
+        font_size=1.8,
+        **right,
+    )
     if banner:
         _el(
             root,
@@ -305,7 +316,7 @@ def _page(
             id="verdict",
             x=x,
             y=PAGE_MARGIN + 8.5,
-            fill="#c00",
+            fill="#060" if banner.startswith("success:") else "#c00",
             font_weight="bold",
             font_family="sans-serif",
             font_size=3.2,
@@ -380,7 +391,7 @@ def template_pages(
     pages = []
     for k, (sheet, tx, ty, where, tiled) in enumerate(tiles, start=1):
         heading = f"page {k} of {len(tiles)}" + (f" ({where})" if where else "")
-        root = _page(size, heading, title or DEFAULT_TITLE, banner, tiled)
+        root = _page(size, heading, title or DEFAULT_TITLE, banner, tiled, plan.sha256)
         view = _el(root, "g", clip_path="url(#window)")
         moved = _el(
             view, "g", id="tile", transform=f"translate({PAGE_MARGIN - tx:.3f},{win_y - ty:.3f})"

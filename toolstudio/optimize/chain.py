@@ -1,10 +1,13 @@
 """Manufacturable wires as the toolstudio variant's search space: straight pieces and bends.
 
 A `Chain` is a wire as a bender makes it: a heading at the mount, then straight pieces with a
-signed bend between each two. Every chain this module returns obeys the rig's rules (pieces of at
-least `min_straight`, bends of at most `max_bend_angle`, total length within `max_length`, inside
-the tool frame and ahead of the mount), so a candidate *is* a wire: it is rasterised exactly as a
-camera sees a wire (the model sees in-distribution tools) and executes without any tracing step.
+signed bend between each two. Every chain this module returns is a bend plan that breaks none of
+fabrication's rules (`fabricate.rules.BendPlan.violations`: straights of at least `min_straight`
+between the arcs, bends between `min_bend_angle` and `max_bend_angle`, developed length within
+`max_length`, inside the tool frame, not crossing itself), and its wire is that plan *bent*:
+arcs of the bend radius, not sharp corners. So the wire the check executes is the wire
+`toolstudio fabricate` writes and a person bends, corner for corner (the same `sha256`), and
+fabrication never has to repair an answer.
 The optimiser changes chains by mutation (jitter, add a bend, remove a bend) rather than by image
 gradients, which is what keeps the tool one connected stroke.
 """
@@ -19,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio.config import RigConfig
+from toolstudio.fabricate.rules import BendPlan, BendRules
 from toolstudio.wire import Wire, WireError
 
 MAX_PIECES = 6  # at most 5 bends: more is hard to bend by hand and rarely helps a push
@@ -36,16 +40,22 @@ class Chain:
         return float(sum(self.lengths))
 
     def points(self) -> NDArray[np.float64]:
+        """The corner points, rounded to the µm wire.json keeps: the plan read back from a file
+        is then this very plan, and its bent shape the same floats."""
         pts = [np.zeros(2)]
         h = self.heading
         for i, seg in enumerate(self.lengths):
             if i > 0:
                 h += self.turns[i - 1]
             pts.append(pts[-1] + seg * np.array([-math.sin(h), math.cos(h)]))
-        return np.array(pts)
+        return np.round(np.array(pts, dtype=np.float64), 6).astype(np.float64)
 
-    def wire(self, family: str = "chain") -> Wire:
-        return Wire(self.points(), family)
+    def plan(self, rig: RigConfig) -> BendPlan:
+        return BendPlan(self.points(), BendRules.from_rig(rig))
+
+    def wire(self, rig: RigConfig, family: str = "chain") -> Wire:
+        """The bent wire (arcs at the bends) that executes, rasterises and is fabricated."""
+        return self.plan(rig).wire(family)
 
 
 def chain_from_wire(wire: Wire, rig: RigConfig, tolerance: float = 0.002) -> Chain:
@@ -66,13 +76,25 @@ def chain_from_wire(wire: Wire, rig: RigConfig, tolerance: float = 0.002) -> Cha
 
 
 def repair(chain: Chain, rig: RigConfig) -> Chain:
-    """Merge short pieces, clip bends and total length to the rules (does not check the frame)."""
+    """Drop bends a hand cannot make, merge short pieces, clip bends and total length to the
+    rules; `fits` then judges the frame, crossings and what a repair could not mend."""
     tc = rig.tool
+    rules = BendRules.from_rig(rig)
     lengths, turns = list(chain.lengths), list(chain.turns)
-    # merge pieces shorter than min_straight into a neighbour (dropping the bend between them)
+    turns = [float(np.clip(a, -tc.max_bend_angle, tc.max_bend_angle)) for a in turns]
+    for k in reversed(range(len(turns))):  # a bend under min_bend_angle is not bent at all
+        if abs(turns[k]) < rules.min_bend_angle:
+            lengths[k] += lengths.pop(k + 1)
+            del turns[k]
+    while len(lengths) > MAX_PIECES:  # drop the smallest bend
+        k = int(np.argmin(np.abs(turns)))
+        lengths[k] += lengths[k + 1]
+        del lengths[k + 1]
+        del turns[k]
+    # merge pieces too short for their straight between the arcs into a neighbour
     i = 0
     while len(lengths) > 1 and i < len(lengths):
-        if lengths[i] < tc.min_straight:
+        if lengths[i] < _piece_minimum(turns, i, rules) and len(lengths) > 1:
             j = i - 1 if i > 0 else i  # bend index to drop
             if i > 0:
                 lengths[i - 1] += lengths[i]
@@ -83,29 +105,32 @@ def repair(chain: Chain, rig: RigConfig) -> Chain:
             i = max(i - 1, 0)
         else:
             i += 1
-    while len(lengths) > MAX_PIECES:  # drop the smallest bend
-        k = int(np.argmin(np.abs(turns)))
-        lengths[k] += lengths[k + 1]
-        del lengths[k + 1]
-        del turns[k]
-    lengths = [max(v, tc.min_straight) for v in lengths]
+    lengths = [max(v, _piece_minimum(turns, k, rules)) for k, v in enumerate(lengths)]
     total = sum(lengths)
     lo, hi = MIN_LENGTH, tc.max_length
     if total > hi or total < lo:
         scale = min(max(total, lo), hi) / total
-        lengths = [max(v * scale, tc.min_straight) for v in lengths]
-    turns = [float(np.clip(a, -tc.max_bend_angle, tc.max_bend_angle)) for a in turns]
+        lengths = [max(v * scale, _piece_minimum(turns, k, rules)) for k, v in enumerate(lengths)]
     heading = float(np.angle(np.exp(1j * chain.heading)))
     return Chain(heading, tuple(float(v) for v in lengths), tuple(turns))
 
 
+def _piece_minimum(turns: list[float], k: int, rules: BendRules) -> float:
+    """Corner-to-corner length piece k needs: `min_straight` plus the arcs' tangents at its ends
+    (+1 µm, so rounding the corners to the µm never takes it below)."""
+    r = rules.centre_radius
+    ends = [turns[j] for j in (k - 1, k) if 0 <= j < len(turns)]
+    return rules.min_straight + sum(r * math.tan(abs(a) / 2) for a in ends) + 2e-6
+
+
 def fits(chain: Chain, rig: RigConfig) -> bool:
-    """Inside the tool frame and ahead of the mount (the rules of `Wire.check_fits`)."""
+    """A bend plan that breaks no rule of fabrication's and a wire inside the tool frame."""
     try:
-        chain.wire().check_fits(rig)
-    except WireError:
+        plan = chain.plan(rig)
+        plan.wire().check_fits(rig)
+    except (WireError, ValueError):
         return False
-    return True
+    return not plan.violations()
 
 
 def mutate(chain: Chain, rng: np.random.Generator, rig: RigConfig, tries: int = 20) -> Chain:
@@ -132,7 +157,7 @@ def mutate(chain: Chain, rng: np.random.Generator, rig: RigConfig, tries: int = 
             turns = [t + float(rng.normal(0.0, 0.3 * scale)) for t in turns]
             lengths = [v * float(np.exp(rng.normal(0.0, 0.15 * scale))) for v in lengths]
         child = repair(Chain(heading, tuple(lengths), tuple(turns)), rig)
-        if fits(child, rig) and child.length <= tc.max_length + 1e-9:
+        if child.length <= tc.max_length + 1e-9 and fits(child, rig):
             return child
     return chain
 

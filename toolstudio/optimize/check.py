@@ -25,11 +25,12 @@ def check_rank(
     checks: list[TaskCheck],
     success_chamfer: float = SUCCESS_CHAMFER,
     rate: float = CHECK_SUCCESS_RATE,
-) -> tuple[int, float]:
-    """Checked answers compared: fewer tasks failing their check first, then the smaller summed
-    mean distance (a tool that does every task beats one closer on average that fails one)."""
+) -> tuple[int, int, float]:
+    """Checked answers compared: fewer tasks failing their check first, then more trials that
+    succeed over the perturbations (the robust choice: how often it works, not how close it
+    gets on average), then the smaller summed mean distance."""
     fails = sum(not c.passed(success_chamfer, rate) for c in checks)
-    return fails, sum(c.mean for c in checks)
+    return fails, -sum(c.successes for c in checks), sum(c.mean for c in checks)
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,7 @@ class TaskTrials:
     def checks(self) -> list[TaskCheck]:
         return [TaskCheck(float(c.mean()), tuple(float(x) for x in c)) for c in self.chamfers]
 
-    def rank(self) -> tuple[int, float]:
+    def rank(self) -> tuple[int, int, float]:
         """By the rule's defaults: `LoopConfig.success_chamfer` / `success_rate` decide when the
         closed loop stops and which round's answer it keeps, not a round's own pick."""
         return check_rank(self.checks())
@@ -82,7 +83,7 @@ class CheckRun:
 
     def trials(self, rec: Any, trials: int, first: int = 0) -> TaskTrials:
         """`trials` perturbed trials per task of a record (its wire and u), numbered from `first`."""
-        from toolstudio.execute import Perturbation, execute_task
+        from toolstudio.execute import Perturbation, Stream, execute_task
 
         on_move: Callable[[Any], None] | None = None
         if self.on_execution is not None:
@@ -106,6 +107,7 @@ class CheckRun:
                 rig=self.rig,
                 on_move=on_move,
                 first_trial=first,
+                stream=Stream.CHECK,
             )
             out.append(np.asarray(ex.chamfers, dtype=float))
             self.executed += trials

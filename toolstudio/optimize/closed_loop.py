@@ -168,7 +168,7 @@ def _verified(sol: Solution) -> list[float]:
     return [float("inf")] * len(sol.task_losses) if v is None else [float(c) for c in v]
 
 
-def _rank(sol: Solution, loop: LoopConfig) -> tuple[int, float]:
+def _rank(sol: Solution, loop: LoopConfig) -> tuple[int, int, float]:
     """Answers compared by their check (`optimize/check.py`); one never checked fails every task."""
     checks = task_checks(sol.stats) or [TaskCheck(float("inf"), ()) for _ in sol.task_losses]
     return check_rank(checks, loop.success_chamfer, loop.success_rate)

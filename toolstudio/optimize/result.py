@@ -22,11 +22,14 @@ from toolstudio.optimize.objective import predicted_chamfer
 from toolstudio.optimize.problem import OptimizeConfig, Problem, Solution
 from toolstudio.optimize.reach import Reach, check_task
 from toolstudio.results import (
+    CONFIRM_SUCCESS_RATE,
+    ConfirmationRun,
     OptimizeResult,
     TaskCheck,
     TaskResult,
     task_checks,
     verdict_of,
+    verdict_sentence,
     write_directory,
     write_image,
 )
@@ -99,8 +102,12 @@ def write_result(
     *,
     force: bool = True,
     also: Callable[[Path, OptimizeResult], None] | None = None,
+    confirmation: ConfirmationRun | None = None,
 ) -> OptimizeResult:
     """result.json + tool.png + one predicted-vs-target PNG per task (+ wire.json for wires).
+
+    The verdict is decided by `confirmation` (the made wire on trials that chose nothing) where
+    there is one; without it (a caller past the run service) by the check, else the prediction.
 
     Written whole or not at all (`results.write_directory`; an existing result is replaced only
     with `force`); `also(tmp, result)` adds files (e.g. fabrication) before result.json, the
@@ -115,6 +122,26 @@ def write_result(
         t.predicted_success if c is None else c.passed()
         for t, c in zip(tasks, checks, strict=False)
     ]
+    why = None
+    if confirmation is not None:
+        why = confirmation.problem
+        for t, trials in zip(tasks, confirmation.tasks or (), strict=False):
+            t.confirm(trials)
+        if confirmation.problem is not None:
+            passed = [False] * len(tasks)
+        elif confirmation.tasks is not None:
+            passed = [c.passed() for c in confirmation.tasks]
+    verdict = verdict_of([t.reachable for t in tasks], passed, sol.cancelled)
+    warnings = warnings_for(tasks, sol)
+    if why is not None:
+        warnings.insert(0, why)
+    for t in tasks:
+        confirmed = t.confirmation()
+        if confirmed is not None and not confirmed.passed():
+            warnings.append(
+                f"task '{t.name}': the made wire failed its confirmation ({confirmed.describe()}; "
+                f"a success needs {100 * CONFIRM_SUCCESS_RATE:.0f} % below {SUCCESS_CHAMFER:.0f} px)"
+            )
     wire_name = None if sol.wire is None else "wire.json"
     stats = {k: v for k, v in sol.stats.items() if _jsonable(v)}
     result = OptimizeResult(
@@ -130,7 +157,7 @@ def write_result(
         iters=config.iters,
         loss=float(sol.loss),
         wire=wire_name,
-        warnings=warnings_for(tasks, sol),
+        warnings=warnings,
         extra={
             "config": asdict(config),
             "best_iteration": sol.iteration,
@@ -139,7 +166,10 @@ def write_result(
             "stats": stats,
             "task_images": {t.name: f"task-{_safe(t.name)}.png" for t in tasks},
         },
-        verdict=verdict_of([t.reachable for t in tasks], passed, sol.cancelled),
+        verdict=verdict,
+        verdict_text=verdict_sentence(verdict, tasks, why),
+        wire_sha256=None if confirmation is None else confirmation.wire_sha256,
+        confirmation=None if confirmation is None else confirmation.settings,
     )
 
     def write(d: Path) -> None:

@@ -19,7 +19,7 @@ executed effect is measured in `benchmarks/optimize_executed.py` (figures in doc
   without it, moves collapsed to full sweeps at the joint limits on radial tasks.
 - **A final check** (`check.py`): the `verify` best distinct candidates are executed in the
   simulator (`VERIFY_TRIALS` trials with the usual start / friction perturbations, on seeds an
-  evaluation does not use), the `CONFIRM` closest get `CONFIRM_TRIALS` more, and the confirmed
+  evaluation does not use), the `FINALISTS` closest get `FINALIST_TRIALS` more, and the finalist
   one that passes on most tasks, then ends closest, is the answer. Every trial is counted
   (`stats.executions`) — on a real rig these are real trials, and each one is a data point for
   closing the loop. `verify = 0` trusts the model alone.
@@ -62,8 +62,8 @@ from toolstudio.wire import Wire, rasterize
 
 INIT_DRAWS = 48  # random trajectories screened per wire and task for the contact-aware start
 VERIFY_TRIALS = 2  # perturbed simulator trials per verified candidate and task
-CONFIRM = 2  # best checked candidates that get CONFIRM_TRIALS more trials before one answers
-CONFIRM_TRIALS = 3  # … so the answer is judged on 5 trials, as an evaluation judges a tool
+FINALISTS = 2  # best checked candidates that get FINALIST_TRIALS more trials before one answers
+FINALIST_TRIALS = 3  # … so the answer is judged on 5 trials, as an evaluation judges a tool
 DIVERSE_GAP = 0.1  # [rad] verified candidates differ by at least this in some joint angle
 GIVEN = -1  # archive key of a given trajectory as it came (mode 'trajectory')
 
@@ -116,7 +116,7 @@ def _init_u(
 
 
 def _member(rng, problem: Problem, cfg: OptimizeConfig, chain: Chain, u: NDArray | None) -> Member:
-    wire = chain.wire()
+    wire = chain.wire(problem.rig)
     shape = ToolShape(problem.rig, wire=wire)
     if u is None:
         u = _init_u(rng, problem, shape, cfg.starts, cfg)
@@ -380,12 +380,12 @@ def _final_pick(
     given move of a trajectory re-optimisation did what its check saw with the optimised wire,
     and refining it through the model must not drop it unexecuted for the fabricated wire.
 
-    Every checked candidate gets `VERIFY_TRIALS` trials per task; the `CONFIRM` best of them get
-    `CONFIRM_TRIALS` more, and the answer is the confirmed one that passes on most tasks
+    Every checked candidate gets `VERIFY_TRIALS` trials per task; the `FINALISTS` best of them get
+    `FINALIST_TRIALS` more, and the answer is the finalist that passes on most tasks
     (`results.TaskCheck`), then ends closest. Why: two trials let a candidate that succeeds one
     time in three pass for a solution (measured on the hard tier: checks of 2 trials passed, and
     the answers then succeeded on 1 and 2 of 5 judging trials); judging the finalists on as many
-    trials as an evaluation does costs `CONFIRM` × `CONFIRM_TRIALS` executions per task and
+    trials as an evaluation does costs `FINALISTS` × `FINALIST_TRIALS` executions per task and
     keeps the closed loop from stopping on a lucky draw.
 
     Returns (record, executions, the record's check per task or None, every checked candidate
@@ -403,9 +403,9 @@ def _final_pick(
     # Finalists by their mean over 2 trials: one trial's pass or miss decides little (the rule's
     # 4 of 5 needs the finalists' 5), while the mean says which candidates are near a solution.
     order = sorted(range(len(ranked)), key=lambda i: trials[i].total)
-    for i in order[:CONFIRM]:
-        trials[i] = trials[i].extend(run.trials(ranked[i], CONFIRM_TRIALS, first=VERIFY_TRIALS))
-    best = min(order[:CONFIRM], key=lambda i: trials[i].rank())
+    for i in order[:FINALISTS]:
+        trials[i] = trials[i].extend(run.trials(ranked[i], FINALIST_TRIALS, first=VERIFY_TRIALS))
+    best = min(order[:FINALISTS], key=lambda i: trials[i].rank())
     checked = [
         Checked(rec.member.chain, rec.u.copy(), t.total)
         for rec, t in zip(ranked, trials, strict=True)

@@ -31,6 +31,26 @@ class RigCapabilityError(RuntimeError):
     """The rig cannot do what was asked (e.g. draw past states on a physical rig)."""
 
 
+@dataclass(frozen=True)
+class ObjectVariation:
+    """How one trial's object and table differ from the rig's nominal ones, as factors.
+
+    Only a simulator can apply them (a real table and object are what they are): the robust
+    check and the confirmation trials draw one per trial, so an answer is chosen and judged over
+    the rigs it may meet, not the one rig that trained the model.
+    """
+
+    table_mu: float = 1.0  # × Coulomb friction object ↔ table
+    contact_mu: float = 1.0  # × friction object ↔ arm / wire
+    mass: float = 1.0  # × the object's mass
+    diameter: float = 1.0  # × the object's diameter
+
+    @classmethod
+    def uniform(cls, friction_scale: float) -> ObjectVariation:
+        """Table and contact friction scaled alike (the older trials' one factor)."""
+        return cls(table_mu=friction_scale, contact_mu=friction_scale)
+
+
 class Arm(ABC):
     """A planar arm that moves at constant joint velocity (the paper's trajectory model)."""
 
@@ -122,10 +142,13 @@ class Rig(ABC):
         """(a) Attach a tool (the simulator builds it; on a real rig a person is asked to)."""
 
     @abstractmethod
-    def place_object(self, xy: ArrayLike, friction_scale: float = 1.0) -> list[str]:
+    def place_object(
+        self, xy: ArrayLike, friction_scale: float = 1.0, variation: ObjectVariation | None = None
+    ) -> list[str]:
         """(d) Put the object at xy; returns events (e.g. 'overlap') instead of hiding them.
 
-        `friction_scale` scales table and contact friction where the rig can (the simulator's
+        `friction_scale` scales table and contact friction, and `variation` (which wins where
+        given) the object's frictions, mass and size, where the rig can (the simulator's
         perturbed trials); a physical rig places the object as it is, its trials differ by what
         really varies.
         """

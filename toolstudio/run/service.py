@@ -13,7 +13,8 @@ Order of work, and why:
    an experience file is opened (a foreign one refused) and the model fine-tuned on it;
 4. optimise; a cancel (the studio's button, Ctrl-C in the CLI) returns the best answer so far;
    with an experience file, the run's executions are appended to it, cancelled or not;
-5. fabricate from the answer in memory (not from its files), when asked;
+5. make the answer into the wire a person bends (from memory, not from its files) and confirm
+   it on fresh trials (`run.confirm`): that decides the verdict; fabricate it, when asked;
 6. write the directory whole (`results.write_directory`, result.json last), then tell the
    recorder the warnings, the verdict and how the run ended.
 """
@@ -22,11 +23,10 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio.layout import Layout
@@ -35,6 +35,7 @@ from toolstudio.optimize.optimizer import Problem, Solution, optimize, write_res
 from toolstudio.optimize.reach import Reach, check_task
 from toolstudio.optimize.state import ExecutionCallback, IterationState
 from toolstudio.results import SUCCESS, OptimizeResult, check_writable
+from toolstudio.run.confirm import Fabrication, confirm, fabricate_solution
 from toolstudio.run.experience import RunExperience
 from toolstudio.run.models import load_run_model, model_device, model_name, resolve_device
 from toolstudio.run.settings import RunSettings
@@ -44,20 +45,6 @@ FABRICATION_DIR = "fabrication"
 Warn = Callable[[str], None]
 # Makes the run's recorder from the task images the optimiser uses (rendered once per run).
 RecorderFactory = Callable[[TaskImages], Any]
-
-
-@dataclass
-class Fabrication:
-    """The answer made into a wire a person can bend (or why it could not be)."""
-
-    wire: Wire | None  # what Execute mounts: the fabricated wire, else the optimiser's own
-    report: Any = None  # fabricate.FabricationReport, None when fabrication failed
-    directory: Path | None = None  # <run>/fabrication once written
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def summary(self) -> str:
-        return "" if self.report is None else self.report.summary()
 
 
 @dataclass
@@ -100,31 +87,15 @@ def unreachable(reach: Mapping[str, Reach]) -> dict[str, str]:
     return {name: r.reason for name, r in reach.items() if not r.reachable}
 
 
-def fabricate_solution(sol: Solution, layout: Layout) -> Fabrication:
-    """The answer's wire as fabrication makes it, from memory; a failure is a warning."""
-    from toolstudio.fabricate import FabricationError
-    from toolstudio.fabricate.pipeline import wire_for_tool
-
-    # The tool and wire exactly as the result directory stores them (tool.png is binary,
-    # wire.json rounds to µm), so this gives the wire `toolstudio fabricate DIR` gives.
-    image = (np.asarray(sol.tool) > 0).astype(np.uint8)
-    wire = None if sol.wire is None else Wire.from_json(sol.wire.to_json())
-    try:
-        report = wire_for_tool(image, layout.rig, wire)
-    except FabricationError as exc:
-        return Fabrication(sol.wire, warnings=[f"fabrication failed: {exc}"])
-    return Fabrication(report.wire, report, warnings=[f"fabrication: {w}" for w in report.warnings])
-
-
 def _write_fabrication(fab: Fabrication, sol: Solution, layout: Layout, title: str) -> Callable:
     """The hook that writes fabrication outputs into the run's (temporary) directory."""
     from toolstudio.fabricate.pipeline import write_outputs
-    from toolstudio.fabricate.verdict import verdict_of_record
+    from toolstudio.fabricate.verdict import stamp_of
 
     def write(tmp: Path, result: OptimizeResult) -> None:
         if fab.report is None:
             return
-        verdict = verdict_of_record(asdict(result))  # a failed answer is fabricated as what it is
+        verdict = stamp_of(result)  # a failed answer is fabricated as what it is
         try:
             write_outputs(
                 fab.report,
@@ -226,9 +197,15 @@ def run_layout(
             sol.stats["experience"] = kept.stats
             if sol.model is None and model is not given:  # found with the fine-tuned model
                 sol.model = model
+        # The wire a person bends, made once: it is what the confirmation executes, what
+        # Execute mounts and (when asked) what is fabricated into the directory.
+        made = fabricate_solution(sol, layout)
+        confirmation = confirm(
+            sol, problem, made, reach, settings.confirm, settings.seed, settings.perturbation
+        )
         fab, also = None, None
         if fabricate:
-            fab = fabricate_solution(sol, layout)
+            fab = made
             title_name = Path(out).name if out is not None else layout.name
             from toolstudio.fabricate.pipeline import result_title
 
@@ -236,7 +213,17 @@ def run_layout(
             also = _write_fabrication(fab, sol, layout, title)
         if files:
             also = _with_files(also, files)
-        result = write_result(out, problem, layout, config, sol, name, force=force, also=also)
+        result = write_result(
+            out,
+            problem,
+            layout,
+            config,
+            sol,
+            name,
+            force=force,
+            also=also,
+            confirmation=confirmation,
+        )
     except KeyboardInterrupt:
         if rec is not None:
             rec.cancelled("interrupted before the answer was written")
@@ -273,7 +260,7 @@ def _finish_recording(rec: Any, outcome: RunOutcome) -> None:
     for w in outcome.warnings:
         rec.warning(w)
     level = "INFO" if outcome.succeeded else "WARN"
-    rec.event(f"verdict: {outcome.verdict}", level)
+    rec.event(f"verdict: {outcome.result.sentence}", level)
     if outcome.cancelled:
         rec.cancelled()
     else:  # a closed loop that succeeds early ends short of its last round's iterations

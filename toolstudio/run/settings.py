@@ -19,12 +19,16 @@ Why these defaults:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from toolstudio import paper
-from toolstudio.optimize.optimizer import OptimizeConfig
+from toolstudio.execute import Perturbation
+from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError
+from toolstudio.results import CONFIRM_TRIALS
+
+CONFIRM_MIN, CONFIRM_MAX = 10, 1000  # confirmation trials per task a run may ask for
 
 
 @dataclass(frozen=True)
@@ -41,9 +45,21 @@ class RunSettings:
     # An experience file: start from the model fine-tuned on its earlier executions, append
     # this run's (`toolstudio.run.experience`); None: nothing is kept, as before.
     experience: str | Path | None = None
+    # Confirmation trials per task of the made wire, on fresh perturbations: they decide the
+    # verdict and its stated success rate (`run.confirm`); at least 10, or a rate means little.
+    confirm: int = CONFIRM_TRIALS
+    # The trial model the check, the confirmation and Execute draw from (`execute.Perturbation`).
+    perturbation: Perturbation = field(default_factory=Perturbation)
 
     def __post_init__(self) -> None:
         self.optimize_config("cpu")  # refuses a bad mode, variant, batch, ... now
+        if isinstance(self.confirm, bool) or not isinstance(self.confirm, int):
+            raise OptimizeError(f"confirm must be a whole number of trials, not {self.confirm!r}")
+        if not CONFIRM_MIN <= self.confirm <= CONFIRM_MAX:
+            raise OptimizeError(
+                f"confirm {self.confirm} is out of range: give {CONFIRM_MIN}..{CONFIRM_MAX} "
+                "confirmation trials per task (fewer cannot tell 60 % from 95 %)"
+            )
 
     def optimize_config(self, device: str) -> OptimizeConfig:
         """The optimiser's configuration for these settings on `device` (resolved)."""

@@ -160,7 +160,7 @@ def optimize_summary(run: RunSummary, counter: str) -> list[tuple[str, str]]:
     """The log lines of a finished run: its verdict and loss first, then what the loop did."""
     lines = [
         (
-            f"optimization {run.verdict}: L = {run.loss:.5f} · {counter} ({run.seconds:.1f} s); "
+            f"optimization {run.sentence} · L = {run.loss:.5f} · {counter} ({run.seconds:.1f} s); "
             f"files in {run.directory}",
             "info" if run.verdict == "success" else "warning",
         )

@@ -18,6 +18,7 @@ import numpy as np
 import viser
 import viser.uplot
 
+from toolstudio.results import Confirmation, Verdict
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.scene import PLAN_RGB, TIP_RGB, rgb_image
 from toolstudio.studio.state import FIXED_TOOLS, MAX_ROUNDS, MODES, VARIANTS
@@ -27,18 +28,10 @@ _NEW = "(current, unsaved)"
 
 # The headline's colour per state: a verdict a user must not miss before Execute.
 HEADLINE_RGB = {
-    "success": "#2f9e44",
-    "failed check": "#e03131",
-    "out of reach": "#f08c00",
-    "cancelled": "#868e96",
-    "not checked": "#f08c00",
-}
-VERDICT_NOTES = {
-    "success": "the simulator executed the answer and it does the task",
-    "failed check": "the simulator executed the best answer and it misses the target",
-    "out of reach": "no tool can bring the object to the target from this START",
-    "cancelled": "stopped early: the best answer so far is kept",
-    "not checked": "paper variant: only Tool-Net's prediction speaks for this answer",
+    Verdict.SUCCESS: "#2f9e44",
+    Verdict.FAILED_CHECK: "#e03131",
+    Verdict.OUT_OF_REACH: "#f08c00",
+    Verdict.CANCELLED: "#868e96",
 }
 PLAN_LEGEND = (
     "<small>Plan on the table: "
@@ -50,10 +43,10 @@ PLAN_LEGEND = (
 
 def headline_html(state: str, note: str) -> str:
     """The status line at the top of the panel: the run's verdict (or state) in colour."""
-    colour = HEADLINE_RGB.get(state, "#4dabf7")
+    colour = HEADLINE_RGB.get(state, "#4dabf7")  # type: ignore[call-overload]
     return (
         f"<div style='padding:6px 10px;border-radius:6px;background:{colour};color:white'>"
-        f"<b style='font-size:1.15em'>{html.escape(state.upper())}</b><br>"
+        f"<b style='font-size:1.15em'>{html.escape(state.replace('_', ' ').upper())}</b><br>"
         f"<small>{html.escape(note)}</small></div>"
     )
 
@@ -322,7 +315,7 @@ class ControlPanel:
                 f"**{run.verdict}** · {p.counter} · L of the answer {run.loss:.5f} · "
                 f"{run.seconds:.1f} s · `{run.directory.name}`"
             )
-            self.headline.content = headline_html(run.verdict, VERDICT_NOTES[run.verdict])
+            self.headline.content = headline_html(run.verdict, run.sentence.split(": ", 1)[-1])
         else:
             self.progress_md.content = "no run yet"
             self.headline.content = headline_html(
@@ -331,8 +324,8 @@ class ControlPanel:
         self.answer_md.content = (
             ""
             if run is None or good or status != "idle"
-            else f"⚠️ **{run.verdict}**: Execute shows how this answer does, the export is marked "
-            f"`{run.verdict.replace(' ', '-').upper()}`"
+            else f"⚠️ **{run.sentence}**: Execute shows how this answer does, the export is "
+            f"marked `{run.verdict.replace('_', '-').upper()}`"
         )
         self.status.content = (
             f"**toolstudio** · {c.backend} rig · layout *{c.layout.name}* · {status}"
@@ -353,14 +346,16 @@ class ControlPanel:
         lines = [
             f"Executed `{ex.run.name if ex.run else 'run'}`:",
             "",
-            "| task | final d_chamfer | doing nothing | trials mean ± sd |",
-            "|---|---|---|---|",
+            "| task | success on fresh trials | trials mean ± sd | nominal move | doing nothing |",
+            "|---|---|---|---|---|",
         ]
         for name, s in ex.summary().items():
             tr = s["trials"]
+            rate = Confirmation(tuple(tr["trials"])).describe("fresh trials") if tr else "–"
             trials = f"{tr['mean']:.0f} ± {tr['sd']:.0f} px" if tr else "–"
             lines.append(
-                f"| {name} | **{s['final_chamfer']:.0f} px** | {s['start_chamfer']:.0f} px | {trials} |"
+                f"| {name} | **{rate}** | {trials} | {s['final_chamfer']:.0f} px "
+                f"| {s['start_chamfer']:.0f} px |"
             )
         self.execution_md.content = "\n".join(lines)
 

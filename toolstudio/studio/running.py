@@ -219,7 +219,7 @@ class RunActions:
 
     def export_name(self) -> str:
         run = self._require_run("export a bend template")
-        tag = "" if run.verdict == "success" else f"-{run.verdict.replace(' ', '-').upper()}"
+        tag = "" if run.verdict == "success" else f"-{run.verdict.replace('_', '-').upper()}"
         return f"toolstudio-{run.directory.name}{tag}.zip"
 
     def export_to(self, path: str | Path) -> Path:
@@ -254,7 +254,7 @@ class RunActions:
             job = self._rig.submit(lambda: self._execute_job(run))
             self._job = job
         if run.verdict != "success":
-            self._say(f"executing an answer whose verdict is '{run.verdict}'", "warning")
+            self._say(f"executing an answer whose verdict is '{run.sentence}'", "warning")
         self._notify("run")
         return job
 

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from toolstudio import paper
 from toolstudio.optimize.optimizer import DEFAULT_BATCH
-from toolstudio.results import OptimizeResult, task_checks
+from toolstudio.results import CONFIRM_TRIALS, OptimizeResult, Verdict
 from toolstudio.wire import Wire
 
 MODES = ("tool", "trajectory", "both")
@@ -26,9 +26,6 @@ FIXED_TOOLS = ("current", "file", "random")  # which tool trajectory mode keeps 
 MAX_BATCH = 4096  # beyond this one iteration takes minutes on a CPU: almost surely a typo
 MAX_ITERATIONS = 10_000
 MAX_ROUNDS = 10
-
-# A run's verdict, the headline of the studio's status: what a user must know before Execute.
-VERDICTS = ("success", "failed check", "out of reach", "cancelled", "not checked")
 
 
 class StudioError(ValueError):
@@ -54,7 +51,9 @@ class Settings:
     seed: int = 0
     fixed_tool: str = "current"
     tool_file: str = ""
-    trials: int = paper.C_trials  # executions per task behind the reported mean d_chamfer
+    # Execute's fresh trials per task: as many as a run's confirmation, so its rate and interval
+    # read like the verdict's
+    trials: int = CONFIRM_TRIALS
     rounds: int = 3  # toolstudio: closed-loop rounds (optimise, check, fine-tune); 1 = off
     experience: str = ""  # toolstudio: experience file to learn from and append to ("": none)
 
@@ -159,18 +158,15 @@ class RunSummary:
         return float(self.result.loss)
 
     @property
-    def verdict(self) -> str:
-        """One of `VERDICTS`: cancelled, out of reach (geometry), failed check (the simulator
-        executed the answer and it missed), success, or not checked (the paper variant has no
-        simulator check: only the model's prediction speaks for the answer)."""
-        if self.cancelled:
-            return "cancelled"
-        if any(not t.reachable for t in self.result.tasks):
-            return "out of reach"
-        checked = task_checks(self.result.extra.get("stats"))
-        if checked:
-            return "success" if all(c.passed() for c in checked) else "failed check"
-        return "not checked"
+    def verdict(self) -> Verdict:
+        """result.json's verdict (`results.Verdict`): the studio's headline says the same word
+        as the CLI, script and fabrication, never one of its own."""
+        return Verdict(self.result.verdict)
+
+    @property
+    def sentence(self) -> str:
+        """The verdict in words, with the made wire's confirmation rate and interval."""
+        return self.result.sentence
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,7 @@ from toolstudio.collision import clearance
 from toolstudio.config import RigConfig
 from toolstudio.geometry import apply_homography
 from toolstudio.imaging import ColorThresholds, chamfer
-from toolstudio.rig.base import Arm, Camera, FrameCallback, Rig
+from toolstudio.rig.base import Arm, Camera, FrameCallback, ObjectVariation, Rig
 from toolstudio.rig.real.config import RealRigConfig, RealRigError
 from toolstudio.rig.real.operator import ConsoleOperator, Operator, Request
 from toolstudio.wire import Wire, rasterize
@@ -201,7 +201,9 @@ class RealRig(Rig):
                 "the sheet (or check the calibration's object colour with `toolstudio calibrate`)"
             )
 
-    def place_object(self, xy: ArrayLike, friction_scale: float = 1.0) -> list[str]:
+    def place_object(
+        self, xy: ArrayLike, friction_scale: float = 1.0, variation: ObjectVariation | None = None
+    ) -> list[str]:
         xy = np.asarray(xy, dtype=float)  # friction is what it is on a real table
         theta = self.arm.angles()
         if clearance(self.config, self.wire, theta, xy) < 0:

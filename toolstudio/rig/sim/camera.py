@@ -51,7 +51,10 @@ class SimCamera(Camera):
         self._blank = _blank_frame(cam.height, cam.width)  # read-only, shared: frames copy it
         self._link_px = max(1, round(2 * rig.arm.link_radius * self._px_per_m))
         self._wire_px = max(1, round(rig.tool.wire_diameter * self._px_per_m))
-        self._radius_px16 = round(rig.object.radius * self._px_per_m * 16)
+
+    def _object_px16(self) -> int:
+        """The object's radius in 1/16 px, as placed (a varied trial's object is drawn its size)."""
+        return round(self.world.object_radius * self._px_per_m * 16)
 
     def reseed(self, seed: int | None) -> None:
         """Restart the noise stream (a fresh episode depends on its own seed only)."""
@@ -90,7 +93,7 @@ class SimCamera(Camera):
         if wire is not None:
             cv2.polylines(frame, [wire], False, WIRE_RGB, self._wire_px, cv2.LINE_AA, 4)
         if centre is not None:
-            cv2.circle(frame, centre, self._radius_px16, OBJECT_RGB, -1, cv2.LINE_AA, 4)
+            cv2.circle(frame, centre, self._object_px16(), OBJECT_RGB, -1, cv2.LINE_AA, 4)
 
     def read(self, window: Window | None = None) -> NDArray[np.uint8]:
         """The frame; with `window` (row0, col0, row1, col1) only that patch of it, same pixels.
@@ -154,7 +157,7 @@ class SimCamera(Camera):
             if wire_runs is not None and wire_runs[j]:
                 cv2.polylines(patch, wire_runs[j], False, WIRE_RGB, self._wire_px, cv2.LINE_AA, 4)
             cx, cy = centres[j]
-            cv2.circle(patch, (cx, cy), self._radius_px16, OBJECT_RGB, -1, cv2.LINE_AA, 4)
+            cv2.circle(patch, (cx, cy), self._object_px16(), OBJECT_RGB, -1, cv2.LINE_AA, 4)
             out.append(patch)
         return out
 

@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.config import RigConfig
 from toolstudio.geometry import ImageFrame, task_frame
 from toolstudio.imaging import Image, Window, crop_footprint, crop_transform, segment
-from toolstudio.rig.base import Arm, FrameCallback, Rig, check_limits
+from toolstudio.rig.base import Arm, FrameCallback, ObjectVariation, Rig, check_limits
 from toolstudio.rig.sim.camera import SimCamera
 from toolstudio.rig.sim.world import SimWorld
 from toolstudio.wire import Wire
@@ -38,7 +38,7 @@ class SimRig(Rig):
         self.world = SimWorld(config)
         self.arm: SimArm = SimArm(self.world)
         self.camera: SimCamera = SimCamera(self.world, seed)
-        self._cache_key: tuple[float, float] | None = None
+        self._cache_key: tuple[float, float, float] | None = None
         self._cache_image: Image | None = None
         self._patch_key: tuple | None = None  # what the camera patch of a window depends on
 
@@ -57,8 +57,11 @@ class SimRig(Rig):
     def attach_tool(self, wire: Wire | None) -> None:
         self.world.attach_wire(wire)
 
-    def place_object(self, xy: ArrayLike, friction_scale: float = 1.0) -> list[str]:
-        return self.world.place_object(np.asarray(xy, dtype=float), friction_scale)
+    def place_object(
+        self, xy: ArrayLike, friction_scale: float = 1.0, variation: ObjectVariation | None = None
+    ) -> list[str]:
+        variation = variation or ObjectVariation.uniform(friction_scale)
+        return self.world.place_object(np.asarray(xy, dtype=float), variation)
 
     def remove_object(self) -> None:
         self.world.remove_object()
@@ -103,7 +106,8 @@ class SimRig(Rig):
         if self.config.camera.noise_sigma > 0:
             return super().task_image()
         pos = self.world.object_position()
-        key = None if pos is None else (float(pos[0]), float(pos[1]))
+        radius = self.world.object_radius
+        key = None if pos is None else (float(pos[0]), float(pos[1]), radius)
         if self._cache_key != key or self._cache_image is None:
             self._cache_image = self.render_task_image()
             self._cache_key = key
@@ -129,7 +133,8 @@ class SimRig(Rig):
         positions = np.asarray(positions, dtype=float).reshape(-1, 2)
         region, cam = task_frame(self.config), self.camera
         size = region.size
-        pad = self.config.object.radius / min(region.pixel_size) + 2
+        radius = max(self.config.object.radius, self.world.object_radius)  # a varied object too
+        pad = radius / min(region.pixel_size) + 2
         windows: list[Window | None] = []
         plans: list[tuple[Window, NDArray[np.float64]] | None] = []
         for col, row in region.to_pixel(positions).tolist():

@@ -13,6 +13,7 @@ bit-identical, without their Python wrappers, which cost more than the physics i
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from typing import Any
@@ -24,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.collision import clearance
 from toolstudio.config import RigConfig
 from toolstudio.geometry import joint_positions
-from toolstudio.rig.base import FrameCallback
+from toolstudio.rig.base import FrameCallback, ObjectVariation
 from toolstudio.wire import Wire
 
 try:  # pymunk's cffi bindings of chipmunk (what its property setters and Space.step call)
@@ -60,6 +61,7 @@ class SimWorld:
         self.wire: Wire | None = None
         self._wire_shapes: list[pymunk.Segment] = []
         self.object: pymunk.Body | None = None
+        self.object_radius = rig.object.radius  # of the object as placed (a trial may vary it)
         self._object_parts: list[Any] = []
         self.events: list[str] = []
         self._touching = {_LINK1: 0, _LINK2: 0}
@@ -210,25 +212,32 @@ class SimWorld:
         self._object_parts, self.object = [], None
         self._touching = {_LINK1: 0, _LINK2: 0}
 
-    def place_object(self, xy: ArrayLike, mu_scale: float = 1.0) -> list[str]:
-        """Rebuild the object at xy; reports 'overlap' when the arm or wire is already there."""
+    def place_object(self, xy: ArrayLike, variation: ObjectVariation | None = None) -> list[str]:
+        """Rebuild the object at xy (its frictions, mass and size varied by `variation`); reports
+        'overlap' when the arm or wire is already there."""
         self.remove_object()
-        oc = self.rig.object
+        v = variation or ObjectVariation()
+        nominal = self.rig.object
+        mass, radius = nominal.mass * v.mass, nominal.radius * v.diameter
         events = []
-        if clearance(self.rig, self.wire, self.theta, xy) < 0:
+        rig = self.rig
+        if v.diameter != 1.0:  # the overlap test sees the object as it is
+            rig = dataclasses.replace(rig, object=dataclasses.replace(nominal, diameter=2 * radius))
+        if clearance(rig, self.wire, self.theta, xy) < 0:
             events.append("overlap")
-        moment = pymunk.moment_for_circle(oc.mass, 0, oc.radius)
-        body = pymunk.Body(oc.mass, moment)
+        moment = pymunk.moment_for_circle(mass, 0, radius)
+        body = pymunk.Body(mass, moment)
         x, y = np.asarray(xy, dtype=float)
         body.position = (float(x), float(y))
-        shape = pymunk.Circle(body, oc.radius)
-        shape.friction, shape.elasticity = oc.contact_mu * mu_scale, 0.0
+        shape = pymunk.Circle(body, radius)
+        shape.friction, shape.elasticity = nominal.contact_mu * v.contact_mu, 0.0
         shape.collision_type = _OBJECT
-        normal = oc.table_mu * mu_scale * oc.mass * oc.gravity
+        normal = nominal.table_mu * v.table_mu * mass * nominal.gravity
         pivot = pymunk.PivotJoint(self.space.static_body, body, (0, 0), (0, 0))
         pivot.max_bias, pivot.max_force = 0.0, normal
         gear = pymunk.GearJoint(self.space.static_body, body, 0.0, 1.0)
-        gear.max_bias, gear.max_force = 0.0, 2.0 / 3.0 * normal * oc.radius
+        gear.max_bias, gear.max_force = 0.0, 2.0 / 3.0 * normal * radius
+        self.object_radius = radius
         self._object_parts = [body, shape, pivot, gear]
         self.space.add(*self._object_parts)
         self.object = body

@@ -1,0 +1,131 @@
+"""The made wire and its confirmation: what decides a run's verdict.
+
+A person bends the wire that `fabricate` writes, not the optimiser's candidate, and acts on the
+verdict before bending it. So the answer is first made into that wire (from memory, as
+`toolstudio fabricate DIR` would from the files), and the wire is then executed on
+`RunSettings.confirm` fresh trials per task, drawn from the confirmation's own random stream
+(`execute.Stream.CONFIRM`) with the robust perturbation model: trials that played no part in
+choosing the answer. The verdict is success when every task's share of successes reaches
+`results.CONFIRM_SUCCESS_RATE`, and it states each rate with its 90 % Wilson interval.
+
+A wire the optimiser designed is fabricable by construction (`optimize.chain`): if fabrication
+had to change it, the wire that was checked is not the wire that is made. That is a bug, said
+loudly, and the verdict is failed_check whatever the trials say.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from toolstudio.execute import Perturbation, Stream, execute_task
+from toolstudio.layout import Layout
+from toolstudio.optimize.optimizer import Problem, Solution
+from toolstudio.optimize.reach import Reach
+from toolstudio.results import CONFIRM_SUCCESS_RATE, INTERVAL_Z, Confirmation, ConfirmationRun
+from toolstudio.rig.sim import SimRig
+from toolstudio.wire import Wire
+
+DESIGNED = "chain"  # the family of the wires the toolstudio variant designs
+
+
+@dataclass
+class Fabrication:
+    """The answer made into a wire a person can bend (or why it could not be)."""
+
+    wire: Wire | None  # what Execute mounts: the fabricated wire, else the optimiser's own
+    report: Any = None  # fabricate.FabricationReport, None when fabrication failed
+    directory: Any = None  # <run>/fabrication once written (a Path)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def summary(self) -> str:
+        return "" if self.report is None else self.report.summary()
+
+    @property
+    def sha256(self) -> str | None:
+        return None if self.report is None else self.report.plan.sha256
+
+
+def fabricate_solution(sol: Solution, layout: Layout) -> Fabrication:
+    """The answer's wire as fabrication makes it, from memory; a failure is a warning."""
+    from toolstudio.fabricate import FabricationError
+    from toolstudio.fabricate.pipeline import wire_for_tool
+
+    # The tool and wire exactly as the result directory stores them (tool.png is binary,
+    # wire.json rounds to µm), so this gives the wire `toolstudio fabricate DIR` gives.
+    image = (np.asarray(sol.tool) > 0).astype(np.uint8)
+    wire = None if sol.wire is None else Wire.from_json(sol.wire.to_json())
+    try:
+        report = wire_for_tool(image, layout.rig, wire)
+    except FabricationError as exc:
+        return Fabrication(sol.wire, warnings=[f"fabrication failed: {exc}"])
+    return Fabrication(report.wire, report, warnings=[f"fabrication: {w}" for w in report.warnings])
+
+
+def made_problem(sol: Solution, fab: Fabrication) -> str | None:
+    """Why the made wire cannot carry the verdict: it could not be made, or (for a wire the
+    optimiser designed) it is not the wire that was checked."""
+    if fab.report is None:
+        reason = "; ".join(fab.warnings) or "fabrication failed"
+        return f"the answer cannot be made into a wire ({reason}); nothing was confirmed"
+    if sol.wire is None or sol.wire.family != DESIGNED:
+        return None
+    checked = Wire.from_json(sol.wire.to_json())
+    repaired = fab.report.adjustments
+    same = checked.corners is not None and np.array_equal(checked.corners, fab.report.plan.points)
+    if repaired or not same:
+        what = "; ".join(repaired[:3]) or "its corners differ"
+        return (
+            f"OPTIMIZER BUG: fabrication had to change the checked wire ({what}), so the wire "
+            "a person bends is not the wire that was checked; please report it with this "
+            "result directory"
+        )
+    return None
+
+
+def confirm(
+    sol: Solution,
+    problem: Problem,
+    fab: Fabrication,
+    reach: Mapping[str, Reach],
+    trials: int,
+    seed: int,
+    perturbation: Perturbation | None = None,
+) -> ConfirmationRun:
+    """The made wire on `trials` fresh trials per task (none for a cancelled answer or a task
+    out of reach: their verdict is already known, and each trial is a push on a real rig)."""
+    perturbation = perturbation or Perturbation()
+    settings = {
+        "trials": trials,
+        "seed": seed,
+        "stream": Stream.CONFIRM.name.lower(),
+        "perturbation": perturbation.to_json(),
+        "success_rate_needed": CONFIRM_SUCCESS_RATE,
+        "interval": f"Wilson, z = {INTERVAL_Z}",
+    }
+    problem_text = made_problem(sol, fab)
+    skip = sol.cancelled or not all(r.reachable for r in reach.values())
+    if skip or problem_text is not None or fab.wire is None:
+        return ConfirmationRun(None, fab.sha256, settings, problem_text)
+    rig = SimRig(problem.rig)
+    out = []
+    for k, task in enumerate(problem.tasks):
+        th_s, th_e = sol.theta(k)
+        ex = execute_task(
+            problem.rig,
+            fab.wire,
+            th_s,
+            th_e,
+            task,
+            trials=trials,
+            seed=seed,
+            perturbation=perturbation,
+            rig=rig,
+            stream=Stream.CONFIRM,
+        )
+        out.append(Confirmation(tuple(float(c) for c in ex.chamfers)))
+    return ConfirmationRun(tuple(out), fab.sha256, settings)
