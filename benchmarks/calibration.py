@@ -9,8 +9,11 @@ every task of the hard suites, with each optimiser seed, it runs the default opt
 the run service (`run_layout`: the check, the closed loop, the made wire and its confirmation
 trials), then executes the made wire on `--fresh` trials per task from Execute's own random
 stream (`execute.Stream.EXECUTE`, seed 10,000 + the optimiser seed): trials that neither chose
-the answer nor decided its verdict, drawn from the same robust perturbation model. JSON on
-stdout (and in --out), one row per answer and a summary against the targets:
+the answer nor decided its verdict, drawn from the same robust perturbation model, and as many
+in the nominal world (`Perturbation.nominal()`: the simulator that trained the model). With
+`--choose nominal` the check and the confirmation use the nominal world instead: the two runs
+side by side say what robust choice costs (executions, nominal success) and what it buys. JSON
+on stdout (and in --out), one row per answer and a summary against the targets:
 
 - among answers called success, ≥ 90 % succeed on ≥ 60 % of the fresh trials (every task);
 - mean |stated rate − fresh rate| ≤ 0.10 over every confirmed task;
@@ -54,12 +57,12 @@ def jobs(layouts: list[str], suites: list[str], seeds: list[int]) -> list[tuple[
     return out
 
 
-def run_one(job: tuple[str, dict, int], fresh: int) -> dict:
+def run_one(job: tuple[str, dict, int], fresh: int, choose: str) -> dict:
     import torch
 
     from toolstudio.config import DEFAULT_RIG
     from toolstudio.evaluate.task_suite import load_suite
-    from toolstudio.execute import Stream, execute_task
+    from toolstudio.execute import Perturbation, Stream, execute_task
     from toolstudio.layout import Layout
     from toolstudio.results import Confirmation
     from toolstudio.run import RunSettings, run_layout
@@ -72,23 +75,25 @@ def run_one(job: tuple[str, dict, int], fresh: int) -> dict:
     else:
         layout = load_suite(Path(spec["suite"]))[0][spec["index"]].layout(DEFAULT_RIG)
     t0 = time.perf_counter()
-    outcome = run_layout(layout, RunSettings(seed=seed, device="cpu"))
+    worlds = {"robust": Perturbation(), "nominal": Perturbation.nominal()}
+    settings = RunSettings(seed=seed, device="cpu", perturbation=worlds[choose])
+    outcome = run_layout(layout, settings)
     wall = time.perf_counter() - t0
     made = fabricate_solution(outcome.solution, layout)
     tasks = []
     for task, tr in zip(layout.tasks, outcome.result.tasks, strict=True):
         row: dict = {"task": task.name, "stated": tr.success_rate}
-        if made.wire is not None:
+        for world, perturbation in worlds.items():  # "fresh": the robust world's trials
+            if made.wire is None:
+                continue
             ex = execute_task(
                 layout.rig, made.wire, tr.theta_start, tr.theta_end, task, trials=fresh,
-                seed=FRESH_SEED + seed, rig=None, stream=Stream.EXECUTE,
+                seed=FRESH_SEED + seed, perturbation=perturbation, stream=Stream.EXECUTE,
             )  # fmt: skip
             c = Confirmation(tuple(float(v) for v in ex.chamfers))
-            row |= {
-                "fresh": c.rate,
-                "fresh_successes": c.successes,
-                "fresh_text": c.describe("fresh trials"),
-            }
+            key = "fresh" if world == "robust" else "fresh_nominal"
+            row |= {key: c.rate, f"{key}_successes": c.successes}
+            row[f"{key}_text"] = c.describe("fresh trials")
         tasks.append(row)
     return {
         "layout": name,
@@ -96,7 +101,12 @@ def run_one(job: tuple[str, dict, int], fresh: int) -> dict:
         "verdict": str(outcome.result.verdict),
         "verdict_text": outcome.result.sentence,
         "executions": int(outcome.solution.stats.get("executions", 0)),
+        # the wire a person bends against the one that was checked: fabrication changed it?
+        "fabrication_source": None if made.report is None else made.report.source,
+        "repaired": bool(made.report is not None and made.report.adjustments),
+        "same_sha256": made.sha256 == outcome.result.wire_sha256,
         "optimize_wall_s": round(wall, 1),
+        "chosen_in": choose,
         "tasks": tasks,
     }
 
@@ -126,6 +136,13 @@ def summarise(rows: list[dict], fresh: int) -> dict:
     mean_gap = float(np.mean(gaps)) if gaps else None
     return {
         "answers": len(rows),
+        "repaired_answers": sum(r["repaired"] for r in rows),
+        # success (every task ≥ 60 % of its fresh trials) in the robust and the nominal world
+        "succeed_robust_world": sum(all(t.get("fresh", 0) >= 0.6 for t in r["tasks"]) for r in rows),
+        "succeed_nominal_world": sum(
+            all(t.get("fresh_nominal", 0) >= 0.6 for t in r["tasks"]) for r in rows
+        ),
+        "executions_mean": float(np.mean([r["executions"] for r in rows])) if rows else None,
         "called_success": len(called),
         "success_that_hold": len(holds),
         "share_holding": share,
@@ -156,6 +173,12 @@ def main(argv: list[str] | None = None) -> int:
         "--limit", type=int, default=0, help="only the first N optimisations (a smoke run)"
     )
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument(
+        "--choose",
+        choices=("robust", "nominal"),
+        default="robust",
+        help="the trial model the check and confirmation use (nominal: what robustness costs)",
+    )
     args = p.parse_args(argv)  # fmt: skip
     seeds = [int(s) for s in args.seeds.split(",")]
     todo = jobs(args.layouts, args.suites, seeds)
@@ -164,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     rows: list[dict] = []
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(run_one, job, args.fresh) for job in todo]
+        futures = [pool.submit(run_one, job, args.fresh, args.choose) for job in todo]
         for f in futures:
             rows.append(f.result())
             r = rows[-1]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import threading
 import zipfile
 from dataclasses import replace
@@ -132,8 +133,11 @@ def test_script_writes_every_output_of_the_studio(scripted) -> None:
     executed = steps[3]["tasks"]["a"]
     assert len(executed["trials"]["trials"]) == 2 and np.isfinite(executed["final_chamfer"])
     execution = json.loads((run_dir / "execution.json").read_text())
-    assert execution["schema_version"] == 1
-    assert execution["tasks"]["a"]["final_chamfer"] == pytest.approx(executed["final_chamfer"])
+    assert execution["schema_version"] == 2  # the one record `toolstudio execute` writes too
+    (task,) = execution["tasks"]
+    assert task["name"] == "a" and len(task["final_chamfer"]["trials"]) == 2
+    assert task["nominal"]["final_chamfer"] == pytest.approx(executed["final_chamfer"])
+    assert re.fullmatch(r"\d of 2 fresh trials \(\d+ %, \d+–\d+ %\)", task["success_text"])
     names = set(zipfile.ZipFile(out / "guide.zip").namelist())
     assert FABRICATION | {"result.json"} <= names
     assert (out / "before.png").is_file() and (out / "before-task.png").is_file()

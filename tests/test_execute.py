@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -76,11 +77,19 @@ def test_a_start_pose_on_top_of_the_object_is_infeasible(tmp_path: Path) -> None
     assert task["final_chamfer"]["mean"] > SUCCESS_CHAMFER and task["success_rate"] == 0.0
 
 
-def test_execute_command_writes_execute_json_and_a_table(tmp_path: Path, capsys) -> None:
+def test_execute_command_writes_the_execution_record_and_a_table(tmp_path: Path, capsys) -> None:
     result = push_result(tmp_path / "res", math.radians(30.0))
-    out = tmp_path / "execute.json"
-    assert main(["execute", str(result), "--trials", "2", "--seed", "3", "--out", str(out)]) == 0
+    out = tmp_path / "execution.json"
+    args = ["execute", str(result), "--trials", "2", "--seed", "3", "--allow-failure"]
+    assert main([*args, "--out", str(out)]) == 0
     data = json.loads(out.read_text())
+    assert data["schema_version"] == 2 and data["stream"] == "execute"
+    task = data["tasks"][0]
+    assert re.fullmatch(r"\d of 2 fresh trials \(\d+ %, \d+–\d+ %\)", task["success_text"])
+    # the last line is the verdict in the optimiser's words, and a miss exits 3
+    code = 0 if data["verdict"] == "success" else 3
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"verdict: {data['verdict_text']}"
+    assert main([*args[:-1], "--out", str(out)]) == code
     assert data["trials"] == 2 and data["seed"] == 3 and data["runs"] == 2
     fc = data["tasks"][0]["final_chamfer"]
     assert {"mean", "var", "trials"} <= set(fc) and len(fc["trials"]) == 2
@@ -89,7 +98,7 @@ def test_execute_command_writes_execute_json_and_a_table(tmp_path: Path, capsys)
     printed = capsys.readouterr().out
     assert "task" in printed and "infeasible" in printed and str(out) in printed
     # Same seed, same trials: executions are reproducible.
-    assert main(["execute", str(result), "--trials", "2", "--seed", "3", "--out", str(out)]) == 0
+    assert main([*args, "--out", str(out)]) == 0
     assert json.loads(out.read_text())["tasks"][0]["final_chamfer"]["trials"] == fc["trials"]
 
 
@@ -122,4 +131,4 @@ def test_execute_command_refuses_bad_input(tmp_path: Path, capsys) -> None:
     assert main(["execute", str(result)]) == 2
     err = capsys.readouterr().err
     assert "theta_start" in err and "outside the limits" in err
-    assert not (result / "execute.json").exists()
+    assert not (result / "execution.json").exists()

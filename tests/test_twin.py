@@ -172,8 +172,9 @@ def test_collect_optimize_execute_end_to_end_on_the_twin(
     optimize = ["optimize", layout, "--model", str(model), "--batch", "4", "--iters", "3"]
     argv = [*optimize, "--verify", "0", "--device", "cpu", "--allow-failure", "--out", str(result)]
     assert main(argv) == 0  # a one-epoch model: the verdict is not what this test is about
-    assert main(["execute", str(result), "--backend", "twin", "--trials", "1"]) == 0
-    report = json.loads((result / "execute.json").read_text())
+    twin = ["execute", str(result), "--backend", "twin", "--trials", "1", "--allow-failure"]
+    assert main(twin) == 0
+    report = json.loads((result / "execution.json").read_text())
     assert report["runs"] == len(report["tasks"]) >= 1
     assert all(np.isfinite(t["final_chamfer"]["mean"]) for t in report["tasks"])
     # a result whose trajectory leaves the limits is refused before anything moves

@@ -14,7 +14,9 @@ ever judges it.
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import IntEnum
@@ -30,7 +32,12 @@ from toolstudio.rig.base import JointLimitError, MoveRecord, ObjectVariation, Ri
 from toolstudio.rig.sim import SimRig, render_object_image
 from toolstudio.wire import Wire, WireError, rasterize
 
+EXECUTION_FILE = "execution.json"
+# 2: one record for `toolstudio execute`, the studio's Execute and the evaluation's methods
+EXECUTION_SCHEMA_VERSION = 2
+
 __all__ = [
+    "EXECUTION_FILE",
     "SUCCESS_CHAMFER",
     "Perturbation",
     "Stream",
@@ -38,7 +45,11 @@ __all__ = [
     "Trial",
     "execute_result",
     "execute_task",
+    "execution_record",
     "run_trial",
+    "task_record",
+    "wire_info",
+    "write_execution",
 ]
 
 
@@ -315,6 +326,90 @@ def run_trial(
     return Trial(final_xy, chamfer(s, target), False, move.events, move if record else None)
 
 
+def task_record(
+    name: str,
+    theta_start: ArrayLike,
+    theta_end: ArrayLike,
+    execution: TaskExecution,
+    **extra: object,
+) -> dict:
+    """One task of an execution record: the move, every trial, and its success rate in the
+    verdict's words (`results.Confirmation.describe`, "fresh trials")."""
+    from toolstudio.results import Confirmation
+
+    summary = execution.summary()
+    rate = Confirmation(tuple(summary["trials"]))
+    return {
+        "name": name,
+        "theta_start": [float(v) for v in np.asarray(theta_start, dtype=float)],
+        "theta_end": [float(v) for v in np.asarray(theta_end, dtype=float)],
+        "success_rate": rate.rate,
+        "success_interval": list(rate.interval),
+        "success_text": rate.describe("fresh trials"),
+        "final_chamfer": summary,
+        "infeasible": summary["infeasible"],
+        "details": execution.to_json()["details"],
+        **extra,
+    }
+
+
+def execution_record(
+    tasks: list[dict],
+    wire: dict,
+    trials: int,
+    seed: int,
+    perturbation: Perturbation,
+    stream: Stream = Stream.EXECUTE,
+    **context: object,
+) -> dict:
+    """The one execution record (`execution.json`) of every face that executes an answer:
+    `toolstudio execute`, the studio's Execute and each method of an evaluation. Its verdict
+    follows the run's rule: success when every task's trials reach `CONFIRM_SUCCESS_RATE`."""
+    from toolstudio.results import CONFIRM_SUCCESS_RATE, FAILED_CHECK, SUCCESS
+
+    every = [c for t in tasks for c in t["final_chamfer"]["trials"]]
+    ok = bool(tasks) and all(t["success_rate"] >= CONFIRM_SUCCESS_RATE - 1e-12 for t in tasks)
+    words = "; ".join(
+        (f"task '{t['name']}' " if len(tasks) > 1 else "") + t["success_text"] for t in tasks
+    )
+    return {
+        "schema_version": EXECUTION_SCHEMA_VERSION,
+        **context,
+        "verdict": str(SUCCESS if ok else FAILED_CHECK),
+        "verdict_text": f"{SUCCESS if ok else FAILED_CHECK}: {words}",
+        "wire": wire,
+        "trials": trials,
+        "seed": seed,
+        "stream": stream.name.lower(),
+        "perturbation": perturbation.to_json(),
+        "success_chamfer": SUCCESS_CHAMFER,
+        "tasks": tasks,
+        "runs": len(every),
+        "infeasible": sum(t["infeasible"] for t in tasks),
+        "success_rate": float(np.mean([c < SUCCESS_CHAMFER for c in every])) if every else 0.0,
+        "mean_chamfer": float(np.mean(every)) if every else None,
+    }
+
+
+def write_execution(path: str | Path, record: dict) -> Path:
+    """Write an execution record whole or not at all (a temporary sibling, then renamed), so a
+    full disk never leaves a truncated file that reads as an execution."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(record, indent=2))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def wire_info(wire: Wire, source: str, sha256: str | None, **more: object) -> dict:
+    """What an execution record says of the wire it ran (its points and fingerprint with it)."""
+    return {"source": source, "sha256": sha256, **more, "points": wire.points.round(6).tolist()}
+
+
 def execute_result(
     result_dir: str | Path,
     trials: int = 5,
@@ -324,19 +419,22 @@ def execute_result(
     perturbation: Perturbation | None = None,
     rig: Rig | None = None,
 ) -> dict:
-    """Every task of an optimisation result, executed with its fabricated wire (execute.json).
+    """Every task of an optimisation result, executed with its made wire (`execution_record`).
 
     `rig` is the rig to execute on (default: a SimRig of the result's rig); its config must be
     the result's. The caller owns it (and closes it).
 
-    The wire is what a person would bend: `wire_path` (a fabricated wire.json), else the
-    result's own wire made bendable, else the wire traced from the tool image; `as_given` runs
-    the result's wire polyline unchanged instead (simulator studies). Fidelity of the wire to
-    the optimised image is reported with it, so an execution is never read without it.
+    The wire is what a person bends: `wire_path` (a fabricated wire.json), else the result's own
+    wire as fabrication makes it (the checked wire itself: the optimiser designs bendable ones),
+    else the wire traced from the tool image; `as_given` runs the result's wire polyline
+    unchanged instead (simulator studies). Fidelity of the wire to the optimised image is
+    reported with it, so an execution is never read without it. The trials come from Execute's
+    own random stream: none of them chose the answer or decided its verdict.
     """
     from toolstudio.fabricate.pipeline import fabricate_plan, wire_file_to_plan, wire_for_result
     from toolstudio.results import OptimizeResult, ResultError
 
+    perturbation = perturbation or Perturbation()
     result_dir = Path(result_dir)
     result = OptimizeResult.load(result_dir)
     config = result.rig_config()
@@ -348,13 +446,15 @@ def execute_result(
                 "fabricate one from its tool image"
             )
         wire = Wire.load(result_dir / result.wire)
-        info = {
-            "source": "as-given",
-            "length_m": wire.length,
-            "bends": None,
-            "fidelity_chamfer": chamfer(rasterize(wire, config), image),
-            "warnings": ["executed the stored polyline unchanged: it may not be bendable"],
-        }
+        info = wire_info(
+            wire,
+            "as-given",
+            None,
+            length_m=wire.length,
+            bends=None,
+            fidelity_chamfer=chamfer(rasterize(wire, config), image),
+            warnings=["executed the stored polyline unchanged: it may not be bendable"],
+        )
     else:
         if wire_path is not None:
             plan, notes, given = wire_file_to_plan(Path(wire_path), config)
@@ -364,12 +464,9 @@ def execute_result(
         else:
             report = wire_for_result(result_dir)[0]
         wire = report.wire
-        info = {
-            k: v
-            for k, v in report.to_json().items()
-            if k in ("source", "length_m", "bends", "fidelity_chamfer", "accepted", "warnings")
-        }
-    info["points"] = wire.points.round(6).tolist()
+        keep = ("length_m", "bends", "fidelity_chamfer", "accepted", "warnings")
+        made = report.to_json()
+        info = wire_info(wire, report.source, report.plan.sha256, **{k: made[k] for k in keep})
     for t in result.tasks:  # refuse before running anything, naming the task
         for key in ("theta_start", "theta_end"):
             try:
@@ -391,30 +488,15 @@ def execute_result(
         run = execute_task(
             config, wire, t.theta_start, t.theta_end, task, trials, seed, perturbation, rig
         )
-        summary = run.summary()
-        tasks.append(
-            {
-                "name": t.name,
-                "theta_start": list(t.theta_start),
-                "theta_end": list(t.theta_end),
-                "final_chamfer": summary,
-                "infeasible": summary["infeasible"],
-                "success_rate": summary["success"],
-                "details": run.to_json()["details"],
-            }
-        )
-    every = [c for t in tasks for c in t["final_chamfer"]["trials"]]
-    return {
-        "result": str(result_dir),
-        "mode": result.mode,
-        "variant": result.variant,
-        "wire": info,
-        "trials": trials,
-        "seed": seed,
-        "success_chamfer": SUCCESS_CHAMFER,
-        "tasks": tasks,
-        "runs": len(every),
-        "infeasible": sum(t["infeasible"] for t in tasks),
-        "success_rate": float(np.mean([c < SUCCESS_CHAMFER for c in every])) if every else 0.0,
-        "mean_chamfer": float(np.mean(every)) if every else float("nan"),
-    }
+        tasks.append(task_record(t.name, t.theta_start, t.theta_end, run))
+    return execution_record(
+        tasks,
+        info,
+        trials,
+        seed,
+        perturbation,
+        result=str(result_dir),
+        mode=result.mode,
+        variant=result.variant,
+        result_verdict=result.sentence,
+    )

@@ -1,31 +1,42 @@
 """Run an optimised tool and trajectory in the simulator, as it would run on the rig.
 
-The tool is the *fabricated* wire: the result's own wire if it has one (made bendable if it is
-not), else the wire traced from the optimised image, or --wire (a wire.json of `fabricate`).
-Each task: the arm goes to θ_start, the object is placed at the task's start (a trial where the
-arm or wire already covers it is infeasible and counts as "object not moved"), then the arm
-moves to θ_end. --trials executions per task differ by small seeded perturbations (object start
-a few mm, friction ±20 %). Writes execute.json (default RESULT_DIR/execute.json) with per task
-final_chamfer {mean, var, trials}, infeasible and success rate, and prints a table.
---as-given runs the result's wire exactly as stored (no fabrication), for simulator studies.
+The tool is the *made* wire: the wire `fabricate` writes (for the toolstudio variant the very
+wire its check executed), else the wire traced from the optimised image, or --wire (a wire.json
+of `fabricate`). Each task: the arm goes to θ_start, the object is placed at the task's start (a
+trial where the arm or wire already covers it is infeasible and counts as "object not moved"),
+then the arm moves to θ_end. --trials executions per task differ by the robust perturbation
+model (`execute.Perturbation`: placement, frictions, the object's mass and size, hand bending,
+tracking), drawn from Execute's own random stream. Writes the execution record
+(`execution.json`, default RESULT_DIR/execution.json), prints a table and, last, the verdict in
+the optimiser's words: success (exit 0) when every task succeeds on ≥ 80 % of its trials, else
+failed_check (exit 3; --allow-failure: 0). --as-given runs the result's wire exactly as stored
+(no fabrication), for simulator studies.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from toolstudio.cli import UserError, check_writable
 
-EXECUTE_SCHEMA_VERSION = 1  # of execute.json's keys
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("result", metavar="RESULT_DIR", help="result directory of `optimize`")
-    parser.add_argument("--trials", type=int, default=None, help="executions per task (default 5)")
+    parser.add_argument(
+        "--trials", type=int, default=None, help="executions per task (default 10, as confirmed)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the trial perturbations")
-    parser.add_argument("--out", metavar="FILE", help="where to write execute.json")
+    parser.add_argument(
+        "--out",
+        metavar="FILE",
+        help="where to write the record (default RESULT_DIR/execution.json)",
+    )
+    parser.add_argument(
+        "--allow-failure",
+        action="store_true",
+        help="exit 0 even when the wire fails its trials (verdict failed_check, exit 3)",
+    )
     parser.add_argument("--wire", metavar="WIRE.json", help="execute this fabricated wire instead")
     parser.add_argument(
         "--as-given", action="store_true", help="run the result's wire unchanged (no fabrication)"
@@ -43,16 +54,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio import paper
     from toolstudio.config import ConfigError
-    from toolstudio.execute import execute_result
+    from toolstudio.execute import EXECUTION_FILE, execute_result, write_execution
     from toolstudio.fabricate import FabricationError
-    from toolstudio.results import ResultError
+    from toolstudio.results import CONFIRM_TRIALS, ResultError
     from toolstudio.rig.base import JointLimitError
     from toolstudio.rig.real import OperatorAbort, RealRigError
+    from toolstudio.run.verdict import exit_code
     from toolstudio.wire import WireError
 
-    trials = paper.C_trials if args.trials is None else args.trials
+    trials = CONFIRM_TRIALS if args.trials is None else args.trials
     if trials < 1:
         raise UserError(f"--trials must be at least 1, got {trials}")
     if args.wire and args.as_given:
@@ -63,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             f"RESULT_DIR {result_dir} {what}; give a result directory of `toolstudio optimize`"
         )
-    out = check_writable(Path(args.out) if args.out else result_dir / "execute.json", "--out")
+    out = check_writable(Path(args.out) if args.out else result_dir / EXECUTION_FILE, "--out")
     rig = _open_rig(args, result_dir)
     try:
         report = execute_result(result_dir, trials, args.seed, args.wire, args.as_given, rig=rig)
@@ -75,13 +86,13 @@ def run(args: argparse.Namespace) -> int:
         if rig is not None:
             rig.close()
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"schema_version": EXECUTE_SCHEMA_VERSION, **report}, indent=2))
+        write_execution(out, report)
     except OSError as exc:
         raise UserError(f"cannot write {out}: {exc}") from exc
     print(_table(report))
     print(f"wrote {out}")
-    return 0
+    print(f"verdict: {report['verdict_text']}")
+    return exit_code(report["verdict"], args.allow_failure)
 
 
 def _open_rig(args: argparse.Namespace, result_dir: Path):
@@ -115,17 +126,16 @@ def _table(report: dict) -> str:
             if w.get("fidelity_chamfer") is not None
             else ""
         ),
-        f"{'task':<12} {'mean':>8} {'sd':>7} {'success':>8} {'infeasible':>10}  events",
+        f"{'task':<12} {'mean':>8} {'sd':>7} {'infeasible':>10}  success on fresh trials, events",
     ]
     for t in report["tasks"]:
         c = t["final_chamfer"]
-        n = len(c["trials"])
         lines.append(
-            f"{t['name']:<12} {c['mean']:8.1f} {c['sd']:7.1f} {round(c['success'] * n):>5}/{n:<2}"
-            f" {t['infeasible']:>10}  {', '.join(c['events']) or '-'}"
+            f"{t['name']:<12} {c['mean']:8.1f} {c['sd']:7.1f} {t['infeasible']:>10}  "
+            f"{t['success_text']}; {', '.join(c['events']) or '-'}"
         )
     lines.append(
-        f"all tasks: mean d_chamfer {report['mean_chamfer']:.1f} px, success "
+        f"all tasks: mean d_chamfer {report['mean_chamfer'] or float('nan'):.1f} px, success "
         f"{report['success_rate']:.0%}, infeasible {report['infeasible']}/{report['runs']} "
         f"(success: d_chamfer < {report['success_chamfer']:.0f} px)"
     )

@@ -74,6 +74,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "the checked candidates did and optimise again (default 3; 1: off)",
     )
     p.add_argument(
+        "--confirm",
+        type=int,
+        default=None,
+        metavar="N",
+        help="confirmation trials per task of the made wire, fresh perturbations that decide "
+        "the verdict and its stated success rate (default 10, at least 10)",
+    )
+    p.add_argument(
         "--experience",
         metavar="FILE",
         help="toolstudio: experience file; start from the model fine-tuned on its earlier "
@@ -191,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
             device=_device(args.device),
             model=args.model,
             experience=args.experience,
+            **({} if args.confirm is None else {"confirm": args.confirm}),
         )
         trajectory = (
             parse_trajectory(args.trajectory, len(layout.tasks), rig.arm.n_joints)

@@ -47,7 +47,17 @@ from toolstudio.evaluate.baselines import do_nothing, model_pick, random_tools
 from toolstudio.evaluate.oracle import DEFAULT_BUDGET, OracleConfig, run_oracle
 from toolstudio.evaluate.random_search import run_random_search
 from toolstudio.evaluate.sim_objective import SearchResult, do_nothing_chamfer
-from toolstudio.execute import SUCCESS_CHAMFER, Perturbation, TaskExecution, execute_task
+from toolstudio.execute import (
+    EXECUTION_FILE,
+    SUCCESS_CHAMFER,
+    Perturbation,
+    TaskExecution,
+    execute_task,
+    execution_record,
+    task_record,
+    wire_info,
+    write_execution,
+)
 from toolstudio.layout import Layout, Task, layout_to_dict
 from toolstudio.model import ToolNet
 from toolstudio.optimize.optimizer import VARIANTS
@@ -351,22 +361,20 @@ class Evaluation:
             rig=self._sim,
         )
         exec_wall = time.perf_counter() - t0
-        record = {
-            "schema_version": 1,
-            "task": asdict(task),
-            "theta_start": [float(v) for v in th_s],
-            "theta_end": [float(v) for v in th_e],
-            "trials": self.cfg.trials,
-            "seed": self.cfg.seed,
-            "perturbation": asdict(self.cfg.perturbation),
-            "execution": ex.to_json(),
-        }
-        (d / "execution.json").write_text(json.dumps(record, indent=2))
+        record = execution_record(
+            [task_record(task.name, th_s, th_e, ex)],
+            wire_info(wire, "executed", None),
+            self.cfg.trials,
+            self.cfg.seed,
+            self.cfg.perturbation,
+            task=asdict(task),
+        )
+        write_execution(d / EXECUTION_FILE, record)
         out = {
             "wire": self._rel(d / "wire.json"),
-            "execution": self._rel(d / "execution.json"),
-            "theta_start": record["theta_start"],
-            "theta_end": record["theta_end"],
+            "execution": self._rel(d / EXECUTION_FILE),
+            "theta_start": record["tasks"][0]["theta_start"],
+            "theta_end": record["tasks"][0]["theta_end"],
             "infeasible": int(sum(t.infeasible for t in ex.trials)),
             "events": sorted({e for t in ex.trials for e in t.events}),
             "execute_wall_s": exec_wall,
@@ -514,7 +522,7 @@ class Evaluation:
             "variants": list(cfg.variants),
             "primary_variant": cfg.primary,
             "success_chamfer": cfg.success_chamfer,
-            "perturbation": asdict(cfg.perturbation),
+            "perturbation": cfg.perturbation.to_json(),
             "oracle_budget": cfg.oracle_budget,
             "config": {k: v for k, v in asdict(cfg).items() if k != "perturbation"},
             "random_tools": rand_json,
@@ -619,17 +627,17 @@ def reexecute_entry(out: str | Path, entry: dict) -> TaskExecution:
     rec = json.loads((out / entry["execution"]).read_text())
     doc = json.loads((out / "evaluate.json").read_text())
     rig = RigConfig.from_dict(doc["layout"]["rig"])
-    t = rec["task"]
+    t, move = rec["task"], rec["tasks"][0]
     task = Task(t["name"], tuple(t["start"]), tuple(t["target"]))
     return execute_task(
         rig,
         Wire.load(out / entry["wire"]),
-        rec["theta_start"],
-        rec["theta_end"],
+        move["theta_start"],
+        move["theta_end"],
         task,
         rec["trials"],
         rec["seed"],
-        Perturbation(**rec["perturbation"]),
+        Perturbation.from_json(rec["perturbation"]),
     )
 
 

@@ -14,6 +14,7 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from toolstudio.execute import Perturbation
 from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.optimize.problem import Problem
 from toolstudio.optimize.state import ExecutionCallback
@@ -72,10 +73,17 @@ class CheckRun:
     where the trials happen, and not estimated by the caller.
     """
 
-    def __init__(self, problem: Problem, seed: int, on_execution: ExecutionCallback | None):
+    def __init__(
+        self,
+        problem: Problem,
+        seed: int,
+        on_execution: ExecutionCallback | None,
+        perturbation: Perturbation | None = None,
+    ):
         from toolstudio.rig.sim import SimRig
 
         self.problem = problem
+        self.perturbation = perturbation or Perturbation()
         self.seed = seed
         self.on_execution = on_execution
         self.rig = SimRig(problem.rig)
@@ -83,7 +91,7 @@ class CheckRun:
 
     def trials(self, rec: Any, trials: int, first: int = 0) -> TaskTrials:
         """`trials` perturbed trials per task of a record (its wire and u), numbered from `first`."""
-        from toolstudio.execute import Perturbation, Stream, execute_task
+        from toolstudio.execute import Stream, execute_task
 
         on_move: Callable[[Any], None] | None = None
         if self.on_execution is not None:
@@ -103,7 +111,7 @@ class CheckRun:
                 task,
                 trials=trials,
                 seed=self.seed,
-                perturbation=Perturbation(),
+                perturbation=self.perturbation,
                 rig=self.rig,
                 on_move=on_move,
                 first_trial=first,

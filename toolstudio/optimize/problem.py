@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from toolstudio import paper
 from toolstudio.config import RigConfig
+from toolstudio.execute import Perturbation
 from toolstudio.layout import Layout, Task
 from toolstudio.model import ToolNet
 from toolstudio.optimize.objective import TaskImages
@@ -59,6 +60,8 @@ class OptimizeConfig:
     verify: int = 12  # top candidates executed in the simulator to pick the answer (0: off)
     rounds: int = 3  # closed loop: optimise + check rounds at most, fine-tuning between (1: off)
     keep_object: float = 0.1  # weight of the lost-object term (toolstudio: objects don't vanish)
+    # the trial model of the check: candidates are chosen by their success over it
+    perturbation: Perturbation = field(default_factory=Perturbation)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -75,6 +75,7 @@ class RunSettings:
             iters=self.iters,
             seed=self.seed,
             device=device,
+            perturbation=self.perturbation,
             **extra,
         )
 

@@ -13,7 +13,7 @@ from typing import Any
 from numpy.typing import ArrayLike
 
 from toolstudio.config import RigConfig
-from toolstudio.execute import execute_task, run_trial
+from toolstudio.execute import TaskExecution, execute_task, run_trial
 from toolstudio.imaging import chamfer
 from toolstudio.layout import Task
 from toolstudio.rig.base import Rig
@@ -42,11 +42,11 @@ def replay_task(rig: Rig, task: Task, theta_start: ArrayLike, theta_end: ArrayLi
 
 def perturbed_trials(
     rig: Rig, config: RigConfig, wire: Wire, task_result: Any, task: Task, trials: int, seed: int
-) -> dict:
-    """`toolstudio execute`'s perturbed trials, as `TaskExecution.summary()`, where the studio's
-    rig can be staged freely (the simulator); on a physical rig its one execution is the answer."""
+) -> TaskExecution | None:
+    """`toolstudio execute`'s perturbed trials where the studio's rig can be staged freely (the
+    simulator); on a physical rig its one execution is the answer (None)."""
     if not rig.free_staging:
-        return {}
+        return None
     ex = execute_task(
         config,
         wire,
@@ -56,4 +56,4 @@ def perturbed_trials(
         trials=trials,
         seed=seed,
     )
-    return ex.summary()
+    return ex

@@ -8,7 +8,6 @@ runs on the rig worker (`RigWorker`), after whatever the rig was asked to do bef
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -18,6 +17,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from toolstudio.execute import (
+    EXECUTION_FILE,
+    Perturbation,
+    execution_record,
+    task_record,
+    wire_info,
+    write_execution,
+)
 from toolstudio.layout import Layout
 from toolstudio.optimize.state import IterationState
 from toolstudio.rig.base import Rig
@@ -25,8 +32,6 @@ from toolstudio.studio import runs
 from toolstudio.studio.execution import perturbed_trials, replay_task
 from toolstudio.studio.state import ExecutionReport, RunSummary, Settings
 from toolstudio.wire import Wire
-
-EXECUTION_SCHEMA_VERSION = 1  # of the run directory's execution.json (task name → results)
 
 Say = Callable[[str, str], None]  # (text, level)
 
@@ -143,16 +148,39 @@ def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> Executi
     assert wire is not None
     with lock:
         rig.attach_tool(wire)
-    replays, summaries = [], {}
+    replays, summaries, records = [], {}, []
     for task, tr in zip(layout.tasks, run.result.tasks, strict=True):
         with lock:
             replays.append(replay_task(rig, task, tr.theta_start, tr.theta_end))
-        summaries[task.name] = perturbed_trials(
-            rig, rig.config, wire, tr, task, settings.trials, settings.seed
-        )
+        ex = perturbed_trials(rig, rig.config, wire, tr, task, settings.trials, settings.seed)
+        summaries[task.name] = {} if ex is None else ex.summary()
+        if ex is not None:
+            nominal = replays[-1]
+            records.append(
+                task_record(
+                    task.name,
+                    tr.theta_start,
+                    tr.theta_end,
+                    ex,
+                    nominal={
+                        "final_chamfer": nominal.final_chamfer,
+                        "start_chamfer": nominal.start_chamfer,
+                        "events": list(nominal.events),
+                    },
+                )
+            )
     report = ExecutionReport(tuple(replays), summaries, wire, run.directory)
-    doc = {"schema_version": EXECUTION_SCHEMA_VERSION, "tasks": report.summary()}
-    (run.directory / "execution.json").write_text(json.dumps(doc, indent=2))
+    if records:  # the one execution record, as `toolstudio execute` writes it
+        record = execution_record(
+            records,
+            wire_info(wire, "fabricated", run.result.wire_sha256),
+            settings.trials,
+            settings.seed,
+            Perturbation(),
+            result=str(run.directory),
+            result_verdict=run.sentence,
+        )
+        write_execution(run.directory / EXECUTION_FILE, record)
     return report
 
 
