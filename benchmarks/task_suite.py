@@ -15,7 +15,9 @@ project's targets:
   oracle given the same number of executions, the large-budget oracle that admitted the task,
   the best of the 4 random tools, and the paper's variant.
 
-A task "succeeds" when at least half of its executed trials end below 100 px (3 of 5). An
+A task "succeeds" by the run's one rule: its evaluation verdict is success (≥ 80 % of its
+executed trials below 100 px, 4 of 5; `evaluate.protocol.task_verdict`; before the confirmation
+round: at least half, 3 of 5). An
 execution is every push in the world the optimiser asks for (its checks and closed-loop rounds,
 the trajectory step's checks); the 5 trials that judge the answer are not counted.
 
@@ -251,7 +253,7 @@ def task_row(
         "best_random_success": best_random["success"],
         "any_random_succeeds": any(r["success"] >= 0.5 for r in rand),
         "beats_random": opt["mean"] < best_random["mean"],
-        "succeeds": opt["success"] >= 0.5,
+        "succeeds": t["verdict"] == "success",
         "sim_calls": opt.get("sim_calls"),
         "executions": executions,
         "optimize_wall_s": round(float(opt["wall_s"]), 1),

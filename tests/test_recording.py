@@ -383,7 +383,7 @@ def test_finish_verdicts_are_the_last_event(tmp_path, problem):
         assert events(rec.path)[-1].startswith(expected)
         assert len(events(rec.path)) == 2  # start + the verdict
     with (
-        pytest.raises(RecordingError, match="verdict must be one of"),
+        pytest.raises(RecordingError, match="ending must be one of"),
         recorder_for(problem, tmp_path / "x.rrd") as rec,
     ):
         rec.finish("succeeded")  # type: ignore[arg-type]

@@ -62,7 +62,7 @@ from toolstudio.layout import Layout, Task, layout_to_dict
 from toolstudio.model import ToolNet
 from toolstudio.optimize.optimizer import VARIANTS
 from toolstudio.optimize.reach import check_task
-from toolstudio.results import FAILED_CHECK, OUT_OF_REACH, SUCCESS, write_image
+from toolstudio.results import FAILED_CHECK, OUT_OF_REACH, SUCCESS, Confirmation, write_image
 from toolstudio.rig.sim import SimRig
 from toolstudio.run import RunOutcome, RunSettings, fabricate_solution, run_layout
 from toolstudio.run.verdict import worst_verdict
@@ -502,6 +502,7 @@ class Evaluation:
                 "do_nothing": do_nothing(initial, cfg.success_chamfer),
             }
             t_out["verdict"] = task_verdict(t_out)
+            t_out["verdict_text"] = task_verdict_text(t_out)
             if multi:
                 t_out["optimized_alone"] = entries[f"{cfg.primary}:{task.name}"]
                 t_out["cross"] = {k: e for k, e in entries.items()}
@@ -566,15 +567,27 @@ class EvaluationStep:
 
 
 def task_verdict(t: dict) -> str:
-    """The task's verdict (as in result.json): out of reach, else whether the optimised,
-    fabricated tool succeeded on more than half of its perturbed trials (3 of 5)."""
+    """The task's verdict by the run's one rule (`results.Confirmation.passed`): out of reach,
+    else whether the optimised, made wire succeeded on ≥ `CONFIRM_SUCCESS_RATE` of the
+    evaluation's fresh trials (4 of 5 at the paper's 5)."""
     if not t["reachable"]:
         return OUT_OF_REACH
-    return SUCCESS if t["optimized"]["success"] > 0.5 else FAILED_CHECK
+    return SUCCESS if _trials(t["optimized"]).passed() else FAILED_CHECK
+
+
+def task_verdict_text(t: dict) -> str:
+    """`task_verdict` in the words of every verdict, e.g. `success: 5 of 5 fresh trials (…)`."""
+    if not t["reachable"]:
+        return f"{OUT_OF_REACH}: beyond any tool's reach ({t['reach_reason']})"
+    return f"{t['verdict']}: {_trials(t['optimized']).describe('fresh trials')}"
+
+
+def _trials(entry: dict) -> Confirmation:
+    return Confirmation(tuple(float(c) for c in entry["trial_chamfers"]))
 
 
 def _line(t: dict) -> str:
-    parts = [f"{t['verdict']}: optimized {t['optimized']['mean']:.0f} px"]
+    parts = [f"{t['verdict_text']}, optimized {t['optimized']['mean']:.0f} px"]
     if t["random"]:
         parts.append("random " + "/".join(f"{e['mean']:.0f}" for e in t["random"]))
     for k in ("oracle", "random_search"):

@@ -28,7 +28,7 @@ Rules:
 - The default file name is `<YYYYmmdd-HHMMSS>-<layout>.rrd`; two runs in the same second get
   `-2`, `-3`, ... (never overwritten). An explicit path is overwritten, like any output file.
 - A run that ends before its last iteration is logged as cancelled ("stopped at i of N").
-- The last event is written once: `finish(verdict, message)`; later calls are ignored.
+- The last event is written once: `finish(ending, message)`; later calls are ignored.
 - `RERUN=off` disables the recorder: nothing is written and `path` says where it would have been.
 
 Example::
@@ -77,9 +77,10 @@ from toolstudio.record.static import (
 from toolstudio.record.web import WebViewer
 
 DEFAULT_TOP_K = 8
-Verdict = Literal["finished", "cancelled", "failed"]
-# event prefix and level of each verdict (the prefixes are what readers of the file match on)
-_VERDICTS: dict[str, tuple[str, str]] = {
+Ending = Literal["finished", "cancelled", "failed"]
+# event prefix and level of each ending, how a recording ended (the prefixes are what readers of
+# the file match on; a run's verdict is `results.Verdict`, said in an event before it)
+_ENDINGS: dict[str, tuple[str, str]] = {
     "finished": ("finish", "INFO"),
     "cancelled": ("cancel", "WARN"),
     "failed": ("error: the run failed", "ERROR"),
@@ -347,7 +348,7 @@ class RunRecorder:
         """E.g. a reachability warning of the optimiser or the studio."""
         self.event(text, "WARN")
 
-    def finish(self, verdict: Verdict, message: str | None = None) -> None:
+    def finish(self, ending: Ending, message: str | None = None) -> None:
         """The run's last event, written once: "finished" (INFO), "cancelled" (WARN) or "failed"
         (ERROR), with `message` or, when None, what the recorder saw.
 
@@ -355,15 +356,15 @@ class RunRecorder:
         run without a message whose last iteration is short of its C_iter is logged as
         cancelled: call `finished(complete=True)` when the caller knows it is complete.
         """
-        if verdict not in _VERDICTS:
-            raise RecordingError(f"verdict must be one of {', '.join(_VERDICTS)}, not {verdict!r}")
-        if verdict == "finished":
+        if ending not in _ENDINGS:
+            raise RecordingError(f"ending must be one of {', '.join(_ENDINGS)}, not {ending!r}")
+        if ending == "finished":
             self.finished(message)
             return
-        if verdict == "cancelled" and message is None:
+        if ending == "cancelled" and message is None:
             message = "cancelled by the user"
-        prefix, level = _VERDICTS[verdict]
-        where = self._where() if verdict == "cancelled" else ""
+        prefix, level = _ENDINGS[ending]
+        where = self._where() if ending == "cancelled" else ""
         self._finish(f"{prefix}: {message}{where}", level)
 
     def cancelled(self, reason: str = "cancelled by the user") -> None:
