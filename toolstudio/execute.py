@@ -418,8 +418,13 @@ def execute_result(
     as_given: bool = False,
     perturbation: Perturbation | None = None,
     rig: Rig | None = None,
+    world_rig: RigConfig | None = None,
+    world: dict | None = None,
 ) -> dict:
     """Every task of an optimisation result, executed with its made wire (`execution_record`).
+
+    `world_rig`: execute on that rig (a world's, `toolstudio.world`; pass its trial model as
+    `perturbation` and its description as `world`, for the record) instead of the result's.
 
     `rig` is the rig to execute on (default: a SimRig of the result's rig); its config must be
     the result's. The caller owns it (and closes it).
@@ -438,6 +443,7 @@ def execute_result(
     result_dir = Path(result_dir)
     result = OptimizeResult.load(result_dir)
     config = result.rig_config()
+    where = world_rig or config  # the rig the trials happen on
     image = result.tool(result_dir)
     if as_given:
         if not result.wire:
@@ -474,8 +480,8 @@ def execute_result(
             except JointLimitError as exc:
                 raise JointLimitError(f"task '{t.name}' {key}: {exc}") from None
     if rig is None:
-        rig = SimRig(config)
-    elif rig.config != config:
+        rig = SimRig(where)
+    elif rig.config != where:
         raise ResultError(
             f"{result_dir} was optimised for another rig than the one to execute on: "
             + "; ".join(config.differences(rig.config))
@@ -486,7 +492,7 @@ def execute_result(
             t.name, (float(t.start[0]), float(t.start[1])), (float(t.target[0]), float(t.target[1]))
         )
         run = execute_task(
-            config, wire, t.theta_start, t.theta_end, task, trials, seed, perturbation, rig
+            where, wire, t.theta_start, t.theta_end, task, trials, seed, perturbation, rig
         )
         tasks.append(task_record(t.name, t.theta_start, t.theta_end, run))
     return execution_record(
@@ -499,4 +505,5 @@ def execute_result(
         mode=result.mode,
         variant=result.variant,
         result_verdict=result.sentence,
+        world=world,
     )

@@ -33,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="where to write the record (default RESULT_DIR/execution.json)",
     )
     parser.add_argument(
+        "--world",
+        metavar="NAME|FILE",
+        help="execute in a world the model never saw (a shipped one or a world file, "
+        "docs/worlds.md) with its trial model",
+    )
+    parser.add_argument(
         "--allow-failure",
         action="store_true",
         help="exit 0 even when the wire fails its trials (verdict failed_check, exit 3)",
@@ -75,9 +81,20 @@ def run(args: argparse.Namespace) -> int:
             f"RESULT_DIR {result_dir} {what}; give a result directory of `toolstudio optimize`"
         )
     out = check_writable(Path(args.out) if args.out else result_dir / EXECUTION_FILE, "--out")
+    world = _world(args, result_dir)
     rig = _open_rig(args, result_dir)
     try:
-        report = execute_result(result_dir, trials, args.seed, args.wire, args.as_given, rig=rig)
+        report = execute_result(
+            result_dir,
+            trials,
+            args.seed,
+            args.wire,
+            args.as_given,
+            perturbation=None if world is None else world.perturbation,
+            rig=rig,
+            world_rig=None if world is None else world.rig,
+            world=None if world is None else world.to_json(),
+        )
     except (FabricationError, ResultError, ConfigError, WireError, JointLimitError) as exc:
         raise UserError(str(exc)) from exc
     except (RealRigError, OperatorAbort) as exc:
@@ -93,6 +110,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {out}")
     print(f"verdict: {report['verdict_text']}")
     return exit_code(report["verdict"], args.allow_failure)
+
+
+def _world(args: argparse.Namespace, result_dir: Path):
+    """--world against the result's rig (None: none); only the simulator can be a world."""
+    if args.world is None:
+        return None
+    from toolstudio.results import OptimizeResult, ResultError
+    from toolstudio.world import WorldError, load_world
+
+    if args.backend != "sim":
+        raise UserError("--world is a simulated rig: drop --backend, or drop --world")
+    try:
+        return load_world(args.world, OptimizeResult.load(result_dir).rig_config())
+    except (WorldError, ResultError) as exc:
+        raise UserError(str(exc)) from exc
 
 
 def _open_rig(args: argparse.Namespace, result_dir: Path):

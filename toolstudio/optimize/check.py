@@ -14,6 +14,7 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation
 from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.optimize.problem import Problem
@@ -79,14 +80,16 @@ class CheckRun:
         seed: int,
         on_execution: ExecutionCallback | None,
         perturbation: Perturbation | None = None,
+        world_rig: RigConfig | None = None,
     ):
         from toolstudio.rig.sim import SimRig
 
         self.problem = problem
         self.perturbation = perturbation or Perturbation()
+        self.world_rig = world_rig or problem.rig  # where the trials happen
         self.seed = seed
         self.on_execution = on_execution
-        self.rig = SimRig(problem.rig)
+        self.rig = SimRig(self.world_rig)
         self.executed = 0
 
     def trials(self, rec: Any, trials: int, first: int = 0) -> TaskTrials:
@@ -104,7 +107,7 @@ class CheckRun:
         out = []
         for k, task in enumerate(self.problem.tasks):
             ex = execute_task(
-                self.problem.rig,
+                self.world_rig,
                 cast(Wire, rec.member.wire),  # the toolstudio variant's candidates are wires
                 rec.u[k, :n],
                 rec.u[k, n:],

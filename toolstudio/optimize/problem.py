@@ -62,6 +62,9 @@ class OptimizeConfig:
     keep_object: float = 0.1  # weight of the lost-object term (toolstudio: objects don't vanish)
     # the trial model of the check: candidates are chosen by their success over it
     perturbation: Perturbation = field(default_factory=Perturbation)
+    # the rig the check executes in: a world the model never saw (`toolstudio.world`); None:
+    # the layout's own
+    world_rig: RigConfig | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

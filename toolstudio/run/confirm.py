@@ -28,6 +28,7 @@ from toolstudio.optimize.reach import Reach
 from toolstudio.results import CONFIRM_SUCCESS_RATE, INTERVAL_Z, Confirmation, ConfirmationRun
 from toolstudio.rig.sim import SimRig
 from toolstudio.wire import Wire
+from toolstudio.world import World
 
 DESIGNED = "chain"  # the family of the wires the toolstudio variant designs
 
@@ -95,10 +96,13 @@ def confirm(
     trials: int,
     seed: int,
     perturbation: Perturbation | None = None,
+    world: World | None = None,
 ) -> ConfirmationRun:
     """The made wire on `trials` fresh trials per task (none for a cancelled answer or a task
-    out of reach: their verdict is already known, and each trial is a push on a real rig)."""
-    perturbation = perturbation or Perturbation()
+    out of reach: their verdict is already known, and each trial is a push on a real rig), in
+    `world` where given (with its trial model), else on the layout's rig."""
+    perturbation = world.perturbation if world is not None else perturbation or Perturbation()
+    rig_config = problem.rig if world is None else world.rig
     settings = {
         "trials": trials,
         "seed": seed,
@@ -106,17 +110,18 @@ def confirm(
         "perturbation": perturbation.to_json(),
         "success_rate_needed": CONFIRM_SUCCESS_RATE,
         "interval": f"Wilson, z = {INTERVAL_Z}",
+        "world": None if world is None else world.to_json(),
     }
     problem_text = made_problem(sol, fab)
     skip = sol.cancelled or not all(r.reachable for r in reach.values())
     if skip or problem_text is not None or fab.wire is None:
         return ConfirmationRun(None, fab.sha256, settings, problem_text)
-    rig = SimRig(problem.rig)
+    rig = SimRig(rig_config)
     out = []
     for k, task in enumerate(problem.tasks):
         th_s, th_e = sol.theta(k)
         ex = execute_task(
-            problem.rig,
+            rig_config,
             fab.wire,
             th_s,
             th_e,

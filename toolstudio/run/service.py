@@ -201,7 +201,14 @@ def run_layout(
         # Execute mounts and (when asked) what is fabricated into the directory.
         made = fabricate_solution(sol, layout)
         confirmation = confirm(
-            sol, problem, made, reach, settings.confirm, settings.seed, settings.perturbation
+            sol,
+            problem,
+            made,
+            reach,
+            settings.confirm,
+            settings.seed,
+            settings.perturbation,
+            settings.world,
         )
         fab, also = None, None
         if fabricate:

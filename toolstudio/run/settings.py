@@ -27,6 +27,7 @@ from toolstudio import paper
 from toolstudio.execute import Perturbation
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError
 from toolstudio.results import CONFIRM_TRIALS
+from toolstudio.world import World
 
 CONFIRM_MIN, CONFIRM_MAX = 10, 1000  # confirmation trials per task a run may ask for
 
@@ -50,6 +51,9 @@ class RunSettings:
     confirm: int = CONFIRM_TRIALS
     # The trial model the check, the confirmation and Execute draw from (`execute.Perturbation`).
     perturbation: Perturbation = field(default_factory=Perturbation)
+    # A world the model never saw (`toolstudio.world`): every execution happens there, with its
+    # own trial model (which then replaces `perturbation`); None: the layout's rig.
+    world: World | None = None
 
     def __post_init__(self) -> None:
         self.optimize_config("cpu")  # refuses a bad mode, variant, batch, ... now
@@ -75,9 +79,15 @@ class RunSettings:
             iters=self.iters,
             seed=self.seed,
             device=device,
-            perturbation=self.perturbation,
+            perturbation=self.trial_model,
+            world_rig=None if self.world is None else self.world.rig,
             **extra,
         )
+
+    @property
+    def trial_model(self) -> Perturbation:
+        """The perturbation every execution of the run draws from (the world's, if any)."""
+        return self.perturbation if self.world is None else self.world.perturbation
 
     @property
     def batch_size(self) -> int:
