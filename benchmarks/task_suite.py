@@ -24,6 +24,7 @@ the trajectory step's checks); the 5 trials that judge the answer are not counte
     python benchmarks/task_suite.py [--seed 3] [--shape 8] [--push 4] [--hard 0] [--kind all]
                                     [--rounds 3] [--suite FILE.json] [--out DIR] [--model PATH]
                                     [--workers N] [--build-only] [--ray [ADDRESS]]
+                                    [--world NAME|FILE]
 
 --ray [ADDRESS] (a local Ray cluster, or the one at ADDRESS): each task's evaluation is one Ray
 task, and the hard candidates are Ray tasks too (--workers of them ahead, default one per
@@ -61,6 +62,7 @@ from toolstudio.scale.ray_pool import (
     add_ray_arguments,
     ray_settings,
 )
+from toolstudio.world import load_world
 
 HARD_TARGET = {"succeeds": 5 / 8, "executions": 150, "wall_s": 90.0}
 
@@ -78,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
         help="build only this kind (with --kind hard and no --hard: 8 hard tasks)",
     )
     ap.add_argument("--rounds", type=int, default=3, help="closed-loop rounds (1: loop off)")
+    ap.add_argument(
+        "--world", metavar="NAME|FILE", help="run every task in this world (docs/worlds.md)"
+    )
     ap.add_argument(
         "--build-only", action="store_true", help="build and save the suite, evaluate nothing"
     )
@@ -128,7 +133,10 @@ def run(args: argparse.Namespace, pool: RayPool | None) -> int:
     build_s = time.perf_counter() - t0
     model_path = args.model or str(shipped_model_path())
     model = load_model(model_path, rig=DEFAULT_RIG)[0]
-    ecfg = EvaluateConfig(random_tools=4, trials=5, oracle_budget=0, seed=0, rounds=args.rounds)
+    world = None if args.world is None else load_world(args.world, DEFAULT_RIG)
+    ecfg = EvaluateConfig(
+        random_tools=4, trials=5, oracle_budget=0, seed=0, rounds=args.rounds, world=world
+    )
     hard_cfg = replace(ecfg, variants=("toolstudio", "paper"))
     # The paper variant's row uses its own shipped model, as `optimize --variant paper` does.
     paper_model = None
@@ -189,6 +197,7 @@ def run(args: argparse.Namespace, pool: RayPool | None) -> int:
                 "suite_seed": cfg.seed,
                 "suite_file": str(args.suite or out / "suite.json"),
                 "rounds": args.rounds,
+                "world": None if world is None else world.to_json(),
                 "model": Path(model_path).name,
                 "summary": summary,
                 "tasks": rows,
@@ -231,7 +240,8 @@ def task_row(
     extra = {}
     if st.kind == "hard":
         # The fair black-box rival: the oracle allowed exactly as many pushes as we used.
-        same, same_chamfer, _ = oracle_success(DEFAULT_RIG, st.task, max(executions, 1), ecfg.seed)
+        rig = DEFAULT_RIG if ecfg.world is None else ecfg.world.rig
+        same, same_chamfer, _ = oracle_success(rig, st.task, max(executions, 1), ecfg.seed)
         paper_row = t["variants"].get("paper")
         extra = {
             "oracle_same_executions": round(same_chamfer, 1),

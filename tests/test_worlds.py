@@ -110,3 +110,21 @@ def test_the_model_is_used_in_a_world_it_was_not_trained_for(tmp_path: Path, cap
     record = json.loads((tmp_path / "run" / "execution.json").read_text())
     assert record["world"]["name"] == "slippery"
     assert record["perturbation"] == world.perturbation.to_json()
+
+
+def test_an_evaluation_in_a_world_runs_every_method_there(tmp_path: Path) -> None:
+    from toolstudio.evaluate.protocol import reexecute_entry
+
+    out = tmp_path / "eval"
+    argv = ["evaluate", str(LATERAL), "--random-tools", "1", "--trials", "2", "--iters", "2"]
+    argv += ["--batch", "4", "--rounds", "1", "--oracle-budget", "0", "--device", "cpu"]
+    assert main([*argv, "--world", "sticky", "--allow-failure", "--out", str(out)]) == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    assert doc["world"]["name"] == "sticky"
+    (task,) = doc["tasks"]
+    for entry in [task["optimized"], *task["random"]]:
+        record = json.loads((out / entry["execution"]).read_text())
+        assert record["world"]["name"] == "sticky"
+        # re-executed from its files alone, in the world it was made in
+        again = reexecute_entry(out, entry)
+        np.testing.assert_allclose(again.chamfers, entry["trial_chamfers"], atol=1e-6)

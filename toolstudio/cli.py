@@ -271,6 +271,25 @@ def check_writable(path: str | Path, flag: str, *, folder: bool = False) -> Path
     return path
 
 
+def world_option(name: str | None, rig: Any) -> Any:
+    """`--world NAME|FILE` loaded against the rig it changes (None: none given); a bad world is
+    one line (`UserError`), before any work."""
+    if name is None:
+        return None
+    from toolstudio.world import WorldError, load_world
+
+    try:
+        return load_world(name, rig)
+    except WorldError as exc:
+        raise UserError(str(exc)) from exc
+
+
+WORLD_HELP = (
+    "execute in a world the model never saw: a shipped one (slippery, sticky, heavy, "
+    "big-object, small-light, sloppy-arm, hand-bent) or a world file (docs/worlds.md)"
+)
+
+
 def check_range(
     flag: str, value: float | None, low: float | None = None, high: float | None = None
 ) -> None:

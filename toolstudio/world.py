@@ -63,6 +63,17 @@ class World:
         }
 
 
+def world_rig_from_json(data: dict | None, base: RigConfig) -> RigConfig:
+    """The rig of a world as `World.to_json` recorded it, on the rig `base` it was applied to
+    (None: `base` itself): how a record is re-executed in the world it was made in."""
+    if not data:
+        return base
+    merged = base.to_dict()
+    for k, table in (data.get("rig") or {}).items():
+        merged[k] = {**merged[k], **table}
+    return RigConfig.from_dict(merged)
+
+
 def shipped_worlds() -> list[str]:
     return sorted(p.stem for p in SHIPPED_DIR.glob("*.toml"))
 

@@ -27,11 +27,13 @@ from pathlib import Path
 from toolstudio import paper
 from toolstudio.cli import (
     SETTINGS_FILE,
+    WORLD_HELP,
     UserError,
     add_config_argument,
     check_range,
     check_writable,
     progress_log,
+    world_option,
     write_settings,
 )
 from toolstudio.scale.ray_pool import (
@@ -66,6 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--model", help="Tool-Net checkpoint (default: the shipped model)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--world", metavar="NAME|FILE", help=WORLD_HELP + ": every method runs there")
     p.add_argument("--out", help="evaluation directory (required)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
@@ -127,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
             rounds=args.rounds,
             oracle_budget=DEFAULT_BUDGET if args.oracle_budget is None else args.oracle_budget,
             device=_device(args.device),
+            world=world_option(args.world, layout.rig),
         )
     except EvaluateError as exc:
         raise UserError(str(exc)) from exc

@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import UserError, check_writable
+from toolstudio.cli import WORLD_HELP, UserError, check_writable, world_option
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,8 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--world",
         metavar="NAME|FILE",
-        help="execute in a world the model never saw (a shipped one or a world file, "
-        "docs/worlds.md) with its trial model",
+        help=WORLD_HELP + ", with its trial model",
     )
     parser.add_argument(
         "--allow-failure",
@@ -117,14 +116,14 @@ def _world(args: argparse.Namespace, result_dir: Path):
     if args.world is None:
         return None
     from toolstudio.results import OptimizeResult, ResultError
-    from toolstudio.world import WorldError, load_world
 
     if args.backend != "sim":
         raise UserError("--world is a simulated rig: drop --backend, or drop --world")
     try:
-        return load_world(args.world, OptimizeResult.load(result_dir).rig_config())
-    except (WorldError, ResultError) as exc:
+        rig = OptimizeResult.load(result_dir).rig_config()
+    except ResultError as exc:
         raise UserError(str(exc)) from exc
+    return world_option(args.world, rig)
 
 
 def _open_rig(args: argparse.Namespace, result_dir: Path):

@@ -28,10 +28,17 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
 from toolstudio import paper
-from toolstudio.cli import SETTINGS_FILE, UserError, add_config_argument, progress, settings_text
+from toolstudio.cli import (
+    SETTINGS_FILE,
+    WORLD_HELP,
+    UserError,
+    add_config_argument,
+    progress,
+    settings_text,
+    world_option,
+)
 
 # How this invocation treats an existing DIR or the terminal, not what the run is.
 _NOT_SETTINGS = ("force", "quiet")
@@ -77,9 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--world",
         metavar="NAME|FILE",
-        help="execute in a world the model never saw: a shipped one (slippery, sticky, heavy, "
-        "big-object, small-light, sloppy-arm, hand-bent) or a world file (docs/worlds.md); the "
-        "check, the closed loop and the confirmation happen there",
+        help=WORLD_HELP + "; the check, the closed loop and the confirmation happen there",
     )
     p.add_argument(
         "--confirm",
@@ -104,18 +109,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="exit 0 even when the verdict is failed_check (3) or out_of_reach (4)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def _world(name: str | None, rig: Any) -> Any:
-    """The --world, loaded against the layout's rig (None: none given); bad ones are one line."""
-    if name is None:
-        return None
-    from toolstudio.world import WorldError, load_world
-
-    try:
-        return load_world(name, rig)
-    except WorldError as exc:
-        raise UserError(str(exc)) from exc
 
 
 def _device(name: str) -> str:
@@ -193,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
         check_output(args.rrd, "--rrd")
     if args.experience:
         check_experience(args.experience, layout.rig, args.variant)
-    world = _world(args.world, layout.rig)
+    world = world_option(args.world, layout.rig)
     rig = layout.rig
     if args.mode == "trajectory" and not args.tool:
         raise UserError("--mode trajectory needs --tool PNG|WIRE.json (the fixed tool)")

@@ -67,6 +67,7 @@ from toolstudio.rig.sim import SimRig
 from toolstudio.run import RunOutcome, RunSettings, fabricate_solution, run_layout
 from toolstudio.run.verdict import worst_verdict
 from toolstudio.wire import Wire, rasterize
+from toolstudio.world import World, world_rig_from_json
 
 SCHEMA = "toolstudio-evaluate/1"
 ALL = "all"  # scope name of the tool optimised for every task of a multi-task layout
@@ -96,6 +97,13 @@ class EvaluateConfig:
     device: str = "cpu"
     perturbation: Perturbation = field(default_factory=Perturbation)
     success_chamfer: float = SUCCESS_CHAMFER
+    # a world the model never saw (`toolstudio.world`): every execution of every method happens
+    # there, with its trial model; None: the layout's rig with `perturbation`
+    world: World | None = None
+
+    @property
+    def trial_model(self) -> Perturbation:
+        return self.perturbation if self.world is None else self.world.perturbation
 
     def __post_init__(self) -> None:
         if self.trials < 1:
@@ -127,6 +135,7 @@ class EvaluateConfig:
             verify=self.verify,
             rounds=self.rounds,
             device=self.device,
+            world=self.world,
         )
 
 
@@ -192,7 +201,9 @@ class Evaluation:
         self.out = Path(out)
         self.model_name = model_name
         self.log = log or (lambda _msg: None)
-        self._sim = SimRig(self.rig)
+        # where every method executes: the world's rig (the model's, `self.rig`, renders tools)
+        self.world_rig: RigConfig = self.rig if config.world is None else config.world.rig
+        self._sim = SimRig(self.world_rig)
 
     # -- steps -------------------------------------------------------------------------------
     def optimize_tool(self, variant: str, scope: str, tasks: tuple[Task, ...]) -> ToolRecord:
@@ -324,17 +335,19 @@ class Evaluation:
         """The CMA-ES oracle's answer for `task`, executed on the evaluation's seeds."""
         cfg = self.cfg
         oracle = run_oracle(
-            self.rig,
+            self.world_rig,
             (task,),
             OracleConfig(budget=cfg.oracle_budget, seed=cfg.seed),
-            cfg.perturbation,
+            cfg.trial_model,
         )
         return self.search_entry(oracle, task)
 
     def random_search_entry(self, task: Task) -> dict:
         """Random search's answer for `task` (the oracle's budget), executed the same way."""
         cfg = self.cfg
-        search = run_random_search(self.rig, (task,), cfg.oracle_budget, cfg.seed, cfg.perturbation)
+        search = run_random_search(
+            self.world_rig, (task,), cfg.oracle_budget, cfg.seed, cfg.trial_model
+        )
         return self.search_entry(search, task)
 
     def _steps(self, jobs: list[Step], labels: list[str]) -> list[Any]:
@@ -350,24 +363,26 @@ class Evaluation:
         (d / "wire.json").write_text(json.dumps(wire.to_json(), indent=2))
         t0 = time.perf_counter()
         ex = execute_task(
-            self.rig,
+            self.world_rig,
             wire,
             th_s,
             th_e,
             task,
             self.cfg.trials,
             self.cfg.seed,
-            self.cfg.perturbation,
+            self.cfg.trial_model,
             rig=self._sim,
         )
         exec_wall = time.perf_counter() - t0
+        world = self.cfg.world
         record = execution_record(
             [task_record(task.name, th_s, th_e, ex)],
             wire_info(wire, "executed", None),
             self.cfg.trials,
             self.cfg.seed,
-            self.cfg.perturbation,
+            self.cfg.trial_model,
             task=asdict(task),
+            world=None if world is None else world.to_json(),
         )
         write_execution(d / EXECUTION_FILE, record)
         out = {
@@ -437,7 +452,7 @@ class Evaluation:
         )
         tools: dict[str, ToolRecord] = {rec.key: rec for rec in recs}
         # steps 3–4 per (task, method), then the simulator-in-the-loop baselines: one step each
-        initials = {t.name: do_nothing_chamfer(self.rig, t) for t in layout.tasks}
+        initials = {t.name: do_nothing_chamfer(self.world_rig, t) for t in layout.tasks}
         jobs: list[Step] = []
         labels: list[str] = []
         for task in layout.tasks:
@@ -523,9 +538,10 @@ class Evaluation:
             "variants": list(cfg.variants),
             "primary_variant": cfg.primary,
             "success_chamfer": cfg.success_chamfer,
-            "perturbation": cfg.perturbation.to_json(),
+            "perturbation": cfg.trial_model.to_json(),
+            "world": None if cfg.world is None else cfg.world.to_json(),
             "oracle_budget": cfg.oracle_budget,
-            "config": {k: v for k, v in asdict(cfg).items() if k != "perturbation"},
+            "config": {k: v for k, v in asdict(cfg).items() if k not in ("perturbation", "world")},
             "random_tools": rand_json,
             "tools": {k: r.to_json() for k, r in tools.items()},
             "tasks": tasks_out,
@@ -639,7 +655,7 @@ def reexecute_entry(out: str | Path, entry: dict) -> TaskExecution:
     out = Path(out)
     rec = json.loads((out / entry["execution"]).read_text())
     doc = json.loads((out / "evaluate.json").read_text())
-    rig = RigConfig.from_dict(doc["layout"]["rig"])
+    rig = world_rig_from_json(doc.get("world"), RigConfig.from_dict(doc["layout"]["rig"]))
     t, move = rec["task"], rec["tasks"][0]
     task = Task(t["name"], tuple(t["start"]), tuple(t["target"]))
     return execute_task(
