@@ -57,23 +57,28 @@ def jobs(layouts: list[str], suites: list[str], seeds: list[int]) -> list[tuple[
     return out
 
 
+def load_job_layout(spec: dict):
+    """The layout of a job: a shipped layout file, or one task of a hard suite."""
+    from toolstudio.config import DEFAULT_RIG
+    from toolstudio.evaluate.task_suite import load_suite
+    from toolstudio.layout import Layout
+
+    if "path" in spec:
+        return Layout.load(spec["path"])
+    return load_suite(Path(spec["suite"]))[0][spec["index"]].layout(DEFAULT_RIG)
+
+
 def run_one(job: tuple[str, dict, int], fresh: int, choose: str) -> dict:
     import torch
 
-    from toolstudio.config import DEFAULT_RIG
-    from toolstudio.evaluate.task_suite import load_suite
     from toolstudio.execute import Perturbation, Stream, execute_task
-    from toolstudio.layout import Layout
     from toolstudio.results import Confirmation
     from toolstudio.run import RunSettings, run_layout
     from toolstudio.run.confirm import fabricate_solution
 
     torch.set_num_threads(1)
     name, spec, seed = job
-    if "path" in spec:
-        layout = Layout.load(spec["path"])
-    else:
-        layout = load_suite(Path(spec["suite"]))[0][spec["index"]].layout(DEFAULT_RIG)
+    layout = load_job_layout(spec)
     t0 = time.perf_counter()
     worlds = {"robust": Perturbation(), "nominal": Perturbation.nominal()}
     settings = RunSettings(seed=seed, device="cpu", perturbation=worlds[choose])

@@ -72,7 +72,13 @@ def test_an_answer_doing_every_task_ranks_before_a_closer_one_that_fails_one() -
     # 3 of 5 below: passes when the loop asks for 60 %, not at the default 80 %
     three = [TaskCheck(80.0, (20.0, 20.0, 60.0, 150.0, 150.0))]
     assert check_rank(three)[0] == 1 and check_rank(three, rate=0.6)[0] == 0
-    assert CHECK_SUCCESS_RATE > 0.6
+    four = [TaskCheck(80.0, (20.0, 20.0, 60.0, 90.0, 150.0))]
+    assert check_rank(four, rate=CHECK_SUCCESS_RATE)[0] == 0  # 4 of 5 meets the default rate
+    # among checks that pass alike, more successful trials rank first (the robust choice)
+    many = [TaskCheck(76.0, (90.0, 90.0, 90.0, 90.0, 20.0))]  # 5 of 5, further on average
+    few = [TaskCheck(34.0, (5.0, 5.0, 5.0, 5.0, 150.0))]  # 4 of 5, closer on average
+    assert all(c.passed() for c in many + few)
+    assert check_rank(many) < check_rank(few)
 
 
 def test_more_trials_go_on_where_the_first_ones_stopped_and_every_one_is_counted(

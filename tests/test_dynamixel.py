@@ -224,6 +224,19 @@ def test_arm_outside_the_limits_at_start_is_refused(emulator):
         np.testing.assert_allclose(arm.angles(), 0.0, atol=1e-9)
 
 
+@pytest.mark.parametrize(("deg", "refused"), [(46.5, False), (48.0, True), (-48.0, True)])
+def test_the_start_margin_is_two_degrees_past_the_limits(emulator, deg: float, refused: bool):
+    """A hand-placed arm may stand 2° past its ±45° limits at connect, and no further."""
+    emu = emulator(set_registers=[f"1:present_position={tick(deg)}"])
+    if refused:
+        with pytest.raises(StartPoseError, match=r"joint 1 "):
+            DynamixelArm(RIG, config_for(emu))
+        assert emu.goal_writes() == [] and torques(emu) == [0, 0]
+    else:
+        with DynamixelArm(RIG, config_for(emu)) as arm:
+            assert arm.angles()[0] == pytest.approx(math.radians(deg), abs=math.radians(0.1))
+
+
 # -- moving --------------------------------------------------------------------------------------
 
 

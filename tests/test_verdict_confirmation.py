@@ -186,3 +186,18 @@ def test_the_verdicts_words_are_the_same_in_the_cli_result_script_and_studio(
     assert capsys.readouterr().out.strip().splitlines()[-1] == last
     step = json.loads(summary.read_text())["steps"][1]
     assert step["verdict_text"] == result.verdict_text
+
+
+@pytest.mark.parametrize(
+    ("reachable", "passed", "cancelled", "verdict"),
+    [
+        ([False], [False], True, "cancelled"),  # cancelled wins: the answer is only the best so far
+        ([False], [True], False, "out_of_reach"),  # then out of reach, whatever the trials say
+        ([True, True], [True, False], False, "failed_check"),  # every task must be confirmed
+        ([True, True], [True, True], False, "success"),
+    ],
+)
+def test_the_verdicts_precedence(reachable, passed, cancelled, verdict) -> None:
+    from toolstudio.results import verdict_of
+
+    assert verdict_of(reachable, passed, cancelled) == verdict
