@@ -34,7 +34,8 @@ def test_the_shipped_worlds_load_and_each_differs_from_the_simulator() -> None:
     for name in names:
         world = load_world(name, DEFAULT_RIG)
         assert world.name == name and world.description
-        assert world.rig != DEFAULT_RIG or world.perturbation != Perturbation(), name
+        differs = world.rig != DEFAULT_RIG or world.perturbation != Perturbation()
+        assert differs or world.engine != "pymunk", name
     slippery = load_world("slippery", DEFAULT_RIG)
     assert slippery.rig.object.table_mu == 0.26 and slippery.rig.object.diameter == 0.044
     assert slippery.rig.arm == DEFAULT_RIG.arm  # what a world leaves out is the layout's

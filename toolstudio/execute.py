@@ -420,11 +420,13 @@ def execute_result(
     rig: Rig | None = None,
     world_rig: RigConfig | None = None,
     world: dict | None = None,
+    engine: str = "pymunk",
 ) -> dict:
     """Every task of an optimisation result, executed with its made wire (`execution_record`).
 
     `world_rig`: execute on that rig (a world's, `toolstudio.world`; pass its trial model as
-    `perturbation` and its description as `world`, for the record) instead of the result's.
+    `perturbation`, its description as `world`, for the record, and its physics as `engine`)
+    instead of the result's.
 
     `rig` is the rig to execute on (default: a SimRig of the result's rig); its config must be
     the result's. The caller owns it (and closes it).
@@ -480,7 +482,9 @@ def execute_result(
             except JointLimitError as exc:
                 raise JointLimitError(f"task '{t.name}' {key}: {exc}") from None
     if rig is None:
-        rig = SimRig(where)
+        from toolstudio.rig.backends import simulator
+
+        rig = simulator(where, engine)
     elif rig.config != where:
         raise ResultError(
             f"{result_dir} was optimised for another rig than the one to execute on: "

@@ -22,9 +22,10 @@ from typing import Any
 
 from toolstudio.config import ConfigError, RigConfig, load_toml
 from toolstudio.execute import Perturbation
+from toolstudio.rig.backends import ENGINES
 
 SHIPPED_DIR = Path(__file__).with_name("worlds")
-_TOP = {"name", "description", "object", "arm", "camera", "sim", "errors"}
+_TOP = {"name", "description", "engine", "object", "arm", "camera", "sim", "errors"}
 _RIG_TABLES = ("object", "arm", "camera", "sim")
 # [errors] key → Perturbation field (and its scale): the file speaks of mm, the model of metres
 _ERRORS = {
@@ -52,12 +53,14 @@ class World:
     perturbation: Perturbation
     description: str = ""
     overrides: dict[str, dict[str, Any]] | None = None  # the tables the file changed
+    engine: str = "pymunk"  # the physics the executions run on (`rig.backends.ENGINES`)
 
     def to_json(self) -> dict:
         """What result.json and the execution record say of the world."""
         return {
             "name": self.name,
             "description": self.description,
+            "engine": self.engine,
             "rig": copy.deepcopy(self.overrides or {}),
             "errors": self.perturbation.to_json(),
         }
@@ -122,7 +125,10 @@ def world_from_dict(
     description = data.get("description", "")
     if not isinstance(name, str) or not name or not isinstance(description, str):
         raise WorldError(f"{where}: name and description must be text")
-    return World(name, rig, perturbation, description, overrides)
+    engine = data.get("engine", "pymunk")
+    if engine not in ENGINES:
+        raise WorldError(f"{where}: engine {engine!r} is unknown; use one of {', '.join(ENGINES)}")
+    return World(name, rig, perturbation, description, overrides, engine)
 
 
 def _errors(table: dict[str, Any], where: str) -> Perturbation:

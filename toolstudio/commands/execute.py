@@ -93,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
             rig=rig,
             world_rig=None if world is None else world.rig,
             world=None if world is None else world.to_json(),
+            engine="pymunk" if world is None else world.engine,
         )
     except (FabricationError, ResultError, ConfigError, WireError, JointLimitError) as exc:
         raise UserError(str(exc)) from exc

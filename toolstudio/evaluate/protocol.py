@@ -63,7 +63,7 @@ from toolstudio.model import ToolNet
 from toolstudio.optimize.optimizer import VARIANTS
 from toolstudio.optimize.reach import check_task
 from toolstudio.results import FAILED_CHECK, OUT_OF_REACH, SUCCESS, Confirmation, write_image
-from toolstudio.rig.sim import SimRig
+from toolstudio.rig.backends import simulator
 from toolstudio.run import RunOutcome, RunSettings, fabricate_solution, run_layout
 from toolstudio.run.verdict import worst_verdict
 from toolstudio.wire import Wire, rasterize
@@ -203,7 +203,8 @@ class Evaluation:
         self.log = log or (lambda _msg: None)
         # where every method executes: the world's rig (the model's, `self.rig`, renders tools)
         self.world_rig: RigConfig = self.rig if config.world is None else config.world.rig
-        self._sim = SimRig(self.world_rig)
+        engine = "pymunk" if config.world is None else config.world.engine
+        self._sim = simulator(self.world_rig, engine)
 
     # -- steps -------------------------------------------------------------------------------
     def optimize_tool(self, variant: str, scope: str, tasks: tuple[Task, ...]) -> ToolRecord:
@@ -667,6 +668,7 @@ def reexecute_entry(out: str | Path, entry: dict) -> TaskExecution:
         rec["trials"],
         rec["seed"],
         Perturbation.from_json(rec["perturbation"]),
+        rig=simulator(rig, (doc.get("world") or {}).get("engine", "pymunk")),
     )
 
 

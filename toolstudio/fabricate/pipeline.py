@@ -32,6 +32,7 @@ from toolstudio.fabricate.template_svg import PAPERS, write_template, write_temp
 from toolstudio.fabricate.trace import TraceConfig, binarize, trace
 from toolstudio.fabricate.verdict import VerdictStamp, stamp_of
 from toolstudio.results import OptimizeResult
+from toolstudio.rig.mujoco.mjcf import rig_mjcf
 from toolstudio.wire import Wire, WireError
 
 GIVEN_SIMPLIFY = 0.001  # [m] corner tolerance when reading a foreign polyline as a bend plan
@@ -45,6 +46,7 @@ OUTPUTS = (
     "guide.stl",
     "guide.3mf",
     "preview.png",
+    "mujoco.xml",
     "README.md",
 )
 
@@ -250,6 +252,9 @@ def write_outputs(
     paths["preview.png"] = write_preview(
         out / "preview.png", report, binarize(image, rig), rig, guide, springback
     )
+    # the rig with this very wire in MuJoCo's format: the second engine's world (docs/worlds.md)
+    paths["mujoco.xml"] = out / "mujoco.xml"
+    paths["mujoco.xml"].write_text(rig_mjcf(rig, report.wire))
     for p in write_readme(out, report, verdict, layout, pages, opts.paper):
         paths[p.name] = p
     report.files = list(paths)

@@ -53,6 +53,7 @@ def write_readme(
         "(actual size) and check the 100 mm bar on every page",
         f"- `guide.stl`, `guide.3mf`: {_guide_line(layout)}",
         "- `preview.png`: everything above on one picture",
+        "- `mujoco.xml`: the rig with this wire as MJCF, for MuJoCo (`mujoco.MjModel.from_xml_path`)",
     ]
     if report.warnings:
         lines += ["", "## Warnings", "", *[f"- {w}" for w in report.warnings]]

@@ -81,15 +81,16 @@ class CheckRun:
         on_execution: ExecutionCallback | None,
         perturbation: Perturbation | None = None,
         world_rig: RigConfig | None = None,
+        engine: str = "pymunk",
     ):
-        from toolstudio.rig.sim import SimRig
+        from toolstudio.rig.backends import simulator
 
         self.problem = problem
         self.perturbation = perturbation or Perturbation()
         self.world_rig = world_rig or problem.rig  # where the trials happen
         self.seed = seed
         self.on_execution = on_execution
-        self.rig = SimRig(self.world_rig)
+        self.rig = simulator(self.world_rig, engine)
         self.executed = 0
 
     def trials(self, rec: Any, trials: int, first: int = 0) -> TaskTrials:

@@ -65,6 +65,7 @@ class OptimizeConfig:
     # the rig the check executes in: a world the model never saw (`toolstudio.world`); None:
     # the layout's own
     world_rig: RigConfig | None = None
+    world_engine: str = "pymunk"  # … and the physics it runs on ("pymunk" | "mujoco")
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -398,7 +398,9 @@ def _final_pick(
         ranked = _diverse(ranked, cfg.verify)
     else:
         ranked = [pinned, *_diverse([r for r in ranked if r is not pinned], cfg.verify - 1)]
-    run = CheckRun(problem, cfg.seed + 7919, on_execution, cfg.perturbation, cfg.world_rig)
+    run = CheckRun(
+        problem, cfg.seed + 7919, on_execution, cfg.perturbation, cfg.world_rig, cfg.world_engine
+    )
     trials = [run.trials(rec, VERIFY_TRIALS) for rec in ranked]
     # Finalists by their mean over 2 trials: one trial's pass or miss decides little (the rule's
     # 4 of 5 needs the finalists' 5), while the mean says which candidates are near a solution.

@@ -23,6 +23,7 @@ from toolstudio.rig.base import Rig
 from toolstudio.rig.real import Operator, RealRig, RealRigConfig, RealRigError, ToolTemplate
 
 BACKENDS = ("sim", "real", "twin")
+ENGINES = ("pymunk", "mujoco")  # the physics a simulated world runs on (`simulator`)
 # Where --backend twin keeps its emulator logs, calibration and tool files (default: a temporary
 # folder removed on close); tests use it to read the bus log of every command.
 TWIN_DIR_ENV = "TOOLSTUDIO_TWIN_DIR"
@@ -138,3 +139,17 @@ class LentRig:
 def lend(rig: Rig) -> Callable[[int], Any]:
     """A collection `rig_factory` that gives the same (physical) rig for every tool."""
     return lambda _tool: LentRig(rig)
+
+
+def simulator(rig_config: RigConfig, engine: str = "pymunk") -> Rig:
+    """A simulated rig on `engine`: pymunk (the simulator that trained the model) or MuJoCo (a
+    second physics engine, `toolstudio.rig.mujoco`), for executions in a world."""
+    if engine == "pymunk":
+        from toolstudio.rig.sim import SimRig
+
+        return SimRig(rig_config)
+    if engine == "mujoco":
+        from toolstudio.rig.mujoco import MujocoRig
+
+        return MujocoRig(rig_config)
+    raise ValueError(f"engine {engine!r} is unknown; use one of {', '.join(ENGINES)}")

@@ -26,7 +26,7 @@ from toolstudio.layout import Layout
 from toolstudio.optimize.optimizer import Problem, Solution
 from toolstudio.optimize.reach import Reach
 from toolstudio.results import CONFIRM_SUCCESS_RATE, INTERVAL_Z, Confirmation, ConfirmationRun
-from toolstudio.rig.sim import SimRig
+from toolstudio.rig.backends import simulator
 from toolstudio.wire import Wire
 from toolstudio.world import World
 
@@ -116,7 +116,7 @@ def confirm(
     skip = sol.cancelled or not all(r.reachable for r in reach.values())
     if skip or problem_text is not None or fab.wire is None:
         return ConfirmationRun(None, fab.sha256, settings, problem_text)
-    rig = SimRig(rig_config)
+    rig = simulator(rig_config, "pymunk" if world is None else world.engine)
     out = []
     for k, task in enumerate(problem.tasks):
         th_s, th_e = sol.theta(k)
