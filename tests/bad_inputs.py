@@ -716,6 +716,27 @@ BAD_INPUTS: list[BadInput] = [
         ],
         "none.db3",
     ),
+    # -- worlds ---------------------------------------------------------------------------------
+    BadInput(
+        "fit-world-no-stand-in",
+        lambda p: ["fit-world", "--out", str(p.dir / "w.toml")],
+        "--stand-in",
+    ),
+    BadInput(
+        "fit-world-too-many-probes",
+        lambda p: ["fit-world", "--stand-in", "slippery", "--probes", "21", "--out", "w.toml"],
+        "--probes",
+    ),
+    BadInput(
+        "fit-world-unknown-world",
+        lambda p: ["fit-world", "--stand-in", "moon", "--out", str(p.dir / "w.toml")],
+        "moon",
+    ),
+    BadInput(
+        "execute-world-on-a-real-rig",
+        lambda p: ["execute", str(p.dir), "--world", "slippery", "--backend", "real"],
+        "--world",
+    ),
     # -- merge, export-dataset, hub ---------------------------------------------------------------
     BadInput(
         "merge-part-missing",

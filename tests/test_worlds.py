@@ -129,3 +129,21 @@ def test_an_evaluation_in_a_world_runs_every_method_there(tmp_path: Path) -> Non
         # re-executed from its files alone, in the world it was made in
         again = reexecute_entry(out, entry)
         np.testing.assert_allclose(again.chamfers, entry["trial_chamfers"], atol=1e-6)
+
+
+def test_fit_world_recovers_a_shifted_worlds_object_and_writes_a_usable_world(
+    tmp_path: Path, capsys
+) -> None:
+    """A shifted world stands in for the rig: its object's size and frictions come back."""
+    out = tmp_path / "fitted.toml"
+    assert main(["fit-world", "--stand-in", "big-object", "--probes", "8", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    fitted = load_world(out, DEFAULT_RIG)
+    truth = load_world("big-object", DEFAULT_RIG)
+    assert fitted.rig.object.diameter == pytest.approx(truth.rig.object.diameter, abs=0.001)
+    assert fitted.rig.object.contact_mu == pytest.approx(truth.rig.object.contact_mu, abs=0.05)
+    assert "(truth 0.048)" in printed and f"--world {out}" in printed
+    # bad input: one line, exit 2, nothing written
+    assert main(["fit-world", "--out", str(tmp_path / "x.toml")]) == 2
+    assert main(["fit-world", "--stand-in", "slippery", "--probes", "30", "--out", str(out)]) == 2
+    assert "--probes" in capsys.readouterr().err and not (tmp_path / "x.toml").exists()

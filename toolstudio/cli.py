@@ -39,6 +39,7 @@ COMMANDS: dict[str, str] = {
     "fabricate": "turn an optimised tool image into a bendable wire, bend table and guide",
     "execute": "run an optimised (fabricated) tool and trajectory on the rig",
     "evaluate": "the paper's evaluation: optimised vs random tools, executed",
+    "fit-world": "fit the simulator to a rig from a few executed pushes: a world file",
     "reproduce": "rerun the paper's experiments on the shipped layouts",
     "script": "run a sequence of studio actions headless from a TOML file",
     "export-dataset": "export a dataset as LeRobot v3 (parquet) or HDF5",
