@@ -36,20 +36,24 @@ NOMINAL = "nominal"
 def fresh_rates(layout, outcome, world, fresh: int, seed: int) -> list[float]:
     """The made wire of `outcome` on `fresh` trials per task in `world` (None: the simulator)."""
     from toolstudio.execute import Perturbation, Stream, execute_task
+    from toolstudio.imaging import SUCCESS_CHAMFER
+    from toolstudio.rig.backends import simulator
     from toolstudio.run.confirm import fabricate_solution
+    from toolstudio.world import World
 
     made = fabricate_solution(outcome.solution, layout)
     if made.wire is None:
         return [0.0] * len(layout.tasks)
     rig = layout.rig if world is None else world.rig
     p = Perturbation() if world is None else world.perturbation
+    sim = simulator(rig, World.engine_of(world))
     out = []
     for task, tr in zip(layout.tasks, outcome.result.tasks, strict=True):
         ex = execute_task(
             rig, made.wire, tr.theta_start, tr.theta_end, task, trials=fresh,
-            seed=FRESH_SEED + seed, perturbation=p, stream=Stream.EXECUTE,
+            seed=FRESH_SEED + seed, perturbation=p, rig=sim, stream=Stream.EXECUTE,
         )  # fmt: skip
-        out.append(float(np.mean(ex.chamfers < 100.0)))
+        out.append(float(np.mean(ex.chamfers < SUCCESS_CHAMFER)))
     return out
 
 
@@ -86,8 +90,11 @@ def run_one(job: tuple[str, dict, int], worlds: list[str], fresh: int) -> dict:
     return row
 
 
+HOLDS = 0.6  # a task "succeeds" on this share of its fresh trials (as in calibration.py)
+
+
 def ok(rates: list[float]) -> bool:
-    return all(r >= 0.6 for r in rates)
+    return all(r >= HOLDS for r in rates)
 
 
 def summarise(rows: list[dict], worlds: list[str]) -> dict:

@@ -14,6 +14,7 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.execute import Perturbation, execute_task
 from toolstudio.layout import Task
 from toolstudio.optimize.chain import Chain
+from toolstudio.rig.base import JointLimitError
 from toolstudio.rig.mujoco import MujocoRig, rig_mjcf
 from toolstudio.rig.sim import SimRig
 
@@ -67,7 +68,7 @@ def test_the_mujoco_rig_refuses_what_the_simulator_refuses() -> None:
     rig.attach_tool(HOOK.wire(DEFAULT_RIG))
     rig.go_to([0.0, 0.0])
     assert rig.place_object((0.0, 0.3)) == ["overlap"]  # the wire covers that spot
-    with pytest.raises(Exception, match="outside the limits"):
+    with pytest.raises(JointLimitError, match="outside the limits"):
         rig.go_to(np.radians([80.0, 0.0]))
 
 
@@ -80,4 +81,11 @@ def test_execute_in_the_mujoco_world(tmp_path: Path, capsys) -> None:
     assert main(argv) == 0
     record = json.loads((result / "execution.json").read_text())
     assert record["world"]["engine"] == "mujoco" and record["runs"] == 2
-    assert all(np.isfinite(t["final_chamfer"]["mean"]) for t in record["tasks"])
+    # the trials are MuJoCo's: the same draws on a MuJoCo rig give the same distances
+    from toolstudio.execute import execute_result
+
+    again = execute_result(result, trials=2, rig=MujocoRig(DEFAULT_RIG))
+    pymunk = execute_result(result, trials=2)
+    chamfers = [t["final_chamfer"]["trials"] for t in record["tasks"]]
+    assert chamfers == [t["final_chamfer"]["trials"] for t in again["tasks"]]
+    assert chamfers != [t["final_chamfer"]["trials"] for t in pymunk["tasks"]]

@@ -21,7 +21,7 @@ from toolstudio.execute import execute_result
 from toolstudio.fabricate.pipeline import wire_for_result, wire_for_tool
 from toolstudio.layout import Layout
 from toolstudio.optimize.chain import Chain, fits, mutate, random_chain
-from toolstudio.results import FAILED_CHECK, OptimizeResult
+from toolstudio.results import OptimizeResult
 from toolstudio.run import RunSettings, run_layout
 from toolstudio.run.confirm import Fabrication, fabricate_solution, made_problem
 from toolstudio.wire import Wire, rasterize
@@ -106,5 +106,5 @@ def test_one_sha256_from_the_check_to_the_template(tmp_path: Path) -> None:
     np.testing.assert_array_equal(report.wire.points, checked.points)
     executed = execute_result(out, trials=1)
     assert executed["wire"]["source"] == "given"
+    assert executed["wire"]["sha256"] == result.wire_sha256
     np.testing.assert_allclose(executed["wire"]["points"], checked.points.round(6))
-    assert result.verdict != FAILED_CHECK or result.tasks[0].success_rate is not None

@@ -16,7 +16,7 @@ import pytest
 
 from toolstudio.cli import main
 from toolstudio.config import RigConfig
-from toolstudio.execute import Perturbation, Stream, draw_trial, hand_bent
+from toolstudio.execute import Perturbation, Stream, draw_trial, execute_task, hand_bent
 from toolstudio.layout import Layout, Task
 from toolstudio.optimize.chain import Chain
 from toolstudio.results import (
@@ -138,8 +138,19 @@ def test_the_confirmation_decides_whatever_the_check_said(tmp_path: Path) -> Non
     outcome = run_layout(layout, RunSettings(batch=4, iters=3, seed=1, rounds=1))
     sol, problem = outcome.solution, outcome.problem
     config = RunSettings(batch=4, iters=3, seed=1, rounds=1).optimize_config("cpu")
-    good = confirm(sol, problem, fabricate_solution(sol, layout), outcome.reach, 10, 1)
+    made = fabricate_solution(sol, layout)
+    good = confirm(sol, problem, made, outcome.reach, 10, 1)
     assert good.tasks is not None and len(good.tasks[0].chamfers) == 10
+    # the confirmation's trials are the made wire's on its own stream, not the check's
+    th_s, th_e = sol.theta(0)
+    task = layout.tasks[0]
+
+    def trials(stream: Stream) -> list[float]:
+        ex = execute_task(RIG, made.wire, th_s, th_e, task, 10, seed=1, stream=stream)
+        return list(ex.chamfers)
+
+    assert list(good.tasks[0].chamfers) == trials(Stream.CONFIRM)
+    assert list(good.tasks[0].chamfers) != trials(Stream.CHECK)
     missed = ConfirmationRun((Confirmation((150.0,) * 7 + (10.0,) * 3),), None, good.settings)
     checked = sol.stats["verified_chamfer"][0]
     result = write_result(tmp_path / "r", problem, layout, config, sol, "m", confirmation=missed)

@@ -105,9 +105,26 @@ def test_the_model_is_used_in_a_world_it_was_not_trained_for(tmp_path: Path, cap
     assert data["confirmation"]["world"]["rig"]["object"]["table_mu"] == 0.26
     assert data["extra"]["config"]["world_rig"]["object"]["table_mu"] == 0.26
     assert OptimizeResult.load(tmp_path / "run").rig_config() == layout.rig  # the model's rig
+    # the confirmation really ran in the world: its trials are the world's, not the simulator's
+    from toolstudio.execute import Stream
+    from toolstudio.run.confirm import fabricate_solution
+
+    made = fabricate_solution(outcome.solution, layout)
+    th_s, th_e = outcome.solution.theta(0)
+    task = layout.tasks[0]
+
+    def trials(rig, perturbation) -> list[float]:
+        ex = execute_task(
+            rig, made.wire, th_s, th_e, task, 10, 1, perturbation, stream=Stream.CONFIRM
+        )
+        return list(ex.chamfers)
+
+    stated = data["tasks"][0]["confirmation_trials"]
+    assert stated == trials(world.rig, world.perturbation)
+    assert stated != trials(layout.rig, Perturbation())
     # execute in the same world: the record names it
     args = ["execute", str(tmp_path / "run"), "--trials", "2", "--world", "slippery"]
-    main([*args, "--allow-failure"])
+    assert main([*args, "--allow-failure"]) == 0
     record = json.loads((tmp_path / "run" / "execution.json").read_text())
     assert record["world"]["name"] == "slippery"
     assert record["perturbation"] == world.perturbation.to_json()

@@ -95,8 +95,9 @@ class Perturbation:
 
     @classmethod
     def nominal(cls) -> Perturbation:
-        """Placement and one friction factor only (the trials of toolstudio before the robust
-        model): the world that trained the model, jittered."""
+        """Placement ±3 mm and friction ±20 % only, the ranges of toolstudio's trials before the
+        robust model (table and contact friction are now drawn apart, so not the very draws):
+        the world that trained the model, jittered."""
         return cls(0.003, 0.2, (1.0, 1.0), 0.0, 0.0, 0.0, 0.0, 0.0)
 
     @property
@@ -149,13 +150,31 @@ def hand_bent(
     wire: Wire, perturbation: Perturbation, rng: np.random.Generator, rig_config: RigConfig
 ) -> Wire:
     """The wire as a hand bends it: each bend off by ± `bend_deg` and opened by the springback,
-    each straight ± `straight_mm` (corner to corner). A wire with no bend plan (a foreign
-    polyline) or whose bent shape would leave the tool frame is used as designed."""
+    each straight ± `straight_mm` (corner to corner). A draw whose shape leaves the tool frame
+    is drawn again (up to `HAND_BEND_DRAWS` times: near the frame's edge the error is not
+    skipped, which would favour such wires); a wire with no bend plan (a foreign polyline) is
+    used as designed."""
     from toolstudio.fabricate.rules import BendPlan, BendRules
 
     if wire.corners is None:
         return wire
-    pts = wire.corners
+    rules = BendRules.from_rig(rig_config)
+    for _ in range(HAND_BEND_DRAWS):  # a hand keeps a wire in the mount's frame: draw again
+        bent = BendPlan(_bent_corners(wire.corners, perturbation, rng), rules).wire(wire.family)
+        try:
+            bent.check_fits(rig_config)
+        except WireError:
+            continue
+        return bent
+    return wire  # a wire at the frame's edge whose every draw leaves it: bent as designed
+
+
+HAND_BEND_DRAWS = 5
+
+
+def _bent_corners(
+    pts: NDArray[np.float64], perturbation: Perturbation, rng: np.random.Generator
+) -> NDArray[np.float64]:
     seg = np.diff(pts, axis=0)
     lengths = np.linalg.norm(seg, axis=1)
     headings = np.arctan2(seg[:, 1], seg[:, 0])
@@ -165,13 +184,7 @@ def hand_bent(
     turns = turns * spring + np.radians(p.bend_deg) * rng.uniform(-1, 1, len(turns))
     lengths = np.maximum(lengths + p.straight_mm / 1000 * rng.uniform(-1, 1, len(lengths)), 1e-3)
     h = headings[0] + np.concatenate([[0.0], np.cumsum(turns)])
-    corners = np.vstack([pts[:1], pts[0] + np.cumsum(lengths[:, None] * _unit(h), axis=0)])
-    bent = BendPlan(corners, BendRules.from_rig(rig_config)).wire(wire.family)
-    try:
-        bent.check_fits(rig_config)
-    except WireError:
-        return wire
-    return bent
+    return np.vstack([pts[:1], pts[0] + np.cumsum(lengths[:, None] * _unit(h), axis=0)])
 
 
 def _unit(angles: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -365,10 +378,12 @@ def execution_record(
     """The one execution record (`execution.json`) of every face that executes an answer:
     `toolstudio execute`, the studio's Execute and each method of an evaluation. Its verdict
     follows the run's rule: success when every task's trials reach `CONFIRM_SUCCESS_RATE`."""
-    from toolstudio.results import CONFIRM_SUCCESS_RATE, FAILED_CHECK, SUCCESS
+    from toolstudio.results import FAILED_CHECK, SUCCESS, Confirmation
 
     every = [c for t in tasks for c in t["final_chamfer"]["trials"]]
-    ok = bool(tasks) and all(t["success_rate"] >= CONFIRM_SUCCESS_RATE - 1e-12 for t in tasks)
+    ok = bool(tasks) and all(
+        Confirmation(tuple(t["final_chamfer"]["trials"])).passed() for t in tasks
+    )
     words = "; ".join(
         (f"task '{t['name']}' " if len(tasks) > 1 else "") + t["success_text"] for t in tasks
     )
@@ -488,7 +503,7 @@ def execute_result(
     elif rig.config != where:
         raise ResultError(
             f"{result_dir} was optimised for another rig than the one to execute on: "
-            + "; ".join(config.differences(rig.config))
+            + "; ".join(where.differences(rig.config))
         )
     tasks = []
     for t in result.tasks:

@@ -41,7 +41,9 @@ SCHEMA_VERSION = 2  # 2: the confirmation (per task and run) and the wire's sha2
 READABLE_SCHEMAS = (1, 2)  # a version-1 result reads as one with no confirmation
 CHECK_SUCCESS_RATE = 0.8  # fraction of a task's check trials that must end below SUCCESS_CHAMFER
 CONFIRM_TRIALS = 10  # confirmation trials per task: fewer cannot tell 60 % from 95 %
-CONFIRM_SUCCESS_RATE = 0.8  # a task is confirmed when this share of them ends below SUCCESS_CHAMFER
+# a task is confirmed when this share of them ends below SUCCESS_CHAMFER: the check's own rule,
+# on trials that chose nothing
+CONFIRM_SUCCESS_RATE = CHECK_SUCCESS_RATE
 INTERVAL_Z = 1.645  # the success interval is Wilson's at 90 %
 
 

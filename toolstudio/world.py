@@ -15,6 +15,7 @@ not know is refused with one line. The shipped worlds are in `toolstudio/worlds/
 from __future__ import annotations
 
 import copy
+import importlib.util
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -55,6 +56,11 @@ class World:
     overrides: dict[str, dict[str, Any]] | None = None  # the tables the file changed
     engine: str = "pymunk"  # the physics the executions run on (`rig.backends.ENGINES`)
 
+    @staticmethod
+    def engine_of(world: World | None) -> str:
+        """The engine executions run on in `world` (None: the simulator that trained the model)."""
+        return "pymunk" if world is None else world.engine
+
     def to_json(self) -> dict:
         """What result.json and the execution record say of the world."""
         return {
@@ -71,8 +77,13 @@ def world_rig_from_json(data: dict | None, base: RigConfig) -> RigConfig:
     (None: `base` itself): how a record is re-executed in the world it was made in."""
     if not data:
         return base
+    return _apply(base, data.get("rig") or {})
+
+
+def _apply(base: RigConfig, overrides: dict[str, dict[str, Any]]) -> RigConfig:
+    """`base` with the world's tables laid over it, key by key."""
     merged = base.to_dict()
-    for k, table in (data.get("rig") or {}).items():
+    for k, table in overrides.items():
         merged[k] = {**merged[k], **table}
     return RigConfig.from_dict(merged)
 
@@ -109,11 +120,8 @@ def world_from_dict(
         if k in data and not isinstance(data[k], dict):
             raise WorldError(f"{where}: [{k}] must be a table of keys, not {data[k]!r}")
     overrides = {k: dict(data[k]) for k in _RIG_TABLES if k in data}  # keys: the rig's builder
-    merged = base.to_dict()
-    for k, table in overrides.items():
-        merged[k] = {**merged[k], **table}
     try:
-        rig = RigConfig.from_dict(merged)
+        rig = _apply(base, overrides)
     except ConfigError as exc:
         raise WorldError(f"{where}: {exc}") from None
     _check_physical(rig, where)
@@ -128,6 +136,8 @@ def world_from_dict(
     engine = data.get("engine", "pymunk")
     if engine not in ENGINES:
         raise WorldError(f"{where}: engine {engine!r} is unknown; use one of {', '.join(ENGINES)}")
+    if engine == "mujoco" and importlib.util.find_spec("mujoco") is None:
+        raise WorldError(f"{where}: engine mujoco needs MuJoCo: pip install 'toolstudio[mujoco]'")
     return World(name, rig, perturbation, description, overrides, engine)
 
 
@@ -160,9 +170,27 @@ def _finite(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
+_POSITIVE = {
+    "object": ("diameter", "mass", "gravity"),
+    "arm": ("joint_speed", "link_radius"),
+    "sim": ("dt", "frames_per_move", "iterations", "max_step_travel", "pinch_speed"),
+}
+_NOT_NEGATIVE = {"object": ("table_mu", "contact_mu"), "sim": ("settle_time",)}
+
+
 def _check_physical(rig: RigConfig, where: str) -> None:
-    o = rig.object
-    for key in ("diameter", "mass", "table_mu", "contact_mu", "gravity"):
-        value = getattr(o, key)
-        if not value > 0 and not (key.endswith("mu") and value == 0):
-            raise WorldError(f"{where}: [object] {key} must be positive, not {value!r}")
+    """What a world can set but no rig can be: a zero time step, a negative mass, ..."""
+    for table, keys in _POSITIVE.items():
+        for key in keys:
+            value = getattr(getattr(rig, table), key)
+            if not value > 0:
+                raise WorldError(f"{where}: [{table}] {key} must be positive, not {value!r}")
+    for table, keys in _NOT_NEGATIVE.items():
+        for key in keys:
+            value = getattr(getattr(rig, table), key)
+            if value < 0:
+                raise WorldError(f"{where}: [{table}] {key} must be ≥ 0, not {value!r}")
+    if rig.camera.noise_sigma < 0:
+        raise WorldError(f"{where}: [camera] noise_sigma must be ≥ 0")
+    if any(v <= 0 for v in rig.arm.link_lengths):
+        raise WorldError(f"{where}: [arm] link_lengths must be positive")

@@ -106,8 +106,10 @@ def replay(rig: Rig, probes: list[Probe]) -> NDArray[np.float64]:
 
 
 def _cost(rig: RigConfig, probes: list[Probe], observed: NDArray) -> float:
-    d = np.linalg.norm(replay(SimRig(rig), probes) - observed, axis=1)
-    return float(np.mean(np.nan_to_num(d, nan=LOST)))
+    simulated = replay(SimRig(rig), probes)
+    d = np.linalg.norm(simulated - observed, axis=1)
+    both_lost = np.isnan(simulated).any(axis=1) & np.isnan(observed).any(axis=1)
+    return float(np.mean(np.where(both_lost, 0.0, np.nan_to_num(d, nan=LOST))))
 
 
 def _object(base: RigConfig, factors: dict[str, float]) -> RigConfig:

@@ -68,7 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--model", help="Tool-Net checkpoint (default: the shipped model)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    p.add_argument("--world", metavar="NAME|FILE", help=WORLD_HELP + ": every method runs there")
+    p.add_argument(
+        "--world", metavar="NAME|FILE", help=WORLD_HELP + ": every method executes there"
+    )
     p.add_argument("--out", help="evaluation directory (required)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(

@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from toolstudio.rig.real import OperatorAbort, RealRigError
     from toolstudio.run.verdict import exit_code
     from toolstudio.wire import WireError
+    from toolstudio.world import World
 
     trials = CONFIRM_TRIALS if args.trials is None else args.trials
     if trials < 1:
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
             rig=rig,
             world_rig=None if world is None else world.rig,
             world=None if world is None else world.to_json(),
-            engine="pymunk" if world is None else world.engine,
+            engine=World.engine_of(world),
         )
     except (FabricationError, ResultError, ConfigError, WireError, JointLimitError) as exc:
         raise UserError(str(exc)) from exc

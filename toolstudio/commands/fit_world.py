@@ -38,7 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from toolstudio.config import DEFAULT_RIG
-    from toolstudio.rig.sim import SimRig
+    from toolstudio.rig.backends import simulator
+    from toolstudio.rig.real import OperatorAbort, RealRigError
+    from toolstudio.world import World
     from toolstudio.worldfit import MAX_PROBES, design_probes, fit_world, replay, world_toml
 
     if not 1 <= args.probes <= MAX_PROBES:
@@ -53,15 +55,23 @@ def run(args: argparse.Namespace) -> int:
     base = DEFAULT_RIG
     truth = world_option(args.stand_in, base)
     probes = design_probes(base, args.probes, args.seed)
-    rig = SimRig(truth.rig) if args.backend == "sim" else _open_rig(args, base)
+    if not probes:
+        raise UserError("no probe push moves the object on this rig's layout; check the rig")
+    sim = args.backend == "sim"
+    rig = simulator(truth.rig, World.engine_of(truth)) if sim else _open_rig(args, base)
     try:
         observed = replay(rig, probes)
+    except (RealRigError, OperatorAbort) as exc:
+        raise UserError(str(exc)) from exc
     finally:
         rig.close()
     fit = fit_world(base, probes, observed, args.name)
-    try:
-        out.write_text(world_toml(fit.world))
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:  # whole or not at all: a full disk never leaves half a world file
+        tmp.write_text(world_toml(fit.world))
+        tmp.replace(out)
     except OSError as exc:
+        tmp.unlink(missing_ok=True)
         raise UserError(f"cannot write {out}: {exc}") from exc
     fitted = fit.world.overrides["object"] if fit.world.overrides else {}
     for key, value in fitted.items():

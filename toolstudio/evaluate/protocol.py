@@ -49,6 +49,7 @@ from toolstudio.evaluate.random_search import run_random_search
 from toolstudio.evaluate.sim_objective import SearchResult, do_nothing_chamfer
 from toolstudio.execute import (
     EXECUTION_FILE,
+    EXECUTION_SCHEMA_VERSION,
     SUCCESS_CHAMFER,
     Perturbation,
     TaskExecution,
@@ -98,7 +99,8 @@ class EvaluateConfig:
     perturbation: Perturbation = field(default_factory=Perturbation)
     success_chamfer: float = SUCCESS_CHAMFER
     # a world the model never saw (`toolstudio.world`): every execution of every method happens
-    # there, with its trial model; None: the layout's rig with `perturbation`
+    # there, with its trial model (the oracle and random search search with its rig, in pymunk
+    # whatever its engine); None: the layout's rig with `perturbation`
     world: World | None = None
 
     @property
@@ -203,8 +205,7 @@ class Evaluation:
         self.log = log or (lambda _msg: None)
         # where every method executes: the world's rig (the model's, `self.rig`, renders tools)
         self.world_rig: RigConfig = self.rig if config.world is None else config.world.rig
-        engine = "pymunk" if config.world is None else config.world.engine
-        self._sim = simulator(self.world_rig, engine)
+        self._sim = simulator(self.world_rig, World.engine_of(config.world))
 
     # -- steps -------------------------------------------------------------------------------
     def optimize_tool(self, variant: str, scope: str, tasks: tuple[Task, ...]) -> ToolRecord:
@@ -657,6 +658,11 @@ def reexecute_entry(out: str | Path, entry: dict) -> TaskExecution:
     rec = json.loads((out / entry["execution"]).read_text())
     doc = json.loads((out / "evaluate.json").read_text())
     rig = world_rig_from_json(doc.get("world"), RigConfig.from_dict(doc["layout"]["rig"]))
+    if rec.get("schema_version") != EXECUTION_SCHEMA_VERSION:
+        raise EvaluateError(
+            f"{entry['execution']} was written before the execution record of schema "
+            f"{EXECUTION_SCHEMA_VERSION} and its trial model; run the evaluation again"
+        )
     t, move = rec["task"], rec["tasks"][0]
     task = Task(t["name"], tuple(t["start"]), tuple(t["target"]))
     return execute_task(

@@ -79,9 +79,11 @@ def judge(problem: Problem, sol: Solution) -> list[TaskResult]:
     return out
 
 
-def warnings_for(tasks: list[TaskResult], sol: Solution) -> list[str]:
+def warnings_for(tasks: list[TaskResult], sol: Solution, confirmed: bool = False) -> list[str]:
+    """The answer's warnings; a check's miss only where no confirmation spoke (it chose, the
+    confirmation judges)."""
     out = [f"task '{t.name}': {n}" for t in tasks for n in t.notes]
-    for t, c in zip(tasks, task_checks(sol.stats) or [], strict=False):
+    for t, c in zip(tasks, [] if confirmed else task_checks(sol.stats) or [], strict=False):
         if not c.passed():
             out.append(
                 f"task '{t.name}': the answer failed its simulator check ({c.describe()}): "
@@ -132,7 +134,8 @@ def write_result(
         elif confirmation.tasks is not None:
             passed = [c.passed() for c in confirmation.tasks]
     verdict = verdict_of([t.reachable for t in tasks], passed, sol.cancelled)
-    warnings = warnings_for(tasks, sol)
+    spoke = confirmation is not None and confirmation.tasks is not None
+    warnings = warnings_for(tasks, sol, spoke)
     if why is not None:
         warnings.insert(0, why)
     for t in tasks:

@@ -4,7 +4,8 @@ A person bends the wire that `fabricate` writes, not the optimiser's candidate, 
 verdict before bending it. So the answer is first made into that wire (from memory, as
 `toolstudio fabricate DIR` would from the files), and the wire is then executed on
 `RunSettings.confirm` fresh trials per task, drawn from the confirmation's own random stream
-(`execute.Stream.CONFIRM`) with the robust perturbation model: trials that played no part in
+(`execute.Stream.CONFIRM`) with the robust perturbation model, in the simulator (or the run's
+world), never on a physical rig: trials that played no part in
 choosing the answer. The verdict is success when every task's share of successes reaches
 `results.CONFIRM_SUCCESS_RATE`, and it states each rate with its 90 % Wilson interval.
 
@@ -99,7 +100,7 @@ def confirm(
     world: World | None = None,
 ) -> ConfirmationRun:
     """The made wire on `trials` fresh trials per task (none for a cancelled answer or a task
-    out of reach: their verdict is already known, and each trial is a push on a real rig), in
+    out of reach: their verdict is already known, and the trials would cost time for nothing), in
     `world` where given (with its trial model), else on the layout's rig."""
     perturbation = world.perturbation if world is not None else perturbation or Perturbation()
     rig_config = problem.rig if world is None else world.rig
@@ -116,7 +117,7 @@ def confirm(
     skip = sol.cancelled or not all(r.reachable for r in reach.values())
     if skip or problem_text is not None or fab.wire is None:
         return ConfirmationRun(None, fab.sha256, settings, problem_text)
-    rig = simulator(rig_config, "pymunk" if world is None else world.engine)
+    rig = simulator(rig_config, World.engine_of(world))
     out = []
     for k, task in enumerate(problem.tasks):
         th_s, th_e = sol.theta(k)

@@ -81,7 +81,7 @@ class RunSettings:
             device=device,
             perturbation=self.trial_model,
             world_rig=None if self.world is None else self.world.rig,
-            world_engine="pymunk" if self.world is None else self.world.engine,
+            world_engine=World.engine_of(self.world),
             **extra,
         )
 

@@ -173,10 +173,14 @@ def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> Executi
     if records:  # the one execution record, as `toolstudio execute` writes it
         record = execution_record(
             records,
-            wire_info(wire, "fabricated", run.result.wire_sha256),
+            wire_info(
+                wire,
+                "fabricated" if run.fabrication is not None else "optimizer",
+                run.result.wire_sha256 if run.fabrication is not None else None,
+            ),
             settings.trials,
             settings.seed,
-            Perturbation(),
+            Perturbation(),  # `perturbed_trials`' own (execute_task's default)
             result=str(run.directory),
             result_verdict=run.sentence,
         )
