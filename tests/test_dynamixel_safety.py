@@ -59,6 +59,11 @@ def settled(emu, timeout: float = 5.0) -> dict:
         time.sleep(0.02)
 
 
+def _default_signals() -> None:
+    for sig in (signal.SIGHUP, signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 def start_driver(emu, tmp_path: Path, mode: str, watchdog_ms: float = 500.0) -> subprocess.Popen:
     """A driver process holding the arm; returns once it moves (or, idle, is connected)."""
     script = tmp_path / "driver.py"
@@ -70,8 +75,9 @@ def start_driver(emu, tmp_path: Path, mode: str, watchdog_ms: float = 500.0) -> 
         text=True,
         env={**os.environ, "PYTHONPATH": str(REPO)},
         # a driver started from a terminal: under `nohup pytest` it would inherit SIGHUP
-        # ignored, and an ignored hangup stays ignored by design (tested below)
-        preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL),
+        # ignored, as a background job SIGINT, and an ignored signal stays ignored by design
+        # (tested below): every signal the tests send starts at its default
+        preexec_fn=_default_signals,
     )
     assert proc.stdout is not None
     line = proc.stdout.readline()
