@@ -207,11 +207,16 @@ def main(argv: list[str] | None = None) -> int:
         "summary": summarise(rows, args.fresh),
         "rows": rows,
     }
-    text = json.dumps(doc, indent=2)
-    if args.out is not None:
-        args.out.write_text(text)
-    print(text)
+    publish(doc, args.out)
     return 0
+
+
+def publish(doc: dict, out: Path | None) -> None:
+    """The benchmark's JSON on stdout, and in `out` when given."""
+    text = json.dumps(doc, indent=2)
+    if out is not None:
+        out.write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":

@@ -125,7 +125,6 @@ def summarise(rows: list[dict], worlds: list[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     import glob
-    import json
 
     from toolstudio.world import shipped_worlds
 
@@ -158,10 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         "summary": summarise(rows, worlds),
         "rows": rows,
     }
-    text = json.dumps(doc, indent=2)
-    if args.out is not None:
-        args.out.write_text(text)
-    print(text)
+    publish(doc, args.out)
     return 0
 
 
