@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from calibration import FRESH_SEED, ROOT, jobs, load_job_layout
+from calibration import FRESH_SEED, ROOT, jobs, load_job_layout, publish
 
 NOMINAL = "nominal"
 
