@@ -6,10 +6,13 @@ real (small) optimisation with the shipped model; its recording is read back wit
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import pytest
+
+from toolstudio.studio.state import Settings
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "examples" / "studio.ipynb"
@@ -54,6 +57,10 @@ def test_the_notebook_runs_and_optimizes(executed):
         o.get("text", "") for c in nb.cells for o in outputs(c) if o.get("output_type") == "stream"
     )
     assert "L = " in text and "cancelled: False" in text
+    d = Settings()  # the panel's defaults, not numbers written into a comment
+    assert f"the studio's defaults: batch {d.batch}, {d.iterations} iterations" in text
+    (result,) = (work / "recordings" / "runs").glob("*/result.json")
+    assert json.loads(result.read_text())["verdict_text"] in text  # the verdict is printed
     runs = list((work / "recordings" / "runs").iterdir())
     assert len(runs) == 1 and (runs[0] / "result.json").exists()
 

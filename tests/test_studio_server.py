@@ -128,6 +128,12 @@ def test_optimize_execute_export_through_the_buttons(app) -> None:
     assert _angle(app.scene.j1.wxyz) == pytest.approx(theta_end[0], abs=1e-6)
     assert _angle(app.scene.j2.wxyz) == pytest.approx(theta_end[1], abs=1e-6)
     assert c.current_wire is c.last_run.wire  # the fabricated wire is on the arm now
+    late = StudioApp(c, port=0)  # a server started after the run (a notebook cell) shows it
+    try:
+        assert late.scene.view_labels["candidates"].text == "best candidates of the batch"
+        assert late.server.scene.get_handle_by_name("/views/candidates").visible
+    finally:
+        late.stop()
 
     p.export_btn.value = True
     name, data = app.last_download

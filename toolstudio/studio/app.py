@@ -72,6 +72,9 @@ class StudioApp:
         with self.server.atomic():
             self.scene.setup()
             self.panel.setup()
+            # a server started after a run (a notebook cell) shows that run, not the empty hints
+            self.scene.update_progress()
+            self.panel.sync_best_tool()
         self._dirty: set[str] = set()
         self._cond = threading.Condition()
         self._stopping = False

@@ -37,12 +37,12 @@ def export_dataset(dataset: str | Path, fmt: str, out: str | Path, force: bool =
     Checked before anything is written: the format and its packages, the dataset (opened and
     every CRC checked) and `out` (an existing non-empty directory only with `force`).
     """
-    write = _writer(fmt)
     dataset, out = Path(dataset), Path(out)
-    if not dataset.is_file():
+    if not dataset.is_file():  # before the packages: a missing file is the first thing to fix
         raise ExportError(
             f"no dataset at {dataset}; give a .tsd file written by toolstudio collect"
         )
+    write = _writer(fmt)
     if out.exists() and not out.is_dir():
         raise ExportError(f"--out {out} is a file; give a directory")
     marker = out / MARKERS[fmt]
