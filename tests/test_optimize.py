@@ -244,13 +244,23 @@ def test_cli_writes_a_well_formed_result(tmp_path, checkpoint, capsys) -> None:
     res = OptimizeResult.load(out)
     assert res.tool(out).shape == (64, 64)
     assert (out / "task-a.png").exists()
+    # recorded by default, into the result directory, and nothing left beside it
+    from rerun.chunk import RrdReader
+
+    from toolstudio.record import blueprint
+
+    store = RrdReader(out / "recording.rrd").stream().collect()
+    tools = store.reader(index="iteration", contents=blueprint.BEST_TOOL).to_arrow_table()
+    assert tools.column("iteration").to_pylist() == [0, 1, 2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
 
 
 def test_cli_toolstudio_writes_the_wire_and_refuses_bad_input(tmp_path, checkpoint) -> None:
     out = tmp_path / "ts"
     args = ["optimize", str(LAYOUTS / "push-lateral.toml"), "--batch", "4", "--iters", "2"]
     run = [*args, "--verify", "1", "--rounds", "2", "--allow-failure"]  # random weights
-    assert main([*run, "--model", str(checkpoint), "--out", str(out)]) == 0
+    assert main([*run, "--model", str(checkpoint), "--out", str(out), "--no-record"]) == 0
+    assert not (out / "recording.rrd").exists()
     res = OptimizeResult.load(out)
     assert res.variant == "toolstudio" and res.wire == "wire.json"
     wire = Wire.load(out / "wire.json")

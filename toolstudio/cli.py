@@ -42,10 +42,13 @@ COMMANDS: dict[str, str] = {
     "fit-world": "fit the simulator to a rig from a few executed pushes: a world file",
     "reproduce": "rerun the paper's experiments on the shipped layouts",
     "script": "run a sequence of studio actions headless from a TOML file",
+    "view": "open a run's Rerun recording (native viewer, or the web viewer without a display)",
     "export-dataset": "export a dataset as LeRobot v3 (parquet) or HDF5",
     "hub": "push or pull a model or dataset (Hugging Face Hub or a folder hub)",
     "calibrate": "calibrate the real camera (workspace crop and colour thresholds)",
 }
+# Other spellings a command answers to (scripts already accept "optimise").
+ALIASES: dict[str, list[str]] = {"optimize": ["optimise"]}
 SETTINGS_FILE = "settings.toml"  # the effective settings of a run, beside its outputs
 
 
@@ -111,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         p = sub.add_parser(
             name,
+            aliases=ALIASES.get(name, []),
             help=help_text,
             description=(module.__doc__ or help_text).strip(),
             formatter_class=HelpFormatter,

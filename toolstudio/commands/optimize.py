@@ -22,6 +22,7 @@ and exits 130; a second Ctrl-C aborts at once.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -100,7 +101,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="toolstudio: experience file; start from the model fine-tuned on its earlier "
         "executions and append this run's (created if missing; docs/optimizer.md)",
     )
-    p.add_argument("--rrd", help="also record the run to this Rerun .rrd file")
+    p.add_argument(
+        "--rrd",
+        metavar="FILE",
+        help="record the run to this Rerun .rrd file (default: recording.rrd in --out; "
+        "open it with toolstudio view DIR)",
+    )
+    p.add_argument("--no-record", action="store_true", help="write no Rerun recording")
     p.add_argument("--out", help="result directory, written whole or not at all (required)")
     p.add_argument("--force", action="store_true", help="replace an existing result in --out")
     p.add_argument(
@@ -182,6 +189,8 @@ def run(args: argparse.Namespace) -> int:
     except LayoutError as exc:
         raise UserError(str(exc)) from exc
     check_output(args.out, "--out", folder=True)
+    if args.rrd and args.no_record:
+        raise UserError("--rrd FILE and --no-record contradict each other; give one of them")
     if args.rrd:
         check_output(args.rrd, "--rrd")
     if args.experience:
@@ -228,7 +237,8 @@ def run(args: argparse.Namespace) -> int:
     if init_tools is not None and args.variant != "paper":
         print("note: --data only seeds the paper variant's initial tools; ignored", file=sys.stderr)
     model, model_name = load_model_for(args.model, rig, settings.device, args.variant)
-    recorder = _recorder_factory(args, layout, settings, model_name) if args.rrd else None
+    rrd = _recording_path(args)
+    recorder = None if rrd is None else _recorder_factory(args, rrd, layout, settings, model_name)
     print(
         f"optimising {layout.name} ({args.variant}, mode {args.mode}, batch "
         f"{settings.batch_size}, {args.iters} iterations); Ctrl-C keeps the best so far",
@@ -236,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
         flush=True,
     )
     recorded = {SETTINGS_FILE: settings_text(args, SETTINGS_FILE, exclude=_NOT_SETTINGS)}
+    outcome = None
     with _ctrl_c_stops() as stop, progress("optimize", "it", quiet=args.quiet) as bar:
         try:
             outcome = run_layout(
@@ -259,6 +270,9 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(exc)) from exc
         except OSError as exc:
             raise UserError(f"cannot write {args.out}: {exc}") from exc
+        finally:
+            if rrd is not None and not args.rrd:
+                _move_recording(rrd, None if outcome is None else Path(args.out))
         if not outcome.cancelled:
             bar.finish()
     _report(outcome, args)
@@ -266,7 +280,28 @@ def run(args: argparse.Namespace) -> int:
     return exit_code(outcome.verdict, args.allow_failure)
 
 
-def _recorder_factory(args: argparse.Namespace, layout, settings, model_name: str):
+def _recording_path(args: argparse.Namespace) -> Path | None:
+    """--rrd, or by default a pending sibling that becomes DIR/recording.rrd (None: --no-record)."""
+    from toolstudio.record.paths import pending_recording
+
+    if args.no_record:
+        return None
+    return Path(args.rrd) if args.rrd else pending_recording(args.out)
+
+
+def _move_recording(pending: Path, out: Path | None) -> None:
+    """Into the result directory the run wrote (None: it wrote none, and nothing is kept)."""
+    from toolstudio.record.paths import RUN_RECORDING
+
+    if not pending.exists():
+        return
+    if out is not None:
+        os.replace(pending, out / RUN_RECORDING)
+    else:
+        pending.unlink()
+
+
+def _recorder_factory(args: argparse.Namespace, rrd: Path, layout, settings, model_name: str):
     from toolstudio.record import RunRecorder
 
     meta = {
@@ -277,9 +312,7 @@ def _recorder_factory(args: argparse.Namespace, layout, settings, model_name: st
         "seed": args.seed,
         "model": model_name,
     }
-    return lambda images: RunRecorder(
-        layout, args.rrd, task_images=images, meta=meta, check_reach=False
-    )
+    return lambda images: RunRecorder(layout, rrd, task_images=images, meta=meta, check_reach=False)
 
 
 def _position(state) -> tuple[int, int, str]:
@@ -310,6 +343,8 @@ def _ctrl_c_stops() -> Iterator[threading.Event]:
 def _report(outcome, args: argparse.Namespace) -> None:
     import numpy as np
 
+    from toolstudio.record.paths import RUN_RECORDING
+
     result, solution = outcome.result, outcome.solution
     print(
         f"{args.variant} optimisation, mode {args.mode}: L = {result.loss:.5f} "
@@ -336,3 +371,8 @@ def _report(outcome, args: argparse.Namespace) -> None:
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     print(f"wrote {Path(args.out) / 'result.json'}")
+    if not args.no_record:
+        print(
+            f"recording: {args.rrd or Path(args.out) / RUN_RECORDING} (toolstudio view "
+            f"{args.rrd or args.out})"
+        )

@@ -10,6 +10,19 @@ from pathlib import Path
 from toolstudio.record.drawing import RecordingError
 
 DEFAULT_DIRECTORY = Path("recordings")
+# A CLI result directory's own recording: the run and its history travel together
+# (`toolstudio view DIR` opens it).
+RUN_RECORDING = "recording.rrd"
+
+
+def pending_recording(out: str | Path) -> Path:
+    """Where a run records before its result directory exists: a hidden sibling of `out`.
+
+    The directory is written whole at the end (`results.write_directory`) while the recording
+    goes on a little longer (the verdict), so it is moved in once closed.
+    """
+    out = Path(out)
+    return out.absolute().parent / f".{out.name}.recording-{os.getpid()}.rrd"
 
 
 def slug(name: str) -> str:

@@ -34,7 +34,7 @@ _web_lock = threading.Lock()
 _web: WebViewer | None = None
 
 
-def _free_port(host: str, preferred: int, tries: int = 20) -> int:
+def free_port(host: str, preferred: int, tries: int = 20) -> int:
     for port in range(preferred, preferred + tries) if preferred else [0]:
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             try:
@@ -46,6 +46,11 @@ def _free_port(host: str, preferred: int, tries: int = 20) -> int:
         f"ports {preferred}..{preferred + tries - 1} on {host} are all busy; pass other ports "
         "to serve_web(grpc_port=..., web_port=...), or 0 for any free port"
     )
+
+
+def shown_host(host: str) -> str:
+    """A host a browser can open for a server bound to `host` (any-address binds name this one)."""
+    return "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
 
 
 def serve_web(host: str = "127.0.0.1", grpc_port: int = 9876, web_port: int = 9090) -> WebViewer:
@@ -61,14 +66,14 @@ def serve_web(host: str = "127.0.0.1", grpc_port: int = 9876, web_port: int = 90
     with _web_lock:
         if _web is not None:
             return _web
-        gport = _free_port(host, grpc_port)
-        wport = _free_port(host, web_port)
+        gport = free_port(host, grpc_port)
+        wport = free_port(host, web_port)
         hub = rr.RecordingStream(bp.APPLICATION_ID, recording_id="toolstudio-web-hub")
         sink = rr.GrpcServerSink(bind_ip=host, port=gport)
         with bp.blueprint_storage() as storage:
             rerun_bindings.set_sinks([sink], default_blueprint=storage, recording=hub.to_native())
         hub.send_recording_name("toolstudio (live runs follow)")
-        shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host  # a host a browser can use
+        shown = shown_host(host)
         grpc_url = f"rerun+http://{shown}:{gport}/proxy"
         rr.serve_web_viewer(web_port=wport, open_browser=False, connect_to=grpc_url)
         _web = WebViewer(f"http://{shown}:{wport}/?url={quote(grpc_url, safe='')}", grpc_url, hub)
