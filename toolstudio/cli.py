@@ -25,9 +25,12 @@ import threading
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from toolstudio import __version__
+
+if TYPE_CHECKING:
+    from toolstudio.outlock import OutputLock
 
 # name → help line; the module is toolstudio.commands.<name with - as _>.
 COMMANDS: dict[str, str] = {
@@ -270,6 +273,19 @@ def check_writable(path: str | Path, flag: str, *, folder: bool = False) -> Path
     if not folder and path.exists() and not os.access(path, os.W_OK):
         raise UserError(f"{flag} {path} is read-only; choose another file or make it writable")
     return path
+
+
+def writing(path: str | Path, flag: str) -> OutputLock:
+    """The lock of an output (`outlock.hold`), taken before any work and held by `with` until
+    the command is done; another live writer of it is one line (`UserError`) naming it."""
+    from toolstudio.outlock import OutputBusy, hold
+
+    try:
+        return hold(path)
+    except OutputBusy as exc:
+        raise UserError(exc.sentence(flag)) from None
+    except OSError as exc:  # its folder cannot take the lock file
+        raise UserError(f"{flag} {path}: {exc.strerror or exc}; choose another place") from None
 
 
 def world_option(name: str | None, rig: Any) -> Any:

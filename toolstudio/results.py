@@ -6,8 +6,10 @@ defined once here. Paths inside are relative to the directory, so a result can b
 A result directory is written whole or not at all (`write_directory`): everything goes to a
 hidden temporary sibling, result.json last, and the sibling is renamed into place. So a reader
 that finds a complete, valid result.json knows every file it names is the same run's, and a
-failure part-way leaves an earlier result untouched. `OptimizeResult.load` refuses anything
-else with one line saying what is wrong and how to get a good one.
+failure part-way leaves an earlier result untouched. One writer at a time holds the
+directory's lock, and a kill part-way is recovered by the next one (`outlock`).
+`OptimizeResult.load` refuses anything else with one line saying what is wrong and how to get
+a good one.
 
 Every result carries one `verdict` (`Verdict`), the same word the CLI prints last and the studio
 shows: what a person needs to know before bending a wire from it. It is decided on confirmation
@@ -21,7 +23,6 @@ import json
 import math
 import os
 import shutil
-import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from enum import StrEnum
@@ -36,6 +37,7 @@ from numpy.typing import NDArray
 from toolstudio.config import RigConfig
 from toolstudio.imaging import SUCCESS_CHAMFER, Image
 from toolstudio.layout import Layout
+from toolstudio.outlock import hold, install, sibling
 
 SCHEMA_VERSION = 2  # 2: the confirmation (per task and run) and the wire's sha256
 READABLE_SCHEMAS = (1, 2)  # a version-1 result reads as one with no confirmation
@@ -289,46 +291,25 @@ def write_directory(
     marker: str = "result.json",
     what: str = "result",
 ) -> Path:
-    """Fill a fresh temporary sibling with `write(tmp)`, then rename it to `directory`.
+    """Fill a fresh temporary sibling with `write(tmp)`, then put it in place of `directory`.
 
-    An existing `directory` is replaced only with `force` (it is moved aside first and removed
-    once the new one is in place); on any error the temporary sibling is removed and the old
-    directory is left as it was.
+    All under the directory's lock (`outlock.hold`: a caller that took it before its work keeps
+    it; one writer at a time). An existing `directory` is replaced only with `force`, and only
+    once the new one is complete (`outlock.install`); on any error the temporary sibling is
+    removed and the old directory is left as it was.
     """
     directory = Path(directory)
-    check_writable(directory, force, marker, what)
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _fresh_sibling(directory, "tmp")
-    old: Path | None = None
-    try:
-        write(tmp)
-        if directory.exists():
-            old = _fresh_sibling(directory, "old")
-            os.replace(directory, old / directory.name)
-        os.replace(tmp, directory)
-    except BaseException:
-        if old is not None and not directory.exists():
-            os.replace(old / directory.name, directory)
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return directory
-
-
-def _fresh_sibling(directory: Path, kind: str) -> Path:
-    """A new hidden directory beside `directory` (mkdir, so the umask applies as for any output:
-    tempfile.mkdtemp would leave the renamed result readable by its owner only)."""
-    for _ in range(100):
-        path = directory.parent / f".{directory.name}.{kind}-{uuid.uuid4().hex[:8]}"
+    with hold(directory):
+        check_writable(directory, force, marker, what)
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        tmp = sibling(directory, "tmp")
         try:
-            path.mkdir()
-        except FileExistsError:
-            continue
-        return path
-    raise OSError(f"cannot create a temporary directory beside {directory}")
+            write(tmp)
+            install(tmp, directory)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    return directory
 
 
 @dataclass

@@ -35,6 +35,7 @@ from toolstudio.cli import (
     progress_log,
     world_option,
     write_settings,
+    writing,
 )
 from toolstudio.scale.ray_pool import (
     PoolError,
@@ -86,12 +87,10 @@ def variants_of(name: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio.commands.optimize import _device, load_model_for
+    from toolstudio.commands.optimize import _device
     from toolstudio.evaluate.oracle import DEFAULT_BUDGET
-    from toolstudio.evaluate.protocol import EvaluateConfig, EvaluateError, evaluate_layout
-    from toolstudio.evaluate.report import write_report
+    from toolstudio.evaluate.protocol import EvaluateConfig, EvaluateError
     from toolstudio.layout import Layout, LayoutError
-    from toolstudio.run import exit_code
 
     try:  # first: a layout path after a bare --ray is taken for its ADDRESS
         on_ray = ray_settings(args, _device(args.device))
@@ -136,6 +135,17 @@ def run(args: argparse.Namespace) -> int:
         )
     except EvaluateError as exc:
         raise UserError(str(exc)) from exc
+    with writing(out, "--out"):  # before any work: one evaluation into --out at a time
+        return _evaluate(args, layout, config, out, on_ray)
+
+
+def _evaluate(args: argparse.Namespace, layout, config, out: Path, on_ray) -> int:
+    """The evaluation, once --out is this process's (`cli.writing`)."""
+    from toolstudio.commands.optimize import load_model_for
+    from toolstudio.evaluate.protocol import evaluate_layout
+    from toolstudio.evaluate.report import write_report
+    from toolstudio.run import exit_code
+
     model, model_name = load_model_for(args.model, layout.rig, config.device, config.primary)
     # --model serves every variant; without it each variant gets its own shipped model
     others = {

@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import WORLD_HELP, UserError, check_writable, world_option
+from toolstudio.cli import WORLD_HELP, UserError, check_writable, world_option, writing
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,15 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio.config import ConfigError
-    from toolstudio.execute import EXECUTION_FILE, execute_result, write_execution
-    from toolstudio.fabricate import FabricationError
-    from toolstudio.results import CONFIRM_TRIALS, ResultError
-    from toolstudio.rig.base import JointLimitError
-    from toolstudio.rig.real import OperatorAbort, RealRigError
-    from toolstudio.run.verdict import exit_code
-    from toolstudio.wire import WireError
-    from toolstudio.world import World
+    from toolstudio.execute import EXECUTION_FILE
+    from toolstudio.outlock import recover
+    from toolstudio.results import CONFIRM_TRIALS
 
     trials = CONFIRM_TRIALS if args.trials is None else args.trials
     if trials < 1:
@@ -75,12 +69,32 @@ def run(args: argparse.Namespace) -> int:
     if args.wire and args.as_given:
         raise UserError("--wire and --as-given exclude each other: pick the wire to run")
     result_dir = Path(args.result)
+    recover(result_dir)  # a result a killed `optimize --force` left aside is put back first
     if not result_dir.is_dir():
         what = "is a file" if result_dir.exists() else "not found"
         raise UserError(
             f"RESULT_DIR {result_dir} {what}; give a result directory of `toolstudio optimize`"
         )
     out = check_writable(Path(args.out) if args.out else result_dir / EXECUTION_FILE, "--out")
+    # The record goes into the result itself (the default): hold the result, so that no
+    # `optimize --force` replaces it (and the record with it) meanwhile.
+    inside = out.resolve().is_relative_to(result_dir.resolve())
+    with writing(result_dir if inside else out, "RESULT_DIR" if inside else "--out"):
+        return _execute(args, result_dir, out, trials)
+
+
+def _execute(args: argparse.Namespace, result_dir: Path, out: Path, trials: int) -> int:
+    """Execute and write the record (the output's lock held)."""
+    from toolstudio.config import ConfigError
+    from toolstudio.execute import execute_result, write_execution
+    from toolstudio.fabricate import FabricationError
+    from toolstudio.results import ResultError
+    from toolstudio.rig.base import JointLimitError
+    from toolstudio.rig.real import OperatorAbort, RealRigError
+    from toolstudio.run.verdict import exit_code
+    from toolstudio.wire import WireError
+    from toolstudio.world import World
+
     world = _world(args, result_dir)
     rig = _open_rig(args, result_dir)
     try:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import UserError, check_range, check_writable
+from toolstudio.cli import UserError, check_range, check_writable, writing
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,20 +50,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
-    from toolstudio.fabricate import Bed, FabricationError, fabricate, image_to_wire
-    from toolstudio.fabricate.pipeline import PrintOptions, write_outputs
-    from toolstudio.results import OptimizeResult, ResultError
-    from toolstudio.wire import WireError, read_tool_image
+    from toolstudio.outlock import recover
 
     source, out = Path(args.result), Path(args.out)
     check_range("--springback", args.springback, 0.5, 2.0)
+    if source.suffix.lower() != ".png":
+        recover(source)  # a result a killed `optimize --force` left aside is put back first
     if not source.exists():
         raise UserError(
             f"{source} does not exist: run `toolstudio optimize ... --out DIR` first, or give "
             "a tool PNG"
         )
     check_writable(out, "--out", folder=True)
+    with writing(out, "--out"):
+        report = _fabricate(args, source, out)
+    print(report.summary())
+    print(
+        f"source: {report.source}; bends (deg, from the mount end): "
+        + (
+            ", ".join(f"{b['angle_deg']:+.0f}" for b in report.plan.to_json()["bend_list"])
+            or "none"
+        )
+    )
+    for w in report.warnings:
+        print(f"warning: {w}")
+    print(f"wrote {', '.join(report.files)} to {out}")
+    return 1 if args.strict and not report.accepted else 0
+
+
+def _fabricate(args: argparse.Namespace, source: Path, out: Path):
+    """The wire and its files from `source` into `out` (whose lock this process holds)."""
+    from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
+    from toolstudio.fabricate import Bed, FabricationError, fabricate, image_to_wire
+    from toolstudio.fabricate.pipeline import PrintOptions, write_outputs
+    from toolstudio.results import OptimizeResult, ResultError
+    from toolstudio.wire import WireError, read_tool_image
+
     try:
         options = PrintOptions(Bed.parse(args.bed), args.paper)
         if source.is_file() and source.suffix.lower() == ".png":
@@ -86,15 +108,4 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from exc
     except OSError as exc:
         raise UserError(f"cannot write to {out}: {exc}") from exc
-    print(report.summary())
-    print(
-        f"source: {report.source}; bends (deg, from the mount end): "
-        + (
-            ", ".join(f"{b['angle_deg']:+.0f}" for b in report.plan.to_json()["bend_list"])
-            or "none"
-        )
-    )
-    for w in report.warnings:
-        print(f"warning: {w}")
-    print(f"wrote {', '.join(report.files)} to {out}")
-    return 1 if args.strict and not report.accepted else 0
+    return report

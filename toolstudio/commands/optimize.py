@@ -13,7 +13,8 @@ DIR/settings.toml records the run's effective settings: `--config DIR/settings.t
 (with --force into the same DIR, or with --out elsewhere; flags on the command line win). A bar
 on a terminal shows the iterations of every round (--quiet: none).
 
-The directory is written whole or not at all (an existing result needs --force). The last line
+The directory is written whole or not at all (an existing result needs --force); a second run
+into the same DIR is refused at once, naming the first. The last line
 is the verdict: success (exit 0), failed_check (3), out_of_reach (4); --allow-failure exits 0
 for those two. Ctrl-C stops the optimisation, writes the best answer so far marked cancelled
 and exits 130; a second Ctrl-C aborts at once.
@@ -38,6 +39,7 @@ from toolstudio.cli import (
     progress,
     settings_text,
     world_option,
+    writing,
 )
 
 # How this invocation treats an existing DIR or the terminal, not what the run is.
@@ -169,10 +171,6 @@ def init_tools_from(path: str | None):
 def run(args: argparse.Namespace) -> int:
     from toolstudio.cli import check_writable as check_output
     from toolstudio.layout import Layout, LayoutError
-    from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
-    from toolstudio.results import ResultError
-    from toolstudio.results import check_writable as check_result_dir
-    from toolstudio.run import RunSettings, exit_code, run_layout, verdict_line
 
     for name, flag in (("layout", "LAYOUT"), ("out", "--out")):
         if getattr(args, name) is None:
@@ -187,7 +185,6 @@ def run(args: argparse.Namespace) -> int:
     if args.experience:
         check_experience(args.experience, layout.rig, args.variant)
     world = world_option(args.world, layout.rig)
-    rig = layout.rig
     if args.mode == "trajectory" and not args.tool:
         raise UserError("--mode trajectory needs --tool PNG|WIRE.json (the fixed tool)")
     if args.mode == "tool" and not args.trajectory:
@@ -200,6 +197,18 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--verify must be ≥ 0")
     if args.rounds is not None and args.rounds < 1:
         raise UserError("--rounds must be ≥ 1 (1: no closed loop)")
+    with writing(args.out, "--out"):  # before any work: one run into --out at a time
+        return _run_locked(args, layout, world)
+
+
+def _run_locked(args: argparse.Namespace, layout, world) -> int:
+    """The run, once --out is this process's (`cli.writing`)."""
+    from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
+    from toolstudio.results import ResultError
+    from toolstudio.results import check_writable as check_result_dir
+    from toolstudio.run import RunSettings, exit_code, run_layout, verdict_line
+
+    rig = layout.rig
     try:
         check_result_dir(args.out, args.force)
         settings = RunSettings(

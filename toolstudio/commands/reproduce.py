@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import UserError, check_writable
+from toolstudio.cli import UserError, check_writable, writing
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,11 +24,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    out = check_writable(Path(args.out), "--out", folder=True)
+    with writing(out, "--out"):  # before any work: one run into --out at a time
+        return _reproduce(args, out)
+
+
+def _reproduce(args: argparse.Namespace, out: Path) -> int:
     from toolstudio.commands.optimize import _device, load_model_for
     from toolstudio.config import DEFAULT_RIG
     from toolstudio.evaluate.reproduce import ReproduceConfig, reproduce
 
-    out = check_writable(Path(args.out), "--out", folder=True)
     device = _device(args.device)
     cfg = ReproduceConfig.make(args.quick, args.seed, device)
     model, name = load_model_for(args.model, DEFAULT_RIG, device)

@@ -112,7 +112,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--output-dir",
         type=Path,
         default=Path("."),
-        help="the folder that export, snapshot and --summary paths must stay inside",
+        help="the folder that export, snapshot, experience and --summary paths must stay inside",
     )
     p.add_argument(
         "--serve", action="store_true", help="also serve the studio to watch the script run"
@@ -236,8 +236,14 @@ def run(args: argparse.Namespace) -> int:
     return exit_code(verdict, args.allow_failure)
 
 
+# The step keys that name a file the step writes (a settings step's experience file is
+# appended to by every later optimize step): confined to --output-dir.
+WRITTEN_PATHS = {"export": "path", "snapshot": "path", "settings": "experience"}
+
+
 def confine_outputs(args: argparse.Namespace, steps: list[dict[str, Any]]) -> None:
-    """Every path a script writes (export, snapshot, --summary) stays inside --output-dir.
+    """Every path a script writes (export, snapshot, a settings step's experience file,
+    --summary) stays inside --output-dir.
 
     A script is a file one may get from someone else: it must not be able to write anywhere the
     user can (`../`, absolute paths, symlinks out), so paths are resolved, then checked.
@@ -245,10 +251,12 @@ def confine_outputs(args: argparse.Namespace, steps: list[dict[str, Any]]) -> No
     root = Path(args.output_dir).resolve()
     named = [(f"--summary {args.summary}", args.summary)] if args.summary is not None else []
     for i, step in enumerate(steps, 1):
-        if step["action"] in ("export", "snapshot"):
-            if not isinstance(step["path"], str) or not step["path"]:
-                raise UserError(f"{args.file} step {i} ({step['action']}): path must be a string")
-            named.append((f"{args.file} step {i} ({step['action']}) path", Path(step["path"])))
+        key = WRITTEN_PATHS.get(step["action"])
+        if key is None or key not in step or (key == "experience" and step[key] == ""):
+            continue  # a settings step without experience; "" turns it off
+        if not isinstance(step[key], str) or not step[key]:
+            raise UserError(f"{args.file} step {i} ({step['action']}): {key} must be a string")
+        named.append((f"{args.file} step {i} ({step['action']}) {key}", Path(step[key])))
     for what, path in named:
         if not Path(path).resolve().is_relative_to(root):
             raise UserError(

@@ -7,7 +7,8 @@ the same verdict and write the same files. What differs between them is only wha
 where the files go, a recorder, a cancel flag, a progress callback.
 
 Order of work, and why:
-1. the output directory is checked before anything runs (an existing result needs `force`);
+1. the output directory is locked (`outlock.hold`: one writer at a time, whatever a killed
+   writer left recovered) and checked before anything runs (an existing result needs `force`);
 2. the task images are rendered once (`Problem.from_layout`) and handed to the recorder too;
 3. reach is screened, and each unreachable task is a warning before the minutes of optimising;
    an experience file is opened (a foreign one refused) and the model fine-tuned on it;
@@ -21,11 +22,12 @@ Order of work, and why:
 
 from __future__ import annotations
 
+import functools
 import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec
 
 from numpy.typing import NDArray
 
@@ -34,6 +36,7 @@ from toolstudio.optimize.objective import TaskImages
 from toolstudio.optimize.optimizer import Problem, Solution, optimize, write_result
 from toolstudio.optimize.reach import Reach, check_task
 from toolstudio.optimize.state import ExecutionCallback, IterationState
+from toolstudio.outlock import hold
 from toolstudio.results import SUCCESS, OptimizeResult, check_writable
 from toolstudio.run.confirm import Fabrication, confirm, fabricate_solution
 from toolstudio.run.experience import RunExperience
@@ -42,6 +45,7 @@ from toolstudio.run.settings import RunSettings
 from toolstudio.wire import Wire
 
 FABRICATION_DIR = "fabrication"
+_P = ParamSpec("_P")
 Warn = Callable[[str], None]
 # Makes the run's recorder from the task images the optimiser uses (rendered once per run).
 RecorderFactory = Callable[[TaskImages], Any]
@@ -114,6 +118,22 @@ def _write_fabrication(fab: Fabrication, sol: Solution, layout: Layout, title: s
     return write
 
 
+def _holding_out(run: Callable[_P, RunOutcome]) -> Callable[_P, RunOutcome]:
+    """`run` under the lock of its `out` (the third argument) from its first step to its last:
+    a second run into the same directory is refused before it optimises, not after."""
+
+    @functools.wraps(run)
+    def locked(*args: _P.args, **kwargs: _P.kwargs) -> RunOutcome:
+        out = kwargs["out"] if "out" in kwargs else (args[2] if len(args) > 2 else None)
+        if out is None:
+            return run(*args, **kwargs)
+        with hold(out):  # type: ignore[arg-type]
+            return run(*args, **kwargs)
+
+    return locked
+
+
+@_holding_out
 def run_layout(
     layout: Layout,
     settings: RunSettings | None = None,
