@@ -21,12 +21,62 @@ import cv2
 import numpy as np
 
 from toolstudio.config import DEFAULT_RIG
+from toolstudio.data.collect import CollectConfig
 from toolstudio.geometry import mount_pixel
 
 REPO = Path(__file__).resolve().parent.parent
 LAYOUT = REPO / "layouts" / "push-lateral.toml"
 TASK = '[[task]]\nname = "a"\nstart = [0.10, 0.40]\ntarget = [0.00, 0.28]\n'
 SIZE = DEFAULT_RIG.tool.image_size
+
+
+TINY = CollectConfig(C_changed=1, C_unchanged=1, C_seq=2, max_attempts=60)
+
+
+def build_shared(root: Path) -> dict[str, Path]:
+    """The good artefacts the bad inputs break: a small dataset collected on the pymunk rig, the
+    same cut off mid-collection, a result directory as `optimize` writes it."""
+    from fabricate_fixtures import KNOWN, write_result
+
+    from toolstudio.data.session import collect_dataset
+    from toolstudio.wire import Wire, rasterize
+
+    dataset = root / "small.tsd"
+    collect_dataset(dataset, tools=3, seed=1, cfg=TINY, workers=1, progress=False)
+    truncated = root / "truncated.tsd"
+    shutil.copy(dataset, truncated)
+    with truncated.open("r+b") as f:  # a collection stopped during the third tool
+        f.truncate(int(dataset.stat().st_size * 0.9))
+    wire = Wire(KNOWN["L"][0])
+    result = write_result(
+        root / "result",
+        [0.1, 0.4],
+        [0.0, 0.28],
+        [0.1, 0.2],
+        [0.3, 0.1],
+        rasterize(wire, DEFAULT_RIG),
+    )
+    return {"root": root, "dataset": dataset, "truncated": truncated, "result": result}
+
+
+def snapshot(*roots: Path) -> dict[str, tuple[bytes, int] | None]:
+    """Every file under `roots` (content and mode) and folder (None): equal before and after a
+    refused input, or the refusal touched something."""
+    files: dict[str, tuple[bytes, int] | None] = {}
+    for root in roots:
+        for path in sorted(root.rglob("*")):
+            files[str(path)] = (path.read_bytes(), path.stat().st_mode) if path.is_file() else None
+    return files
+
+
+def run_cli(argv: list[str]) -> int | str | None:
+    """`main` as the console script runs it: argparse's errors leave through SystemExit(2)."""
+    from toolstudio.cli import main
+
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return exc.code
 
 
 @dataclass

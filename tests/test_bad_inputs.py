@@ -7,51 +7,22 @@ the shipped model. A traceback escaping `main` fails the test with that tracebac
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
-from bad_inputs import BAD_INPUTS, BadInput, Place
-from fabricate_fixtures import KNOWN, write_result
+from bad_inputs import BAD_INPUTS, BadInput, Place, build_shared, run_cli, snapshot
+from fabricate_fixtures import KNOWN
 
 from toolstudio.checkpoint import shipped_model_path
 from toolstudio.cli import main
 from toolstudio.config import DEFAULT_RIG
-from toolstudio.data.collect import CollectConfig
-from toolstudio.data.session import collect_dataset
 from toolstudio.wire import Wire, rasterize
-
-TINY = CollectConfig(C_changed=1, C_unchanged=1, C_seq=2, max_attempts=60)
 
 
 @pytest.fixture(scope="module")
 def shared(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("shared")
-    dataset = root / "small.tsd"
-    collect_dataset(dataset, tools=3, seed=1, cfg=TINY, workers=1, progress=False)
-    truncated = root / "truncated.tsd"
-    shutil.copy(dataset, truncated)
-    with truncated.open("r+b") as f:  # a collection stopped during the third tool
-        f.truncate(int(dataset.stat().st_size * 0.9))
-    wire = Wire(KNOWN["L"][0])
-    result = write_result(
-        root / "result",
-        [0.1, 0.4],
-        [0.0, 0.28],
-        [0.1, 0.2],
-        [0.3, 0.1],
-        rasterize(wire, DEFAULT_RIG),
-    )
-    return {"root": root, "dataset": dataset, "truncated": truncated, "result": result}
-
-
-def _snapshot(*roots: Path) -> dict[str, tuple[bytes, int] | None]:
-    files: dict[str, tuple[bytes, int] | None] = {}
-    for root in roots:
-        for path in sorted(root.rglob("*")):
-            files[str(path)] = (path.read_bytes(), path.stat().st_mode) if path.is_file() else None
-    return files
+    return build_shared(tmp_path_factory.mktemp("shared"))
 
 
 @pytest.mark.parametrize("case", BAD_INPUTS, ids=[c.id for c in BAD_INPUTS])
@@ -69,7 +40,7 @@ def test_bad_input_is_one_line_exit_2_and_touches_nothing(
     monkeypatch.chdir(place.dir)
     argv = case.argv(place)
     capsys.readouterr()
-    before = _snapshot(tmp_path, shared["root"])
+    before = snapshot(tmp_path, shared["root"])
     code = run_cli(argv)
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
@@ -80,15 +51,7 @@ def test_bad_input_is_one_line_exit_2_and_touches_nothing(
     assert case.mentions in lines[0], f"{case.mentions!r} not named in: {lines[0]}"
     if case.absent is not None:
         assert case.absent not in lines[0]
-    assert _snapshot(tmp_path, shared["root"]) == before, "a refused input changed files"
-
-
-def run_cli(argv: list[str]) -> int | str | None:
-    """`main` as the console script runs it: argparse's errors leave through SystemExit(2)."""
-    try:
-        return main(argv)
-    except SystemExit as exc:
-        return exc.code
+    assert snapshot(tmp_path, shared["root"]) == before, "a refused input changed files"
 
 
 def test_the_catalogue_covers_every_command() -> None:

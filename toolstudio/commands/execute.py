@@ -117,14 +117,15 @@ def _world(args: argparse.Namespace, result_dir: Path):
     """--world against the result's rig (None: none); only the simulator can be a world."""
     if args.world is None:
         return None
+    from toolstudio.config import ConfigError
     from toolstudio.results import OptimizeResult, ResultError
 
     if args.backend != "sim":
         raise UserError("--world is a simulated rig: drop --backend, or drop --world")
     try:
         rig = OptimizeResult.load(result_dir).rig_config()
-    except ResultError as exc:
-        raise UserError(str(exc)) from exc
+    except (ResultError, ConfigError) as exc:  # ConfigError: the result's rig table is broken
+        raise UserError(f"{result_dir}/result.json: {exc}") from exc
     return world_option(args.world, rig)
 
 
