@@ -111,3 +111,11 @@ def test_execute_world_on_a_result_whose_rig_is_broken_is_one_line(shared) -> No
         )
         assert outcome.kind == "refused", f"{signature(outcome)}\n{argv}\n{outcome.err}"
         assert "rig" in outcome.err
+
+
+@pytest.mark.parametrize("text", ['studio = 3\n[[step]]\naction = "optimize"\n', "step = [1]\n"])
+def test_a_script_whose_tables_are_not_tables_is_one_line(shared, text: str) -> None:
+    """Found while fuzzing script: `studio = 3` was a TypeError, `step = [1]` an AttributeError."""
+    case = Case(["script", "@@s", "--no-record"], {"s": FileSpec("good", text.encode())})
+    outcome, argv = run_case(case, shared["root"])
+    assert outcome.kind == "refused", f"{signature(outcome)}\n{argv}\n{outcome.err}"

@@ -135,6 +135,8 @@ def load_script(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
             f"{path}: unknown table(s) {', '.join(unknown)}; a script has [studio] and [[step]]"
         )
     studio = data.get("studio", {})
+    if not isinstance(studio, dict):
+        raise UserError(f"{path}: [studio] must be a table, got {studio!r}")
     bad = sorted(set(studio) - _STUDIO_KEYS)
     if bad:
         raise UserError(
@@ -143,6 +145,8 @@ def load_script(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     steps = data.get("step", [])
     if not steps:
         raise UserError(f'{path}: no [[step]]; add e.g. [[step]] action = "optimize"')
+    if not isinstance(steps, list) or not all(isinstance(step, dict) for step in steps):
+        raise UserError(f'{path}: steps must be [[step]] tables like action = "optimize"')
     for i, step in enumerate(steps, 1):
         name = step.get("action")
         if name in ALIASES:
