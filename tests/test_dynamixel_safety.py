@@ -1,4 +1,5 @@
-"""The arm under signals and when nobody supervises it: SIGINT/SIGTERM/SIGHUP, the Bus Watchdog.
+"""The arm under signals and when nobody supervises it: every signal that ends the process, the Bus
+Watchdog.
 
 The real dynamixel_sdk against the emulator; driver processes are real subprocesses that get real
 signals (SIGKILL included).
@@ -36,6 +37,15 @@ emulator = dxl_fixtures.emulator
 RIG = RigConfig()
 REPO = Path(__file__).resolve().parents[1]
 ERR_DATA_RANGE = 4
+S = signal.Signals
+# Requests to stop, and every other signal whose default action ends the process and that a Python
+# handler can catch (the real-time ones are represented by the first and the last).
+REQUESTS = [S.SIGINT, S.SIGTERM, S.SIGHUP]
+FATAL = [
+    S.SIGQUIT, S.SIGUSR1, S.SIGUSR2, S.SIGPIPE, S.SIGALRM, S.SIGSTKFLT, S.SIGXCPU, S.SIGXFSZ,
+    S.SIGVTALRM, S.SIGPROF, S.SIGIO, S.SIGPWR, S.SIGRTMIN, S.SIGRTMAX,
+]  # fmt: skip
+PYTHON_IGNORES = (S.SIGPIPE, S.SIGXFSZ)  # at startup; the driver sets them to their default
 
 
 def tick(deg: float) -> int:
@@ -60,23 +70,28 @@ def settled(emu, timeout: float = 5.0) -> dict:
 
 
 def _default_signals() -> None:
-    for sig in (signal.SIGHUP, signal.SIGINT, signal.SIGTERM):
+    for sig in REQUESTS + FATAL:
         signal.signal(sig, signal.SIG_DFL)
 
 
-def start_driver(emu, tmp_path: Path, mode: str, watchdog_ms: float = 500.0) -> subprocess.Popen:
-    """A driver process holding the arm; returns once it moves (or, idle, is connected)."""
+def start_driver(
+    emu, tmp_path: Path, mode: str, watchdog_ms: float = 500.0, *options: str
+) -> subprocess.Popen:
+    """A driver process holding the arm; returns once it moves (or, idle, is connected).
+
+    `options`: see `DRIVER_SCRIPT` (default=..., again=...).
+    """
     script = tmp_path / "driver.py"
     script.write_text(DRIVER_SCRIPT)
     proc = subprocess.Popen(
-        [sys.executable, str(script), emu.port, mode, str(watchdog_ms)],
+        [sys.executable, str(script), emu.port, mode, str(watchdog_ms), *options],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONPATH": str(REPO)},
         # a driver started from a terminal: under `nohup pytest` it would inherit SIGHUP
-        # ignored, as a background job SIGINT, and an ignored signal stays ignored by design
-        # (tested below): every signal the tests send starts at its default
+        # ignored, as a background job SIGINT and SIGQUIT, and an ignored signal stays ignored
+        # by design (tested below): every signal the tests send starts at its default
         preexec_fn=_default_signals,
     )
     assert proc.stdout is not None
@@ -91,10 +106,13 @@ def start_driver(emu, tmp_path: Path, mode: str, watchdog_ms: float = 500.0) -> 
 
 
 @pytest.mark.parametrize("mode", ["move", "idle"])
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=str)
+@pytest.mark.parametrize("sig", REQUESTS + FATAL, ids=lambda sig: sig.name)
 def test_a_stop_signal_turns_the_torque_off_and_stops_the_move(emulator, tmp_path, sig, mode):
+    """SIGQUIT (Ctrl-\\), SIGUSR1, SIGALRM, ... as much as SIGTERM: by default they would end the
+    process with the torque on and the move running on to its goal."""
     emu = emulator(time_scale=1.0)
-    proc = start_driver(emu, tmp_path, mode)
+    options = [f"default={int(sig)}"] if sig in PYTHON_IGNORES else []
+    proc = start_driver(emu, tmp_path, mode, 500.0, *options)
     try:
         assert torques(emu) == [1, 1]
         proc.send_signal(sig)
@@ -110,6 +128,39 @@ def test_a_stop_signal_turns_the_torque_off_and_stops_the_move(emulator, tmp_pat
     if mode == "move":
         status = settled(emu)
         assert status["1"]["position"] < tick(40.0)  # stopped mid-way, not finished
+
+
+@pytest.mark.parametrize(
+    ("first", "second", "stage"),
+    [
+        (S.SIGTERM, S.SIGTERM, "cleanup"),
+        (S.SIGTERM, S.SIGTERM, "closed"),
+        (S.SIGTERM, S.SIGQUIT, "closed"),
+        (S.SIGINT, S.SIGINT, "cleanup"),
+    ],
+    ids=lambda v: getattr(v, "name", v),
+)
+def test_a_second_signal_keeps_the_first_ones_exit_and_the_clean_up(
+    emulator, tmp_path, first, second, stage
+):
+    """A second signal once the clean-up began (`kill` twice, a service manager's retry, Ctrl-C
+    twice): the watchdog must still be disarmed and the exit be the first signal's; after the arm
+    closed, the second must not end the process with its own disposition either (-15, a core)."""
+    emu = emulator(time_scale=1.0)
+    proc = start_driver(emu, tmp_path, "move", 500.0, f"again={int(second)}:{stage}")
+    try:
+        proc.send_signal(first)
+        _out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    if first == signal.SIGINT:  # Ctrl-C is a KeyboardInterrupt, the second one after the clean-up
+        assert proc.returncode == -signal.SIGINT and "KeyboardInterrupt" in err, err
+    else:
+        assert proc.returncode == 128 + first, err
+    status = settled(emu)
+    assert [s["torque"] for s in status.values()] == [0, 0]
+    assert [s["watchdog"] for s in status.values()] == [0, 0]  # disarmed, as after every move
+    assert status["1"]["position"] < tick(40.0)
 
 
 def test_sigkill_mid_move_is_stopped_by_the_servos_watchdog(emulator, tmp_path):
@@ -141,9 +192,37 @@ def test_without_the_watchdog_a_killed_move_runs_to_its_goal(emulator, tmp_path)
     assert status["1"]["watchdog"] == 0
 
 
-def test_a_stop_signal_stops_a_move_on_another_thread(emulator, monkeypatch):
+@pytest.fixture
+def signal_state():
+    """This process's dispositions and the handler's state, back as they were after the test.
+
+    A stop signal that ends the process leaves the stop signals ignored to the very end: the
+    tests after this one must get the pytest process back.
+    """
+    state = signals._state
+    saved = {sig: signal.getsignal(sig) for sig in signals.STOP_SIGNALS}
+    previous, terminating = dict(state.previous), state.terminating
+    yield
+    for sig, handler in saved.items():
+        if handler is not None:
+            signal.signal(sig, handler)
+    state.previous, state.terminating = previous, terminating
+
+
+def test_the_stop_signals_are_those_whose_default_ends_the_process():
+    """The rule, checked against the platform's list: a new signal is in the set or excluded."""
+    cannot_be_caught = {S.SIGKILL, S.SIGSTOP}
+    pause_the_process = {S.SIGTSTP, S.SIGTTIN, S.SIGTTOU}  # the watchdog stops the move
+    ignored_by_default = {S.SIGCHLD, S.SIGURG, S.SIGWINCH, S.SIGCONT}
+    faults = {S.SIGSEGV, S.SIGBUS, S.SIGILL, S.SIGFPE, S.SIGSYS, S.SIGTRAP, S.SIGABRT}
+    excluded = cannot_be_caught | pause_the_process | ignored_by_default | faults
+    assert set(signals.STOP_SIGNALS) == set(signal.valid_signals()) - excluded
+    assert set(REQUESTS + FATAL) <= set(signals.STOP_SIGNALS)
+    assert len(signals.STOP_SIGNALS) == len(set(signals.STOP_SIGNALS))
+
+
+def test_a_stop_signal_stops_a_move_on_another_thread(emulator, signal_state):
     """As in the studio: the main thread holds the rig, a worker moves it, SIGTERM arrives."""
-    monkeypatch.setattr(signals._state, "terminating", None)  # reset for the tests after this one
     emu = emulator(time_scale=1.0)
     arm = DynamixelArm(RIG, config_for(emu, frame_rate=50.0))
     moving, outcome = threading.Event(), []
@@ -162,6 +241,8 @@ def test_a_stop_signal_stops_a_move_on_another_thread(emulator, monkeypatch):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(5)  # the handler raises in this (the main) thread
         assert stopped.value.code == 128 + signal.SIGTERM
+        # on the way out with 143: a second one is ignored, to the end of the process
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
         worker.join(10)
         assert len(outcome) == 1 and isinstance(outcome[0], StopSignal)
         assert torques(emu) == [0, 0]
@@ -173,27 +254,30 @@ def test_a_stop_signal_stops_a_move_on_another_thread(emulator, monkeypatch):
         worker.join(10)
 
 
-def test_handlers_chain_to_the_previous_ones_and_come_back_on_close(emulator):
+def test_handlers_chain_to_the_previous_ones_and_come_back_on_close(emulator, signal_state):
     emu = emulator()
     calls: list[int] = []
-    before_term = signal.signal(signal.SIGTERM, lambda s, f: calls.append(s))
-    before_hup = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
-    try:
-        app_handler = signal.getsignal(signal.SIGTERM)
-        with DynamixelArm(RIG, config_for(emu)) as arm:
-            assert signal.getsignal(signal.SIGTERM) is not app_handler  # ours, in front
-            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN  # ignored stays ignored
-            assert signals.install()  # idempotent: ours is not wrapped around ours
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.05)
-            assert calls == [signal.SIGTERM]  # the application's handler ran, and decided
-            assert torques(emu) == [1, 1]  # idle arm: torque stays (the app did not exit)
-            arm.move(np.radians([5.0, 0.0]))  # and the arm is still usable
-        assert signal.getsignal(signal.SIGTERM) is app_handler  # restored on close
-        assert torques(emu) == [0, 0]
-    finally:
-        signal.signal(signal.SIGTERM, before_term)
-        signal.signal(signal.SIGHUP, before_hup)
+    signal.signal(signal.SIGTERM, lambda s, f: calls.append(s))
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
+    signal.signal(signal.SIGUSR1, lambda s, f: None)  # an application's own (not a request)
+    signal.signal(signal.SIGUSR2, signal.SIG_DFL)
+    app_handler, app_usr1 = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGUSR1)
+    assert signal.getsignal(signal.SIGPIPE) is signal.SIG_IGN  # Python's
+    with DynamixelArm(RIG, config_for(emu)) as arm:
+        assert signal.getsignal(signal.SIGTERM) is not app_handler  # ours, in front
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN  # ignored stays ignored
+        assert signal.getsignal(signal.SIGPIPE) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGUSR1) is app_usr1  # it means what the app says
+        assert signal.getsignal(signal.SIGUSR2) is signal.getsignal(signal.SIGTERM)  # ours
+        assert signals.install()  # idempotent: ours is not wrapped around ours
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert calls == [signal.SIGTERM]  # the application's handler ran, and decided
+        assert torques(emu) == [1, 1]  # idle arm: torque stays (the app did not exit)
+        arm.move(np.radians([5.0, 0.0]))  # and the arm is still usable
+    assert signal.getsignal(signal.SIGTERM) is app_handler  # restored on close
+    assert signal.getsignal(signal.SIGUSR2) is signal.SIG_DFL
+    assert torques(emu) == [0, 0]
 
 
 # -- the Bus Watchdog --------------------------------------------------------------------------

@@ -273,9 +273,10 @@ class DynamixelArm(Arm):
         try:
             self._run_move(goal, on_frame)
         except (KeyboardInterrupt, StopSignal) as exc:
-            log.warning("%s during a move: torque off", exc or "Ctrl-C")
-            self._emergency_stop(torque_off=True)
-            self._disarm_watchdog()
+            with signals_deferred():  # a second Ctrl-C waits until the watchdog is disarmed too
+                log.warning("%s during a move: torque off", exc or "Ctrl-C")
+                self._emergency_stop(torque_off=True)
+                self._disarm_watchdog()
             raise
         except BaseException as exc:
             lost = isinstance(exc, ServoConnectionError)

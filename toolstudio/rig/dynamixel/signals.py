@@ -1,9 +1,10 @@
-"""Stop signals while an arm is held: SIGINT, SIGTERM and SIGHUP stop the move and the torque.
+"""While an arm is held, every signal that would end the process stops the move and the torque.
 
-Python turns only SIGINT into an exception (KeyboardInterrupt); SIGTERM (`kill`, a service stop)
-and SIGHUP (a closed terminal) end the process by default without any cleanup, which would leave
-the servos powered and let a move in progress run on to its goal. While an arm is held, `hold`
-installs one handler for the three signals (in the main thread only, once however many arms):
+Python turns only SIGINT into an exception (KeyboardInterrupt); every other signal whose default
+action ends the process (SIGTERM from `kill` or a service stop, SIGHUP from a closed terminal,
+SIGQUIT from Ctrl-\\, SIGUSR1, SIGALRM, ...) ends it without any cleanup, which would leave the
+servos powered and let a move in progress run on to its goal. While an arm is held, `hold`
+installs one handler for the stop signals (in the main thread only, once however many arms):
 
 - every move in progress, in any thread, stops at its next frame with the torque off (the moving
   thread raises `StopSignal`);
@@ -11,14 +12,29 @@ installs one handler for the three signals (in the main thread only, once howeve
   as it always did), or an application's handler, which is chained, not replaced. Where the
   previous disposition was the default, `StopSignal` is raised in the main thread: it unwinds like
   Ctrl-C (context managers and finalizers turn the torque off and close the port) and the process
-  exits with 128 + N (143 for SIGTERM, 129 for SIGHUP), the code a shell reports for the signal.
-  From then on new moves are refused: the process is on its way out;
-- a signal that was ignored (SIG_IGN, e.g. SIGHUP under nohup) stays ignored.
+  exits with 128 + N (143 for SIGTERM, 131 for SIGQUIT, without a core file), the code a shell
+  reports for the signal. From then on new moves are refused and further stop signals are
+  ignored: the process is on its way out with the first signal's code, and a second signal must
+  not cut the torque-off or the watchdog's disarming short (SIGKILL still ends it at once, and
+  the servos' Bus Watchdog covers that);
+- a signal that was ignored (SIG_IGN, e.g. SIGHUP under nohup, or SIGPIPE and SIGXFSZ, which
+  Python ignores) stays ignored.
+
+Which signals (`STOP_SIGNALS`): SIGINT, SIGTERM and SIGHUP are requests to stop, whoever handles
+them. Every other signal whose default action terminates the process is caught only while it is
+at that default (`FATAL_BY_DEFAULT`): one the application handles (a profiler's SIGPROF, an
+alarm) means what the application says. Left out, for the servos' Bus Watchdog to cover: SIGKILL
+and SIGSTOP (they cannot be caught), the stop signals SIGTSTP, SIGTTIN and SIGTTOU (the process
+is paused, not ended: the watchdog stops the move, and it fails with `WatchdogError` when the
+process resumes), and the faults SIGSEGV, SIGBUS, SIGILL, SIGFPE, SIGSYS, SIGTRAP and SIGABRT: a
+Python handler runs only between bytecodes, so for a real fault it never runs (the faulting
+instruction repeats, or abort() ends the process regardless), and faulthandler and debuggers own
+them. Signals whose default is to be ignored (SIGCHLD, SIGURG, SIGWINCH, SIGCONT) end nothing.
 
 When the last arm is released in the main thread, the previous handlers come back (unless another
-handler replaced ours meanwhile: that one stays). Handlers can only be installed from the main
-thread: an application that opens the arm in another thread calls `install()` from its main
-thread first.
+handler replaced ours meanwhile: that one stays; or a stop signal is ending the process: they
+stay ignored to its end). Handlers can only be installed from the main thread: an application
+that opens the arm in another thread calls `install()` from its main thread first.
 """
 
 from __future__ import annotations
@@ -31,7 +47,30 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+# Requests to stop: a move stops whoever handles them (Python, an application, the default).
+REQUEST_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+# The other signals whose default action ends the process and that a Python handler can see (the
+# names some platforms lack are skipped); caught only while at that default.
+_FATAL_NAMES = (
+    "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGPIPE", "SIGALRM", "SIGSTKFLT", "SIGXCPU", "SIGXFSZ",
+    "SIGVTALRM", "SIGPROF", "SIGIO", "SIGPWR", "SIGEMT",
+)  # fmt: skip
+_REALTIME = (
+    tuple(range(signal.SIGRTMIN, signal.SIGRTMAX + 1)) if hasattr(signal, "SIGRTMIN") else ()
+)
+FATAL_BY_DEFAULT: tuple[int, ...] = (
+    tuple(dict.fromkeys(getattr(signal, name) for name in _FATAL_NAMES if hasattr(signal, name)))
+    + _REALTIME
+)
+STOP_SIGNALS: tuple[int, ...] = REQUEST_SIGNALS + FATAL_BY_DEFAULT
+
+
+def signal_name(signum: int) -> str:
+    """SIGTERM, or SIGRTMIN+3 for a real-time signal (which `signal.Signals` does not name)."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"SIGRTMIN+{signum - signal.SIGRTMIN}"
 
 
 class StopSignal(SystemExit):
@@ -42,7 +81,7 @@ class StopSignal(SystemExit):
         self.signum = signum
 
     def __str__(self) -> str:
-        return f"stopped by {signal.Signals(self.signum).name}"
+        return f"stopped by {signal_name(self.signum)}"
 
 
 class Holder(Protocol):
@@ -73,6 +112,8 @@ def install() -> bool:
         current = signal.getsignal(sig)
         if current is signal.SIG_IGN:
             continue
+        if sig not in REQUEST_SIGNALS and current is not signal.SIG_DFL:
+            continue  # the application's handler (or a C library's): it says what it means
         try:
             signal.signal(sig, _handle)
         except ValueError:  # not the main interpreter
@@ -82,8 +123,12 @@ def install() -> bool:
 
 
 def restore() -> None:
-    """Give the signals back to the handlers ours replaced (main thread only)."""
-    if not _in_main_thread():
+    """Give the signals back to the handlers ours replaced (main thread only).
+
+    Not while a stop signal ends the process: the stop signals stay ignored to its end (a second
+    one would kill it with its own code, or dump a core, instead of exiting with the first one's).
+    """
+    if not _in_main_thread() or _state.terminating is not None:
         return
     for sig, previous in list(_state.previous.items()):
         if signal.getsignal(sig) is _handle:
@@ -111,6 +156,8 @@ def terminating() -> int | None:
 def _handle(signum: int, frame: Any) -> None:
     for holder in list(_state.holders):
         holder.request_stop(signum)
+    if _state.terminating is not None:
+        return  # on the way out already, with the first signal's code: let the clean-up finish
     previous = _state.previous.get(signum, signal.SIG_DFL)
     if callable(previous):
         previous(signum, frame)
@@ -120,7 +167,20 @@ def _handle(signum: int, frame: Any) -> None:
     if signum == signal.SIGINT:
         raise KeyboardInterrupt
     _state.terminating = signum
+    _ignore_the_rest()
     raise StopSignal(signum)
+
+
+def _ignore_the_rest() -> None:
+    """The process ends with this signal's code: the later ones are ignored, to the very end.
+
+    Python gives its own handlers back to the default disposition late in its shutdown, so a
+    handler that merely returns would still let a second signal kill the process there (with that
+    signal's code, or a core file for SIGQUIT); an ignored signal stays ignored.
+    """
+    for sig in _state.previous:
+        if signal.getsignal(sig) is _handle:
+            signal.signal(sig, signal.SIG_IGN)
 
 
 @contextlib.contextmanager
