@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import uuid
 from datetime import datetime
 from pathlib import Path
 
@@ -19,10 +20,12 @@ def pending_recording(out: str | Path) -> Path:
     """Where a run records before its result directory exists: a hidden sibling of `out`.
 
     The directory is written whole at the end (`results.write_directory`) while the recording
-    goes on a little longer (the verdict), so it is moved in once closed.
+    goes on a little longer (the verdict), so it is moved in once closed. The name is one of
+    the `.NAME.tmp-…` siblings that the next writer of `out` removes if a kill left it
+    (`toolstudio.outlock`).
     """
-    out = Path(out)
-    return out.absolute().parent / f".{out.name}.recording-{os.getpid()}.rrd"
+    out = Path(out).absolute()
+    return out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
 
 
 def slug(name: str) -> str:
