@@ -815,4 +815,7 @@ BAD_INPUTS: list[BadInput] = [
     ),
     BadInput("studio-port-out-of-range", lambda p: ["studio", "--port", "70000"], "--port"),
     BadInput("studio-model-missing", lambda p: ["studio", "--model", "no.pt"], "no.pt"),
+    BadInput("view-missing-run", lambda p: ["view", str(p.dir / "none")], "none"),
+    BadInput("view-not-a-recording", lambda p: ["view", p.file("r.json", "{}")], "r.json"),
+    BadInput("view-port-out-of-range", lambda p: ["view", str(p.dir), "--port", "70000"], "--port"),
 ]

@@ -33,12 +33,12 @@ def run(args: argparse.Namespace) -> int:
     from toolstudio.cli import UserError
     from toolstudio.record.viewing import RecordingNotFound, find_recording, serve_file_viewer
 
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port} is not a port; give 1..65535 (or 0 for any free one)")
     try:
         rrd = find_recording(Path(args.run))
     except RecordingNotFound as exc:
         raise UserError(str(exc)) from exc
-    if not 0 <= args.port <= 65535:
-        raise UserError(f"--port {args.port} is not a port; give 1..65535 (or 0 for any free one)")
     if not args.web and has_display():
         rerun = shutil.which("rerun")
         if rerun is None:
