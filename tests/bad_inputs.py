@@ -22,6 +22,7 @@ import numpy as np
 
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.geometry import mount_pixel
+from toolstudio.inputs import MAX_INPUT_BYTES
 
 REPO = Path(__file__).resolve().parent.parent
 LAYOUT = REPO / "layouts" / "push-lateral.toml"
@@ -75,6 +76,19 @@ class Place:
 
     def layout(self, text: str) -> str:
         return self.file("bad.toml", text)
+
+    def fifo(self, name: str) -> str:
+        """A named pipe nobody writes to: opening it for reading would block for ever."""
+        path = self.dir / name
+        os.mkfifo(path)
+        return str(path)
+
+    def sparse(self, name: str, size: int) -> str:
+        """A file of `size` zero bytes that takes no disk space."""
+        path = self.dir / name
+        with path.open("wb") as f:
+            f.truncate(size)
+        return str(path)
 
 
 @dataclass(frozen=True)
@@ -344,6 +358,18 @@ BAD_INPUTS: list[BadInput] = [
     ),
     BadInput(
         "layout-duplicate-task-names", lambda p: _optimize(p, p.layout(TASK + TASK)), "unique"
+    ),
+    BadInput(
+        "layout-deeply-nested",
+        lambda p: _optimize(p, p.layout("a = " + "[" * 100_000 + "]" * 100_000 + "\n")),
+        "nested too deeply",
+    ),
+    BadInput("layout-dev-zero", lambda p: _optimize(p, "/dev/zero"), "character device"),
+    BadInput("layout-fifo", lambda p: _optimize(p, p.fifo("pipe.toml")), "FIFO"),
+    BadInput(
+        "layout-too-large",
+        lambda p: _optimize(p, p.sparse("huge.toml", MAX_INPUT_BYTES + 1)),
+        "too large",
     ),
     BadInput(
         "layout-newer-schema",

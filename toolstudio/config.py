@@ -14,12 +14,12 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from toolstudio import paper
+from toolstudio.inputs import parse_toml, read_input_text
 
 
 class ConfigError(ValueError):
@@ -231,22 +231,10 @@ def load_toml(
     """
     error = error or ConfigError
     path = Path(path)
-    if not path.exists():
-        raise error(f"{what} {path} does not exist; check the path")
     if path.is_dir():
         raise error(f"{what} {path} is a folder; give a .toml file")
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError:
-        raise error(f"{what} {path} is not a text file (not UTF-8); give a .toml file") from None
-    except OSError as exc:
-        raise error(
-            f"{what} {path} cannot be read ({exc.strerror}); check its permissions"
-        ) from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"{what} {path} is not valid TOML: {exc}; fix the line it names") from None
+    text = read_input_text(path, what, error, fix="give a .toml file")
+    return parse_toml(text, f"{what} {path}", error)
 
 
 def _diff(a: Any, b: Any, prefix: str) -> list[str]:
