@@ -28,6 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio import __version__
+from toolstudio.inputs import echo
+from toolstudio.limits import Bound
 
 # name → help line; the module is toolstudio.commands.<name with - as _>.
 COMMANDS: dict[str, str] = {
@@ -304,6 +306,41 @@ def check_range(
     raise UserError(f"{flag} must be a finite number {bounds}, got {value}")
 
 
+class Number:
+    """An argparse `type=`: a whole or finite number inside a `Bound`, for every command alike.
+
+    argparse puts the flag in front ("argument --seed: must be ..."), so a refusal always names
+    the flag and the range, and a `--config` file's value goes through the same check.
+    """
+
+    def __init__(self, bound: Bound) -> None:
+        self.bound = bound
+        self.kind: type = int if bound.whole else float
+        self.__name__ = "whole number" if bound.whole else "number"
+
+    def __call__(self, text: str | int | float) -> int | float:
+        try:
+            value = self.kind(text)
+        except (TypeError, ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"{echo(text)} is not a {self.__name__}") from None
+        problem = self.bound.problem(value)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return value
+
+
+def number(
+    bound: Bound | None = None, *, low: float | None = None, high: float | None = None
+) -> Number:
+    """`Number` of a shared bound (`toolstudio.limits`), or of a whole-number range given here."""
+    return Number(bound or Bound(low, high))
+
+
+def finite(low: float | None = None, high: float | None = None) -> Number:
+    """A finite float (NaN and ±inf refused) inside [low, high]."""
+    return Number(Bound(low, high, whole=False))
+
+
 # -- run settings (--config FILE.toml) ---------------------------------------------------------
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
     """`--config FILE.toml`: settings of an earlier run (its settings.toml), flags override it."""
@@ -366,7 +403,7 @@ def _convert(action: argparse.Action, value: Any, path: Path) -> Any:
     where = f"--config {path}: {action.dest}"
     if isinstance(action, argparse._StoreTrueAction | argparse._StoreFalseAction):
         if not isinstance(value, bool):
-            raise UserError(f"{where} must be true or false, got {value!r}")
+            raise UserError(f"{where} must be true or false, got {echo(value)}")
         return value
     if value is None:
         return None
@@ -380,21 +417,26 @@ def _convert(action: argparse.Action, value: Any, path: Path) -> Any:
         return [_convert(single, v, path) for v in items]
     convert = action.type
     if callable(convert) and not isinstance(value, bool):
+        base = getattr(convert, "kind", convert)
         try:
-            if convert in (int, float) and isinstance(value, str):
+            if base in (int, float) and isinstance(value, str):
                 raise ValueError
-            if convert is int and isinstance(value, float) and not value.is_integer():
+            if base is int and isinstance(value, float) and not value.is_integer():
                 raise ValueError
             value = convert(value)
-        except (TypeError, ValueError, argparse.ArgumentTypeError):
+        except argparse.ArgumentTypeError as exc:
+            raise UserError(f"{where} {exc}") from None
+        except (TypeError, ValueError, OverflowError):
             name = getattr(convert, "__name__", "value")
-            raise UserError(f"{where}: {value!r} is not a valid {name}") from None
+            raise UserError(f"{where}: {echo(value)} is not a valid {name}") from None
     elif isinstance(value, bool | dict | list):
-        raise UserError(f"{where}: expected a single value, got {value!r}")
+        raise UserError(f"{where}: expected a single value, got {echo(value)}")
     else:
         value = str(value) if action.type is None and not isinstance(value, int | float) else value
     if action.choices is not None and value not in action.choices:
-        raise UserError(f"{where}: {value!r} is not one of {', '.join(map(str, action.choices))}")
+        raise UserError(
+            f"{where}: {echo(value)} is not one of {', '.join(map(str, action.choices))}"
+        )
     return value
 
 

@@ -28,7 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from toolstudio.cli import UserError, check_writable, one_line_warnings
+from toolstudio.cli import UserError, check_writable, number, one_line_warnings
+from toolstudio.limits import SEED, TOOLS
 from toolstudio.scale.ray_pool import (
     PoolError,
     RaySettings,
@@ -40,14 +41,16 @@ from toolstudio.scale.ray_pool import (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("recordings/sim.tsd"), help="dataset file")
-    p.add_argument("--tools", type=int, default=48, help="random tools to collect (paper: 48)")
+    p.add_argument(
+        "--tools", type=number(TOOLS), default=48, help="random tools to collect (paper: 48)"
+    )
     p.add_argument(
         "--workers",
         type=int,
         help="worker processes, with --ray the parts (Ray tasks); the same data for any "
         "(default 2, real/twin 1)",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=number(SEED), default=0)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue (or extend) --out")
     mode.add_argument("--force", action="store_true", help="replace an existing --out")
@@ -109,8 +112,6 @@ def run(args: argparse.Namespace) -> int:
     check_writable(args.out, "--out")
     if args.preview is not None:
         check_writable(args.preview, "--preview")
-    if args.tools < 0:
-        raise UserError(f"--tools must be ≥ 0, got {args.tools}")
     _parse_shard(args.shard)  # refuse a malformed --shard before any rig starts
     workers = args.workers if args.workers is not None else (2 if args.backend == "sim" else 1)
     if workers < 1:

@@ -32,10 +32,12 @@ from toolstudio.cli import (
     add_config_argument,
     check_range,
     check_writable,
+    number,
     progress_log,
     world_option,
     write_settings,
 )
+from toolstudio.limits import BATCH, ITERATIONS, SEED, TRIALS
 from toolstudio.scale.ray_pool import (
     PoolError,
     RayUnavailable,
@@ -48,16 +50,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_argument(p)
     p.add_argument("layout", nargs="?", help="layout TOML (see layouts/) (required)")
     p.add_argument("--random-tools", type=int, default=paper.C_random_tools)
-    p.add_argument("--trials", type=int, default=paper.C_trials, help="executions per method")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--trials", type=number(TRIALS), default=paper.C_trials, help="executions per method"
+    )
+    p.add_argument("--seed", type=number(SEED), default=0)
     p.add_argument(
         "--variant",
         choices=("toolstudio", "paper", "both"),
         default="toolstudio",
         help="optimiser variant (both: toolstudio and paper side by side)",
     )
-    p.add_argument("--batch", type=int, default=None, help="optimiser batch (variant default)")
-    p.add_argument("--iters", type=int, default=paper.C_iter)
+    p.add_argument(
+        "--batch", type=number(BATCH), default=None, help="optimiser batch (variant default)"
+    )
+    p.add_argument("--iters", type=number(ITERATIONS), default=paper.C_iter)
     p.add_argument("--verify", type=int, default=None, help="toolstudio's simulator check (12)")
     p.add_argument("--rounds", type=int, default=None, help="toolstudio's closed-loop rounds (3)")
     p.add_argument(
@@ -106,16 +112,12 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from exc
     out = check_writable(Path(args.out), "--out", folder=True)
     check_range("--iters", args.iters, 1)
-    if args.trials < 1:
-        raise UserError(f"--trials must be at least 1, got {args.trials}")
     if args.random_tools < 0:
         raise UserError(f"--random-tools must be ≥ 0, got {args.random_tools}")
     if args.oracle_budget is not None and args.oracle_budget < 0:
         raise UserError(
             f"--oracle-budget must be ≥ 0 simulator calls (0: off), got {args.oracle_budget}"
         )
-    if args.batch is not None and args.batch < 1:
-        raise UserError(f"--batch must be at least 1, got {args.batch}")
     if args.verify is not None and args.verify < 0:
         raise UserError("--verify must be ≥ 0")
     if args.rounds is not None and args.rounds < 1:

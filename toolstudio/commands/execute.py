@@ -18,15 +18,21 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import WORLD_HELP, UserError, check_writable, world_option
+from toolstudio.cli import WORLD_HELP, UserError, check_writable, number, world_option
+from toolstudio.limits import SEED, TRIALS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("result", metavar="RESULT_DIR", help="result directory of `optimize`")
     parser.add_argument(
-        "--trials", type=int, default=None, help="executions per task (default 10, as confirmed)"
+        "--trials",
+        type=number(TRIALS),
+        default=None,
+        help="executions per task (default 10, as confirmed)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the trial perturbations")
+    parser.add_argument(
+        "--seed", type=number(SEED), default=0, help="seed of the trial perturbations"
+    )
     parser.add_argument(
         "--out",
         metavar="FILE",
@@ -70,8 +76,6 @@ def run(args: argparse.Namespace) -> int:
     from toolstudio.world import World
 
     trials = CONFIRM_TRIALS if args.trials is None else args.trials
-    if trials < 1:
-        raise UserError(f"--trials must be at least 1, got {trials}")
     if args.wire and args.as_given:
         raise UserError("--wire and --as-given exclude each other: pick the wire to run")
     result_dir = Path(args.result)

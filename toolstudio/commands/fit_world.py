@@ -16,7 +16,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import UserError, check_writable, world_option
+from toolstudio.cli import UserError, check_writable, number, world_option
+from toolstudio.limits import SEED
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stand-in", metavar="NAME|FILE", help="sim: the world standing in for a rig")
     p.add_argument("--rig-config", metavar="TOML", help="--backend real: the real rig's config")
     p.add_argument("--probes", type=int, default=12, help="pushes to execute (1..20, default 12)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the probe design")
+    p.add_argument("--seed", type=number(SEED), default=0, help="seed of the probe design")
     p.add_argument("--name", default="fitted", help="the world's name in the file")
     p.add_argument("--out", type=Path, required=True, help="the world file to write (.toml)")
 

@@ -35,10 +35,12 @@ from toolstudio.cli import (
     WORLD_HELP,
     UserError,
     add_config_argument,
+    number,
     progress,
     settings_text,
     world_option,
 )
+from toolstudio.limits import BATCH, CONFIRM, ITERATIONS, ROUNDS, SEED
 
 # How this invocation treats an existing DIR or the terminal, not what the run is.
 _NOT_SETTINGS = ("force", "quiet")
@@ -56,10 +58,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(one for all tasks, or one per task separated by ';')",
     )
     p.add_argument(
-        "--batch", type=int, default=None, help="candidates (default: paper 10, toolstudio 24)"
+        "--batch",
+        type=number(BATCH),
+        default=None,
+        help="candidates (default: paper 10, toolstudio 24)",
     )
-    p.add_argument("--iters", type=int, default=paper.C_iter)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--iters", type=number(ITERATIONS), default=paper.C_iter)
+    p.add_argument("--seed", type=number(SEED), default=0)
     p.add_argument(
         "--model",
         help="Tool-Net checkpoint, or several comma-separated for their ensemble "
@@ -69,14 +74,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument(
         "--verify",
-        type=int,
+        type=number(low=0, high=BATCH.high),
         default=None,
         help="toolstudio: best candidates executed once in the simulator to pick the answer "
         "(default 12; 0 trusts the model alone)",
     )
     p.add_argument(
         "--rounds",
-        type=int,
+        type=number(ROUNDS),
         default=None,
         help="toolstudio: closed-loop rounds; when the simulator check fails, fine-tune on what "
         "the checked candidates did and optimise again (default 3; 1: off)",
@@ -88,7 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--confirm",
-        type=int,
+        type=number(CONFIRM),
         default=None,
         metavar="N",
         help="confirmation trials per task of the made wire, fresh perturbations that decide "

@@ -12,13 +12,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import UserError, check_writable
+from toolstudio.cli import UserError, check_writable, number
+from toolstudio.limits import SEED
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="report directory")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a smoke run")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=number(SEED), default=0)
     p.add_argument("--model", help="Tool-Net checkpoint (default: the shipped model)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
 

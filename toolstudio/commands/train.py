@@ -20,6 +20,7 @@ the moves that `optimize --experience` executed into the training split (docs/op
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from pathlib import Path
 
@@ -30,9 +31,12 @@ from toolstudio.cli import (
     add_config_argument,
     check_range,
     check_writable,
+    number,
     one_line_warnings,
     write_settings,
 )
+from toolstudio.inputs import check_input_file
+from toolstudio.limits import SEED
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -76,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--val-fraction", type=float, default=0.15, help="share of tools held out (%(default)s)"
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=number(SEED), default=0)
     parser.add_argument("--device", default="auto", help="auto (CUDA if present), cpu or cuda")
     parser.add_argument(
         "--precision",
@@ -143,8 +147,8 @@ def run(args: argparse.Namespace) -> int:
     data = [args.data] if isinstance(args.data, str) else list(args.data)  # a --config string
     check_range("--epochs", args.epochs, 1)
     check_range("--batch", args.batch, 2)
-    if not args.lr > 0:  # also NaN
-        raise UserError(f"--lr must be a number > 0, got {args.lr}")
+    if not (args.lr > 0 and math.isfinite(args.lr)):  # also NaN and inf
+        raise UserError(f"--lr must be a finite number > 0, got {args.lr}")
     check_range("--val-fraction", args.val_fraction, 0.0, 0.9)
     check_range("--c-add", args.c_add, 0)
     check_range("--c-del", args.c_del, 0)
@@ -157,8 +161,8 @@ def run(args: argparse.Namespace) -> int:
             "--init and --resume both say where the weights come from: --resume continues "
             f"{out}'s training, drop --init"
         )
-    if args.init and not Path(args.init).is_file():
-        raise UserError(f"--init {args.init} does not exist; give a checkpoint (.pt) to start from")
+    if args.init:
+        check_input_file(args.init, "--init", UserError, "give a checkpoint (.pt) to start from")
     rank = int(os.environ.get("RANK", "0"))
     if out.exists() and not (args.resume or args.force) and rank == 0:
         raise UserError(
@@ -262,8 +266,7 @@ def experience_samples(paths: list[str], data: list[str], seed: int, c_blur: flo
     exp = Experience(seed=seed)
     files = []
     for path in paths:
-        if not Path(path).is_file():
-            raise UserError(f"--experience {path} does not exist; give a file `optimize` wrote")
+        check_input_file(path, "--experience", UserError, "give a file `optimize` wrote")
         try:
             moves = ExperienceFile.open(path, rig).moves
         except ExperienceError as exc:
@@ -282,10 +285,9 @@ def _check_dataset(path: str, accept_truncated: bool) -> None:
     """Refuse a missing, foreign or (unless accepted) truncated dataset before training starts."""
     from toolstudio.data.dataset import open_quietly
 
-    data = Path(path)
-    if not data.is_file():
-        what = "is a folder" if data.is_dir() else "does not exist"
-        raise UserError(f"--data {data} {what}; give a dataset file from `toolstudio collect`")
+    data = check_input_file(
+        path, "--data", UserError, "give a dataset file from `toolstudio collect`"
+    )
     with open_quietly(data) as ds:  # train's own opening warns of a truncated tail
         if not accept_truncated:
             ds.check_complete("pass --accept-truncated to train on what it holds")

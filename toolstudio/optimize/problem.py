@@ -18,6 +18,7 @@ from toolstudio import paper
 from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation
 from toolstudio.layout import Layout, Task
+from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED
 from toolstudio.model import ToolNet
 from toolstudio.optimize.objective import TaskImages
 from toolstudio.optimize.state import Checked
@@ -74,12 +75,14 @@ class OptimizeConfig:
             raise OptimizeError(
                 f"variant must be one of {', '.join(VARIANTS)}, not {self.variant!r}"
             )
-        if self.batch is not None and self.batch < 1:
-            raise OptimizeError(f"batch must be at least 1, got {self.batch}")
-        if self.rounds < 1:
-            raise OptimizeError(f"rounds must be at least 1 (1: no closed loop), got {self.rounds}")
-        if self.iters < 0:
-            raise OptimizeError(f"iters must be ≥ 0, got {self.iters}")
+        for name, bound in (("batch", BATCH), ("iters", ITERATIONS), ("seed", SEED)):
+            value = getattr(self, name)
+            problem = None if value is None else bound.problem(value)
+            if problem:
+                raise OptimizeError(f"{name} {problem}")
+        problem = ROUNDS.problem(self.rounds)
+        if problem:
+            raise OptimizeError(f"rounds {problem}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise OptimizeError(f"precision must be auto, fp32 or bf16, not {self.precision!r}")
 

@@ -25,11 +25,10 @@ from typing import Any
 
 from toolstudio import paper
 from toolstudio.execute import Perturbation
+from toolstudio.limits import CONFIRM
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError
 from toolstudio.results import CONFIRM_TRIALS
 from toolstudio.world import World
-
-CONFIRM_MIN, CONFIRM_MAX = 10, 1000  # confirmation trials per task a run may ask for
 
 
 @dataclass(frozen=True)
@@ -59,11 +58,9 @@ class RunSettings:
         self.optimize_config("cpu")  # refuses a bad mode, variant, batch, ... now
         if isinstance(self.confirm, bool) or not isinstance(self.confirm, int):
             raise OptimizeError(f"confirm must be a whole number of trials, not {self.confirm!r}")
-        if not CONFIRM_MIN <= self.confirm <= CONFIRM_MAX:
-            raise OptimizeError(
-                f"confirm {self.confirm} is out of range: give {CONFIRM_MIN}..{CONFIRM_MAX} "
-                "confirmation trials per task (fewer cannot tell 60 % from 95 %)"
-            )
+        problem = CONFIRM.problem(self.confirm)
+        if problem:
+            raise OptimizeError(f"confirm {problem}")
 
     def optimize_config(self, device: str) -> OptimizeConfig:
         """The optimiser's configuration for these settings on `device` (resolved)."""

@@ -15,6 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio import paper
+from toolstudio.inputs import echo
+from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED, TRIALS
 from toolstudio.optimize.optimizer import DEFAULT_BATCH
 from toolstudio.results import CONFIRM_TRIALS, OptimizeResult, Verdict
 from toolstudio.wire import Wire
@@ -23,9 +25,15 @@ MODES = ("tool", "trajectory", "both")
 VARIANTS = ("toolstudio", "paper")
 FIXED_TOOLS = ("current", "file", "random")  # which tool trajectory mode keeps fixed
 
-MAX_BATCH = 4096  # beyond this one iteration takes minutes on a CPU: almost surely a typo
-MAX_ITERATIONS = 10_000
-MAX_ROUNDS = 10
+MAX_ROUNDS = int(ROUNDS.high or 1)  # the panel's slider; every bound is `toolstudio.limits`'s
+
+
+def _cast(current: Any, value: Any) -> Any:
+    """`value` as the type of the setting; a whole-number setting refuses 2.5, inf and NaN
+    (int() would round the first and overflow on the others)."""
+    if isinstance(current, int) and isinstance(value, float) and not value.is_integer():
+        raise ValueError(f"{value} is not a whole number")
+    return type(current)(value)
 
 
 class StudioError(ValueError):
@@ -66,9 +74,9 @@ class Settings:
                 f"unknown setting(s) {', '.join(unknown)}; settings are {', '.join(sorted(known))}"
             )
         try:
-            cast = {k: type(getattr(self, k))(v) for k, v in changes.items()}
-        except (TypeError, ValueError) as exc:
-            raise StudioError(f"bad setting value in {changes}: {exc}") from exc
+            cast = {k: _cast(getattr(self, k), v) for k, v in changes.items()}
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise StudioError(f"bad setting value in {echo(changes)}: {exc}") from None
         if "variant" in cast and "batch" not in cast and self.batch == DEFAULT_BATCH[self.variant]:
             cast["batch"] = DEFAULT_BATCH.get(cast["variant"], self.batch)
         return replace(self, **cast).checked()
@@ -84,18 +92,17 @@ class Settings:
             raise StudioError(
                 f"fixed tool {self.fixed_tool!r} is unknown; choose one of {', '.join(FIXED_TOOLS)}"
             )
-        if not 1 <= self.batch <= MAX_BATCH:
-            raise StudioError(f"batch must be 1..{MAX_BATCH}, got {self.batch}")
-        if not 1 <= self.rounds <= MAX_ROUNDS:
-            raise StudioError(
-                f"rounds must be 1..{MAX_ROUNDS} (1: no closed loop), got {self.rounds}"
-            )
-        if not 1 <= self.iterations <= MAX_ITERATIONS:
-            raise StudioError(f"iterations must be 1..{MAX_ITERATIONS}, got {self.iterations}")
-        if not 1 <= self.trials <= 100:
-            raise StudioError(f"trials must be 1..100, got {self.trials}")
-        if self.seed < 0:
-            raise StudioError(f"seed must be ≥ 0, got {self.seed}")
+        bounds = {
+            "batch": BATCH,
+            "rounds": ROUNDS,
+            "iterations": ITERATIONS,
+            "trials": TRIALS,
+            "seed": SEED,
+        }
+        for name, bound in bounds.items():
+            problem = bound.problem(getattr(self, name))
+            if problem:
+                raise StudioError(f"{name} {problem}")
         return self
 
 
