@@ -149,6 +149,19 @@ def test_a_busy_port_moves_to_the_next_free_one(app) -> None:
         other.stop()
 
 
+def test_a_very_long_url_path_is_not_found_not_a_server_error(app) -> None:
+    import http.client
+
+    for path in ("/" + "a" * 5000, "/a" * 2500, "/index.html"):
+        conn = http.client.HTTPConnection("127.0.0.1", app.port, timeout=10)
+        try:
+            conn.request("GET", path)
+            status = conn.getresponse().status
+        finally:
+            conn.close()
+        assert status == (200 if path == "/index.html" else 404), (path[:20], status)
+
+
 def test_a_physical_camera_is_shown_live(tmp_path, model, monkeypatch) -> None:
     """On the twin (the real backend's code paths) an object a hand moves shows up unasked."""
     monkeypatch.setenv("TOOLSTUDIO_TWIN_DIR", str(tmp_path / "twin"))

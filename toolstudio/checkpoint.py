@@ -35,6 +35,7 @@ import torch
 
 import toolstudio
 from toolstudio.config import ConfigError, RigConfig
+from toolstudio.inputs import check_input_file
 from toolstudio.model import ToolNet, ToolNetConfig
 
 FORMAT = "toolstudio-toolnet-checkpoint"
@@ -274,11 +275,12 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if path.is_dir():
         raise CheckpointError(f"{path} is a folder, not a checkpoint: give the .pt file inside it")
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(
             f"no checkpoint at {path}: train one with `toolstudio train --data DATA --out {path}`"
             " or give the path of an existing .pt file"
         )
+    check_input_file(path, "checkpoint", CheckpointError, "give a .pt file")
     try:
         raw = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, ... here

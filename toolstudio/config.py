@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio import paper
-from toolstudio.inputs import parse_toml, read_input_text
+from toolstudio.inputs import echo, parse_toml, read_input_text
 
 
 class ConfigError(ValueError):
@@ -187,12 +187,12 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
                 raise ConfigError(
                     f"{where}.{name}: expected a list of "
                     f"{'one number per joint' if per_joint else f'{len(default)} numbers'} like "
-                    f"{list(default)}, got {value!r}"
+                    f"{list(default)}, got {echo(value)}"
                 )
             kwargs[name] = tuple(_number(v, f"{where}.{name}", float) for v in value)
         elif isinstance(default, bool):
             if not isinstance(value, bool):
-                raise ConfigError(f"{where}.{name}: expected true or false, got {value!r}")
+                raise ConfigError(f"{where}.{name}: expected true or false, got {echo(value)}")
             kwargs[name] = value
         elif isinstance(default, int):
             kwargs[name] = _number(value, f"{where}.{name}", int)
@@ -203,10 +203,36 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
         raise ConfigError(
             f"{where}: {', '.join(sorted(_PER_JOINT))} must have one entry per joint each"
         )
+    for name, value in kwargs.items():
+        if not dataclasses.is_dataclass(value):
+            _check_physical(name, value, f"{where}.{name}")
     return cls(**kwargs)
 
 
 _PER_JOINT = frozenset({"link_lengths", "theta_min", "theta_max"})
+# Values of a rig that may have any sign (positions, angles, the ranges of a frame); every other
+# number is a size, a mass, a speed, a count or a coefficient and must be > 0, or ≥ 0 for these.
+_SIGNED = frozenset({"base", "theta_min", "theta_max", "x_range", "y_range", "view_x", "view_y"})
+_MAY_BE_ZERO = frozenset({"noise_sigma", "collision_slop", "table_mu", "contact_mu", "settle_time"})
+_RANGES = frozenset({"x_range", "y_range", "view_x", "view_y", "random_length"})
+MAX_MAGNITUDE = 1e6  # no rig value is anywhere near: 1e308 is a typo that overflows geometry
+
+
+def _check_physical(name: str, value: Any, where: str) -> None:
+    """Refuse a rig value no rig can have (a negative link, a zero mass, an empty range), on
+    load: a dataset, layout or rig file with one used to be collected from or trained on."""
+    values = value if isinstance(value, tuple) else (value,)
+    if isinstance(value, bool):
+        return
+    if any(abs(v) > MAX_MAGNITUDE for v in values):
+        raise ConfigError(f"{where} {echo(value)} is beyond ±{MAX_MAGNITUDE:g}; check the units")
+    if name not in _SIGNED:
+        low_ok = (lambda v: v >= 0) if name in _MAY_BE_ZERO else (lambda v: v > 0)
+        if not all(low_ok(v) for v in values):
+            sign = "≥ 0" if name in _MAY_BE_ZERO else "positive"
+            raise ConfigError(f"{where} must be {sign} (a physical amount), not {echo(value)}")
+    if name in _RANGES and not value[0] < value[1]:
+        raise ConfigError(f"{where} must be [low, high] with low < high, not {echo(value)}")
 
 
 def _number(value: Any, where: str, kind: type) -> Any:
@@ -214,10 +240,10 @@ def _number(value: Any, where: str, kind: type) -> Any:
     whole = kind is int
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ConfigError(
-            f"{where}: expected {'an integer' if whole else 'a number'}, got {value!r}"
+            f"{where}: expected {'an integer' if whole else 'a number'}, got {echo(value)}"
         )
     if whole and not float(value).is_integer():
-        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        raise ConfigError(f"{where}: expected an integer, got {echo(value)}")
     return kind(value)
 
 

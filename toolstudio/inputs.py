@@ -55,7 +55,7 @@ def check_input_file(
     try:
         mode = path.stat().st_mode
     except FileNotFoundError:
-        raise error(f"{what} {path} does not exist; check the path") from None
+        raise error(f"{what} {path} does not exist; {fix}") from None
     except OSError as exc:
         raise error(f"{what} {path} cannot be read ({exc.strerror}); check the path") from None
     if not stat.S_ISREG(mode):

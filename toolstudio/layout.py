@@ -26,6 +26,8 @@ import tomli_w
 from toolstudio.collision import clearance
 from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig, load_toml
 from toolstudio.geometry import task_frame
+from toolstudio.inputs import echo
+from toolstudio.limits import TASKS
 
 
 class LayoutError(ConfigError):
@@ -70,7 +72,12 @@ class Layout:
                 f"{', '.join(sorted(_LAYOUT_KEYS))}"
             )
         version = data.get("schema_version", SCHEMA_VERSION)
-        if not isinstance(version, int) or isinstance(version, bool) or version > SCHEMA_VERSION:
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise LayoutError(
+                f"{where}: schema_version must be a whole number (this toolstudio reads "
+                f"{SCHEMA_VERSION}), got {echo(version)}; write schema_version = {SCHEMA_VERSION}"
+            )
+        if version > SCHEMA_VERSION:
             raise LayoutError(
                 f"{where}: schema_version {version!r} is newer than this toolstudio reads "
                 f"({SCHEMA_VERSION}); upgrade toolstudio"
@@ -87,7 +94,12 @@ class Layout:
                 f"{where}: no [[task]]; add one with name, start = [x, y], target = [x, y]"
             )
         if not isinstance(raw_tasks, list) or not all(isinstance(t, dict) for t in raw_tasks):
-            raise LayoutError(f"{where}: 'task' must be [[task]] tables, got {raw_tasks!r}")
+            raise LayoutError(f"{where}: 'task' must be [[task]] tables, got {echo(raw_tasks)}")
+        if len(raw_tasks) > (TASKS.high or 0):
+            raise LayoutError(
+                f"{where}: {len(raw_tasks)} tasks, more than a layout may hold ({TASKS.high}: "
+                f"{TASKS.why}); split it into several layouts"
+            )
         tasks = []
         for i, t in enumerate(raw_tasks):
             tw = f"{where}: task {i + 1}"
@@ -104,7 +116,7 @@ class Layout:
                     for v in t[key]
                 ):
                     raise LayoutError(
-                        f"{tw}: '{key}' must be [x, y], two numbers in metres, got {t[key]!r}"
+                        f"{tw}: '{key}' must be [x, y], two numbers in metres, got {echo(t[key])}"
                     )
             tasks.append(
                 Task(
@@ -125,7 +137,7 @@ class Layout:
     def validate(self, where: str = "layout") -> None:
         names = [t.name for t in self.tasks]
         if len(set(names)) != len(names):
-            raise LayoutError(f"{where}: task names must be unique, got {names}")
+            raise LayoutError(f"{where}: task names must be unique, got {echo(names)}")
         frame = task_frame(self.rig)
         r = self.rig.object.radius
         zero = np.zeros(self.rig.arm.n_joints)

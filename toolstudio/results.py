@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from toolstudio.config import RigConfig
 from toolstudio.imaging import SUCCESS_CHAMFER, Image
+from toolstudio.inputs import load_json
 from toolstudio.layout import Layout
 
 SCHEMA_VERSION = 2  # 2: the confirmation (per task and run) and the wire's sha256
@@ -403,14 +404,7 @@ class OptimizeResult:
         directory = Path(directory)
         path = directory / "result.json" if directory.is_dir() else directory
         fix = "run `toolstudio optimize ... --out DIR` (again) to write a complete result"
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError as exc:
-            raise ResultError(f"{path} not found: {fix}") from exc
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ResultError(f"{path} cannot be read ({exc}): {fix}") from exc
-        except json.JSONDecodeError as exc:
-            raise ResultError(f"{path} is not valid JSON ({exc}): {fix}") from exc
+        data = load_json(path, "result", ResultError, fix)
         result = cls._from_dict(data, path, fix)
         if not (path.parent / result.tool_image).is_file():
             raise ResultError(f"{path} names {result.tool_image}, which is missing: {fix}")
@@ -479,9 +473,10 @@ def _check_keys(data: Any, cls: type, path: Path, fix: str, what: str = "it") ->
     for name in _NUMBER_LISTS & set(data):  # fail here with the key's name, not inside numpy
         value = data[name]
         if not isinstance(value, list) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in value
         ):
-            raise ResultError(f"{path}: {what}'s {name} must be a list of numbers: {fix}")
+            raise ResultError(f"{path}: {what}'s {name} must be a list of finite numbers: {fix}")
 
 
 _NUMBER_LISTS = frozenset({"start", "target", "theta_start", "theta_end"})

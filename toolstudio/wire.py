@@ -13,7 +13,6 @@ and angled blades that smooth splines rarely make. `FAMILY_MIX` therefore draws 
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.config import RigConfig
 from toolstudio.geometry import mirror_points, mount_pixel, tool_frame
 from toolstudio.imaging import Image, clean_and_resize
+from toolstudio.inputs import check_input_file, echo, load_json, read_input_bytes
 
 WIRE_SCHEMA_VERSION = 1  # wire.json: the version of its keys (points, family, ...)
 
@@ -82,7 +82,12 @@ class Wire:
         if not isinstance(data, dict) or "points" not in data:
             raise WireError("wire JSON has no 'points' (a list of [x, y] in metres, tool frame)")
         version = data.get("schema_version", WIRE_SCHEMA_VERSION)
-        if not isinstance(version, int) or version > WIRE_SCHEMA_VERSION:
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise WireError(
+                f"wire JSON schema_version must be a whole number (this toolstudio reads "
+                f"{WIRE_SCHEMA_VERSION}), got {echo(version)}"
+            )
+        if version > WIRE_SCHEMA_VERSION:
             raise WireError(
                 f"wire JSON schema_version {version!r} is newer than this toolstudio reads "
                 f"({WIRE_SCHEMA_VERSION}): upgrade toolstudio"
@@ -109,10 +114,7 @@ class Wire:
 
     @classmethod
     def load(cls, path: str | Path) -> Wire:
-        try:
-            return cls.from_json(json.loads(Path(path).read_text()))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise WireError(f"cannot read wire file {path}: {exc}") from exc
+        return cls.from_json(load_json(path, "wire file", WireError, "give a wire .json"))
 
     def check_fits(self, rig: RigConfig) -> None:
         """Raise WireError unless the wire starts at the mount and stays in the tool frame."""
@@ -299,9 +301,7 @@ def load_tool_file(path: str | Path, rig: RigConfig) -> Wire | Image:
     One reader for `optimize --tool`, the studio and scripts, so all refuse the same files with
     the same reasons (WireError).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise WireError(f"{path} does not exist; give a wire .json or a tool .png")
+    path = check_input_file(path, "tool file", WireError, "give a wire .json or a tool .png")
     if path.suffix.lower() == ".json":
         wire = Wire.load(path)
         wire.check_fits(rig)
@@ -322,8 +322,8 @@ def read_tool_image(path: str | Path, rig: RigConfig) -> Image:
     (no wire, or nothing but wire) and one whose wire has no stroke from the mount, since every
     wire is bent from the mount and the optimiser's images start there.
     """
-    path = Path(path)
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    data = read_input_bytes(path, "tool image", WireError, "give a PNG or a wire .json")
+    raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if raw is None:
         raise WireError(f"{path} is not a readable image (give a PNG or a wire .json)")
     size = rig.tool.image_size

@@ -23,6 +23,7 @@ from typing import Any
 
 from toolstudio.config import ConfigError, RigConfig, load_toml
 from toolstudio.execute import Perturbation
+from toolstudio.inputs import echo
 from toolstudio.rig.backends import ENGINES
 
 SHIPPED_DIR = Path(__file__).with_name("worlds")
@@ -118,16 +119,15 @@ def world_from_dict(
         )
     for k in _RIG_TABLES:
         if k in data and not isinstance(data[k], dict):
-            raise WorldError(f"{where}: [{k}] must be a table of keys, not {data[k]!r}")
+            raise WorldError(f"{where}: [{k}] must be a table of keys, not {echo(data[k])}")
     overrides = {k: dict(data[k]) for k in _RIG_TABLES if k in data}  # keys: the rig's builder
     try:
         rig = _apply(base, overrides)
     except ConfigError as exc:
         raise WorldError(f"{where}: {exc}") from None
-    _check_physical(rig, where)
     errors = data.get("errors", {})
     if not isinstance(errors, dict):
-        raise WorldError(f"{where}: [errors] must be a table, not {errors!r}")
+        raise WorldError(f"{where}: [errors] must be a table, not {echo(errors)}")
     perturbation = _errors(errors, where)
     name = data.get("name", default_name)
     description = data.get("description", "")
@@ -157,7 +157,7 @@ def _errors(table: dict[str, Any], where: str) -> Perturbation:
                 raise WorldError(f"{where}: [errors] mass must be two factors like [0.7, 1.5]")
             values[field_name] = (float(value[0]), float(value[1]))
         elif not _finite(value):
-            raise WorldError(f"{where}: [errors] {key} must be a finite number, not {value!r}")
+            raise WorldError(f"{where}: [errors] {key} must be a finite number, not {echo(value)}")
         else:
             values[field_name] = float(value) * scale
     try:
@@ -168,29 +168,3 @@ def _errors(table: dict[str, Any], where: str) -> Perturbation:
 
 def _finite(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-
-
-_POSITIVE = {
-    "object": ("diameter", "mass", "gravity"),
-    "arm": ("joint_speed", "link_radius"),
-    "sim": ("dt", "frames_per_move", "iterations", "max_step_travel", "pinch_speed"),
-}
-_NOT_NEGATIVE = {"object": ("table_mu", "contact_mu"), "sim": ("settle_time",)}
-
-
-def _check_physical(rig: RigConfig, where: str) -> None:
-    """What a world can set but no rig can be: a zero time step, a negative mass, ..."""
-    for table, keys in _POSITIVE.items():
-        for key in keys:
-            value = getattr(getattr(rig, table), key)
-            if not value > 0:
-                raise WorldError(f"{where}: [{table}] {key} must be positive, not {value!r}")
-    for table, keys in _NOT_NEGATIVE.items():
-        for key in keys:
-            value = getattr(getattr(rig, table), key)
-            if value < 0:
-                raise WorldError(f"{where}: [{table}] {key} must be ≥ 0, not {value!r}")
-    if rig.camera.noise_sigma < 0:
-        raise WorldError(f"{where}: [camera] noise_sigma must be ≥ 0")
-    if any(v <= 0 for v in rig.arm.link_lengths):
-        raise WorldError(f"{where}: [arm] link_lengths must be positive")

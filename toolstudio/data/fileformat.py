@@ -33,6 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from toolstudio.inputs import check_input_file
+
 MAGIC = b"\x89TSD\r\n\x1a\n"  # binary-safe like PNG's: text-mode mangling breaks it visibly
 FORMAT_VERSION = 1
 PREAMBLE_SIZE = len(MAGIC) + 4
@@ -112,6 +114,8 @@ def scan(
     build indices in one pass without keeping payloads (the file is read record by record).
     """
     path = Path(path)
+    if path.exists():  # a FIFO or a device would block or never end: refused by what it is
+        check_input_file(path, "dataset", DatasetError, "give a dataset file of `collect`")
     try:
         f = path.open("rb")
     except OSError as exc:
@@ -137,7 +141,10 @@ def scan(
             else:
                 records.append(ref)
                 if on_record is not None:
-                    on_record(ref, payload)
+                    try:
+                        on_record(ref, payload)
+                    except DatasetError as exc:  # a record's own message names no file
+                        raise DatasetError(f"{path}, byte {ref.offset}: {exc}") from None
             pos = end
         if header is None:
             raise DatasetError(

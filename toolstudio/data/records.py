@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio.data.fileformat import DatasetError
-from toolstudio.wire import Wire
+from toolstudio.wire import Wire, WireError
 
 _U32 = struct.Struct("<I")
 
@@ -54,9 +54,27 @@ def _split(payload: bytes | memoryview, what: str) -> tuple[dict[str, Any], int]
     try:
         (n,) = _U32.unpack_from(payload, 0)
         meta = json.loads(bytes(payload[4 : 4 + n]))
-    except (struct.error, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"unreadable {what} record ({exc}); the file is corrupt") from exc
+    except (struct.error, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise DatasetError(f"unreadable {what} record ({exc!r:.80}); the file is corrupt") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{what} record's meta is not a table; the file is corrupt")
     return meta, 4 + n
+
+
+MAX_IMAGE_SIZE = 1024  # pixels a side: a record claiming more is corrupt (the paper's is 64)
+
+
+def _count(meta: dict[str, Any], key: str, what: str, low: int = 1, high: int | None = None) -> int:
+    """A whole number of a record's meta inside [low, high], or one DatasetError naming it: a
+    missing or negative count used to surface as a KeyError or a numpy shape error."""
+    value = meta.get(key)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise DatasetError(f"{what} record lacks a whole-number {key!r}; the file is corrupt")
+    if value < low or (high is not None and value > high):
+        raise DatasetError(
+            f"{what} record has {key} = {value}, outside {low}..{high or '∞'}; the file is corrupt"
+        )
+    return value
 
 
 class _Reader:
@@ -91,9 +109,14 @@ class ToolEntry:
     @classmethod
     def decode(cls, payload: bytes | memoryview) -> ToolEntry:
         meta, pos = _split(payload, "tool")
-        size = int(meta["image_size"])
+        size = _count(meta, "image_size", "tool", 1, MAX_IMAGE_SIZE)
+        tool = _count(meta, "tool", "tool", 0)
         packed = _Reader(payload, pos, "tool").take("u1", (packed_size(size),))
-        return cls(int(meta["tool"]), Wire.from_json(meta["wire"]), unpack_images(packed, size))
+        try:
+            wire = Wire.from_json(meta.get("wire", {}))
+        except (WireError, TypeError, ValueError) as exc:
+            raise DatasetError(f"tool {tool} record has an unreadable wire ({exc})") from None
+        return cls(tool, wire, unpack_images(packed, size))
 
 
 # --- kept move (M) --------------------------------------------------------------------------------
@@ -198,12 +221,10 @@ class MoveIndex:
     @classmethod
     def decode(cls, payload: bytes | memoryview) -> MoveIndex:
         meta, pos = _split(payload, "move")
-        try:
-            f, n, p = int(meta["n_frames"]), int(meta["n_joints"]), int(meta["n_pairs"])
-            size = int(meta["image_size"])
-            int(meta["tool"]), int(meta["kept"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DatasetError(f"move record lacks {exc}; the file is corrupt") from exc
+        f, n = _count(meta, "n_frames", "move"), _count(meta, "n_joints", "move", 1, 16)
+        p = _count(meta, "n_pairs", "move", 0)
+        size = _count(meta, "image_size", "move", 1, MAX_IMAGE_SIZE)
+        _count(meta, "tool", "move", 0), _count(meta, "kept", "move", 0)
         r = _Reader(payload, pos, "move")
         # copies: views would keep the whole payload (frames included) alive in the index
         thetas = r.take("<f8", (f, n)).astype(np.float64)
@@ -216,6 +237,8 @@ class MoveIndex:
             raise DatasetError("move record size does not match its meta; the file is corrupt")
         if p and (pairs.max() >= f or np.any(pairs[:, 0] >= pairs[:, 1])):
             raise DatasetError("move record has frame pairs outside its frames; file is corrupt")
+        if not np.isfinite(thetas).all():
+            raise DatasetError("move record has joint angles that are NaN or infinite; corrupt")
         return cls(meta, thetas, xy, pairs, pair_chamfer, pair_changed, frames_offset, r)
 
 

@@ -7,6 +7,7 @@ task images and the callback types.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 from toolstudio import paper
 from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation
+from toolstudio.inputs import echo
 from toolstudio.layout import Layout, Task
 from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED
 from toolstudio.model import ToolNet
@@ -152,11 +154,15 @@ def parse_trajectory(text: str, n_tasks: int, n_joints: int = 2) -> NDArray[np.f
         values = [[float(v) for v in g.split(",")] for g in groups]
     except ValueError as exc:
         raise OptimizeError(
-            f"--trajectory {text!r}: expected numbers 'θ1s,θ2s,θ1e,θ2e' in radians"
+            f"--trajectory {echo(text)}: expected numbers 'θ1s,θ2s,θ1e,θ2e' in radians"
         ) from exc
+    if not all(math.isfinite(v) for group in values for v in group):
+        raise OptimizeError(
+            f"--trajectory {echo(text)}: NaN or infinity is no joint angle; give finite radians"
+        )
     if any(len(v) != 2 * n_joints for v in values):
         raise OptimizeError(
-            f"--trajectory {text!r}: each trajectory needs {2 * n_joints} values "
+            f"--trajectory {echo(text)}: each trajectory needs {2 * n_joints} values "
             "(θ_start then θ_end, radians)"
         )
     if len(values) == 1:

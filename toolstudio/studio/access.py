@@ -24,6 +24,7 @@ import hmac
 import logging
 import secrets
 from dataclasses import dataclass, field
+from pathlib import PosixPath
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
@@ -83,6 +84,40 @@ class Access:
         if not hmac.compare_digest(given.encode(), self.token.encode()):
             return "no valid token: open the address the studio printed"
         return None
+
+
+class ServedRoot(PosixPath):
+    """viser's page folder, which a request's URL path is joined to: a name too long for the
+    OS is no file (404). `Path.is_file` raises ENAMETOOLONG there, and a 5,000-character URL
+    got a 500 with viser's traceback in the log."""
+
+    def is_file(self) -> bool:
+        try:
+            return super().is_file()
+        except OSError:
+            return False
+
+
+def serve_pages_safely() -> None:
+    """Make every viser server serve its pages from a `ServedRoot` (idempotent).
+
+    viser reads its page folder once, when its server thread starts, so the folder is swapped
+    in `WebsockServer.start`; like `guard`, this relies on viser's pinned internals.
+    """
+    from viser import infra
+
+    start = infra.WebsockServer.start
+    if getattr(start, "served_root", False):
+        return
+
+    def start_with_served_root(self: Any) -> None:
+        root = self._http_server_root
+        if root is not None and not isinstance(root, ServedRoot):
+            self._http_server_root = ServedRoot(root)
+        start(self)
+
+    start_with_served_root.served_root = True  # type: ignore[attr-defined]
+    infra.WebsockServer.start = start_with_served_root  # type: ignore[method-assign]
 
 
 @dataclass

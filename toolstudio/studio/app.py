@@ -24,7 +24,7 @@ from typing import Any
 
 import viser
 
-from toolstudio.studio.access import Access, guard, new_token
+from toolstudio.studio.access import Access, guard, new_token, serve_pages_safely
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.panels import ControlPanel
 from toolstudio.studio.scene import TableScene
@@ -59,6 +59,7 @@ class StudioApp:
         self.c = controller
         self.requested_port = port
         self.animate = animate
+        serve_pages_safely()
         self.server = viser.ViserServer(host=host, port=port, label="toolstudio", verbose=False)
         self.host = host
         self.port = int(self.server.get_port())
