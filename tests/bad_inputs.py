@@ -191,6 +191,42 @@ def _pickle_model(p: Place) -> str:
     return str(path)
 
 
+def _edited_dataset(p: Place, kind: bytes, edit: Callable[[dict, bytearray], None]) -> str:
+    """A copy of the good dataset with the first record of `kind` (meta and array bytes) edited
+    by `edit`, framed and CRC'd again, so only what `edit` changed is wrong ("H": the header)."""
+    import struct
+
+    from toolstudio.data.fileformat import KIND_HEADER, DatasetWriter, scan
+
+    scanned = scan(p.dataset)
+    raw = p.dataset.read_bytes()
+    header = json.loads(json.dumps(scanned.header))
+    if kind == KIND_HEADER:
+        edit(header, bytearray())
+    out = p.dir / "edited.tsd"
+    with DatasetWriter.create(out, header) as writer:
+        done = kind == KIND_HEADER
+        for ref in scanned.records:
+            payload = raw[ref.offset : ref.offset + ref.length]
+            if ref.kind == kind and not done:
+                (n,) = struct.unpack_from("<I", payload)
+                meta, arrays = json.loads(payload[4 : 4 + n]), bytearray(payload[4 + n :])
+                edit(meta, arrays)
+                blob = json.dumps(meta).encode()
+                payload = struct.pack("<I", len(blob)) + blob + bytes(arrays)
+                done = True
+            writer.write(ref.kind, payload)
+    return str(out)
+
+
+def _nan_first_theta(meta: dict, arrays: bytearray) -> None:
+    arrays[0:8] = np.array([np.nan], "<f8").tobytes()  # thetas come first in a move record
+
+
+def _rig_values(header: dict, _arrays: bytearray) -> None:
+    header["rig"]["arm"]["link_lengths"] = [-1, 1e308]
+
+
 BAD_INPUTS: list[BadInput] = [
     # -- the command line itself (argparse) ---------------------------------------------------
     BadInput("unknown-command", lambda p: ["frobnicate"], "invalid choice"),
@@ -261,11 +297,52 @@ BAD_INPUTS: list[BadInput] = [
         lambda p: _train(p, "--config", p.file("s.toml", b"\x89PNG\r\n\x1a\n\xff\xfe")),
         "not a text file",
     ),
+    BadInput(
+        "train-data-tool-without-image-size",
+        lambda p: _train(p, data=_edited_dataset(p, b"T", lambda m, a: m.pop("image_size"))),
+        "image_size",
+    ),
+    BadInput(
+        "train-data-nan-thetas",
+        lambda p: _train(p, data=_edited_dataset(p, b"M", _nan_first_theta)),
+        "NaN",
+    ),
+    BadInput(
+        "train-data-rig-impossible",
+        lambda p: _train(p, data=_edited_dataset(p, b"H", _rig_values)),
+        "link_lengths",
+    ),
+    BadInput("train-data-dev-zero", lambda p: _train(p, data="/dev/zero"), "character device"),
+    BadInput("train-lr-inf", lambda p: _train(p, "--lr", "inf"), "--lr"),
+    BadInput("train-seed-negative", lambda p: _train(p, "--seed", "-1"), "--seed"),
     # -- collect --------------------------------------------------------------------------------
     BadInput("collect-out-folder", lambda p: _collect(p, out=p.folder("d.tsd")), "--out"),
     BadInput("collect-out-readonly", lambda p: _collect(p, out=p.readonly("d.tsd")), "--out"),
     BadInput("collect-out-exists", lambda p: _collect(p, out=p.file("d.tsd", "x")), "--resume"),
     BadInput("collect-tools-negative", lambda p: _collect(p, "--tools", "-1"), "--tools"),
+    BadInput("collect-tools-zero", lambda p: _collect(p, "--tools", "0"), "--tools"),
+    BadInput("collect-tools-huge", lambda p: _collect(p, "--tools", "1000000000"), "--tools"),
+    BadInput("collect-seed-negative", lambda p: _collect(p, "--seed", "-1"), "--seed"),
+    BadInput(
+        "collect-rig-negative-link",
+        lambda p: _collect(p, "--rig", p.file("rig.toml", "[arm]\nlink_lengths = [-0.1, 0.1]\n")),
+        "positive",
+    ),
+    BadInput(
+        "collect-preview-only-negative-frames",
+        lambda p: [
+            "collect",
+            "--preview-only",
+            _edited_dataset(p, b"M", lambda m, a: m.update(n_frames=-3)),
+            str(p.dir / "p.png"),
+        ],
+        "n_frames",
+    ),
+    BadInput(
+        "collect-preview-only-fifo",
+        lambda p: ["collect", "--preview-only", p.fifo("d.tsd"), str(p.dir / "p.png")],
+        "FIFO",
+    ),
     BadInput("collect-workers-zero", lambda p: _collect(p, "--workers", "0"), "--workers"),
     BadInput("collect-rig-missing", lambda p: _collect(p, "--rig", "nope.toml"), "nope.toml"),
     BadInput(
@@ -372,6 +449,29 @@ BAD_INPUTS: list[BadInput] = [
         "too large",
     ),
     BadInput(
+        "layout-schema-version-a-string",
+        lambda p: _optimize(p, p.layout('schema_version = "1"\n' + TASK)),
+        "must be a whole number",
+        absent="newer",
+    ),
+    BadInput(
+        "layout-too-many-tasks",
+        lambda p: _optimize(
+            p, p.layout("".join(TASK.replace('"a"', f'"t{i}"') for i in range(10_000)))
+        ),
+        "split it",
+    ),
+    BadInput(
+        "layout-huge-coordinate-is-cut-short",
+        lambda p: _optimize(p, p.layout(TASK.replace("[0.10, 0.40]", str([0.1] * 200_000)))),
+        "characters)",
+    ),
+    BadInput(
+        "layout-rig-negative-link",
+        lambda p: _optimize(p, p.layout(TASK + "[rig.arm]\nlink_lengths = [-0.15, 0.1]\n")),
+        "link_lengths must be positive",
+    ),
+    BadInput(
         "layout-newer-schema",
         lambda p: _optimize(p, p.layout("schema_version = 9\n" + TASK)),
         "schema_version",
@@ -391,6 +491,41 @@ BAD_INPUTS: list[BadInput] = [
         "optimize-rrd-is-a-folder",
         lambda p: _optimize(p, str(LAYOUT), "--rrd", p.folder("rec.rrd")),
         "--rrd",
+    ),
+    BadInput(
+        "optimize-trajectory-nan",
+        lambda p: _optimize(p, str(LAYOUT), "--mode", "tool", "--trajectory", "nan,0,0,0"),
+        "NaN",
+    ),
+    BadInput(
+        "optimize-batch-huge",
+        lambda p: _optimize(p, str(LAYOUT), "--batch", "1000000000"),
+        "--batch",
+    ),
+    BadInput(
+        "optimize-seed-negative", lambda p: _optimize(p, str(LAYOUT), "--seed", "-1"), "--seed"
+    ),
+    BadInput(
+        "model-dev-zero",
+        lambda p: _optimize(p, str(LAYOUT), "--model", "/dev/zero"),
+        "character device",
+    ),
+    BadInput(
+        "tool-json-dev-zero",
+        lambda p: _optimize(p, str(LAYOUT), "--mode", "trajectory", "--tool", "/dev/zero"),
+        "character device",
+    ),
+    BadInput(
+        "tool-json-deeply-nested",
+        lambda p: _optimize(
+            p,
+            str(LAYOUT),
+            "--mode",
+            "trajectory",
+            "--tool",
+            p.file("w.json", "[" * 100_000 + "]" * 100_000),
+        ),
+        "nested too deeply",
     ),
     BadInput(
         "optimize-trajectory-not-numbers",
@@ -620,6 +755,23 @@ BAD_INPUTS: list[BadInput] = [
         "colour",
     ),
     BadInput(
+        "execute-seed-negative",
+        lambda p: _execute(p, str(p.result), "--seed", "-1"),
+        "--seed",
+    ),
+    BadInput(
+        "execute-trials-huge",
+        lambda p: ["execute", str(p.result), "--trials", "1000000000"],
+        "--trials",
+    ),
+    BadInput(
+        "execute-result-nan-theta",
+        lambda p: _execute(
+            p, p.result_copy(lambda d: d["tasks"][0].update(theta_start=[float("nan"), 0.0]))
+        ),
+        "finite",
+    ),
+    BadInput(
         "execute-trials-zero", lambda p: ["execute", str(p.result), "--trials", "0"], "--trials"
     ),
     BadInput(
@@ -721,6 +873,17 @@ BAD_INPUTS: list[BadInput] = [
         "snapshot",
     ),
     BadInput(
+        "script-batch-inf",
+        lambda p: _script(p, '[[step]]\naction = "settings"\nbatch = inf\n'),
+        "batch",
+    ),
+    BadInput(
+        "script-batch-huge",
+        lambda p: _script(p, '[[step]]\naction = "settings"\nbatch = 1000000000\n'),
+        "batch",
+    ),
+    BadInput("script-fifo", lambda p: ["script", p.fifo("s.toml")], "FIFO"),
+    BadInput(
         "script-unknown-action",
         lambda p: _script(p, '[[step]]\naction = "dance"\n'),
         "dance",
@@ -757,6 +920,11 @@ BAD_INPUTS: list[BadInput] = [
         "fit-world-unknown-world",
         lambda p: ["fit-world", "--stand-in", "moon", "--out", str(p.dir / "w.toml")],
         "moon",
+    ),
+    BadInput(
+        "execute-world-dev-zero",
+        lambda p: _execute(p, str(p.result), "--world", "/dev/zero"),
+        "character device",
     ),
     BadInput(
         "execute-world-on-a-real-rig",

@@ -260,8 +260,10 @@ def test_cli_refuses_bad_input(tmp_path, checkpoint, capsys) -> None:
     layout = tmp_path / "tiny.toml"
     layout.write_text(LATERAL)
     base = ["evaluate", str(layout), "--model", str(checkpoint), "--out", str(tmp_path / "o")]
-    assert main([*base, "--trials", "0"]) == 2
-    assert "--trials must be at least 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:  # argparse's own refusal: the shared bound
+        main([*base, "--trials", "0"])
+    assert refused.value.code == 2
+    assert "argument --trials: must be a whole number in 1..1000" in capsys.readouterr().err
     assert main([*base, "--oracle-budget", "-1"]) == 2
     assert "--oracle-budget" in capsys.readouterr().err
     assert main(["evaluate", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2

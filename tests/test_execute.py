@@ -121,7 +121,9 @@ def test_execute_command_refuses_bad_input(tmp_path: Path, capsys) -> None:
     assert main(["execute", str(tmp_path / "missing")]) == 2
     assert "not found" in capsys.readouterr().err
     result = push_result(tmp_path / "res", math.radians(30.0))
-    assert main(["execute", str(result), "--trials", "0"]) == 2
+    with pytest.raises(SystemExit) as refused:  # argparse's own refusal: the shared bound
+        main(["execute", str(result), "--trials", "0"])
+    assert refused.value.code == 2
     assert "--trials" in capsys.readouterr().err
     assert main(["execute", str(result), "--as-given"]) == 2
     assert "no wire of its own" in capsys.readouterr().err

@@ -31,6 +31,7 @@ from toolstudio.fabricate.rules import BendPlan, BendRules, deviation, enforce
 from toolstudio.fabricate.template_svg import PAPERS, write_template, write_template_pages
 from toolstudio.fabricate.trace import TraceConfig, binarize, trace
 from toolstudio.fabricate.verdict import VerdictStamp, stamp_of
+from toolstudio.inputs import load_json
 from toolstudio.results import OptimizeResult
 from toolstudio.rig.mujoco.mjcf import rig_mjcf
 from toolstudio.wire import Wire, WireError
@@ -127,9 +128,9 @@ def write_wire_template(wire: Wire, rig: RigConfig, path: Path, title: str) -> P
 def read_wire_file(path: Path) -> tuple[Wire, list | None]:
     """A result's wire and its designed corners (None for a foreign polyline)."""
     try:
-        data = json.loads(path.read_text())
+        data = load_json(path, "wire file", WireError, "give the wire.json `fabricate` wrote")
         return Wire.from_json(data), data.get("corners")
-    except (OSError, json.JSONDecodeError, WireError) as exc:
+    except WireError as exc:
         raise FabricationError(f"cannot read the result's wire {path}: {exc}") from exc
 
 
