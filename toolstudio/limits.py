@@ -46,7 +46,9 @@ def _num(value: float) -> str:
 
 SEED = Bound(0, 2**32 - 1, "numpy and torch seeds are unsigned 32-bit")
 BATCH = Bound(1, 4096, "beyond this one iteration takes minutes on a CPU")
-ITERATIONS = Bound(1, 10_000)
+ITERATIONS = Bound(
+    0, 1_000_000, "0: the first candidates as they are; Ctrl-C keeps the best so far"
+)
 ROUNDS = Bound(1, 10, "1: no closed loop")
 TRIALS = Bound(1, 1000, "executions per task; a rate needs no more")
 CONFIRM = Bound(10, 1000, "fewer cannot tell 60 % from 95 %")
