@@ -20,7 +20,7 @@ from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation
 from toolstudio.inputs import echo
 from toolstudio.layout import Layout, Task
-from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED
+from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, Bound
 from toolstudio.model import ToolNet
 from toolstudio.optimize.objective import TaskImages
 from toolstudio.optimize.state import Checked
@@ -77,7 +77,8 @@ class OptimizeConfig:
             raise OptimizeError(
                 f"variant must be one of {', '.join(VARIANTS)}, not {self.variant!r}"
             )
-        for name, bound in (("batch", BATCH), ("iters", ITERATIONS), ("seed", SEED)):
+        # seed: ≥ 0 only; the closed loop derives seed + 1000·round from a user's SEED
+        for name, bound in (("batch", BATCH), ("iters", ITERATIONS), ("seed", Bound(0, None))):
             value = getattr(self, name)
             problem = None if value is None else bound.problem(value)
             if problem:
