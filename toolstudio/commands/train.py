@@ -31,6 +31,7 @@ from toolstudio.cli import (
     add_config_argument,
     check_range,
     check_writable,
+    finite,
     number,
     one_line_warnings,
     write_settings,
@@ -78,7 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--c-del", type=int, default=None, help="override the preset's C_del")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (%(default)s)")
     parser.add_argument(
-        "--val-fraction", type=float, default=0.15, help="share of tools held out (%(default)s)"
+        "--val-fraction",
+        type=finite(0.0, 0.9),
+        default=0.15,
+        help="share of tools held out (%(default)s)",
     )
     parser.add_argument("--seed", type=number(SEED), default=0)
     parser.add_argument("--device", default="auto", help="auto (CUDA if present), cpu or cuda")
@@ -149,7 +153,6 @@ def run(args: argparse.Namespace) -> int:
     check_range("--batch", args.batch, 2)
     if not (args.lr > 0 and math.isfinite(args.lr)):  # also NaN and inf
         raise UserError(f"--lr must be a finite number > 0, got {args.lr}")
-    check_range("--val-fraction", args.val_fraction, 0.0, 0.9)
     check_range("--c-add", args.c_add, 0)
     check_range("--c-del", args.c_del, 0)
     check_range("--threads", args.threads, 1)
