@@ -7,6 +7,7 @@ task images and the callback types.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,7 +18,9 @@ from numpy.typing import NDArray
 from toolstudio import paper
 from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation
+from toolstudio.inputs import echo
 from toolstudio.layout import Layout, Task
+from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, Bound
 from toolstudio.model import ToolNet
 from toolstudio.optimize.objective import TaskImages
 from toolstudio.optimize.state import Checked
@@ -74,12 +77,15 @@ class OptimizeConfig:
             raise OptimizeError(
                 f"variant must be one of {', '.join(VARIANTS)}, not {self.variant!r}"
             )
-        if self.batch is not None and self.batch < 1:
-            raise OptimizeError(f"batch must be at least 1, got {self.batch}")
-        if self.rounds < 1:
-            raise OptimizeError(f"rounds must be at least 1 (1: no closed loop), got {self.rounds}")
-        if self.iters < 0:
-            raise OptimizeError(f"iters must be ≥ 0, got {self.iters}")
+        # seed: ≥ 0 only; the closed loop derives seed + 1000·round from a user's SEED
+        for name, bound in (("batch", BATCH), ("iters", ITERATIONS), ("seed", Bound(0, None))):
+            value = getattr(self, name)
+            problem = None if value is None else bound.problem(value)
+            if problem:
+                raise OptimizeError(f"{name} {problem}")
+        problem = ROUNDS.problem(self.rounds)
+        if problem:
+            raise OptimizeError(f"rounds {problem}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise OptimizeError(f"precision must be auto, fp32 or bf16, not {self.precision!r}")
 
@@ -149,11 +155,15 @@ def parse_trajectory(text: str, n_tasks: int, n_joints: int = 2) -> NDArray[np.f
         values = [[float(v) for v in g.split(",")] for g in groups]
     except ValueError as exc:
         raise OptimizeError(
-            f"--trajectory {text!r}: expected numbers 'θ1s,θ2s,θ1e,θ2e' in radians"
+            f"--trajectory {echo(text)}: expected numbers 'θ1s,θ2s,θ1e,θ2e' in radians"
         ) from exc
+    if not all(math.isfinite(v) for group in values for v in group):
+        raise OptimizeError(
+            f"--trajectory {echo(text)}: NaN or infinity is no joint angle; give finite radians"
+        )
     if any(len(v) != 2 * n_joints for v in values):
         raise OptimizeError(
-            f"--trajectory {text!r}: each trajectory needs {2 * n_joints} values "
+            f"--trajectory {echo(text)}: each trajectory needs {2 * n_joints} values "
             "(θ_start then θ_end, radians)"
         )
     if len(values) == 1:
