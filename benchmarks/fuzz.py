@@ -2,8 +2,7 @@
 
 The strategies and the runner are the test suite's (`tests/fuzz_commands.py`,
 `tests/fuzz_cases.py`); here every example runs, special files (a FIFO, /dev/zero) included,
-and a failure is recorded instead of stopping the run. Inputs of the known bugs
-(`tests/test_fuzz.py::KNOWN_BUGS`) are counted apart. Prints one JSON object:
+and a failure is recorded instead of stopping the run. Prints one JSON object:
 
     PYTHONPATH=$PWD python benchmarks/fuzz.py --examples 200 [--commands optimize,train]
 """
@@ -28,7 +27,6 @@ from bad_inputs import build_shared  # noqa: E402
 from fuzz_cases import run_case, signature  # noqa: E402
 from fuzz_commands import COMMANDS  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
-from test_fuzz import known_bug  # noqa: E402
 
 
 def fuzz(command: str, shared: dict[str, Path], examples: int) -> dict:
@@ -42,11 +40,9 @@ def fuzz(command: str, shared: dict[str, Path], examples: int) -> dict:
     @given(COMMANDS[command](shared))
     def one(case) -> None:
         outcome, argv = run_case(case, shared["root"])
-        known = known_bug(case)
-        kinds[("known: " if known and outcome.failed else "") + outcome.kind] += 1
+        kinds[outcome.kind] += 1
         if outcome.failed:
-            key = f"{known} :: " * bool(known) + signature(outcome)
-            entry = failures.setdefault(key, {"count": 0, "example": argv, "known": known})
+            entry = failures.setdefault(signature(outcome), {"count": 0, "example": argv})
             entry["count"] += 1
 
     one()

@@ -7,20 +7,18 @@ The property: exit 2 with exactly one `toolstudio CMD: error: ...` line on stder
 left in the scratch folder, or accepted; never a traceback, a hang or another exit code.
 
 Profiles (TOOLSTUDIO_FUZZ_PROFILE): `ci` (the default) is derandomised and bounded, so the suite
-is repeatable; `long` is what `benchmarks/fuzz.py` runs. `KNOWN_BUGS` keeps out of the ci
-profile the inputs of bugs fixed on another branch; drop an entry when its fix lands.
+is repeatable; `long` is what `benchmarks/fuzz.py` runs.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 from bad_inputs import build_shared
-from fuzz_cases import SPECIAL, Case, FileSpec, run_case, signature
-from fuzz_commands import COMMANDS, TOML_SLOTS, slots_of
+from fuzz_cases import Case, FileSpec, run_case, signature
+from fuzz_commands import COMMANDS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -46,25 +44,10 @@ def _flag(case: Case, flag: str) -> str | None:
     return values[-1] if values else None
 
 
-def _special_toml(case: Case) -> bool:
-    return any(slots_of(case).get(slot) in SPECIAL for slot in TOML_SLOTS)
-
-
-# Inputs of the bugs being fixed on the bad-input branch (issue 22's list), by input: remove an
-# entry once that fix is merged and the fuzzer passes without it.
-KNOWN_BUGS: dict[str, Callable[[Case], bool]] = {
-    "FIFO or /dev/zero layout (any TOML file)": _special_toml,
-}
-
-
-def known_bug(case: Case) -> str | None:
-    return next((name for name, hit in KNOWN_BUGS.items() if hit(case)), None)
-
-
 def in_profile(case: Case) -> bool:
-    """The ci profile leaves out the known bugs and the special files: a special file runs in a
-    child process, seconds each on a busy 2-core CPU; the long profile runs them all."""
-    return known_bug(case) is None and (PROFILE != "ci" or not case.special)
+    """The ci profile leaves out the special files (a FIFO, /dev/zero, ...): each runs in a child
+    process, seconds each on a busy 2-core CPU; the long profile runs them all."""
+    return PROFILE != "ci" or not case.special
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +59,7 @@ _STRATEGIES: dict[tuple[str, Path], st.SearchStrategy[Case]] = {}
 
 
 def _strategy(command: str, shared: dict[str, Path]) -> st.SearchStrategy[Case]:
-    """The command's cases without the known bugs' inputs, built once per shared folder."""
+    """The command's cases in this profile, built once per shared folder."""
     key = (command, shared["root"])
     if key not in _STRATEGIES:
         _STRATEGIES[key] = COMMANDS[command](shared).filter(in_profile)
