@@ -7,8 +7,10 @@ iteration (`--at` × the second iteration's duration after iteration 2 ends), an
 iteration's own length for comparison (what a cancel seen only between iterations waits for).
 The toolstudio variant runs with `--verify 0 --rounds 1` by default: its simulator check of the
 answer, which still runs after a cancel, is measured separately with `--verify 12`.
+`--written` runs it as the studio does (`run_layout`, fabrication included) and reports the
+seconds from the cancel to the answer written, result directory and all.
 
-    nice python benchmarks/cancel.py [--variant toolstudio] [--batch 4096] [--at 0.5]
+    nice python benchmarks/cancel.py [--variant toolstudio] [--batch 4096] [--at 0.5] [--written]
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ import argparse
 import json
 import os
 import platform
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import torch
 
@@ -26,6 +30,7 @@ from toolstudio.layout import Layout
 from toolstudio.model import ToolNet
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
 from toolstudio.optimize.state import IterationState
+from toolstudio.run import RunSettings, run_layout
 
 
 def main() -> None:
@@ -35,6 +40,7 @@ def main() -> None:
     ap.add_argument("--at", type=float, default=0.5, help="fraction of an iteration to wait")
     ap.add_argument("--verify", type=int, default=0)
     ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--written", action="store_true", help="through run_layout, as the studio")
     args = ap.parse_args()
 
     layout = Layout.from_dict(
@@ -64,8 +70,30 @@ def main() -> None:
         return False
 
     t0 = time.perf_counter()
-    sol = optimize(model, problem, cfg, callback=on_iteration, should_stop=cancel.is_set)
-    done = time.perf_counter()
+    if args.written:
+        with tempfile.TemporaryDirectory() as tmp:
+            settings = RunSettings(
+                variant=args.variant,
+                batch=args.batch,
+                iters=50,
+                verify=args.verify,
+                rounds=args.rounds,
+            )
+            sol = run_layout(
+                layout,
+                settings,
+                Path(tmp) / "run",
+                model=model,
+                name="untrained",
+                on_iteration=on_iteration,
+                should_stop=cancel.is_set,
+                fabricate=True,
+                force=True,
+            ).solution
+            done = time.perf_counter()
+    else:
+        sol = optimize(model, problem, cfg, callback=on_iteration, should_stop=cancel.is_set)
+        done = time.perf_counter()
     print(
         json.dumps(
             {
@@ -77,6 +105,7 @@ def main() -> None:
                 "verify": args.verify,
                 "rounds": args.rounds,
                 "iteration_s": round(ends[2] - ends[1], 3),
+                "written": args.written,
                 "cancel_to_return_s": round(done - set_at[0], 3) if set_at else None,
                 "iterations_run": sol.stats.get("iterations_run"),
                 "cancelled": sol.cancelled,

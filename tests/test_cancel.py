@@ -144,3 +144,25 @@ def test_a_cancel_from_another_thread_stops_within_the_next_chunk(model, problem
     assert sol.cancelled and sol.stats["iterations_run"] == 1
     assert [s.iteration for s in keep.states] == [0, 1]
     assert len(asked_after) <= 2  # the first chunk of iteration 2 (one per worker at most)
+
+
+def test_a_cancelled_studio_run_is_written_without_its_preview(model, tmp_path):
+    """What follows a cancel is only the writing: the fabrication outputs but preview.png (its
+    matplotlib page was most of that time); the directory's README says how to get it."""
+    from toolstudio.run import RunSettings, run_layout
+
+    settings = RunSettings(variant="paper", batch=8, iters=50)
+    outcome = run_layout(
+        Layout.from_dict(ONE),
+        settings,
+        tmp_path / "run",
+        model=model,
+        name="untrained",
+        on_iteration=lambda state: state.iteration == 2,
+        fabricate=True,
+        force=True,
+    )
+    fabrication = tmp_path / "run" / "fabrication"
+    assert outcome.cancelled and (fabrication / "guide.stl").is_file()
+    assert not (fabrication / "preview.png").exists()
+    assert "no `preview.png` (a cancelled run" in (fabrication / "README.md").read_text()

@@ -113,6 +113,8 @@ def write_preview(
         ax3d.set_box_aspect((hi[0] - lo[0], hi[1] - lo[1], 3 * hi[2]))  # height shown ×3
         ax3d.view_init(elev=50, azim=-65)
         ax3d.set_title(f"bending guide, {len(guide.pegs)} peg(s) [mm, height ×3]")
-    fig.tight_layout()
+    # Fixed margins: tight_layout measured every label of the five panels (the 3D one most),
+    # two thirds of the preview's time and most of a cancelled studio run's write.
+    fig.subplots_adjust(left=0.035, right=0.995, bottom=0.11, top=0.92, wspace=0.28)
     fig.savefig(path)
     return path

@@ -52,7 +52,9 @@ def write_readme(
         f"- {template}: the 1:1 template on {len(pages)} {PAPER_NAMES[paper]} page(s); print at 100 % "
         "(actual size) and check the 100 mm bar on every page",
         f"- `guide.stl`, `guide.3mf`: {_guide_line(layout)}",
-        "- `preview.png`: everything above on one picture",
+        "- `preview.png`: everything above on one picture"
+        if (directory / "preview.png").is_file()
+        else "- no `preview.png` (a cancelled run: `toolstudio fabricate` on its result draws it)",
         "- `mujoco.xml`: the rig with this wire as MJCF, for MuJoCo (`mujoco.MjModel.from_xml_path`)",
     ]
     if report.warnings:
