@@ -8,11 +8,13 @@ good the model is), batch 4, 3 iterations, 2 trials, 1–2 random tools, a few d
 from __future__ import annotations
 
 import json
+import shlex
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from readme_check import assert_self_describing
 
 from toolstudio.checkpoint import save_checkpoint
 from toolstudio.cli import main
@@ -117,6 +119,10 @@ def test_without_a_model_each_variant_optimizes_with_its_own_shipped_model(tmp_p
     for variant, name in doc["variant_models"].items():  # and the runs really used them
         (result,) = out.glob(f"tools/{variant}-*/optimize/result.json")
         assert json.loads(result.read_text())["model"] == name
+    assert (out / "README.md").read_text().startswith(f"# verdict: {doc['verdict']}\n")
+    assert_self_describing(out, shlex.join(["toolstudio", *argv]))
+    command = shlex.join(["toolstudio", *argv])  # each result inside says it too
+    assert_self_describing(next(out.glob("tools/*/optimize")), command)
 
 
 def test_evaluate_json_is_well_formed(single: Path) -> None:

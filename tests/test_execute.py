@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fabricate_fixtures import write_result
+from readme_check import assert_self_describing
 
 from toolstudio.cli import main
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.execute import SUCCESS_CHAMFER, execute_result
+from toolstudio.results import OptimizeResult
 from toolstudio.wire import Wire, rasterize
 
 RIG = DEFAULT_RIG
@@ -132,3 +134,15 @@ def test_execute_command_refuses_bad_input(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert "theta_start" in err and "outside the limits" in err
     assert not (result / "execution.json").exists()
+
+
+def test_execute_beside_its_result_adds_itself_to_the_results_readme(tmp_path: Path) -> None:
+    result = push_result(tmp_path / "res", math.radians(30.0))
+    args = ["execute", str(result), "--trials", "1", "--allow-failure"]
+    assert main(args) == 0
+    record = json.loads((result / "execution.json").read_text())
+    assert record["command"] == f"toolstudio {' '.join(args)}"
+    readme = (result / "README.md").read_text()
+    assert readme.startswith(f"# {OptimizeResult.load(result).sentence}\n")
+    assert f"Executed (`execution.json`): {record['verdict_text']}" in readme
+    assert_self_describing(result, f"{record['command']}  # execution.json")

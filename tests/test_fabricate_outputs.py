@@ -5,6 +5,10 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
+import shutil
+import subprocess
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -13,12 +17,13 @@ import shapely
 import trimesh
 from fabricate_fixtures import KNOWN, RIG, RULES, inside, write_result
 from lxml import etree
+from readme_check import assert_self_describing
 from shapely.geometry import LineString, Point
 
 from toolstudio.cli import main
 from toolstudio.fabricate import OUTPUTS, BendPlan, FabricationError
 from toolstudio.fabricate.bend_table import bend_steps, write_bend_table
-from toolstudio.fabricate.guide_mesh import GuideConfig, build_guide
+from toolstudio.fabricate.guide_mesh import GuideConfig, SliceSettings, build_guide, write_guide
 from toolstudio.fabricate.template_svg import SCALE_BAR_MM, template_pages
 from toolstudio.wire import Wire, rasterize
 
@@ -158,6 +163,7 @@ def test_fabricate_command_writes_every_output(tmp_path: Path, capsys) -> None:
     assert etree.parse(str(out / "template.svg")).getroot().get("width") == "210.000mm"
     assert "verdict" in data and data["schema_version"] == 1
     assert "2 bend(s)" in capsys.readouterr().out
+    assert_self_describing(out, f"toolstudio fabricate {result} --out {out} --springback 1.1")
     # The fabricated wire, given back as the result's wire, is used as it is (not re-traced).
     (tmp_path / "res" / "wire.json").write_text((out / "wire.json").read_text())
     make_result(tmp_path / "res", rasterize(Wire(corners), RIG), "wire.json")
@@ -195,3 +201,33 @@ def test_guide_regions_are_consistent_with_the_rules() -> None:
     assert guide.plate.contains(guide.groove)
     assert shapely.get_num_interior_rings(guide.plate) == 0
     assert guide.groove.area == pytest.approx(wire.buffer(half).area, rel=0.05)
+
+
+PRUSA = shutil.which("prusa-slicer")
+
+
+@pytest.mark.skipif(PRUSA is None, reason="PrusaSlicer is not installed (Debian: prusa-slicer)")
+def test_prusaslicer_slices_the_guide_with_the_settings_its_3mf_carries(tmp_path: Path) -> None:
+    guide = build_guide(PLANS["L"])
+    settings = SliceSettings(layer_height=0.15, fill_density=0.4, perimeters=4)  # not defaults
+    _, tmf = write_guide(tmp_path, guide.mesh, settings, bed=(200.0, 180.0))
+    with zipfile.ZipFile(tmf) as z:
+        assert {"Metadata/Slic3r_PE.config", "Metadata/Slic3r_PE_model.config"} <= set(z.namelist())
+    gcode = tmp_path / "guide.gcode"
+    run = subprocess.run(
+        [PRUSA, "--export-gcode", str(tmf), "--output", str(gcode)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    text = gcode.read_text()
+    config = dict(re.findall(r"^; (\w+) = (.*)$", text, re.M))
+    assert config["layer_height"] == "0.15" and config["first_layer_height"] == "0.15"
+    assert config["fill_density"] == "40%" and config["perimeters"] == "4"
+    assert config["support_material"] == "0"
+    assert config["bed_shape"] == "0x0,200x0,200x180,0x180"
+    # Sliced as laid out (flat, pegs up): the last layer is the guide's height, in 0.15 mm steps.
+    heights = [float(z) for z in re.findall(r"^;Z:([\d.]+)$", text, re.M)]
+    assert heights[0] == pytest.approx(0.15)
+    assert max(heights) == pytest.approx(guide.mesh.bounds[1][2], abs=0.15)

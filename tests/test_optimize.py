@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from readme_check import assert_self_describing
 from toolnet_fixtures import ONE, TWO
 
 from toolstudio.checkpoint import save_checkpoint, shipped_model_path
@@ -253,6 +254,12 @@ def test_cli_writes_a_well_formed_result(tmp_path, checkpoint, capsys) -> None:
     tools = store.reader(index="iteration", contents=blueprint.BEST_TOOL).to_arrow_table()
     assert tools.column("iteration").to_pylist() == [0, 1, 2]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
+    # The directory says what it is: the verdict first, the command recorded, every file.
+    command = f"toolstudio optimize {layout} --variant paper --batch 3 --iters 2 --model "
+    command += f"{checkpoint} --out {out}"
+    assert data["extra"]["command"] == command
+    assert (out / "README.md").read_text().startswith(f"# {data['verdict_text']}\n")
+    assert_self_describing(out, command)
 
 
 def test_cli_toolstudio_writes_the_wire_and_refuses_bad_input(tmp_path, checkpoint) -> None:

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from toolstudio import __version__
+from toolstudio.describe import record_command
 
 if TYPE_CHECKING:
     from toolstudio.outlock import OutputLock
@@ -142,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     if bare and _has_command(parser, "studio"):
         argv = ["studio", *argv]
     args = parser.parse_args(argv)
+    record_command(argv)  # README.md of every output says the command that made it
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0

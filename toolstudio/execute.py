@@ -26,13 +26,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from toolstudio.config import RigConfig
+from toolstudio.describe import EXECUTION_FILE as EXECUTION_FILE
+from toolstudio.describe import command_line, write_result_readme
 from toolstudio.imaging import SUCCESS_CHAMFER, Image, chamfer
 from toolstudio.layout import Task
 from toolstudio.rig.base import JointLimitError, MoveRecord, ObjectVariation, Rig, check_limits
 from toolstudio.rig.sim import SimRig, render_object_image
 from toolstudio.wire import Wire, WireError, rasterize
 
-EXECUTION_FILE = "execution.json"
 # 2: one record for `toolstudio execute`, the studio's Execute and the evaluation's methods
 EXECUTION_SCHEMA_VERSION = 2
 
@@ -411,13 +412,27 @@ def write_execution(path: str | Path, record: dict) -> Path:
     full disk never leaves a truncated file that reads as an execution."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    record.setdefault("command", command_line())  # what made it (README.md repeats it)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         tmp.write_text(json.dumps(record, indent=2))
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+    if path.name == EXECUTION_FILE and (path.parent / "result.json").is_file():
+        _describe_result(path.parent)  # beside its result (CLI, studio): the README lists it
     return path
+
+
+def _describe_result(directory: Path) -> None:
+    """The result directory's README.md again, now with the execution record in it."""
+    from toolstudio.results import OptimizeResult, ResultError
+
+    try:
+        result = OptimizeResult.load(directory)
+    except ResultError:
+        return  # a record beside a broken result.json: the record stands, the README stays
+    write_result_readme(directory, result.sentence, result.extra.get("command"))
 
 
 def wire_info(wire: Wire, source: str, sha256: str | None, **more: object) -> dict:

@@ -142,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace, layout, config, out: Path, on_ray) -> int:
     """The evaluation, once --out is this process's (`cli.writing`)."""
     from toolstudio.commands.optimize import load_model_for
+    from toolstudio.describe import write_readme
     from toolstudio.evaluate.protocol import evaluate_layout
     from toolstudio.evaluate.report import write_report
     from toolstudio.run import exit_code
@@ -169,6 +170,7 @@ def _evaluate(args: argparse.Namespace, layout, config, out: Path, on_ray) -> in
                 print(f"toolstudio evaluate: error: {exc}", file=sys.stderr)
                 return 1
     report = write_report(doc, out)
+    write_readme(out, f"verdict: {doc['verdict']}", summary=[f"The report: `{report.name}`."])
     print(f"wrote {out / 'evaluate.json'} and {report} ({doc['wall_s']:.0f} s)")
     print(f"verdict: {doc['verdict']}")
     return exit_code(doc["verdict"], args.allow_failure)

@@ -3,8 +3,10 @@
 Writes to --out: wire.json (the bent wire, its length, bends and d_chamfer against the optimised
 image, the answer's verdict), bend_table.csv (feed / bend sequence from the mount end),
 template.svg (1:1 on A4 or Letter pages, template-2.svg ... when it takes more, each with a 100
-mm scale bar), guide.stl and guide.3mf (a printable bending guide, laid out to fit the printer's
-bed: rotated, or split into numbered pieces that key together), preview.png and README.md. An
+mm scale bar; all pages in template.pdf, to print at actual size), guide.stl and guide.3mf (a
+printable bending guide, laid out to fit the printer's bed: rotated, or split into numbered
+pieces that key together; the 3MF with its print settings for PrusaSlicer), preview.png,
+mujoco.xml and README.md (every file, what opens it, the command that made it). An
 answer that failed its simulator check (or was out of reach, or cancelled) is still fabricated,
 with a warning, its verdict on every page and a FAILED-CHECK.txt (...) beside the files.
 RESULT_DIR is a result of `toolstudio optimize`; a 64×64 tool image PNG works too (with the

@@ -2,7 +2,8 @@
 
 wire, report = image_to_wire(tool_image, rig)   # a bendable wire and its fidelity
 report = fabricate(result_dir, out_dir)          # + wire.json, bend_table.csv, template pages,
-                                                 #   guide.stl, guide.3mf (laid out on the bed),
+                                                 #   template.pdf, guide.stl, guide.3mf (laid
+                                                 #   out on the bed, with print settings),
                                                  #   preview.png, README.md (verdict first)
 """
 

@@ -23,12 +23,19 @@ from toolstudio.config import RigConfig
 from toolstudio.fabricate.bed_layout import Bed, lay_out
 from toolstudio.fabricate.bend_table import check_springback, write_bend_table
 from toolstudio.fabricate.errors import FabricationError
-from toolstudio.fabricate.guide_mesh import GuideConfig, build_guide, write_guide
+from toolstudio.fabricate.guide_mesh import GuideConfig, SliceSettings, build_guide, write_guide
 from toolstudio.fabricate.preview import write_preview
 from toolstudio.fabricate.readme import write_readme
 from toolstudio.fabricate.report import FabricationReport, measure
 from toolstudio.fabricate.rules import BendPlan, BendRules, deviation, enforce
-from toolstudio.fabricate.template_svg import PAPERS, write_template, write_template_pages
+from toolstudio.fabricate.template_pdf import write_template_pdf
+from toolstudio.fabricate.template_svg import (
+    DEFAULT_TITLE,
+    PAPERS,
+    save_pages,
+    template_pages,
+    write_template,
+)
 from toolstudio.fabricate.trace import TraceConfig, binarize, trace
 from toolstudio.fabricate.verdict import VerdictStamp, stamp_of
 from toolstudio.results import OptimizeResult
@@ -43,6 +50,7 @@ OUTPUTS = (
     "wire.json",
     "bend_table.csv",
     "template.svg",
+    "template.pdf",
     "guide.stl",
     "guide.3mf",
     "preview.png",
@@ -197,6 +205,7 @@ class PrintOptions:
     bed: Bed = field(default_factory=Bed)
     paper: str = "a4"  # a key of template_svg.PAPERS
     guide: GuideConfig = field(default_factory=GuideConfig)
+    slicing: SliceSettings = field(default_factory=SliceSettings)  # carried in guide.3mf
 
     def __post_init__(self) -> None:
         if self.paper not in PAPERS:
@@ -215,7 +224,8 @@ def write_outputs(
     options: PrintOptions | None = None,
     verdict: VerdictStamp | None = None,
 ) -> dict[str, Path]:
-    """wire.json, bend_table.csv, template pages, guide.stl, guide.3mf, preview.png, README.md.
+    """wire.json, bend_table.csv, template pages (SVG, and all in template.pdf), guide.stl,
+    guide.3mf (with its print settings), preview.png, mujoco.xml, README.md.
 
     The guide is laid out on the bed and the template tiled on the paper of `options`; what the
     layout took (pieces, scaling) is added to the report's warnings, and with the verdict of the
@@ -244,18 +254,19 @@ def write_outputs(
     paths["wire.json"].write_text(json.dumps(body, indent=2))
     paths["bend_table.csv"] = write_bend_table(out / "bend_table.csv", report.plan, springback)
     banner = "" if verdict is None else verdict.banner
-    pages = write_template_pages(
-        out / "template.svg", report.plan, springback, title, opts.paper, banner
-    )
+    drawn = template_pages(report.plan, springback, title, opts.paper, banner)
+    pages = save_pages(out / "template.svg", drawn)
     paths |= {p.name: p for p in pages}
-    paths["guide.stl"], paths["guide.3mf"] = write_guide(out, layout.mesh)
+    paths["template.pdf"] = write_template_pdf(out / "template.pdf", drawn, title or DEFAULT_TITLE)
+    bed = (opts.bed.width, opts.bed.depth)
+    paths["guide.stl"], paths["guide.3mf"] = write_guide(out, layout.mesh, opts.slicing, bed)
     paths["preview.png"] = write_preview(
         out / "preview.png", report, binarize(image, rig), rig, guide, springback
     )
     # the rig with this very wire in MuJoCo's format: the second engine's world (docs/worlds.md)
     paths["mujoco.xml"] = out / "mujoco.xml"
     paths["mujoco.xml"].write_text(rig_mjcf(rig, report.wire))
-    for p in write_readme(out, report, verdict, layout, pages, opts.paper):
+    for p in write_readme(out, report, verdict, layout, pages, opts.paper, opts.slicing):
         paths[p.name] = p
     report.files = list(paths)
     return paths

@@ -1,5 +1,7 @@
 """README.md of a fabrication: what each file is and how to print it, the verdict on its first line.
 
+Written by the writer every output directory shares (`toolstudio.describe`).
+
 The export of a run is these files in a zip, often opened by someone who never saw the studio,
 so the README says whether the answer behind the wire did its task before anything else, and
 the marker file (`FAILED-CHECK.txt`, ...) says it again in the file list.
@@ -9,7 +11,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from toolstudio import describe
 from toolstudio.fabricate.bed_layout import GuideLayout
+from toolstudio.fabricate.guide_mesh import SliceSettings
 from toolstudio.fabricate.report import FabricationReport
 from toolstudio.fabricate.template_svg import PAPER_NAMES
 from toolstudio.fabricate.verdict import MARKERS, VerdictStamp
@@ -35,31 +39,36 @@ def write_readme(
     layout: GuideLayout,
     pages: list[Path],
     paper: str,
+    settings: SliceSettings,
 ) -> list[Path]:
-    """README.md and, for a failed answer, its marker file; stale markers are removed."""
+    """README.md (the shared writer, `describe.write_readme`) and, for a failed answer, its
+    marker file; stale markers are removed. Called last, so every output is listed."""
+    written = _markers(directory, verdict)
     head = verdict.headline if verdict else "from a tool image: no optimisation result, no verdict"
-    template = ", ".join(f"`{p.name}`" for p in pages)
-    lines = [
-        f"# {head}",
-        "",
-        report.summary(),
-        "",
-        "## Files",
-        "",
-        "- `wire.json`: the bent wire (a toolstudio wire: `optimize --tool wire.json`), its "
+    sheets = f"{len(pages)} {PAPER_NAMES[paper]} page(s)"
+    files = {
+        "wire.json": "the bent wire (a toolstudio wire: `optimize --tool wire.json`), its "
         "fidelity, the verdict and the guide layout",
-        "- `bend_table.csv`: feed and bend steps from the mount end",
-        f"- {template}: the 1:1 template on {len(pages)} {PAPER_NAMES[paper]} page(s); print at 100 % "
-        "(actual size) and check the 100 mm bar on every page",
-        f"- `guide.stl`, `guide.3mf`: {_guide_line(layout)}",
-        "- `preview.png`: everything above on one picture",
-        "- `mujoco.xml`: the rig with this wire as MJCF, for MuJoCo (`mujoco.MjModel.from_xml_path`)",
-    ]
-    if report.warnings:
-        lines += ["", "## Warnings", "", *[f"- {w}" for w in report.warnings]]
-    readme = directory / "README.md"
-    readme.write_text("\n".join(lines) + "\n")
-    written = [readme]
+        "template.pdf": f"the template's {sheets} in one PDF at true size; check the 100 mm "
+        "bar on every page",
+        "guide.stl": _guide_line(layout),
+        "guide.3mf": f"{_guide_line(layout)}; with its print settings ({settings.describe()})",
+    }
+    for k, page in enumerate(pages, start=1):
+        files[page.name] = f"template page {k} of {len(pages)} ({PAPER_NAMES[paper]}), 1:1"
+    readme = describe.write_readme(
+        directory,
+        head,
+        summary=[report.summary()],
+        files=files,
+        sections={"Warnings": [f"- {w}" for w in report.warnings]},
+    )
+    return [readme, *written]
+
+
+def _markers(directory: Path, verdict: VerdictStamp | None) -> list[Path]:
+    """The failed answer's marker file; markers an earlier fabrication left are removed."""
+    written = []
     for value, name in MARKERS.items():
         marker = directory / name
         if verdict is not None and verdict.value == value:

@@ -9,18 +9,25 @@ margins that any printer can print), each page a valid SVG whose root width/heig
 paper's in millimetres with the same viewBox numbers (one user unit is one millimetre, so it
 prints at true size). Neighbouring tiles overlap by `OVERLAP`; ⊕ alignment marks drawn in that
 band appear on both pages, so the pages are taped together by laying the marks over each other.
-Every page has its page number and a 100 mm scale bar that checks the printer did not "fit to
-page".
+Every page has its page number, "print at 100 %" in its header and a 100 mm scale bar that
+checks the printer did not "fit to page"; the footer's title and wire sha256 are fitted into the
+room beside the bar (`fit_text`), never over it. A marking strip that wraps says "continued" at
+the end of a row and where the next takes over, and a legend under it says which way + and −
+bend. `template_pdf` writes the same pages as one PDF.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import math
+import threading
 from pathlib import Path
 
 import numpy as np
 from lxml import etree
+from matplotlib.font_manager import FontProperties, findfont
+from matplotlib.ft2font import FT2Font
 
 from toolstudio.fabricate.bend_table import bend_steps
 from toolstudio.fabricate.errors import FabricationError
@@ -36,8 +43,23 @@ FOOTER = 14.0  # [mm] above the bottom margin: the scale bar
 OVERLAP = 12.0  # [mm] of the sheet printed on both of two neighbouring pages
 MARGIN = 4.0  # [mm] around the drawing on the sheet
 STRIP_ROW = 150.0  # the marking strip wraps here so a row fits one page's width
+STRIP_PITCH = 22.0  # [mm] from one row of the strip to the next
+CONTINUED = "continued ↓"  # at the end of a row of the strip that goes on in the next row
+LEGEND_HEIGHT = 10.5  # [mm] of the bend sign's legend under the strip
+LEGEND_TEXT = 18.0  # [mm] from the legend's left edge to its text (the drawing is left of it)
+SIGN_LEGEND = (  # which way + and - bend: the template's drawing is seen from above
+    "bend sign, as drawn: print face up, the wire lying on it, its mount end toward you:",
+    "+ (e.g. +60°): the free end turns LEFT, counter-clockwise seen from above;",
+    "− (e.g. -60°): the free end turns RIGHT, clockwise. Turned over, left and right swap.",
+)
 FONT = 3.5  # [mm] ≈ 10 pt
+FOOTER_GAP = 4.0  # [mm] between the scale bar and the title beside it
 DEFAULT_TITLE = "toolstudio wire template - print at 100 % (actual size)"
+PRINT_SCALE = "print at 100 % / actual size, not fit to page"
+TAPE_NOTE = (
+    "trim along the dashed frame where pages overlap, lay the ⊕ marks over the same marks of "
+    "the neighbouring page and tape"
+)
 
 
 def _el(
@@ -71,11 +93,7 @@ def _sheets(plan: BendPlan, springback: float) -> tuple[Sheet, Sheet]:
     x1 = max(mm[:, 0].max(), plan.rules.mount_radius * 1000 + 25.0) + pad_x  # "MOUNT END"
     y0 = min(mm[:, 1].min(), -plan.rules.mount_radius * 1000) - 6.0  # mount circle + label
     shape_w, shape_h = x1 - x0, y1 - y0
-    total = plan.developed_length * 1000
-    rows = max(1, math.ceil(total / STRIP_ROW))
-    strip_w = min(total, STRIP_ROW)
     top = MARGIN
-    strip_top = MARGIN + 10
 
     sheet = _group("shape-sheet")
     style = {"font_family": "sans-serif", "font_size": FONT}
@@ -156,6 +174,17 @@ def _sheets(plan: BendPlan, springback: float) -> tuple[Sheet, Sheet]:
             **style,
         )
 
+    return (sheet, shape_w + 2 * MARGIN, shape_h + 2 * MARGIN), _strip_sheet(plan, steps)
+
+
+def _strip_sheet(plan: BendPlan, steps: list) -> Sheet:
+    """The straight wire with a mark at every bend, wrapped into rows of STRIP_ROW: a row that
+    goes on says "continued" at its end and the next one where it takes over (a person reading
+    row 2 as a new wire would mark it from the wrong end), then the legend of the bend sign."""
+    total = plan.developed_length * 1000
+    rows = max(1, math.ceil(total / STRIP_ROW))
+    style = {"font_family": "sans-serif", "font_size": FONT}
+    strip_top = MARGIN + 10
     strip_sheet = _group("strip-sheet")
     strip = _el(strip_sheet, "g", id="marking-strip")
     _el(
@@ -169,7 +198,7 @@ def _sheets(plan: BendPlan, springback: float) -> tuple[Sheet, Sheet]:
     left = MARGIN + 8.0  # room for the "mount" label centred on the strip's start
     marks = [(0.0, "M")] + [(s.mark_mm, s.step) for s in steps]
     for r in range(rows):
-        y = strip_top + 8 + r * 22
+        y = strip_top + 8 + r * STRIP_PITCH
         start = r * STRIP_ROW
         end = min(total, start + STRIP_ROW)
         _el(
@@ -183,28 +212,110 @@ def _sheets(plan: BendPlan, springback: float) -> tuple[Sheet, Sheet]:
             stroke="#888",
             stroke_width=plan.rules.wire_diameter * 1000,
         )
-        for pos, label in marks:
-            tol = 0.05 + 1e-9  # marks are rounded to 0.1 mm
-            if start - tol <= pos <= end + tol and not (abs(pos - end) <= tol and end < total):
-                x = left + pos - start
-                _el(strip, "line", x1=x, y1=y - 4, x2=x, y2=y + 4, stroke="#c00", stroke_width=0.4)
-                text = {"M": "mount", "cut": "cut"}.get(label, label)
-                _el(strip, "text", text, x=x, y=y - 5, text_anchor="middle", **style)
-                if label not in ("M", "cut"):
-                    _el(
-                        strip,
-                        "text",
-                        f"{pos:.1f}",
-                        x=x,
-                        y=y + 8,
-                        text_anchor="middle",
-                        font_family="sans-serif",
-                        font_size=2.5,
-                    )
-    return (
-        (sheet, shape_w + 2 * MARGIN, shape_h + 2 * MARGIN),
-        (strip_sheet, strip_w + 16 + 2 * MARGIN, strip_top + rows * 22 + MARGIN),
+        _strip_marks(strip, marks, left, y, start, end, total)
+        if end < total:
+            _el(
+                strip,
+                "text",
+                CONTINUED,
+                id=f"strip-continued-{r + 1}",
+                x=left + end - start + 1.5,
+                y=y + 1,
+                font_family="sans-serif",
+                font_size=2.5,
+            )
+        if r:
+            _el(
+                strip,
+                "text",
+                f"continued from row {r}: {start:.0f} mm from the mount end",
+                id=f"strip-continues-{r + 1}",
+                x=left,
+                y=y + 12,
+                font_family="sans-serif",
+                font_size=2.2,
+            )
+    legend_y = strip_top + 8 + (rows - 1) * STRIP_PITCH + 14  # under the last row's labels
+    legend_w = _sign_legend(strip_sheet, MARGIN, legend_y)
+    row_end = left + min(total, STRIP_ROW) + (1.5 + text_width(CONTINUED, 2.5) if rows > 1 else 8)
+    width = max(row_end, MARGIN + legend_w)
+    return strip_sheet, width + MARGIN, legend_y + LEGEND_HEIGHT + MARGIN
+
+
+def _strip_marks(
+    strip: etree._Element,
+    marks: list[tuple[float, str]],
+    left: float,
+    y: float,
+    start: float,
+    end: float,
+    total: float,
+) -> None:
+    """The marks of one row of the strip: a tick, its label above, its distance below."""
+    style = {"font_family": "sans-serif", "font_size": FONT}
+    for pos, label in marks:
+        tol = 0.05 + 1e-9  # marks are rounded to 0.1 mm
+        if start - tol <= pos <= end + tol and not (abs(pos - end) <= tol and end < total):
+            x = left + pos - start
+            _el(strip, "line", x1=x, y1=y - 4, x2=x, y2=y + 4, stroke="#c00", stroke_width=0.4)
+            text = {"M": "mount", "cut": "cut"}.get(label, label)
+            _el(strip, "text", text, x=x, y=y - 5, text_anchor="middle", **style)
+            if label not in ("M", "cut"):
+                _el(
+                    strip,
+                    "text",
+                    f"{pos:.1f}",
+                    x=x,
+                    y=y + 8,
+                    text_anchor="middle",
+                    font_family="sans-serif",
+                    font_size=2.5,
+                )
+
+
+def _sign_legend(parent: etree._Element, x: float, y: float) -> float:
+    """Which way a signed angle bends, drawn as a wire from its mount end with both turns;
+    returns the legend's width [mm]."""
+    g = _el(parent, "g", id="bend-sign-legend")
+    cx, base, fork = x + 8.0, y + LEGEND_HEIGHT - 1.5, y + 4.5
+    _el(g, "line", x1=cx, y1=base, x2=cx, y2=fork, stroke="#888", stroke_width=1.0)
+    _el(
+        g,
+        "text",
+        "mount end",
+        x=cx - 1.2,
+        y=base,
+        text_anchor="end",
+        font_family="sans-serif",
+        font_size=1.8,
     )
+    for side, label in ((-1, "+"), (1, "−")):
+        tip = (cx + side * 5.0, y + 1.5)
+        d = f"M{cx:.3f},{fork:.3f} L{tip[0]:.3f},{tip[1]:.3f}"
+        _el(g, "path", d=d, stroke="#c00", stroke_width=0.5, fill="none")
+        _el(
+            g,
+            "text",
+            label,
+            x=tip[0] + side * 1.8,
+            y=tip[1] + 1.5,
+            text_anchor="middle",
+            font_family="sans-serif",
+            font_size=FONT,
+            font_weight="bold",
+        )
+    for k, line in enumerate(SIGN_LEGEND):
+        _el(
+            g,
+            "text",
+            line,
+            id=f"bend-sign-{k + 1}",
+            x=x + LEGEND_TEXT,
+            y=y + 3.0 + k * 3.3,
+            font_family="sans-serif",
+            font_size=2.5,
+        )
+    return LEGEND_TEXT + max(text_width(line, 2.5) for line in SIGN_LEGEND)
 
 
 def _stacked(upper: Sheet, lower: Sheet) -> Sheet:
@@ -212,6 +323,40 @@ def _stacked(upper: Sheet, lower: Sheet) -> Sheet:
     both.append(upper[0])
     _el(both, "g", transform=f"translate(0,{upper[2]:.3f})").append(lower[0])
     return both, max(upper[1], lower[1]), upper[2] + lower[2]
+
+
+def text_width(text: str, size: float) -> float:
+    """Width [mm] of `text` at `size` [mm] in DejaVu Sans: the PDF's font and wider than the
+    sans-serif a browser picks, so text placed by this measure fits in either."""
+    with _FONT_LOCK:  # one shared font object: set_text, then read, from one thread at a time
+        font = _font()
+        font.set_text(text, 0.0)
+        width = font.get_width_height()[0]
+    return width / 64 * size / _EM  # 26.6 fixed point, at _EM px per em
+
+
+_FONT_LOCK = threading.Lock()
+_EM = 100.0  # the measuring font's size [px per em]; widths scale linearly with the size
+
+
+@functools.cache
+def _font() -> FT2Font:
+    font = FT2Font(findfont(FontProperties(family="DejaVu Sans")))
+    font.set_size(_EM, 72)  # 72 dpi: one point is one pixel
+    return font
+
+
+def fit_text(text: str, size: float, width: float, smallest: float = 1.5) -> tuple[str, float]:
+    """`text` and a font size ≤ `size` that fit `width` [mm]: shrunk to `smallest`, then cut in
+    the middle (…) so a long result name never runs into the scale bar."""
+    w = text_width(text, size)
+    if w <= width:
+        return text, size
+    size = max(smallest, size * width / w * 0.98)
+    while text_width(text, size) > width and len(text) > 8:
+        half = len(text) // 2
+        text = text[: half - 1] + "…" + text[half + 2 :]
+    return text, size
 
 
 def _scale_bar(page: etree._Element, x: float, y: float) -> None:
@@ -235,8 +380,9 @@ def _scale_bar(page: etree._Element, x: float, y: float) -> None:
         bar,
         "text",
         f"{SCALE_BAR_MM:.0f} mm: if this bar is not {SCALE_BAR_MM:.0f} mm, reprint at 100 %",
+        id="scale-bar-label",
         x=x,
-        y=y + 5,
+        y=y + 4.2,
         font_family="sans-serif",
         font_size=3.0,
     )
@@ -298,16 +444,13 @@ def _page(
     style = {"font_family": "sans-serif", "font_size": FONT}
     _el(root, "text", heading, id="page-number", x=x, y=PAGE_MARGIN + 3, **style)
     right = {"x": page_w - PAGE_MARGIN, "text_anchor": "end", "font_family": "sans-serif"}
-    _el(root, "text", title, y=page_h - PAGE_MARGIN - 4, font_size=2.5, **right)
-    _el(
-        root,
-        "text",
-        f"wire sha256 {sha256}",
-        id="wire-sha256",
-        y=page_h - PAGE_MARGIN - 0.8,
-        font_size=1.8,
-        **right,
-    )
+    _el(root, "text", PRINT_SCALE, id="print-scale", y=PAGE_MARGIN + 3, font_size=3.0, **right)
+    bar_y = page_h - PAGE_MARGIN - 6
+    column = page_w - 2 * PAGE_MARGIN - SCALE_BAR_MM - FOOTER_GAP  # beside the bar
+    text, size = fit_text(title, 2.5, column)
+    _el(root, "text", text, id="title", y=bar_y, font_size=size, **right)
+    text, size = fit_text(f"wire sha256 {sha256}", 1.8, column, smallest=1.2)
+    _el(root, "text", text, id="wire-sha256", y=page_h - PAGE_MARGIN - 1.2, font_size=size, **right)
     if banner:
         _el(
             root,
@@ -322,15 +465,16 @@ def _page(
             font_size=3.2,
         )
     if tiled:
+        text, size = fit_text(TAPE_NOTE, 2.5, page_w - 2 * PAGE_MARGIN)
         _el(
             root,
             "text",
-            "trim along the dashed frame where this page overlaps another, then lay the ⊕ marks "
-            "over the same marks of the neighbouring page and tape",
+            text,
+            id="tape-note",
             x=x,
-            y=page_h - PAGE_MARGIN - FOOTER + 4,
+            y=page_h - PAGE_MARGIN - FOOTER + 3,
             font_family="sans-serif",
-            font_size=2.5,
+            font_size=size,
         )
         _el(
             root,
@@ -345,7 +489,7 @@ def _page(
             stroke_width=0.2,
             stroke_dasharray="2,2",
         )
-    _scale_bar(root, x, page_h - PAGE_MARGIN - 4)
+    _scale_bar(root, x, bar_y)
     return root
 
 
@@ -415,8 +559,12 @@ def write_template_pages(
     banner: str = "",
 ) -> list[Path]:
     """Every page (see `page_path`); pages an earlier, longer template left behind are removed."""
+    return save_pages(path, template_pages(plan, springback, title, paper, banner))
+
+
+def save_pages(path: str | Path, pages: list[etree._ElementTree]) -> list[Path]:
+    """The pages of `template_pages` as `path`, `path-2`, ... (and no stale ones after them)."""
     path = Path(path)
-    pages = template_pages(plan, springback, title, paper, banner)
     out = []
     for k, page in enumerate(pages, start=1):
         out.append(page_path(path, k))

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from toolstudio.describe import command_line, write_result_readme
 from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.layout import Layout, layout_to_dict
 from toolstudio.optimize.checks import ToolShape
@@ -146,6 +147,7 @@ def write_result(
                 f"a success needs {100 * CONFIRM_SUCCESS_RATE:.0f} % below {SUCCESS_CHAMFER:.0f} px)"
             )
     wire_name = None if sol.wire is None else "wire.json"
+    command = command_line()
     stats = {k: v for k, v in sol.stats.items() if _jsonable(v)}
     result = OptimizeResult(
         mode=config.mode,
@@ -168,6 +170,7 @@ def write_result(
             "history": sol.history,
             "stats": stats,
             "task_images": {t.name: f"task-{_safe(t.name)}.png" for t in tasks},
+            "command": command,  # what made it: README.md says it, execute's README repeats it
         },
         verdict=verdict,
         verdict_text=verdict_sentence(verdict, tasks, why),
@@ -182,6 +185,8 @@ def write_result(
             write_image(d / f"task-{_safe(t.name)}.png", task_panel(problem, sol, k))
         if also is not None:
             also(d, result)
+        # last but result.json and the tool image: the README lists what is there
+        write_result_readme(d, result.sentence, command, expected=("result.json", "tool.png"))
         result.save(d, sol.tool)
 
     if directory is not None:
