@@ -187,6 +187,16 @@ def test_the_pdf_is_the_pages_at_true_size(tmp_path: Path, paper: str, name: str
     assert b"/ViewerPreferences << /PrintScaling /None >>" in pdf
     assert b"/Subject (print at 100 % \\(Actual size\\)" in pdf
     assert pdf.rstrip().endswith(b"%%EOF")
+    for at in re.findall(rb"startxref\s+(\d+)", pdf):  # each cross-reference table is where
+        assert pdf[int(at) :].startswith(b"xref")  # its trailer says, and its entries too
+    for section in re.findall(rb"(?s)(?<!start)xref\n(.*?)trailer", pdf):
+        lines, k = section.split(b"\n"), 0
+        while k < len(lines) and lines[k]:
+            first, count = (int(v) for v in lines[k].split())
+            for n, entry in enumerate(lines[k + 1 : k + 1 + count], start=first):
+                if entry.endswith(b"n "):
+                    assert pdf[int(entry[:10]) :].startswith(f"{n} 0 obj".encode())
+            k += 1 + count
     scale = pages[0].getroot().find(f".//{SVG}text[@id='print-scale']").text
     assert "100 %" in scale and "actual size" in scale
 

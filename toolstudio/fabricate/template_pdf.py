@@ -2,7 +2,7 @@
 
 Why a PDF beside the SVG: a browser prints an SVG at whatever scale its dialog defaults to, and
 "100 %" is hard to find; every PDF viewer has "Actual size", and the PDF asks for it
-(/ViewerPreferences /PrintScaling /None, which Acrobat and Chromium's viewer honour as the
+(/ViewerPreferences /PrintScaling /None, the hint Acrobat and PDFium-based viewers read for the
 dialog's default). The PDF is drawn from the very SVG trees that are written (the subset
 `template_svg` uses: lines, M/L paths, circles, rectangles, text, translated groups and one
 clip rectangle), so the two cannot drift apart. Each page's MediaBox is the paper in points
@@ -184,15 +184,20 @@ def _ask_for_actual_size(path: Path) -> None:
     << /PrintScaling /None >>: the print dialog then defaults to actual size."""
     data = path.read_bytes()
     root = re.findall(rb"/Root (\d+) 0 R", data)[-1]
-    start = re.search(rb"\n" + root + rb" 0 obj\s*(<<.*?>>)\s*endobj", data, re.S)
+    head = data.find(b"\n" + root + b" 0 obj")
+    end = data.find(b"endobj", head)
+    catalog = data[head:end].split(b"obj", 1)[-1].strip() if head >= 0 <= end else b""
+    if not (catalog.startswith(b"<<") and catalog.endswith(b">>")):
+        raise ValueError(f"{path}: cannot find the PDF's catalog")
     size = re.findall(rb"/Size (\d+)", data)[-1]
     xref = re.findall(rb"startxref\s+(\d+)", data)[-1]
-    if start is None:
-        raise ValueError(f"{path}: cannot find the PDF's catalog")
-    catalog = start.group(1)[:-2] + b" /ViewerPreferences << /PrintScaling /None >> >>"
+    # its last >> closes it: what it holds (nested dictionaries too) stays as it was
+    catalog = catalog[:-2].rstrip() + b" /ViewerPreferences << /PrintScaling /None >> >>"
     offset = len(data)
     body = root + b" 0 obj\n" + catalog + b"\nendobj\n"
-    table = b"xref\n" + root + b" 1\n" + f"{offset:010d} 00000 n \n".encode()
+    # the free list's head (object 0) first, as readers expect, then the new catalog
+    table = b"xref\n0 1\n0000000000 65535 f \n" + root + b" 1\n"
+    table += f"{offset:010d} 00000 n \n".encode()
     info = re.findall(rb"/Info (\d+ 0 R)", data)
     extra = b" /Info " + info[-1] if info else b""
     trailer = (
