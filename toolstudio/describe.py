@@ -55,7 +55,7 @@ CATALOG: tuple[tuple[str, str], ...] = (
 # How to open a file, by name pattern (first match wins).
 OPENERS: tuple[tuple[str, str], ...] = (
     ("mujoco.xml", "MuJoCo: `python -m mujoco.viewer --mjcf mujoco.xml`"),
-    ("*.rrd", "Rerun: `rerun FILE` (the viewer of the rerun-sdk version toolstudio pins)"),
+    ("*.rrd", "Rerun: `toolstudio view FILE` (the native viewer, or the web viewer's address)"),
     ("*.svg", "a web browser; print at 100 % (the PDF is easier to print)"),
     ("*.pdf", "any PDF viewer; print at Actual size / 100 %, not Fit to page"),
     ("*.3mf", "PrusaSlicer (opens ready to slice); other slicers read the mesh"),

@@ -281,7 +281,7 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
             raise UserError(f"cannot write {args.out}: {exc}") from exc
         finally:
             if rrd is not None and not args.rrd:
-                _move_recording(rrd, None if outcome is None else Path(args.out))
+                _move_recording(rrd, None if outcome is None else Path(args.out), outcome)
         if not outcome.cancelled:
             bar.finish()
     _report(outcome, args)
@@ -298,14 +298,19 @@ def _recording_path(args: argparse.Namespace) -> Path | None:
     return Path(args.rrd) if args.rrd else pending_recording(args.out)
 
 
-def _move_recording(pending: Path, out: Path | None) -> None:
-    """Into the result directory the run wrote (None: it wrote none, and nothing is kept)."""
+def _move_recording(pending: Path, out: Path | None, outcome=None) -> None:
+    """Into the result directory the run wrote (None: it wrote none, and nothing is kept); its
+    README.md is written again so that it lists the recording too."""
+    from toolstudio.describe import write_result_readme
     from toolstudio.record.paths import RUN_RECORDING
 
     if not pending.exists():
         return
     if out is not None:
         os.replace(pending, out / RUN_RECORDING)
+        if outcome is not None:
+            result = outcome.result
+            write_result_readme(out, result.sentence, result.extra.get("command"))
     else:
         pending.unlink()
 
