@@ -115,7 +115,10 @@ def test_a_force_killed_between_its_renames_is_restored_by_the_next_command(
     err = capsys.readouterr().err
     assert f"restored {out} from {old.name}: a run was killed while replacing it" in err
     assert "removed .out.tmp-5e6f7a8b" in err
-    after = {k: v for k, v in files(out).items() if k != "execution.json"}
+    # execute adds its record, and the README names it (describe.write_result_readme)
+    added = ("execution.json", "README.md") if then == "execute" else ()
+    after = {k: v for k, v in files(out).items() if k not in added}
+    before = {k: v for k, v in before.items() if k not in added}
     assert after == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
