@@ -25,11 +25,13 @@ import json
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from toolstudio.config import DEFAULT_RIG, RigConfig
+from toolstudio.evaluate.reproduce import layout_file
 from toolstudio.execute import SUCCESS_CHAMFER, Perturbation, execute_task
 from toolstudio.layout import Layout, Task
 from toolstudio.optimize.chain import random_chain
@@ -180,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         model_name = str(info.path)
     layouts: list[Layout] = []
     if args.tasks in ("all", "shipped"):
-        layouts += [Layout.load(f"layouts/{n}.toml") for n in SHIPPED]
+        layouts += [Layout.load(layout_file(Path("layouts"), n)) for n in SHIPPED]
     if args.tasks in ("all", "unseen"):
         layouts += unseen_tasks(DEFAULT_RIG, args.unseen)
     rows = []

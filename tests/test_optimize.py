@@ -201,7 +201,7 @@ def test_reachability_flags_a_target_no_tool_can_reach() -> None:
     assert r.max_radial_carry == pytest.approx(0.12, abs=0.01)
     lateral = Layout.load(LAYOUTS / "push-lateral.toml")
     assert check_task(lateral.rig, lateral.tasks[0]).reachable
-    for path in LAYOUTS.glob("*.toml"):  # every shipped layout loads
+    for path in LAYOUTS.rglob("*.toml"):  # every shipped layout loads, known failures too
         Layout.load(path)
 
 

@@ -174,7 +174,7 @@ def _table(report: dict) -> str:
     lines = [
         f"wire: {w['source']}, {w['length_m'] * 1000:.0f} mm, {w['bends']} bend(s)"
         + (
-            f", d_chamfer {w['fidelity_chamfer']:.0f} px vs the optimised image"
+            f", shape fidelity {w['fidelity_chamfer']:.0f} px (to the optimised tool image)"
             if w.get("fidelity_chamfer") is not None
             else ""
         ),
@@ -187,8 +187,9 @@ def _table(report: dict) -> str:
             f"{t['success_text']}; {', '.join(c['events']) or '-'}"
         )
     lines.append(
-        f"all tasks: mean d_chamfer {report['mean_chamfer'] or float('nan'):.1f} px, success "
+        f"all tasks: mean distance to target {report['mean_chamfer'] or float('nan'):.1f} px, "
+        "success "
         f"{report['success_rate']:.0%}, infeasible {report['infeasible']}/{report['runs']} "
-        f"(success: d_chamfer < {report['success_chamfer']:.0f} px)"
+        f"(success: distance to target, d_chamfer, < {report['success_chamfer']:.0f} px)"
     )
     return "\n".join(lines)

@@ -41,6 +41,7 @@ from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
 from toolstudio.optimize.state import IterationState
 
 LAYOUTS = Path(__file__).resolve().parents[2] / "layouts"
+KNOWN_FAILURES = "known-failures"  # layouts no method here does yet (their files say why)
 SINGLE_TASKS = (
     ("Task 1", "push-far"),
     ("Task 2", "pull-hook"),
@@ -52,6 +53,12 @@ REVERSED = "reversed-pushes"
 TRANSITION_SAMPLES = (0, 3)  # the paper shows Samples 1 and 4
 
 Log = Callable[[str], None]
+
+
+def layout_file(directory: Path, name: str) -> Path:
+    """A shipped layout by name: in `directory`, or among its known failures."""
+    path = directory / f"{name}.toml"
+    return path if path.exists() else directory / KNOWN_FAILURES / f"{name}.toml"
 
 
 @dataclass(frozen=True)
@@ -332,8 +339,8 @@ def reproduce(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    layouts = {name: Layout.load(cfg.layouts_dir / f"{name}.toml") for _, name in SINGLE_TASKS}
-    layouts[REVERSED] = Layout.load(cfg.layouts_dir / f"{REVERSED}.toml")
+    layouts = {name: Layout.load(layout_file(cfg.layouts_dir, name)) for _, name in SINGLE_TASKS}
+    layouts[REVERSED] = Layout.load(layout_file(cfg.layouts_dir, REVERSED))
     rig = layouts[REVERSED].rig
     samples = collect_samples(out, cfg, rig, log)
     if not samples:

@@ -60,7 +60,8 @@ def write_preview(
     axes[1].imshow(rgb, extent=extent, origin="upper", interpolation="nearest")
     verdict = "accepted" if report.accepted else "BEST EFFORT"
     axes[1].set_title(
-        f"d_chamfer {report.fidelity_chamfer:.0f} px ({verdict}, < {report.acceptance_chamfer:.0f})"
+        f"shape fidelity {report.fidelity_chamfer:.0f} px ({verdict}, "
+        f"< {report.acceptance_chamfer:.0f})"
     )
 
     ax = axes[2]

@@ -55,9 +55,9 @@ class FabricationReport:
     def summary(self) -> str:
         verdict = "accepted" if self.accepted else "BEST EFFORT (above the paper's acceptance)"
         return (
-            f"wire {self.length_m * 1000:.0f} mm, {self.bends} bend(s), d_chamfer "
-            f"{self.fidelity_chamfer:.0f} px vs the optimised image "
-            f"(< {self.acceptance_chamfer:.0f} px: {verdict}), covers {self.coverage:.0%} of it"
+            f"wire {self.length_m * 1000:.0f} mm, {self.bends} bend(s), shape fidelity "
+            f"{self.fidelity_chamfer:.0f} px (d_chamfer of the wire's image to the optimised tool "
+            f"image; < {self.acceptance_chamfer:.0f} px: {verdict}), covers {self.coverage:.0%} of it"
         )
 
     def to_json(self) -> dict:
@@ -94,7 +94,8 @@ def measure(plan: BendPlan, image: Image, rig: RigConfig) -> tuple[float, float,
     warnings = []
     if d >= paper.d_chamfer_same_tool:
         warnings.append(
-            f"d_chamfer {d:.0f} px between the wire and the optimised image is above the paper's "
+            f"shape fidelity {d:.0f} px (d_chamfer between the wire and the optimised image) is "
+            "above the paper's "
             f"{paper.d_chamfer_same_tool:.0f} px: this is a best effort, not the optimised tool; "
             "re-optimise the trajectory for this wire (optimize --mode trajectory --tool "
             "wire.json) before trusting an execution"

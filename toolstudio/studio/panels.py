@@ -346,7 +346,8 @@ class ControlPanel:
         lines = [
             f"Executed `{ex.run.name if ex.run else 'run'}`:",
             "",
-            "| task | success on fresh trials | trials mean ± sd | nominal move | doing nothing |",
+            "| task | success on fresh trials | distance to target: trials mean ± sd | nominal move "
+            "| doing nothing |",
             "|---|---|---|---|---|",
         ]
         for name, s in ex.summary().items():

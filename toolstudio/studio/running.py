@@ -268,8 +268,9 @@ class RunActions:
                 self._last_execution = report
             for name, s in report.summary().items():
                 self._say(
-                    f"executed task '{name}': final d_chamfer {s['final_chamfer']:.1f} px to the "
-                    f"target (doing nothing: {s['start_chamfer']:.1f} px)"
+                    f"executed task '{name}': the nominal move ends {s['final_chamfer']:.1f} px "
+                    f"from the target (distance to target, d_chamfer; doing nothing: "
+                    f"{s['start_chamfer']:.1f} px)"
                 )
             self._notify("execution", "scene")
             return report
