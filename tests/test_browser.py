@@ -102,6 +102,9 @@ def test_page_loads_optimizes_and_exports_in_chromium(studio, tmp_path) -> None:
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "studio-browser.png"))
 
+            _symbols_render_and_the_legend_has_no_dashes(page)
+            _an_edit_greys_the_headline_and_a_clamp_is_said(page, studio)
+
             # Closing the tab loses nothing: a new tab shows the same finished run.
             page.close()
             again = context.new_page()
@@ -109,10 +112,58 @@ def test_page_loads_optimizes_and_exports_in_chromium(studio, tmp_path) -> None:
             again.wait_for_function(
                 "() => document.body.innerText.includes('L of the answer')", timeout=60_000
             )
+            assert "answer for an earlier layout" in again.inner_text("body")
             sync_api.expect(again.get_by_role("button", name="Execute")).to_be_enabled()
         finally:
             browser.close()
     assert (ARTIFACTS / "studio-browser.png").stat().st_size > 10_000
+
+
+# Draws a character on a canvas in the page's font; a character no installed font has draws
+# the same "missing glyph" box as a private-use one (U+E000).
+DRAWN = """(ch) => {
+  const c = document.createElement('canvas'); c.width = c.height = 48;
+  const g = c.getContext('2d');
+  g.font = '32px ' + getComputedStyle(document.body).fontFamily;
+  g.fillText(ch, 4, 38);
+  return Array.from(g.getImageData(0, 0, 48, 48).data).join();
+}"""
+
+
+def _symbols_render_and_the_legend_has_no_dashes(page) -> None:
+    from toolstudio.studio.panels import GLYPHS
+
+    missing = page.evaluate(DRAWN, "\ue000")
+    assert page.evaluate(DRAWN, "✅") == missing  # the old mark: a box without an emoji font
+    for name, glyph in GLYPHS.items():
+        assert page.evaluate(DRAWN, glyph) != missing, name
+    assert "✓ 1 task(s), all within reach" in page.inner_text("body")
+    legend = page.locator(".u-legend").first.inner_text()
+    assert "best L" in legend and "--" not in legend
+
+
+def _type_into(page, label: str, text: str) -> None:
+    """Type as a user does, key by key, into the first number of a labelled vector field."""
+    page.evaluate(
+        "(label) => { const l = [...document.querySelectorAll('label')]"
+        ".find(l => l.textContent === label); const e = document.getElementById(l.htmlFor);"
+        " e.scrollIntoView(); e.focus(); e.select(); }",
+        label,
+    )
+    page.keyboard.type(text)
+    page.keyboard.press("Tab")
+
+
+def _an_edit_greys_the_headline_and_a_clamp_is_said(page, studio) -> None:
+    _type_into(page, "TARGET x, y (m)", "0.9")
+    page.wait_for_function(
+        "() => document.body.innerText.includes('answer for an earlier layout — press Optimize')",
+        timeout=60_000,
+    )
+    page.wait_for_function(
+        "() => document.body.innerText.includes('TARGET x 0.9 is outside')", timeout=60_000
+    )
+    assert "SUCCESS" not in page.inner_text("body").split("toolstudio ·")[0]
 
 
 @pytest.fixture
@@ -151,20 +202,17 @@ def test_only_the_studios_own_page_with_its_token_connects(studio, other_site) -
             assert page.evaluate("window.closedWith") == 1008
             assert any(f"origin {site}" in r for r in studio.guarded.refused)
 
-            # The studio's own page without the token: it never gets the scene.
+            # The studio's own address without the token: not "Connecting..." forever, but
+            # what to open instead (the token left out); no viser page, so no retries either.
+            n = len(studio.guarded.refused)
             bare = browser.new_page()
             bare.goto(f"http://127.0.0.1:{studio.port}/")
-            n = len(studio.guarded.refused)
-            bare.wait_for_function("() => document.body.innerText.length > 0", timeout=30_000)
-            deadline_refusals = n + 1
-            for _ in range(300):
-                if len(studio.guarded.refused) >= deadline_refusals:
-                    break
-                bare.wait_for_timeout(100)
-            assert any("token" in r for r in studio.guarded.refused[n - 1 :])
-            assert bare.evaluate(
-                "() => window.__viserMutable?.nodeRefFromName?.['/arm/j1'] === undefined"
-            )
+            text = bare.inner_text("body")
+            assert "this studio needs its access token" in text
+            assert f"?websocket=ws://127.0.0.1:{studio.port}/?token=…" in text
+            assert studio.access.token not in bare.content()
+            assert bare.evaluate("() => window.__viserMutable === undefined")
+            assert len(studio.guarded.refused) == n
 
             # The printed address works.
             good = browser.new_page()

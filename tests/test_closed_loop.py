@@ -16,7 +16,7 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.execute import Perturbation, execute_task
 from toolstudio.imaging import blur, chamfer
 from toolstudio.layout import Layout, Task
-from toolstudio.optimize.closed_loop import LoopConfig, closed_loop, fine_tune
+from toolstudio.optimize.closed_loop import LoopConfig, _round_line, closed_loop, fine_tune
 from toolstudio.optimize.experience import Experience
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError, Problem, optimize
 from toolstudio.optimize.toolstudio_variant import FINALIST_TRIALS, VERIFY_TRIALS
@@ -227,3 +227,13 @@ def test_a_fixed_tool_image_has_nothing_to_execute_so_one_round(
     assert len(res.rounds) == 1 and res.executions == 0
     doc = json.dumps(res.to_json(), allow_nan=False)  # strict JSON: no distance is written as inf
     assert json.loads(doc)["rounds"][0]["verified_chamfer"] == [None]
+
+
+def test_a_round_stopped_before_its_check_says_so() -> None:
+    """Ctrl-C before the first check: no "ends at inf px after 0 executed moves"."""
+    assert _round_line(0, 3, [float("inf")], 0, None, 0) == (
+        "round 1/3: stopped before any answer was checked"
+    )
+    assert _round_line(1, 3, [42.0], 6, 0.1, 120) == (
+        "round 2/3: checked answer ends at 42 px after 6 executed moves; fine-tuned on 120 samples"
+    )

@@ -375,3 +375,62 @@ def test_a_script_may_keep_the_british_spelling_of_the_step(tmp_path: Path) -> N
     path.write_text('[[step]]\naction = "optimise"\ncancel_after = 1\n')
     _, steps = load_script(path)
     assert [s["action"] for s in steps] == ["optimize"]
+
+
+def test_an_edit_greys_the_answer_until_it_is_undone(studio) -> None:
+    """The headline's verdict is for what was optimised: any edit since makes it stale."""
+    studio.optimize()
+    assert studio.stale_answer() is None
+    task = studio.selected_task
+    studio.set_target((task.target[0] + 0.03, task.target[1]))
+    assert studio.stale_answer() == "answer for an earlier layout — press Optimize"
+    studio.set_target(task.target)  # back where it was optimised: the answer holds again
+    assert studio.stale_answer() is None
+    studio.add_task()
+    assert "earlier layout" in (studio.stale_answer() or "")
+    studio.remove_task()
+    studio.set_settings(seed=7)
+    assert studio.stale_answer() == "answer for earlier settings — press Optimize"
+    studio.set_settings(seed=0, trials=3)  # Execute's trials do not change the answer
+    assert studio.stale_answer() is None
+
+
+def test_a_clamped_pose_and_a_start_on_the_wire_are_said(studio) -> None:
+    (_x0, x1), _ = studio.workspace_limits()
+    assert studio.set_start((0.9, 0.38))[0] == pytest.approx(x1, abs=1e-4)
+    level, text = studio.messages[-1]
+    assert level == "warning" and "START x 0.9 is outside" in text and "set to 0.23" in text
+    # The straight wire stands up from the resting arm's tip: a START on it is flagged.
+    studio.set_start((0.0, 0.38))
+    assert "overlaps the wire mounted" in studio.start_on_wire()["a"]
+    assert "overlaps the wire mounted" in studio.messages[-1][1]
+    studio.set_start((0.10, 0.38))
+    assert studio.start_on_wire() == {}
+
+
+def _iteration(i: int, rnd: int, best: float, tools: np.ndarray):
+    from toolstudio.optimize.state import Best, IterationState
+
+    b = len(tools)
+    pred = np.zeros((b, 1, 64, 64), np.float32)
+    return IterationState(
+        i, 5, tools, np.zeros((b, 1, 4)), np.linspace(best, best + 1, b), pred,
+        Best(best, i, 0, tools[0], np.zeros((1, 4)), pred[0]), ("a",), rnd,
+    )  # fmt: skip
+
+
+def test_progress_shows_rounds_as_rounds_and_distinct_candidates(studio) -> None:
+    """Each round has a new model: its curve starts afresh, the last best of the round before
+    is kept apart; a batch of copies of one wire is shown once."""
+    wire = np.zeros((64, 64), np.uint8)
+    wire[10:50, 30] = 1
+    other = np.zeros((64, 64), np.uint8)
+    other[30, 5:60] = 1
+    tools = np.stack([wire] * 5 + [other] * 3)
+    studio._progress = replace(studio.progress, iterations=5, rounds=2)
+    for i, (rnd, best) in enumerate([(0, 0.4), (0, 0.3), (0, 0.2), (1, 0.9), (1, 0.5)]):
+        studio._on_iteration(_iteration(i, rnd, best, tools))
+    p = studio.progress
+    assert p.round_curves()[0] == (0.9, 0.5) and p.round_bests == (0.2,)
+    assert p.best_label == "best L in round 2" and p.counter.startswith("round 2 of 2")
+    assert len(p.candidates) == 2  # five copies of one wire and three of another

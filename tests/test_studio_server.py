@@ -51,6 +51,11 @@ def test_the_scene_has_the_arm_tool_tasks_and_region(app) -> None:
     start = app.c.selected_task.start
     assert tuple(_node(app, "/tasks/a/start").position[:2]) == pytest.approx(start)
     assert tuple(_node(app, "/object").position[:2]) == pytest.approx(start, abs=1e-6)
+    # The "reachable" label lies outside the workspace, where no handle can cover it.
+    (x0, x1), (y0, y1) = app.c.workspace_limits()
+    lx, ly, _ = _node(app, "/reach-label").position
+    assert not (x0 <= lx <= x1 and y0 <= ly <= y1)
+    assert _node(app, "/tasks/a/start/label").text == "START a"
 
 
 def test_settings_widgets_drive_the_controller_and_follow_it(app) -> None:
@@ -134,11 +139,18 @@ def test_optimize_execute_export_through_the_buttons(app) -> None:
     assert (
         name.endswith(".zip") and "bend_table.csv" in zipfile.ZipFile(io.BytesIO(data)).namelist()
     )
+    verdict_headline = p.headline.content
+    target = c.selected_task.target
     p.target_xy.value = (0.0, 0.45)  # the typed TARGET moves the task: old results are stale
     assert app.wait_drawn(30)
     assert c.selected_task.target == (0.0, 0.45) and c.last_execution is None
     assert p.execution_md.content == ""
     assert tuple(_node(app, "/tasks/a/target").position[:2]) == pytest.approx((0.0, 0.45))
+    # ... and so is the verdict: the headline is greyed and says why, until the edit is undone
+    assert "answer for an earlier layout — press Optimize" in p.headline.content
+    assert "OUT OF DATE" in p.headline.content
+    p.target_xy.value = target
+    assert app.wait_drawn(30) and p.headline.content == verdict_headline
 
 
 def test_a_busy_port_moves_to_the_next_free_one(app) -> None:
@@ -213,6 +225,44 @@ def test_a_forged_client_without_the_token_is_refused(app) -> None:
     with _forged(app, f"/?token={token}", None) as ws:
         assert ws.recv(timeout=10)
     assert len(app.guarded.refused) == 4
+
+
+def _get(url: str) -> tuple[int, str]:
+    import urllib.error
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return r.status, r.read().decode(errors="replace")
+    except urllib.error.HTTPError as e:
+        return e.code, e.read().decode()
+
+
+def test_the_page_without_its_token_says_which_address_to_open(app) -> None:
+    """The plain address (what a user types, or an old tab after a restart) is no trap."""
+    token = app.access.token
+    base = f"http://127.0.0.1:{app.port}"
+    for url, why in ((f"{base}/", "needs its access token"),
+                     (app.url.replace(token, "an-old-one"), "another token")):  # fmt: skip
+        status, text = _get(url)
+        assert status == 403 and why in text and token not in text
+        assert f"{base}/?websocket=ws://127.0.0.1:{app.port}/?token=…" in text
+    status, text = _get(app.url)
+    assert status == 200 and "<script" in text  # viser's page, which then connects
+
+
+def test_refusals_are_logged_once_then_counted(app, caplog) -> None:
+    from websockets.exceptions import ConnectionClosed
+
+    with caplog.at_level("WARNING", logger="toolstudio.studio.access"):
+        for _ in range(12):  # a refused viser page retries about 12 times a second
+            with _forged(app, "/", None) as ws, pytest.raises(ConnectionClosed):
+                while True:
+                    ws.recv(timeout=10)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(app.guarded.refused) == 12 and len(lines) == 2, lines
+    assert "refused a websocket: no valid token" in lines[0]
+    assert lines[1].startswith("studio: refused 10 websockets so far")
 
 
 def test_allowed_origins_are_checked_as_written() -> None:

@@ -168,6 +168,22 @@ def _verified(sol: Solution) -> list[float]:
     return [float("inf")] * len(sol.task_losses) if v is None else [float(c) for c in v]
 
 
+def _round_line(
+    r: int, rounds: int, verified: list[float], moves: int, ft_loss: float | None, samples: int
+) -> str:
+    """A round's log line; a round stopped (Ctrl-C, Cancel) before its check says so, not
+    "ends at inf px after 0 executed moves"."""
+    head = f"round {r + 1}/{rounds}: "
+    if moves == 0 and not all(np.isfinite(verified)):
+        return head + "stopped before any answer was checked"
+    return (
+        head
+        + f"checked answer ends at {', '.join(f'{c:.0f}' for c in verified)} px after "
+        + f"{moves} executed moves"
+        + ("" if ft_loss is None else f"; fine-tuned on {samples} samples")
+    )
+
+
 def _rank(sol: Solution, loop: LoopConfig) -> tuple[int, int, float]:
     """Answers compared by their check (`optimize/check.py`); one never checked fails every task."""
     checks = task_checks(sol.stats) or [TaskCheck(float("inf"), ()) for _ in sol.task_losses]
@@ -275,10 +291,9 @@ def closed_loop(
             )
         )
         log(
-            f"round {r + 1}/{config.rounds}: checked answer ends at "
-            f"{', '.join(f'{c:.0f}' for c in verified)} px after "
-            f"{experience.moves - before} executed moves"
-            + ("" if ft_loss is None else f"; fine-tuned on {len(experience)} samples")
+            _round_line(
+                r, config.rounds, verified, experience.moves - before, ft_loss, len(experience)
+            )
         )
         if best is None or _rank(sol, loop) < _rank(best, loop):
             best = sol

@@ -16,16 +16,29 @@ viser 1.1 has no public hook into its websocket handshake, so `guard` places the
 among the websocket server's connection callbacks (they run before any message is read) and
 drops messages of a connection that was not accepted (a client may send some before it is
 closed). These are viser's private attributes, which is why viser is pinned exactly.
+
+The page itself is served to anyone (it is viser's static client), but a page opened without
+the token could only show "Connecting..." forever while its websocket is refused. So
+`serve_help_page` answers a plain GET of the page whose address lacks this launch's token with a
+short page that says what to open instead (the address printed in the terminal, the token left
+out), and the guard logs the first refusal of each kind and then only counts (a refused viser
+page retries about 12 times a second).
 """
 
 from __future__ import annotations
 
+import asyncio
 import hmac
+import html
+import http
 import logging
 import secrets
 from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
+
+from websockets.datastructures import Headers
+from websockets.http11 import Response
 
 log = logging.getLogger(__name__)
 
@@ -65,10 +78,22 @@ class Access:
         own = {f"http://{n}:{self.port}" for n in names}
         return own | {normal_origin(o) for o in self.allow_origins}
 
-    def url(self) -> str:
-        """The address to open: the page, told to connect with the token."""
+    def url(self, token: str | None = None) -> str:
+        """The address to open: the page, told to connect with the token (or `token`)."""
         base = f"{self.page_host}:{self.port}"
-        return f"http://{base}/?websocket=ws://{base}/?token={self.token}"
+        return (
+            f"http://{base}/?websocket=ws://{base}/?token={self.token if token is None else token}"
+        )
+
+    def page_refusal(self, path: str) -> str | None:
+        """Why the page at `path` would never connect (no or another token), or None."""
+        given = parse_qs(urlsplit(path).query).get("websocket", [""])[0]
+        if not given:
+            return "this studio needs its access token"
+        token = parse_qs(urlsplit(given).query).get("token", [""])[0]
+        if not hmac.compare_digest(token.encode(), self.token.encode()):
+            return "this address carries another token (one of an earlier launch?)"
+        return None
 
     def refusal(self, origin: str | None, path: str) -> str | None:
         """Why a websocket handshake is refused, or None to accept it."""
@@ -91,6 +116,75 @@ class Guarded:
 
     accepted: set[int] = field(default_factory=set)
     refused: list[str] = field(default_factory=list)
+
+    def refuse(self, reason: str) -> None:
+        """Count a refusal; log the first, then only at 10, 100, ... (a page retries fast)."""
+        self.refused.append(reason)
+        n = len(self.refused)
+        if n == 1:
+            log.warning("studio: refused a websocket: %s (further refusals are counted)", reason)
+        elif n in LOG_REFUSALS_AT or n % LOG_REFUSALS_AT[-1] == 0:
+            log.warning("studio: refused %d websockets so far (the latest: %s)", n, reason)
+
+
+LOG_REFUSALS_AT = (10, 100, 1000)  # then every 1000th
+HELP_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>toolstudio: open the \
+address with its token</title></head><body style="font-family:sans-serif;max-width:44em;\
+margin:3em auto;line-height:1.5;background:#1a1b1e;color:#e9ecef">
+<h2>{reason}</h2>
+<p>Open the address printed in the terminal where the studio runs (<code>toolstudio
+studio: open …</code>, or <code>toolstudio script: watch at …</code>); it reads</p>
+<p><code style="background:#2c2e33;padding:.3em">{example}</code></p>
+<p>It carries a token made for this launch (as Jupyter does), so that no other web page and
+no other program on this machine can drive the studio. A restarted studio has a new token:
+copy the address again.</p></body></html>
+"""
+
+
+def help_page(access: Access, reason: str) -> bytes:
+    """What a page opened without this launch's token shows (the token itself left out)."""
+    example = access.url("…")
+    return HELP_PAGE.format(reason=html.escape(reason), example=html.escape(example)).encode()
+
+
+def serve_help_page(server: Any, access: Access) -> bool:
+    """Answer GET / without this launch's token with `help_page`; False if viser changed.
+
+    viser's HTTP handler is the `process_request` of its websockets server, which only the
+    coroutine serving it holds (`serve_future`); it is wrapped there, in the server's loop.
+    """
+    ws = server._websock_server
+    loop = ws._background_event_loop
+
+    async def wrap() -> bool:
+        for task in asyncio.all_tasks():
+            frame = getattr(task.get_coro(), "cr_frame", None)
+            served = None if frame is None else frame.f_locals.get("serve_future")
+            if served is not None and getattr(served, "process_request", None) is not None:
+                served.process_request = _page_check(served.process_request, access)
+                return True
+        return False
+
+    done = asyncio.run_coroutine_threadsafe(wrap(), loop).result(timeout=10)
+    if not done:
+        log.warning("studio: cannot serve the token help page (viser's HTTP server changed)")
+    return done
+
+
+def _page_check(inner: Any, access: Access) -> Any:
+    def process_request(connection: Any, request: Any) -> Any:
+        path = request.path.partition("?")[0]
+        page = request.headers.get("Upgrade") != "websocket" and path in ("/", "/index.html")
+        reason = access.page_refusal(request.path) if page else None
+        if reason is None:
+            return inner(connection, request)
+        body = help_page(access, reason)
+        headers = Headers(
+            {"Content-Type": "text/html; charset=utf-8", "Content-Length": str(len(body))}
+        )
+        return Response(http.HTTPStatus.FORBIDDEN, "Forbidden", headers, body)
+
+    return process_request
 
 
 def guard(server: Any, access: Access) -> Guarded:
@@ -115,8 +209,7 @@ def guard(server: Any, access: Access) -> Guarded:
             return None
 
         conn._handle_incoming_message = ignore  # its own handlers (camera) hear nothing either
-        record.refused.append(reason)
-        log.warning("studio: refused a websocket: %s", reason)
+        record.refuse(reason)
         if raw is not None:
             await raw.close(REFUSED, reason[:120])
 

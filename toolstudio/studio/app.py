@@ -16,6 +16,8 @@ Notebook use::
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import threading
 import time
@@ -24,7 +26,7 @@ from typing import Any
 
 import viser
 
-from toolstudio.studio.access import Access, guard, new_token
+from toolstudio.studio.access import Access, guard, new_token, serve_help_page
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.panels import ControlPanel
 from toolstudio.studio.scene import TableScene
@@ -59,11 +61,15 @@ class StudioApp:
         self.c = controller
         self.requested_port = port
         self.animate = animate
-        self.server = viser.ViserServer(host=host, port=port, label="toolstudio", verbose=False)
+        # viser prints its own box with the address without the token, the one address that
+        # never connects: only the studio's line (with the token) is printed.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host=host, port=port, label="toolstudio", verbose=False)
         self.host = host
         self.port = int(self.server.get_port())
         self.access = Access(host, self.port, token or new_token(), tuple(allow_origins))
         self.guarded = guard(self.server, self.access)
+        serve_help_page(self.server, self.access)
         self.last_download: tuple[str, bytes] | None = None
         self.scene = TableScene(self.server, controller, self._on_pose)
         self.panel = ControlPanel(

@@ -16,8 +16,11 @@ thread that made the change; a failing observer is logged and never breaks an ac
 Decisions:
 - The studio opens with the built-in layout `DEFAULT_LAYOUT` (a lateral push most tools can do)
   unless a layout is given, and with a straight 15 cm wire on the arm.
-- START and TARGET are clamped into the workspace; a START on the resting arm is refused with a
-  message and the old pose is kept. Out-of-reach targets are accepted but flagged.
+- START and TARGET are clamped into the workspace, saying so; a START on the resting arm is
+  refused with a message and the old pose is kept. Out-of-reach targets and a START on the
+  mounted wire at rest are accepted but flagged (the designed tool replaces that wire).
+- The last run's answer stays shown after an edit, but marked stale (`stale_answer`) until the
+  layout and settings are those it was optimised for again.
 - Layout edits are allowed while an optimisation runs (it works on a snapshot) but refused while
   the arm is executing; Execute always runs the *run's* tasks, i.e. what was optimised. An edit or
   a new run clears the last execution's results: they described other poses or another answer.
@@ -42,6 +45,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from toolstudio.collision import clearance
 from toolstudio.config import DEFAULT_RIG, RigConfig
 from toolstudio.layout import Layout, LayoutError, Task, confine
 from toolstudio.optimize.reach import Reach
@@ -295,10 +299,53 @@ class StudioController(RunActions):
 
     def _set_pose(self, key: str, xy: ArrayLike, task: str | None) -> tuple[float, float]:
         new = self._edit(lambda e: e.set_pose(key, xy, task))
+        pose = getattr(new, key)
+        clamped = self._clamp_note(key, xy, pose)
+        if clamped:
+            self._say(f"task '{new.name}': {clamped}", "warning")
         reach = self.reach(new.name)
         if not reach.reachable:
             self._say(f"task '{new.name}' is out of reach: {reach.reason}", "warning")
-        return getattr(new, key)
+        on_wire = self.start_on_wire().get(new.name)
+        if key == "start" and on_wire:
+            self._say(f"task '{new.name}': {on_wire}", "warning")
+        return pose
+
+    def _clamp_note(self, key: str, asked: ArrayLike, got: tuple[float, float]) -> str:
+        """What the clamp into the workspace changed, in words ("" if nothing)."""
+        a = np.asarray(asked, dtype=float).reshape(-1)
+        limits = self.workspace_limits()
+        moved = [
+            f"{axis} {a[i]:g} is outside {limits[i][0]:.3f}..{limits[i][1]:.3f} m, set to {got[i]:g}"
+            for i, axis in enumerate("xy")
+            if abs(a[i] - got[i]) > 1e-3
+        ]
+        if not moved:
+            return ""
+        return f"{key.upper()} {' and '.join(moved)} (the object stays inside the workspace)"
+
+    def start_on_wire(self) -> dict[str, str]:
+        """Task name → why, for STARTs the wire mounted now overlaps with the arm at rest.
+
+        Accepted (a designed tool replaces the wire), but the object cannot stand there while
+        this wire is on: the rig places it with the arm at rest.
+        """
+        wire = self._wire
+        if wire is None:
+            return {}
+        zero = np.zeros(self.config.arm.n_joints)
+        return {
+            t.name: f"START {list(t.start)} overlaps the wire mounted on the arm at rest; "
+            "drag it clear of the wire (or mount another tool)"
+            for t in self.layout.tasks
+            if clearance(self.config, wire, zero, t.start) < 0
+        }
+
+    def stale_answer(self) -> str | None:
+        """Why the last run's answer is not the answer for what is set now (None: it is)."""
+        run = self._last_run
+        with self._lock:
+            return None if run is None else run.stale(self.layout, self._settings)
 
     def _edit(
         self, change: Callable[[LayoutEditor], Any], *, notify: bool = True, clears: bool = True

@@ -134,6 +134,8 @@ def optimize(
         wire=None if fab is None else fab.wire,
         fabrication=None if fab is None else fab.directory,
         warnings=tuple(outcome.warnings),
+        layout=job.layout,
+        settings=job.settings,
     )
 
 

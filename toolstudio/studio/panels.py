@@ -25,6 +25,7 @@ from toolstudio.studio.state import FIXED_TOOLS, MAX_ROUNDS, MODES, VARIANTS
 
 Guard = Callable[[Any, Callable[[], Any]], bool]  # (event or None, action) → done (not refused)
 _NEW = "(current, unsaved)"
+LOSS_TITLE = "loss L"
 
 # The headline's colour per state: a verdict a user must not miss before Execute.
 HEADLINE_RGB = {
@@ -32,7 +33,11 @@ HEADLINE_RGB = {
     Verdict.FAILED_CHECK: "#e03131",
     Verdict.OUT_OF_REACH: "#f08c00",
     Verdict.CANCELLED: "#868e96",
+    "out of date": "#5c5f66",  # an answer for an earlier layout or settings
 }
+# Symbols drawn in the panel: each has a glyph in the fonts of a bare Debian/Chromium (DejaVu);
+# the emoji forms (✅, ❌, ⚠️) need a colour-emoji font and draw as an empty box without one.
+GLYPHS = {"ok": "✓", "warning": "⚠", "error": "✗"}
 PLAN_LEGEND = (
     "<small>Plan on the table: "
     f"<b style='color:rgb{PLAN_RGB['start']}'>━ arm at θ_start</b> · "
@@ -43,7 +48,7 @@ PLAN_LEGEND = (
 
 def headline_html(state: str, note: str) -> str:
     """The status line at the top of the panel: the run's verdict (or state) in colour."""
-    colour = HEADLINE_RGB.get(state, "#4dabf7")  # type: ignore[call-overload]
+    colour = HEADLINE_RGB.get(state, "#4dabf7")
     return (
         f"<div style='padding:6px 10px;border-radius:6px;background:{colour};color:white'>"
         f"<b style='font-size:1.15em'>{html.escape(state.replace('_', ' ').upper())}</b><br>"
@@ -113,21 +118,18 @@ class ControlPanel:
             self.layout_name = gui.add_text("Name", c.layout.name)
             self.save_btn = gui.add_button("Save layout", icon=viser.Icon.DEVICE_FLOPPY)
             self.task_choice = gui.add_dropdown("Task", [t.name for t in c.layout.tasks])
-            (x0, x1), (y0, y1) = c.workspace_limits()
+            # No min/max on the fields: the browser would clamp without a word; the studio
+            # clamps into the workspace and says what it changed.
             task = c.selected_task
             self.start_xy = gui.add_vector2(
                 "START x, y (m)",
                 task.start,
-                min=(x0, y0),
-                max=(x1, y1),
                 step=0.005,
                 hint="where the object stands; the handle on the table moves with it",
             )
             self.target_xy = gui.add_vector2(
                 "TARGET x, y (m)",
                 task.target,
-                min=(x0, y0),
-                max=(x1, y1),
                 step=0.005,
                 hint="where the object should end",
             )
@@ -215,8 +217,12 @@ class ControlPanel:
                     viser.uplot.Series(label="best L", stroke="#4dabf7", width=2),
                     viser.uplot.Series(label="batch min", stroke="#adb5bd", width=1),
                 ),
-                title="loss L",
+                title=LOSS_TITLE,
                 scales={"x": viser.uplot.Scale(time=False, auto=True)},
+                # No live values: uPlot shows "--" for them whenever the cursor is off the chart;
+                # the numbers are in the line above, the legend names the colours.
+                legend={"live": False},
+                padding=(12, 24, 0, 0),  # room for the top tick label
                 aspect=2.0,
             )
             self.legend = gui.add_html(PLAN_LEGEND, visible=False)
@@ -248,7 +254,7 @@ class ControlPanel:
                 self._sync_settings()
             if every or topics & {"layout"}:
                 self._sync_layout()
-            if every or topics & {"run", "progress"}:
+            if every or topics & {"run", "progress", "layout", "settings"}:
                 self._sync_run()
             if every or topics & {"run", "execution"}:
                 self._sync_execution()
@@ -279,12 +285,11 @@ class ControlPanel:
         self.layout_choice.options = [_NEW, *c.layout_names()]
         self.remove_task_btn.disabled = len(names) < 2
         bad = c.unreachable_tasks()
-        if bad:
-            self.reach_md.content = "\n\n".join(
-                f"⚠️ **{n}: out of reach** — {r}" for n, r in bad.items()
-            )
-        else:
-            self.reach_md.content = f"✅ {len(names)} task(s), all within reach"
+        lines = [f"{GLYPHS['warning']} **{n}: out of reach** — {r}" for n, r in bad.items()]
+        lines += [f"{GLYPHS['warning']} **{n}:** {r}" for n, r in c.start_on_wire().items()]
+        if not bad:
+            lines.insert(0, f"{GLYPHS['ok']} {len(names)} task(s), all within reach")
+        self.reach_md.content = "\n\n".join(lines)
 
     def _sync_run(self) -> None:
         c = self.c
@@ -299,37 +304,60 @@ class ControlPanel:
         self.progress_bar.animated = optimizing
         self.progress_bar.value = 100.0 * p.fraction  # type: ignore[misc]
         self.legend.visible = p.best_u is not None
-        if p.best_losses:
-            n = len(p.best_losses)
-            self.loss_plot.data = (
-                np.arange(n, dtype=float),
-                np.asarray(p.best_losses, dtype=float),
-                np.asarray(p.batch_min, dtype=float),
-            )
+        self._sync_loss(p)
+        self._sync_words(status, p, run)
+        self.answer_md.content = (
+            ""
+            if run is None or good or status != "idle"
+            else f"{GLYPHS['warning']} **{run.sentence}**: Execute shows how this answer does, "
+            f"the export is marked `{run.verdict.replace('_', '-').upper()}`"
+        )
+        self.status.content = (
+            f"**toolstudio** · {c.backend} rig · layout *{c.layout.name}* · {status}"
+        )
+
+    def _sync_words(self, status: str, p: Any, run: Any) -> None:
+        """The headline and the progress line; an answer made stale by an edit is greyed."""
+        stale = self.c.stale_answer()
         if status != "idle":
-            loss = f" · best L so far {p.best_loss:.5f}" if p.best_loss is not None else ""
-            self.progress_md.content = f"**{status}** · {p.counter}{loss}"
+            loss = f" · {p.best_label} {p.best_loss:.5f}" if p.best_loss is not None else ""
+            earlier = ", ".join(f"{b:.5f}" for b in p.round_bests)
+            earlier = f" (earlier rounds ended at {earlier}; a new model each round)" * bool(
+                earlier
+            )
+            self.progress_md.content = f"**{status}** · {p.counter}{loss}{earlier}"
             self.headline.content = headline_html(status, f"{p.counter}{loss}")
         elif run is not None:
             self.progress_md.content = (
                 f"**{run.verdict}** · {p.counter} · L of the answer {run.loss:.5f} · "
                 f"{run.seconds:.1f} s · `{run.directory.name}`"
             )
-            self.headline.content = headline_html(run.verdict, run.sentence.split(": ", 1)[-1])
+            sentence = run.sentence.split(": ", 1)[-1]
+            self.headline.content = (
+                headline_html(run.verdict, sentence)
+                if stale is None
+                else headline_html("out of date", f"{stale} (it was: {run.verdict}, {sentence})")
+            )
         else:
             self.progress_md.content = "no run yet"
             self.headline.content = headline_html(
                 "ready", "no run yet: set the task, press Optimize"
             )
-        self.answer_md.content = (
-            ""
-            if run is None or good or status != "idle"
-            else f"⚠️ **{run.sentence}**: Execute shows how this answer does, the export is "
-            f"marked `{run.verdict.replace('_', '-').upper()}`"
-        )
-        self.status.content = (
-            f"**toolstudio** · {c.backend} rig · layout *{c.layout.name}* · {status}"
-        )
+
+    def _sync_loss(self, p: Any) -> None:
+        """The current round's curves: each round has a new model, so its L starts afresh."""
+        best, low = p.round_curves()
+        plotted = (p.round_start, len(best), best[-1] if best else None)
+        if best and plotted != getattr(self, "_plotted", None):
+            self._plotted = plotted
+            self.loss_plot.data = (
+                np.arange(len(best), dtype=float),
+                np.asarray(best, dtype=float),
+                np.asarray(low, dtype=float),
+            )
+        title = LOSS_TITLE if p.rounds <= 1 else f"{LOSS_TITLE} · round {p.round + 1} of {p.rounds}"
+        if self.loss_plot.title != title:
+            self.loss_plot.title = title
 
     def sync_best_tool(self) -> None:
         """The best tool image (rate-limited by the app with the scene's images)."""
@@ -360,7 +388,7 @@ class ControlPanel:
         self.execution_md.content = "\n".join(lines)
 
     def _sync_log(self) -> None:
-        icons = {"info": "", "warning": "⚠️ ", "error": "❌ "}
+        icons = {"info": "", "warning": f"{GLYPHS['warning']} ", "error": f"{GLYPHS['error']} "}
         self.log.content = "\n\n".join(
             f"<small>{icons.get(level, '')}{text}</small>" for level, text in self.c.messages[-4:]
         )

@@ -27,6 +27,26 @@ from toolstudio.studio.state import ExecutionReport, Progress, RunSummary, Setti
 from toolstudio.wire import Wire
 
 TOP_K = 8  # candidate tools shown per iteration (the Rerun recording shows as many)
+SAME_TOOL_IOU = 0.8  # candidates whose images overlap more than this are shown once
+
+
+def distinct_best(tools: NDArray, order: NDArray, k: int = TOP_K) -> NDArray[np.uint8]:
+    """Up to `k` tool images in `order` (best first), skipping any that overlaps a shown one
+    by more than `SAME_TOOL_IOU`: a converged batch is many copies of one wire, and eight
+    copies of it say less than the few different wires the batch still holds."""
+    shown: list[NDArray[np.bool_]] = []
+    for i in order:
+        img = np.asarray(tools[i]) > 0
+        if all(_iou(img, other) <= SAME_TOOL_IOU for other in shown):
+            shown.append(img)
+            if len(shown) == k:
+                break
+    return np.asarray(shown, dtype=np.uint8).reshape(-1, *np.shape(tools)[1:])
+
+
+def _iou(a: NDArray[np.bool_], b: NDArray[np.bool_]) -> float:
+    union = np.count_nonzero(a | b)
+    return 1.0 if union == 0 else np.count_nonzero(a & b) / union
 
 
 class RunActions:
@@ -163,21 +183,25 @@ class RunActions:
         """Copy what the views show out of the optimiser's arrays (they are reused)."""
         losses = np.asarray(state.losses, dtype=float)
         finite = np.where(np.isfinite(losses), losses, np.inf)
-        order = np.argsort(finite, kind="stable")[: min(TOP_K, len(losses))]
+        order = np.argsort(finite, kind="stable")
+        candidates = distinct_best(np.asarray(state.tools), order)
         best = state.best
         with self._lock:
             p = self._progress
+            new_round = int(state.round) != p.round and bool(p.best_losses)
             self._progress = replace(
                 p,
                 iteration=int(state.iteration),
                 iterations=int(state.iterations),
                 round=int(state.round),
+                round_start=len(p.best_losses) if new_round else p.round_start,
+                round_bests=(*p.round_bests, p.best_losses[-1]) if new_round else p.round_bests,
                 best_losses=(*p.best_losses, float(best.loss)),
                 batch_min=(*p.batch_min, float(finite.min()) if len(finite) else float("nan")),
                 best_tool=np.array(best.tool, dtype=np.uint8),
                 best_prediction=np.array(best.prediction, dtype=np.float32),
                 best_u=np.array(best.u, dtype=float),
-                candidates=(np.asarray(state.tools)[order] > 0).astype(np.uint8),
+                candidates=candidates,
                 task_names=tuple(state.task_names) or p.task_names,
             )
         self._notify("progress")

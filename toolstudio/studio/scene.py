@@ -23,7 +23,7 @@ import viser
 import viser.transforms as vtf
 from numpy.typing import NDArray
 
-from toolstudio.geometry import interpolate, joint_positions, task_frame
+from toolstudio.geometry import ImageFrame, interpolate, joint_positions, task_frame
 from toolstudio.rig.sim import ARM_RGB, OBJECT_RGB, WIRE_RGB, render_object_image
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.region import region_outline
@@ -43,12 +43,22 @@ EMPTY_HINTS = {
     "candidates": "best candidates of the batch: they appear here during Optimize",
     "prediction": "predicted s of the best: appears during Optimize",
 }
-VIEW_TITLES = {"candidates": "best candidates of the batch", "prediction": "predicted s (best)"}
+VIEW_TITLES = {
+    "candidates": "best distinct candidates of the batch",
+    "prediction": "predicted s (best)",
+}
 
 
 def label_offset(r: float) -> tuple[float, float, float]:
     """Where a handle's label sits: below-left of the object, clear of the arrows (+x, +y)."""
     return (-2.2 * r, -1.6 * r, 0.0)
+
+
+def reach_label_position(frame: ImageFrame) -> tuple[float, float, float]:
+    """Where the "reachable" label sits: just below the workspace's bottom edge, left of the arm.
+    No handle can be there (they stay inside the workspace, their arrows point +x and +y)."""
+    (x0, x1), (y0, _y1) = frame.x_range, frame.y_range
+    return (x0 + 0.25 * (x1 - x0), y0 - 0.015, 0.002)
 
 
 PoseCallback = Callable[[str, str, tuple[float, float]], None]  # (task, "start"|"target", xy)
@@ -148,7 +158,7 @@ class TableScene:
             s.add_label(
                 "/reach-label",
                 "reachable",
-                position=(x1 - 0.09, y1 - 0.02, 0.002),
+                position=reach_label_position(frame),
                 font_screen_scale=0.8,
             )
         self._build_arm()
@@ -310,7 +320,7 @@ class TableScene:
         )
         start_label = s.add_label(
             f"{base}/start/label",
-            f"{name} START",
+            f"START {name}",
             position=label_offset(oc.radius),
             font_screen_scale=0.8,
         )
@@ -332,7 +342,7 @@ class TableScene:
         )
         target_label = s.add_label(
             f"{base}/target/label",
-            f"{name} TARGET",
+            f"TARGET {name}",
             position=label_offset(oc.radius),
             font_screen_scale=0.8,
         )
@@ -368,7 +378,7 @@ class TableScene:
             nodes.arrow.points = np.array([[[*t.start, 0.03], [*t.target, 0.03]]], np.float32)
             bad = t.name in unreachable
             nodes.ghost.color = UNREACHABLE_RGB if bad else OBJECT_RGB
-            nodes.target_label.text = f"{t.name} TARGET" + (" — out of reach" if bad else "")
+            nodes.target_label.text = f"TARGET {t.name}" + (" — out of reach" if bad else "")
             colour = (
                 UNREACHABLE_RGB if bad else SELECTED_RGB if t.name == selected else (200, 200, 200)
             )

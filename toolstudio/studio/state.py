@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio import paper
+from toolstudio.layout import Layout
 from toolstudio.optimize.optimizer import DEFAULT_BATCH
 from toolstudio.results import CONFIRM_TRIALS, OptimizeResult, Verdict
 from toolstudio.wire import Wire
@@ -103,8 +104,11 @@ class Settings:
 class Progress:
     """The live view of a running (or the last) optimisation, copied out of the callback.
 
-    `best_losses[i]` is the best L seen up to iteration i, `batch_min[i]` the batch minimum at i;
-    `candidates` are the top-k tools of the latest iteration (lowest L first).
+    `best_losses[i]` is the best L of its round seen up to iteration i, `batch_min[i]` the batch
+    minimum at i; `candidates` are the best distinct tools of the latest iteration (lowest L
+    first). Each closed-loop round optimises with a newly fine-tuned model, so L of one round is
+    not comparable with another's: the views show the current round (`round_start` on), and
+    `round_bests` keeps the best L each finished round ended at.
     """
 
     iteration: int = 0
@@ -119,6 +123,8 @@ class Progress:
     round: int = 0  # closed loop: the round running (iterations number on across rounds)
     rounds: int = 1
     done: bool = False  # the run is over (a closed loop may end before its last round)
+    round_start: int = 0  # index in best_losses where the current round's iterations begin
+    round_bests: tuple[float, ...] = ()  # the best L each finished round ended at
 
     @property
     def fraction(self) -> float:
@@ -135,7 +141,16 @@ class Progress:
 
     @property
     def best_loss(self) -> float | None:
+        """The best L of the current round (the only L comparable with the plot's)."""
         return self.best_losses[-1] if self.best_losses else None
+
+    @property
+    def best_label(self) -> str:
+        return "best L so far" if self.rounds <= 1 else f"best L in round {self.round + 1}"
+
+    def round_curves(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(best L, batch minimum) per iteration of the current round."""
+        return self.best_losses[self.round_start :], self.batch_min[self.round_start :]
 
 
 @dataclass(frozen=True)
@@ -151,6 +166,22 @@ class RunSummary:
     wire: Wire | None = None  # the fabricated (or optimised) wire Execute runs
     fabrication: Path | None = None  # directory of the fabrication outputs
     warnings: tuple[str, ...] = ()
+    layout: Layout | None = None  # what was optimised: an edit since makes the answer stale
+    settings: Settings | None = None
+
+    def stale(self, layout: Layout, settings: Settings) -> str | None:
+        """Why this answer is not the answer for `layout` and `settings` now, or None.
+
+        Execute's trials and the layout's name do not change the answer; everything else that
+        goes into an optimisation does.
+        """
+        if self.layout is not None and self.layout.tasks != layout.tasks:
+            return "answer for an earlier layout — press Optimize"
+        if self.settings is not None and replace(settings, trials=self.settings.trials) != (
+            self.settings
+        ):
+            return "answer for earlier settings — press Optimize"
+        return None
 
     @property
     def loss(self) -> float:
