@@ -125,7 +125,9 @@ class ControlPanel:
                 "START x, y (m)",
                 task.start,
                 step=0.005,
-                hint="where the object stands; the handle on the table moves with it",
+                hint="where the object stands; the handle on the table moves with it. Outside "
+                "the workspace: clamped, and the log says so; letters: ignored (the studio keeps "
+                "the last valid value)",
             )
             self.target_xy = gui.add_vector2(
                 "TARGET x, y (m)",
