@@ -153,7 +153,8 @@ def test_a_failed_image_write_is_an_error_and_changes_nothing(tmp_path, monkeypa
     out = tmp_path / "out"
     assert optimize_cli(LATERAL, out) == 0
     before = snapshot(out)
-    monkeypatch.setattr(cv2, "imwrite", lambda *a, **k: False)  # what a full disk returns
+    # cv2 reports a failed encoding as False, not an exception (a full disk: test_full_disk.py)
+    monkeypatch.setattr(cv2, "imencode", lambda *a, **k: (False, None))
     assert optimize_cli(LATERAL, out, "--force", "--seed", "2") == 2
     assert snapshot(out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -22,8 +22,8 @@ from __future__ import annotations
 import datetime
 import functools
 import hashlib
+import io
 import json
-import os
 import pickle
 import re
 import subprocess
@@ -34,6 +34,7 @@ from typing import Any
 import torch
 
 import toolstudio
+from toolstudio.atomic import write_bytes, write_text
 from toolstudio.config import ConfigError, RigConfig
 from toolstudio.model import ToolNet, ToolNetConfig
 
@@ -218,14 +219,11 @@ def save_checkpoint(
     }
     if extra:
         payload.update(extra)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    # Serialised in memory, then written whole: torch.save to a file on a full disk raises a
+    # RuntimeError from its C++ writer that says nothing of the disk.
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    return write_bytes(path, buffer.getvalue())
 
 
 def write_metadata_json(path: str | Path, info: CheckpointInfo) -> Path:
@@ -239,8 +237,7 @@ def write_metadata_json(path: str | Path, info: CheckpointInfo) -> Path:
         "rig": info.rig.to_dict(),
         **info.metadata,
     }
-    out.write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
-    return out
+    return write_text(out, json.dumps(doc, indent=2, sort_keys=False) + "\n")
 
 
 # -- reading -------------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio import __version__
+from toolstudio.atomic import is_disk_full, no_space, write_text
 
 # name → help line; the module is toolstudio.commands.<name with - as _>.
 COMMANDS: dict[str, str] = {
@@ -144,6 +145,11 @@ def main(argv: list[str] | None = None) -> int:
         return int(args._run(args) or 0)
     except UserError as exc:
         print(f"toolstudio {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full disk anywhere in a run: one line, like bad input
+        if not is_disk_full(exc):
+            raise
+        print(f"toolstudio {args.command}: error: {write_error(exc, args)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"toolstudio {args.command}: interrupted", file=sys.stderr)
@@ -270,6 +276,32 @@ def check_writable(path: str | Path, flag: str, *, folder: bool = False) -> Path
     if not folder and path.exists() and not os.access(path, os.W_OK):
         raise UserError(f"{flag} {path} is read-only; choose another file or make it writable")
     return path
+
+
+_OUTPUT_FLAGS = ("out", "rrd", "preview", "summary", "output_dir")
+
+
+def write_error(
+    exc: OSError, args: argparse.Namespace | None = None, path: Any = None
+) -> UserError:
+    """A failed write as one line: a full disk (ENOSPC, EDQUOT, EFBIG alike) says so, naming
+    the file and the output option that chose its place; anything else names the file and why."""
+    if path is None:  # a failed write() names no file: the run's --out is the best guess
+        path = exc.filename or getattr(args, "out", None) or "the output"
+    if not is_disk_full(exc):
+        return UserError(f"cannot write {path}: {exc.strerror or exc}")
+    return UserError(no_space(path, _flag_for(args, Path(str(path)))))
+
+
+def _flag_for(args: argparse.Namespace | None, path: Path) -> str:
+    """The output option whose file or folder holds `path` (`--out` when none does)."""
+    for name in _OUTPUT_FLAGS:
+        value = getattr(args, name, None)
+        if isinstance(value, str | Path):
+            given = Path(value).absolute()
+            if path.absolute() == given or path.absolute().is_relative_to(given):
+                return f"--{name.replace('_', '-')}"
+    return "--out"
 
 
 def world_option(name: str | None, rig: Any) -> Any:
@@ -400,10 +432,7 @@ def _convert(action: argparse.Action, value: Any, path: Path) -> Any:
 
 def write_settings(args: argparse.Namespace, path: str | Path, *, exclude: tuple = ()) -> Path:
     """Record the run's effective settings as TOML, so `--config PATH` replays the run."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(settings_text(args, path.name, exclude=exclude))
-    return path
+    return write_text(path, settings_text(args, Path(path).name, exclude=exclude))
 
 
 def settings_text(args: argparse.Namespace, name: str, *, exclude: tuple = ()) -> str:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import IntEnum
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.imaging import SUCCESS_CHAMFER, Image, chamfer
 from toolstudio.layout import Task
@@ -407,17 +407,9 @@ def execution_record(
 
 
 def write_execution(path: str | Path, record: dict) -> Path:
-    """Write an execution record whole or not at all (a temporary sibling, then renamed), so a
-    full disk never leaves a truncated file that reads as an execution."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(record, indent=2))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    """Write an execution record whole or not at all, so a full disk never leaves a truncated
+    file that reads as an execution."""
+    return write_text(path, json.dumps(record, indent=2))
 
 
 def wire_info(wire: Wire, source: str, sha256: str | None, **more: object) -> dict:

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from toolstudio.atomic import write_bytes
 from toolstudio.config import RigConfig
 from toolstudio.imaging import SUCCESS_CHAMFER, Image
 from toolstudio.layout import Layout
@@ -249,9 +250,13 @@ def task_checks(stats: dict[str, Any] | None) -> list[TaskCheck] | None:
 
 
 def write_image(path: Path, image: NDArray) -> None:
-    """cv2.imwrite that fails loudly: it returns False (no exception) on a full disk or bad path."""
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"could not write the image {path}")
+    """An image written whole or not at all, failing loudly: `cv2.imwrite` returns False (no
+    exception, no errno) on a full disk, so it is encoded in memory and written as bytes, and a
+    full disk is the OSError every writer raises (`atomic.is_disk_full`)."""
+    ok, encoded = cv2.imencode(Path(path).suffix or ".png", image)
+    if not ok:
+        raise OSError(f"could not encode the image {path}")
+    write_bytes(path, encoded.tobytes())
 
 
 def check_writable(

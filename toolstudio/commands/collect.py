@@ -28,7 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from toolstudio.cli import UserError, check_writable, one_line_warnings
+from toolstudio.atomic import is_disk_full, write_text
+from toolstudio.cli import UserError, check_writable, one_line_warnings, write_error
 from toolstudio.scale.ray_pool import (
     PoolError,
     RaySettings,
@@ -206,6 +207,10 @@ def _collect(args: argparse.Namespace, rig, cfg, workers: int, physical) -> int:
             )
         except DatasetError as exc:
             raise UserError(str(exc)) from exc
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            raise _disk_full(exc, args) from exc
         except KeyboardInterrupt:
             print(
                 f"toolstudio collect: interrupted; {args.out} keeps every move written so far; "
@@ -219,6 +224,14 @@ def _collect(args: argparse.Namespace, rig, cfg, workers: int, physical) -> int:
     if args.preview:
         _preview(args.out, args.preview)
     return 0
+
+
+def _disk_full(exc: OSError, args: argparse.Namespace) -> UserError:
+    """A full disk as one line; a dataset cut short keeps its moves for `--resume`."""
+    error = write_error(exc, args)
+    if Path(args.out).exists():  # the header made it: every whole move is kept
+        error = UserError(f"{error}; the moves written so far are kept: continue with --resume")
+    return error
 
 
 def parts_dir(out: Path) -> Path:
@@ -305,7 +318,7 @@ def _collect_on_ray(args: argparse.Namespace, rig, cfg, n: int, on_ray: RaySetti
         this_run=this_run,
         **stats,
     )
-    summary_path(out).write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+    write_text(summary_path(out), json.dumps(summary.to_json(), indent=2) + "\n")
     for line in summary.lines():
         print(line)
     print(f"summary      {summary_path(out)}")

@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import WORLD_HELP, UserError, check_writable, world_option
+from toolstudio.cli import WORLD_HELP, UserError, check_writable, world_option, write_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         write_execution(out, report)
     except OSError as exc:
-        raise UserError(f"cannot write {out}: {exc}") from exc
+        raise write_error(exc, args, out) from exc
     print(_table(report))
     print(f"wrote {out}")
     print(f"verdict: {report['verdict_text']}")

@@ -17,7 +17,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import UserError, check_range, check_writable
+from toolstudio.atomic import staged_files
+from toolstudio.cli import UserError, check_range, check_writable, write_error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,12 +51,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
-    from toolstudio.fabricate import Bed, FabricationError, fabricate, image_to_wire
-    from toolstudio.fabricate.pipeline import PrintOptions, write_outputs
-    from toolstudio.results import OptimizeResult, ResultError
-    from toolstudio.wire import WireError, read_tool_image
-
     source, out = Path(args.result), Path(args.out)
     check_range("--springback", args.springback, 0.5, 2.0)
     if not source.exists():
@@ -65,27 +60,11 @@ def run(args: argparse.Namespace) -> int:
         )
     check_writable(out, "--out", folder=True)
     try:
-        options = PrintOptions(Bed.parse(args.bed), args.paper)
-        if source.is_file() and source.suffix.lower() == ".png":
-            rig = RigConfig.load(args.rig) if args.rig else DEFAULT_RIG
-            image = read_tool_image(source, rig)
-            _, report = image_to_wire(image, rig)
-            title = f"toolstudio wire for {source.name} - print at 100 %"
-            write_outputs(report, image, rig, out, args.springback, title, options)
-        else:
-            if args.rig:
-                raise UserError("--rig is only for a bare PNG: a result directory carries its rig")
-            result = OptimizeResult.load(source)
-            if result.wire and (out / "wire.json").resolve() == (source / result.wire).resolve():
-                raise UserError(
-                    f"--out {out} would overwrite the result's own wire {result.wire}; "
-                    "choose another directory"
-                )
-            report = fabricate(source, out, args.springback, options)
-    except (FabricationError, ResultError, ConfigError, WireError) as exc:
-        raise UserError(str(exc)) from exc
+        with staged_files(out) as stage:  # all the outputs appear together, or none does
+            report = _fabricate(args, source, out, stage)
     except OSError as exc:
-        raise UserError(f"cannot write to {out}: {exc}") from exc
+        raise write_error(exc, args) from exc
+    _remove_stale_markers(out, report.files)
     print(report.summary())
     print(
         f"source: {report.source}; bends (deg, from the mount end): "
@@ -98,3 +77,42 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w}")
     print(f"wrote {', '.join(report.files)} to {out}")
     return 1 if args.strict and not report.accepted else 0
+
+
+def _fabricate(args: argparse.Namespace, source: Path, out: Path, stage: Path):
+    """The fabrication of `source` (a result directory or a tool PNG), written into `stage`."""
+    from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
+    from toolstudio.fabricate import Bed, FabricationError, fabricate, image_to_wire
+    from toolstudio.fabricate.pipeline import PrintOptions, write_outputs
+    from toolstudio.results import OptimizeResult, ResultError
+    from toolstudio.wire import WireError, read_tool_image
+
+    try:
+        options = PrintOptions(Bed.parse(args.bed), args.paper)
+        if source.is_file() and source.suffix.lower() == ".png":
+            rig = RigConfig.load(args.rig) if args.rig else DEFAULT_RIG
+            image = read_tool_image(source, rig)
+            _, report = image_to_wire(image, rig)
+            title = f"toolstudio wire for {source.name} - print at 100 %"
+            write_outputs(report, image, rig, stage, args.springback, title, options)
+            return report
+        if args.rig:
+            raise UserError("--rig is only for a bare PNG: a result directory carries its rig")
+        result = OptimizeResult.load(source)
+        if result.wire and (out / "wire.json").resolve() == (source / result.wire).resolve():
+            raise UserError(
+                f"--out {out} would overwrite the result's own wire {result.wire}; "
+                "choose another directory"
+            )
+        return fabricate(source, stage, args.springback, options)
+    except (FabricationError, ResultError, ConfigError, WireError) as exc:
+        raise UserError(str(exc)) from exc
+
+
+def _remove_stale_markers(out: Path, files: list[str]) -> None:
+    """A verdict marker (`FAILED-CHECK.txt`, ...) left by an earlier fabrication into `out`
+    goes once the new outputs are in: it would contradict them."""
+    from toolstudio.fabricate.verdict import MARKERS
+
+    for name in set(MARKERS.values()) - set(files):
+        (out / name).unlink(missing_ok=True)

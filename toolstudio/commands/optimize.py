@@ -38,6 +38,7 @@ from toolstudio.cli import (
     progress,
     settings_text,
     world_option,
+    write_error,
 )
 
 # How this invocation treats an existing DIR or the terminal, not what the run is.
@@ -257,8 +258,8 @@ def run(args: argparse.Namespace) -> int:
             )
         except ValueError as exc:  # OptimizeError, ResultError, ModelError, a bad tool
             raise UserError(str(exc)) from exc
-        except OSError as exc:
-            raise UserError(f"cannot write {args.out}: {exc}") from exc
+        except OSError as exc:  # the result directory is written whole or not at all
+            raise write_error(exc, args, args.out) from exc
         if not outcome.cancelled:
             bar.finish()
     _report(outcome, args)
@@ -277,8 +278,12 @@ def _recorder_factory(args: argparse.Namespace, layout, settings, model_name: st
         "seed": args.seed,
         "model": model_name,
     }
+
+    def lost(line: str) -> None:  # the run goes on: its result is what the user asked for
+        print(f"toolstudio optimize: warning: {line}", file=sys.stderr, flush=True)
+
     return lambda images: RunRecorder(
-        layout, args.rrd, task_images=images, meta=meta, check_reach=False
+        layout, args.rrd, task_images=images, meta=meta, check_reach=False, on_lost=lost
     )
 
 

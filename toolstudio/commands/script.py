@@ -43,6 +43,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from toolstudio.atomic import write_text
 from toolstudio.cli import UserError, progress, read_toml
 
 
@@ -215,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
         if args.summary is not None:
             args.summary.parent.mkdir(parents=True, exist_ok=True)
             summary = {"schema_version": SUMMARY_SCHEMA_VERSION, "steps": results}
-            args.summary.write_text(json.dumps(summary, indent=2))
+            write_text(args.summary, json.dumps(summary, indent=2))
         if app is not None:
             app.stop()
         controller.close()

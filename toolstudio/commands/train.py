@@ -20,10 +20,12 @@ the moves that `optimize --experience` executed into the training split (docs/op
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 from pathlib import Path
 
 from toolstudio import paper
+from toolstudio.atomic import is_disk_full, write_bytes
 from toolstudio.cli import (
     SETTINGS_FILE,
     UserError,
@@ -31,6 +33,7 @@ from toolstudio.cli import (
     check_range,
     check_writable,
     one_line_warnings,
+    write_error,
     write_settings,
 )
 
@@ -188,6 +191,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     settings = settings_path(out)
     fresh = not settings.exists()
+    before = _written(out, settings)
     with one_line_warnings("train"):
         try:
             for part in data:
@@ -224,12 +228,37 @@ def run(args: argparse.Namespace) -> int:
             if fresh and rank == 0:  # a refused run leaves nothing behind
                 settings.unlink(missing_ok=True)
             raise UserError(str(exc)) from exc
+        except OSError as exc:  # a full disk: the checkpoints already written are whole
+            if not is_disk_full(exc):
+                raise
+            if rank == 0 and _written(out, settings)[0] == before[0]:  # no new checkpoint
+                _put_back(settings, before[1])
+            raise write_error(exc, args) from exc
     if result.best_epoch >= 0:  # not on the ranks of a DDP run that write nothing
         print(
             f"wrote {result.checkpoint} (best epoch {result.best_epoch}, "
             f"val MSE {result.best_val_loss:.5f})"
         )
     return 0
+
+
+def _written(out: Path, settings: Path) -> tuple[tuple[int, int] | None, bytes | None]:
+    """Which checkpoint is at `out` (inode and mtime; None: none) and the settings beside it."""
+    stat = out.stat() if out.exists() else None
+    return (
+        None if stat is None else (stat.st_ino, stat.st_mtime_ns),
+        settings.read_bytes() if settings.is_file() else None,
+    )
+
+
+def _put_back(settings: Path, text: bytes | None) -> None:
+    """The settings file as it was before a run that wrote no checkpoint (a full disk), so the
+    old model keeps the settings that made it; best effort: the disk is full."""
+    with contextlib.suppress(OSError):
+        if text is None:
+            settings.unlink(missing_ok=True)
+        elif settings.read_bytes() != text:
+            write_bytes(settings, text)
 
 
 # How this invocation treats an existing OUT or the terminal, not how the model is trained.

@@ -22,6 +22,7 @@ most every `fsync_interval` seconds and on close, so a power loss loses at most 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import struct
@@ -229,9 +230,14 @@ class DatasetWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         f = path.open("wb")
         writer = cls(f, path, **kw)
-        f.write(_preamble())
-        writer.write(KIND_HEADER, json.dumps(header, sort_keys=True).encode())
-        writer.sync()
+        try:
+            f.write(_preamble())
+            writer.write(KIND_HEADER, json.dumps(header, sort_keys=True).encode())
+            writer.sync()
+        except BaseException:  # a full disk: a file without its header is no dataset at all
+            writer.abandon()
+            path.unlink(missing_ok=True)
+            raise
         return writer
 
     @classmethod
@@ -263,8 +269,20 @@ class DatasetWriter:
             self.sync()
             self._f.close()
 
+    def abandon(self) -> None:
+        """Close after a failed write (a full disk) without a second error: the buffered tail
+        cannot be written either; what reached the file is kept (a resume cuts a torn tail)."""
+        with contextlib.suppress(OSError):
+            self._f.close()
+
     def __enter__(self) -> DatasetWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        try:
+            self.close()  # Ctrl-C or a worker's error: what was collected is synced as ever
+        except OSError:
+            self.abandon()

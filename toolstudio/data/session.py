@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio import __version__
+from toolstudio.atomic import write_text
 from toolstudio.config import ConfigError, RigConfig
 from toolstudio.data.collect import (
     DISCARD_REASONS,
@@ -340,7 +341,7 @@ def collect_dataset(
     )
     ds.close()
     if write_summary:
-        summary_path(out).write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+        write_text(summary_path(out), json.dumps(summary.to_json(), indent=2) + "\n")
     return summary
 
 

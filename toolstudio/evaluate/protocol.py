@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from toolstudio import paper
+from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.evaluate.baselines import do_nothing, model_pick, random_tools
 from toolstudio.evaluate.oracle import DEFAULT_BUDGET, OracleConfig, run_oracle
@@ -552,7 +553,7 @@ class Evaluation:
         if multi:
             doc["cross"] = cross_table(doc)
         doc["wall_s"] = time.perf_counter() - t_all
-        (self.out / "evaluate.json").write_text(json.dumps(doc, indent=2))
+        write_text(self.out / "evaluate.json", json.dumps(doc, indent=2))
         return doc
 
 

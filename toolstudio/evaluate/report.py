@@ -19,6 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.rig.sim import render_object_image
 
@@ -255,5 +256,4 @@ def write_report(doc: dict[str, Any], out: str | Path) -> Path:
     multi = multitask_figure(doc, out / MULTITASK_FIGURE)
     text = markdown(doc, FIGURE, MULTITASK_FIGURE if multi else None)
     path = out / "report.md"
-    path.write_text(text)
-    return path
+    return write_text(path, text)

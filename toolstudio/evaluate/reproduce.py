@@ -30,6 +30,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout
 from toolstudio.evaluate.report import cross_markdown, methods, write_report
@@ -419,7 +420,8 @@ def reproduce(
     lines += ["## Findings (computed from the numbers above)", ""]
     lines += [f"- {f}" for f in findings(docs)]
     lines += [""]
-    (out / "reproduce.json").write_text(
+    write_text(
+        out / "reproduce.json",
         json.dumps(
             {
                 "schema": "toolstudio-reproduce/1",
@@ -432,8 +434,7 @@ def reproduce(
                 },
             },
             indent=2,
-        )
+        ),
     )
     path = out / "report.md"
-    path.write_text("\n".join(lines))
-    return path
+    return write_text(path, "\n".join(lines))

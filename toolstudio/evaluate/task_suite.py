@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.evaluate.oracle import OracleConfig, run_oracle
 from toolstudio.evaluate.pool import ordered_map
@@ -401,7 +402,7 @@ def save_suite(tasks: list[SuiteTask], cfg: SuiteConfig, path: Path) -> None:
         "config": dataclasses.asdict(cfg),
         "tasks": [dataclasses.asdict(t) for t in tasks],
     }
-    path.write_text(json.dumps(doc, indent=2))
+    write_text(path, json.dumps(doc, indent=2))
 
 
 def load_suite(path: Path) -> tuple[list[SuiteTask], SuiteConfig]:

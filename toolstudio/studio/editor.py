@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
+from toolstudio.atomic import write_text
 from toolstudio.config import ConfigError, RigConfig
 from toolstudio.geometry import task_frame
 from toolstudio.layout import Layout, LayoutError, Task, confine
@@ -219,7 +220,7 @@ class LayoutEditor:
             path = self._inside(f"{stem}-{n}.toml", "layout")
             note = f" ({stem}.toml exists and is not replaced)"
         self.layouts_dir.mkdir(parents=True, exist_ok=True)
-        path.write_text(self.layout.to_toml())
+        write_text(path, self.layout.to_toml())  # a full disk never truncates a saved layout
         self._written.add(path)
         return path, f"saved layout '{self.layout.name}' to {self.layouts_dir / path.name}{note}"
 

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from toolstudio.atomic import write_bytes
 from toolstudio.layout import Layout, LayoutError, confine
 from toolstudio.optimize.state import IterationState
 from toolstudio.rig.base import Rig
@@ -228,7 +229,7 @@ class RunActions:
         if path.is_dir():
             path = path / self.export_name()
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(self.export())
+        write_bytes(path, self.export())
         return path
 
     def _require_run(self, what: str) -> RunSummary:

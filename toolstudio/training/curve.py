@@ -10,6 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from toolstudio.atomic import atomic_path
+
 
 def curve_path(checkpoint: str | Path) -> Path:
     p = Path(checkpoint)
@@ -43,6 +45,9 @@ def plot_training_curve(metadata: dict[str, Any], out: str | Path) -> Path:
     name = metadata.get("train_config", {}).get("noise", "?")
     fig.suptitle(f"Tool-Net training (noise: {name})")
     out = Path(out)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(fig)
     return out

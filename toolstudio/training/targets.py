@@ -19,13 +19,13 @@ from __future__ import annotations
 import json
 import os
 import struct
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from toolstudio.atomic import atomic_path
 from toolstudio.data.shards import AnyDataset
 from toolstudio.imaging import blur
 
@@ -130,18 +130,10 @@ def _build(
 ) -> None:
     blob = json.dumps(header, sort_keys=True).encode()
     head = MAGIC + struct.pack("<I", len(blob)) + blob
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(head.ljust(HEADER_BYTES, b"\0"))
-            for start in range(0, len(frames), BUILD_CHUNK):
-                images = ds.frame_images(frames[start : start + BUILD_CHUNK])
-                f.write(np.stack([blur(s, c_blur) for s in images]).astype(np.float16).tobytes())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # as an ordinary file: other ranks and users read it
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # Written whole or not at all (a full disk names the cache, not a temporary file); created
+    # with the umask like any file, so other ranks and users read it.
+    with atomic_path(path) as tmp, tmp.open("wb") as f:
+        f.write(head.ljust(HEADER_BYTES, b"\0"))
+        for start in range(0, len(frames), BUILD_CHUNK):
+            images = ds.frame_images(frames[start : start + BUILD_CHUNK])
+            f.write(np.stack([blur(s, c_blur) for s in images]).astype(np.float16).tobytes())
