@@ -15,7 +15,14 @@ rerun.
 
 from __future__ import annotations
 
+import os
 from typing import Any
+
+# Rerun's own level (warn), less the two log targets that restate a failed file sink on stderr
+# in several lines: the recorder reports that failure itself, in one (`RunRecorder.lost`). Set
+# before rerun is first imported; a RUST_LOG of the user's is left as it is.
+RUST_LOG_DEFAULT = "warn,re_sdk::recording_stream=off,re_log_encoding=off"
+os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
 
 _LAZY = {
     "RunRecorder": "toolstudio.record.recorder",

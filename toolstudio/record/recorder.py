@@ -30,6 +30,10 @@ Rules:
 - A run that ends before its last iteration is logged as cancelled ("stopped at i of N").
 - The last event is written once: `finish(ending, message)`; later calls are ignored.
 - `RERUN=off` disables the recorder: nothing is written and `path` says where it would have been.
+- A recording that cannot be written (a full disk) never stops or hangs the run: Rerun's sink
+  setup, flush and close run with a time limit (`SINK_TIMEOUT_S`; Rerun 0.41 can wait for ever
+  on a file sink whose writer thread died), the partial `.rrd` is removed, `lost` says why in
+  one line (also given to `on_lost`, else warned), and the run goes on unrecorded.
 
 Example::
 
@@ -40,9 +44,15 @@ Example::
 
 from __future__ import annotations
 
+import functools
+import queue
+import re
+import tempfile
 import threading
 import uuid
-from collections.abc import Mapping
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -52,6 +62,7 @@ import rerun as rr
 import rerun_bindings
 from numpy.typing import ArrayLike, NDArray
 
+from toolstudio.atomic import DISK_FULL_ERRNOS, is_disk_full, no_space
 from toolstudio.geometry import interpolate, joint_positions, tool_frame
 from toolstudio.layout import Layout
 from toolstudio.optimize.state import IterationState
@@ -88,6 +99,86 @@ _ENDINGS: dict[str, tuple[str, str]] = {
 _Z_ARM = 0.004  # the arm and the tool are drawn just above the table (z = 0) and the objects
 _TIP_PATH_STEPS = 24
 _LOG_FLOOR = 1e-12  # log10 of a loss of 0 is drawn at -12, not -inf
+# Rerun's sink setup, flush and close take milliseconds; a file sink whose writer thread died (a
+# full disk) may never answer, so each waits at most this long before the recording is dropped.
+SINK_TIMEOUT_S = 10.0
+_PROBE_BYTES = 1 << 20  # a failed sink that cannot write 1 MiB beside the file: a full disk
+# Streams whose sink stopped answering: never dropped (dropping one flushes, i.e. waits for ever).
+_ABANDONED: list[Any] = []
+
+
+class RecordingLostWarning(UserWarning):
+    """The recording could not be written; the run went on without it."""
+
+
+@dataclass
+class _Job:
+    call: Callable[[], Any]
+    done: threading.Event = field(default_factory=threading.Event)
+    error: BaseException | None = None
+
+
+class _SinkThread:
+    """One daemon thread that runs Rerun's sink calls for the whole process, so a call can be
+    given up on without a new thread per call (and the thread count stays flat)."""
+
+    def __init__(self) -> None:
+        self.jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
+        threading.Thread(target=self._serve, name="rerun-sink", daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            job = self.jobs.get()
+            try:
+                job.call()
+            except BaseException as exc:
+                job.error = exc
+            finally:
+                job.done.set()
+                del job  # holds the stream: its last reference must be the recorder's
+
+
+_sink_thread: _SinkThread | None = None
+_sink_lock = threading.Lock()
+
+
+def _bounded(call: Callable[[], Any], timeout: float | None = None) -> BaseException | None:
+    """Run a Rerun call that may block for ever on the sink thread: the error it raised, a
+    TimeoutError when it did not return in time (default `SINK_TIMEOUT_S`; that thread is then
+    left to its call and the next one gets a new thread), None when it worked."""
+    global _sink_thread
+    with _sink_lock:
+        worker = _sink_thread = _sink_thread or _SinkThread()
+    job = _Job(call)
+    worker.jobs.put(job)
+    limit = SINK_TIMEOUT_S if timeout is None else timeout
+    if not job.done.wait(limit):
+        with _sink_lock:
+            if _sink_thread is worker:
+                _sink_thread = None
+        return TimeoutError(f"Rerun's file sink did not answer within {limit:.0f} s")
+    return job.error
+
+
+def _close_stream(rec: rr.RecordingStream) -> None:
+    """Flush, write the footer and close the sinks (run through `_bounded`)."""
+    rec.flush(timeout_sec=SINK_TIMEOUT_S)
+    rec.disconnect()
+
+
+def _disk_full(path: Path, error: BaseException) -> bool:
+    """Whether Rerun's failure to write `path` was a full disk: its own message says so
+    ("(os error 28)"), or 1 MiB does not fit beside the file either."""
+    match = re.search(r"os error (\d+)", str(error))
+    if match:
+        return int(match.group(1)) in DISK_FULL_ERRNOS
+    try:
+        with tempfile.TemporaryFile(dir=path.parent) as f:
+            f.write(bytes(_PROBE_BYTES))
+            f.flush()
+    except OSError as exc:
+        return is_disk_full(exc)
+    return False
 
 
 def release_streams() -> None:
@@ -117,6 +208,7 @@ class RunRecorder:
         web: WebViewer | None = None,
         recording_id: str | None = None,
         check_reach: bool = True,
+        on_lost: Callable[[str], None] | None = None,
     ) -> None:
         """
         layout: the tasks being optimised (names, start/target, rig).
@@ -130,6 +222,8 @@ class RunRecorder:
         check_reach: log a warning at iteration 0 for each task the geometric reachability
             screen (`toolstudio.optimize.reach.check_task`) rejects, so the recording says
             why a run could not succeed whoever started it.
+        on_lost: told, in one line, when the recording cannot be written (a full disk) and the
+            run goes on without it; default a `RecordingLostWarning`.
         """
         if top_k < 1:
             raise RecordingError(f"top_k must be ≥ 1 (candidates shown per iteration), got {top_k}")
@@ -147,6 +241,8 @@ class RunRecorder:
         self._last: IterationState | None = None
         self._batch: int | None = None
         self.iterations_logged = 0
+        self.on_lost = on_lost
+        self.lost: str | None = None  # why the recording could not be written
 
         # No local name for the stream: `_release` must hold its last reference.
         self._rec: rr.RecordingStream | None = rr.RecordingStream(
@@ -189,8 +285,18 @@ class RunRecorder:
         sinks: list[Any] = [rr.FileSink(self.path)]
         if self.web is not None:
             sinks.append(rr.GrpcSink(self.web.grpc_url))
-        with bp.blueprint_storage() as storage:
-            rerun_bindings.set_sinks(sinks, default_blueprint=storage, recording=rec.to_native())
+
+        def connect() -> None:
+            with bp.blueprint_storage() as storage:
+                rerun_bindings.set_sinks(
+                    sinks, default_blueprint=storage, recording=rec.to_native()
+                )
+            rec.flush(timeout_sec=SINK_TIMEOUT_S)  # raises once the file-writer thread died
+
+        error = _bounded(connect)
+        if error is not None:
+            self._lose(error)
+            return
         rec.send_recording_name(f"{self.layout.name} ({self.path.stem})")
         log_task_images(rec, self.task_names, current, target)
         log_table(rec, self.layout)
@@ -432,10 +538,33 @@ class RunRecorder:
         if rec is None:
             return
         if self.enabled:
-            rec.flush()
-            rec.disconnect()
+            error = _bounded(functools.partial(_close_stream, rec))
+            if error is not None:
+                self._rec = rec
+                self._lose(error)
+                return
         del rec  # the last reference: the stream becomes an orphan Rerun can free
-        release_streams()
+        _bounded(release_streams)
+
+    def _lose(self, error: BaseException) -> None:
+        """The file sink failed: drop the stream without waiting on it, remove the partial
+        file (it would read as the run's recording) and say so once."""
+        rec, self._rec = self._rec, None
+        if rec is not None:
+            _ABANDONED.append(rec)
+            rr.unregister_shutdown()  # Rerun's exit flush would wait on that sink for ever
+        if self.lost is not None:
+            return
+        if _disk_full(self.path, error):
+            why = no_space(self.path, "--rrd")
+        else:
+            why = f"Rerun could not write the recording {self.path} ({error})"
+        self.lost = f"{why}; the run goes on without the recording"
+        self.path.unlink(missing_ok=True)
+        if self.on_lost is not None:
+            self.on_lost(self.lost)
+        else:
+            warnings.warn(self.lost, RecordingLostWarning, stacklevel=3)
 
     def __enter__(self) -> RunRecorder:
         return self
