@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import IntEnum
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.describe import EXECUTION_FILE as EXECUTION_FILE
 from toolstudio.describe import command_line, write_result_readme
@@ -408,17 +408,11 @@ def execution_record(
 
 
 def write_execution(path: str | Path, record: dict) -> Path:
-    """Write an execution record whole or not at all (a temporary sibling, then renamed), so a
-    full disk never leaves a truncated file that reads as an execution."""
+    """Write an execution record whole or not at all (`atomic.write_text`), so a full disk
+    never leaves a truncated file that reads as an execution."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     record.setdefault("command", command_line())  # what made it (README.md repeats it)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(record, indent=2))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text(path, json.dumps(record, indent=2))
     if path.name == EXECUTION_FILE and (path.parent / "result.json").is_file():
         _describe_result(path.parent)  # beside its result (CLI, studio): the README lists it
     return path

@@ -239,8 +239,9 @@ def recover(output: str | Path, say: Say = note) -> None:
 
 
 def _leftovers(output: Path) -> tuple[list[Path], list[Path]]:
-    """The `.NAME.old-…` and `.NAME.tmp-…` siblings of `output`, newest first."""
-    pattern = re.compile(rf"\.{re.escape(output.name)}\.(old|tmp)-[0-9a-f]+")
+    """The `.NAME.old-…` and the unfinished `.NAME.tmp-…` / `.NAME.stage-…` siblings of
+    `output` (`atomic.staged_files` writes a stage), newest first."""
+    pattern = re.compile(rf"\.{re.escape(output.name)}\.(old|tmp|stage)-[0-9a-f]+")
     found: dict[str, list[Path]] = {"old": [], "tmp": []}
     try:
         entries = list(output.parent.iterdir())
@@ -249,7 +250,7 @@ def _leftovers(output: Path) -> tuple[list[Path], list[Path]]:
     for p in entries:
         m = pattern.fullmatch(p.name)
         if m:
-            found[m.group(1)].append(p)
+            found["old" if m.group(1) == "old" else "tmp"].append(p)
 
     def newest(p: Path) -> float:
         return -p.lstat().st_mtime

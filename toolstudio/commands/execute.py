@@ -18,7 +18,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import WORLD_HELP, UserError, check_writable, number, world_option, writing
+from toolstudio.cli import (
+    WORLD_HELP,
+    UserError,
+    check_writable,
+    number,
+    world_option,
+    write_error,
+    writing,
+)
 from toolstudio.limits import SEED, TRIALS
 
 
@@ -124,7 +132,7 @@ def _execute(args: argparse.Namespace, result_dir: Path, out: Path, trials: int)
     try:
         write_execution(out, report)
     except OSError as exc:
-        raise UserError(f"cannot write {out}: {exc}") from exc
+        raise write_error(exc, args, out) from exc
     print(_table(report))
     print(f"wrote {out}")
     print(f"verdict: {report['verdict_text']}")

@@ -19,7 +19,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolstudio.cli import UserError, check_range, check_writable, writing
+from toolstudio.atomic import staged_files
+from toolstudio.cli import UserError, check_range, check_writable, write_error, writing
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,7 +66,12 @@ def run(args: argparse.Namespace) -> int:
         )
     check_writable(out, "--out", folder=True)
     with writing(out, "--out"):
-        report = _fabricate(args, source, out)
+        try:
+            with staged_files(out) as stage:  # all the outputs appear together, or none does
+                report = _fabricate(args, source, out, stage)
+        except OSError as exc:
+            raise write_error(exc, args) from exc
+        _remove_stale_markers(out, report.files)
     print(report.summary())
     print(
         f"source: {report.source}; bends (deg, from the mount end): "
@@ -80,8 +86,8 @@ def run(args: argparse.Namespace) -> int:
     return 1 if args.strict and not report.accepted else 0
 
 
-def _fabricate(args: argparse.Namespace, source: Path, out: Path):
-    """The wire and its files from `source` into `out` (whose lock this process holds)."""
+def _fabricate(args: argparse.Namespace, source: Path, out: Path, stage: Path):
+    """The fabrication of `source` (a result directory or a tool PNG), written into `stage`."""
     from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
     from toolstudio.fabricate import Bed, FabricationError, fabricate, image_to_wire
     from toolstudio.fabricate.pipeline import PrintOptions, write_outputs
@@ -95,19 +101,25 @@ def _fabricate(args: argparse.Namespace, source: Path, out: Path):
             image = read_tool_image(source, rig)
             _, report = image_to_wire(image, rig)
             title = f"toolstudio wire for {source.name} - print at 100 %"
-            write_outputs(report, image, rig, out, args.springback, title, options)
-        else:
-            if args.rig:
-                raise UserError("--rig is only for a bare PNG: a result directory carries its rig")
-            result = OptimizeResult.load(source)
-            if result.wire and (out / "wire.json").resolve() == (source / result.wire).resolve():
-                raise UserError(
-                    f"--out {out} would overwrite the result's own wire {result.wire}; "
-                    "choose another directory"
-                )
-            report = fabricate(source, out, args.springback, options)
+            write_outputs(report, image, rig, stage, args.springback, title, options)
+            return report
+        if args.rig:
+            raise UserError("--rig is only for a bare PNG: a result directory carries its rig")
+        result = OptimizeResult.load(source)
+        if result.wire and (out / "wire.json").resolve() == (source / result.wire).resolve():
+            raise UserError(
+                f"--out {out} would overwrite the result's own wire {result.wire}; "
+                "choose another directory"
+            )
+        return fabricate(source, stage, args.springback, options)
     except (FabricationError, ResultError, ConfigError, WireError) as exc:
         raise UserError(str(exc)) from exc
-    except OSError as exc:
-        raise UserError(f"cannot write to {out}: {exc}") from exc
-    return report
+
+
+def _remove_stale_markers(out: Path, files: list[str]) -> None:
+    """A verdict marker (`FAILED-CHECK.txt`, ...) left by an earlier fabrication into `out`
+    goes once the new outputs are in: it would contradict them."""
+    from toolstudio.fabricate.verdict import MARKERS
+
+    for name in set(MARKERS.values()) - set(files):
+        (out / name).unlink(missing_ok=True)

@@ -41,6 +41,7 @@ from toolstudio.cli import (
     progress,
     settings_text,
     world_option,
+    write_error,
     writing,
 )
 from toolstudio.limits import BATCH, CONFIRM, ITERATIONS, ROUNDS, SEED
@@ -282,8 +283,8 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
             )
         except ValueError as exc:  # OptimizeError, ResultError, ModelError, a bad tool
             raise UserError(str(exc)) from exc
-        except OSError as exc:
-            raise UserError(f"cannot write {args.out}: {exc}") from exc
+        except OSError as exc:  # the result directory is written whole or not at all
+            raise write_error(exc, args, args.out) from exc
         finally:
             if rrd is not None and not args.rrd:
                 _move_recording(rrd, None if outcome is None else Path(args.out), outcome)
@@ -331,7 +332,13 @@ def _recorder_factory(args: argparse.Namespace, rrd: Path, layout, settings, mod
         "seed": args.seed,
         "model": model_name,
     }
-    return lambda images: RunRecorder(layout, rrd, task_images=images, meta=meta, check_reach=False)
+
+    def lost(line: str) -> None:  # the run goes on: its result is what the user asked for
+        print(f"toolstudio optimize: warning: {line}", file=sys.stderr, flush=True)
+
+    return lambda images: RunRecorder(
+        layout, rrd, task_images=images, meta=meta, check_reach=False, on_lost=lost
+    )
 
 
 def _position(state) -> tuple[int, int, str]:
