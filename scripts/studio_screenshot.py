@@ -25,8 +25,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, help="checkpoint (default: the shipped model)")
     p.add_argument("--layout", default="push-lateral")
-    p.add_argument("--batch", type=int, default=24)
-    p.add_argument("--iterations", type=int, default=60)
+    p.add_argument("--batch", type=int, help="default: the panel's")
+    p.add_argument("--iterations", type=int, help="default: the panel's")
     p.add_argument("--out", type=Path, default=ROOT / "docs/images/studio.png")
     p.add_argument("--recordings", type=Path, default=Path("/tmp/toolstudio-screenshot"))
     args = p.parse_args()
@@ -42,16 +42,16 @@ def main() -> int:
         layouts_dir=ROOT / "layouts",
         recordings_dir=args.recordings,
     )
-    c.set_settings(batch=args.batch, iterations=args.iterations)
+    if args.batch is not None:
+        c.set_settings(batch=args.batch)
+    if args.iterations is not None:
+        c.set_settings(iterations=args.iterations)
+    iterations = c.settings.iterations
     app = StudioApp(c, port=0)
     half, release = threading.Event(), threading.Event()
 
     def hold(topic: str) -> None:
-        if (
-            topic == "progress"
-            and c.progress.iteration >= args.iterations // 2
-            and not half.is_set()
-        ):
+        if topic == "progress" and c.progress.iteration >= iterations // 2 and not half.is_set():
             half.set()
             release.wait(300)
 

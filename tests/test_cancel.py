@@ -146,10 +146,12 @@ def test_a_cancel_from_another_thread_stops_within_the_next_chunk(model, problem
     assert len(asked_after) <= 2  # the first chunk of iteration 2 (one per worker at most)
 
 
-def test_a_cancelled_studio_run_is_written_without_its_preview(model, tmp_path):
-    """What follows a cancel is only the writing: the fabrication outputs but preview.png (its
-    matplotlib page was most of that time); the directory's README says how to get it."""
+def test_a_cancelled_studio_run_is_saved_as_it_stood_and_not_made(model, tmp_path):
+    """What follows a cancel is only the writing of the answer so far: no trace into a wire,
+    no fabrication files (those were most of the time from Cancel to the written answer); the
+    run says how to make it."""
     from toolstudio.run import RunSettings, run_layout
+    from toolstudio.run.confirm import NOT_MADE_WHEN_CANCELLED
 
     settings = RunSettings(variant="paper", batch=8, iters=50)
     outcome = run_layout(
@@ -162,7 +164,7 @@ def test_a_cancelled_studio_run_is_written_without_its_preview(model, tmp_path):
         fabricate=True,
         force=True,
     )
-    fabrication = tmp_path / "run" / "fabrication"
-    assert outcome.cancelled and (fabrication / "guide.stl").is_file()
-    assert not (fabrication / "preview.png").exists()
-    assert "no `preview.png` (a cancelled run" in (fabrication / "README.md").read_text()
+    assert outcome.cancelled and outcome.verdict == "cancelled"
+    assert (tmp_path / "run" / "result.json").is_file()
+    assert not (tmp_path / "run" / "fabrication").exists()
+    assert NOT_MADE_WHEN_CANCELLED in outcome.warnings

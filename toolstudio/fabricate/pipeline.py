@@ -224,13 +224,9 @@ def write_outputs(
     title: str = "",
     options: PrintOptions | None = None,
     verdict: VerdictStamp | None = None,
-    preview: bool = True,
 ) -> dict[str, Path]:
     """wire.json, bend_table.csv, template pages (SVG, and all in template.pdf), guide.stl,
     guide.3mf (with its print settings), preview.png, mujoco.xml, README.md.
-
-    `preview` False leaves out preview.png, most of the time this takes (matplotlib): a
-    cancelled studio run writes its answer at once, and `toolstudio fabricate DIR` draws it.
 
     The guide is laid out on the bed and the template tiled on the paper of `options`; what the
     layout took (pieces, scaling) is added to the report's warnings, and with the verdict of the
@@ -265,10 +261,9 @@ def write_outputs(
     paths["template.pdf"] = write_template_pdf(out / "template.pdf", drawn, title or DEFAULT_TITLE)
     bed = (opts.bed.width, opts.bed.depth)
     paths["guide.stl"], paths["guide.3mf"] = write_guide(out, layout.mesh, opts.slicing, bed)
-    if preview:
-        paths["preview.png"] = write_preview(
-            out / "preview.png", report, binarize(image, rig), rig, guide, springback
-        )
+    paths["preview.png"] = write_preview(
+        out / "preview.png", report, binarize(image, rig), rig, guide, springback
+    )
     # the rig with this very wire in MuJoCo's format: the second engine's world (docs/worlds.md)
     paths["mujoco.xml"] = out / "mujoco.xml"
     paths["mujoco.xml"].write_text(rig_mjcf(rig, report.wire))

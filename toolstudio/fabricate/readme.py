@@ -59,20 +59,11 @@ def write_readme(
     readme = describe.write_readme(
         directory,
         head,
-        summary=[report.summary(), *_no_preview(directory)],
+        summary=[report.summary()],
         files=files,
         sections={"Warnings": [f"- {w}" for w in report.warnings]},
     )
     return [readme, *written]
-
-
-def _no_preview(directory: Path) -> list[str]:
-    if (directory / "preview.png").is_file():
-        return []
-    return [
-        "",
-        "There is no `preview.png` (a cancelled run: `toolstudio fabricate` on its result draws it).",
-    ]
 
 
 def _markers(directory: Path, verdict: VerdictStamp | None) -> list[Path]:

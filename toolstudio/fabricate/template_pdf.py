@@ -162,9 +162,11 @@ def _page_figure(root: etree._Element) -> Figure:
 
 @contextmanager
 def _pdf_style() -> Iterator[None]:
-    """Dashes in points (not multiples of the line width, as SVG's), real text (Type 42)."""
+    """Dashes in points (not multiples of the line width, as SVG's); text in Type 3 fonts of
+    the used glyphs only: Type 42 (whole TrueType subsets through fontTools) took 4 s of a
+    studio run's write, Type 3 a fifth of a second."""
     with mpl.rc_context(
-        {"lines.scale_dashes": False, "pdf.fonttype": 42, "font.family": "sans-serif"}
+        {"lines.scale_dashes": False, "pdf.fonttype": 3, "font.family": "sans-serif"}
     ):
         yield
 

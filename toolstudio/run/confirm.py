@@ -52,10 +52,23 @@ class Fabrication:
         return None if self.report is None else self.report.plan.sha256
 
 
+NOT_MADE_WHEN_CANCELLED = (
+    "a cancelled run is saved as it stood, not made into a wire: `toolstudio fabricate` on its "
+    "result directory makes the wire and its files"
+)
+
+
 def fabricate_solution(sol: Solution, layout: Layout) -> Fabrication:
-    """The answer's wire as fabrication makes it, from memory; a failure is a warning."""
+    """The answer's wire as fabrication makes it, from memory; a failure is a warning.
+
+    A cancelled answer is not made (the trace and the fabrication files were most of the time
+    from Cancel to the written answer): the optimiser's own wire, if it has one, stays mountable.
+    """
     from toolstudio.fabricate import FabricationError
     from toolstudio.fabricate.pipeline import wire_for_tool
+
+    if sol.cancelled:
+        return Fabrication(sol.wire, warnings=[NOT_MADE_WHEN_CANCELLED])
 
     # The tool and wire exactly as the result directory stores them (tool.png is binary,
     # wire.json rounds to µm), so this gives the wire `toolstudio fabricate DIR` gives.
@@ -113,8 +126,10 @@ def confirm(
         "interval": f"Wilson, z = {INTERVAL_Z}",
         "world": None if world is None else world.to_json(),
     }
+    if sol.cancelled:  # nothing to confirm: the verdict is `cancelled`, and nothing was made
+        return ConfirmationRun(None, fab.sha256, settings, None)
     problem_text = made_problem(sol, fab)
-    skip = sol.cancelled or not all(r.reachable for r in reach.values())
+    skip = not all(r.reachable for r in reach.values())
     if skip or problem_text is not None or fab.wire is None:
         return ConfirmationRun(None, fab.sha256, settings, problem_text)
     rig = simulator(rig_config, World.engine_of(world))

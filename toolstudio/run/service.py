@@ -108,7 +108,6 @@ def _write_fabrication(fab: Fabrication, sol: Solution, layout: Layout, title: s
                 tmp / FABRICATION_DIR,
                 title=title,
                 verdict=verdict,
-                preview=not sol.cancelled,  # a cancel is answered at once (docs/reliability.md)
             )
         except OSError:
             raise
