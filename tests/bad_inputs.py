@@ -225,6 +225,17 @@ def _experience(p: Place, rig=DEFAULT_RIG, **header: object) -> str:
     return str(path)
 
 
+def _cut(path: str) -> str:
+    """`path` cut off halfway, as a copy interrupted mid-file leaves it."""
+    data = Path(path).read_bytes()
+    Path(path).write_bytes(data[: len(data) // 2])
+    return path
+
+
+def _export(p: Place, source: str, fmt: str = "lerobot") -> list[str]:
+    return ["export-dataset", source, "--format", fmt, "--out", str(p.dir / "export")]
+
+
 def _foreign_rig():
     import dataclasses
 
@@ -1001,6 +1012,26 @@ BAD_INPUTS: list[BadInput] = [
         "export-dataset-missing",
         lambda p: ["export-dataset", str(p.dir / "none.tsd"), "--format", "hdf5", "--out", "x"],
         "none.tsd",
+    ),
+    BadInput(
+        "export-dataset-json-not-an-execution-record",
+        lambda p: _export(p, p.file("r.json", '{"verdict": "success"}')),
+        "r.json",
+    ),
+    BadInput(
+        "export-dataset-execution-record-of-another-schema",
+        lambda p: _export(p, p.file("e.json", '{"schema_version": 1, "tasks": []}')),
+        "schema 1",
+    ),
+    BadInput(
+        "export-dataset-execution-record-as-hdf5",
+        lambda p: _export(p, p.file("e.json", "{}"), "hdf5"),
+        "--format lerobot",
+    ),
+    BadInput(
+        "export-dataset-truncated-experience-file",
+        lambda p: _export(p, _cut(_experience(p))),
+        "experience.npz",
     ),
     BadInput(
         "hub-push-missing-file",

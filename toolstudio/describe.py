@@ -134,6 +134,9 @@ def write_readme(
 
 
 EXECUTION_FILE = "execution.json"  # execute's record in a result directory (execute.EXECUTION_FILE)
+# 2: one record for `toolstudio execute`, the studio's Execute and the evaluation's methods
+# (here, below both execute and the data exports, so the exports can check a record's version)
+EXECUTION_SCHEMA_VERSION = 2
 
 
 def write_result_readme(

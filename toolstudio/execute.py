@@ -27,15 +27,13 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.describe import EXECUTION_FILE as EXECUTION_FILE
+from toolstudio.describe import EXECUTION_SCHEMA_VERSION as EXECUTION_SCHEMA_VERSION
 from toolstudio.describe import command_line, write_result_readme
 from toolstudio.imaging import SUCCESS_CHAMFER, Image, chamfer
 from toolstudio.layout import Task
 from toolstudio.rig.base import JointLimitError, MoveRecord, ObjectVariation, Rig, check_limits
 from toolstudio.rig.sim import SimRig, render_object_image
 from toolstudio.wire import Wire, WireError, rasterize
-
-# 2: one record for `toolstudio execute`, the studio's Execute and the evaluation's methods
-EXECUTION_SCHEMA_VERSION = 2
 
 __all__ = [
     "EXECUTION_FILE",
@@ -200,9 +198,12 @@ class Trial:
     events: list[str] = field(default_factory=list)
     # θ, s and the object's position at every frame of the move, when it was recorded (not saved)
     move: MoveRecord | None = field(default=None, repr=False, compare=False)
+    # where the object was placed (the perturbed start): an exported trial's first state
+    start_xy: list[float] | None = None
 
     def to_json(self) -> dict:
         return {
+            "start_xy": self.start_xy,
             "final_xy": self.final_xy,
             "chamfer": self.chamfer,
             "infeasible": self.infeasible,
@@ -332,12 +333,20 @@ def run_trial(
     if "overlap" in events:
         s = rig.task_image()
         rig.take_events()
-        return Trial(list(map(float, start)), chamfer(s, target), True, ["overlap"])
+        placed = list(map(float, start))
+        return Trial(placed, chamfer(s, target), True, ["overlap"], start_xy=placed)
     move = rig.move(theta_end, record=record)
     final = rig.object_position()
     s = rig.task_image()
     final_xy = [float("nan")] * 2 if final is None else list(map(float, final))
-    return Trial(final_xy, chamfer(s, target), False, move.events, move if record else None)
+    return Trial(
+        final_xy,
+        chamfer(s, target),
+        False,
+        move.events,
+        move if record else None,
+        list(map(float, start)),
+    )
 
 
 def task_record(

@@ -85,6 +85,22 @@ class ExperienceFile:
         _check_header(path, header, rig)
         return cls(path, rig, _moves(path, header, arrays), list(header.get("runs", [])))
 
+    @classmethod
+    def read(cls, path: str | Path) -> ExperienceFile:
+        """The file at `path` on the rig it was recorded on (an export needs no rig of its own);
+        a missing file is refused, not started."""
+        path = Path(path)
+        if not path.is_file():
+            raise ExperienceError(f"no experience file at {path}; give one optimize wrote")
+        header, arrays = _read(path)
+        _check_schema(path, header)
+        try:
+            rig = RigConfig.from_dict(header["rig"])
+        except (KeyError, ValueError, TypeError) as exc:
+            raise _refuse(path, f"names no rig it can be read for ({exc!s:.60})") from None
+        runs = header.get("runs")
+        return cls(path, rig, _moves(path, header, arrays), runs if isinstance(runs, list) else [])
+
     def __len__(self) -> int:
         return len(self.moves)
 
@@ -199,13 +215,7 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, NDArray]]:
 
 
 def _check_header(path: Path, header: dict[str, Any], rig: RigConfig) -> None:
-    if header.get("schema") != SCHEMA:
-        raise _refuse(path, f"is not an experience file (schema {header.get('schema')!r})")
-    if header.get("version") != VERSION:
-        raise ExperienceError(
-            f"experience file {path} has version {header.get('version')!r}, this toolstudio "
-            f"reads version {VERSION}; use the toolstudio that wrote it, or start a new file"
-        )
+    _check_schema(path, header)
     if header.get("rig_fingerprint") == rig.fingerprint():
         return
     try:
@@ -218,6 +228,16 @@ def _check_header(path: Path, header: dict[str, Any], rig: RigConfig) -> None:
         f"experience file {path} was recorded on another rig (file's != yours: {shown}); "
         "use it with that rig's layouts, or give another --experience file for this rig"
     )
+
+
+def _check_schema(path: Path, header: dict[str, Any]) -> None:
+    if header.get("schema") != SCHEMA:
+        raise _refuse(path, f"is not an experience file (schema {header.get('schema')!r})")
+    if header.get("version") != VERSION:
+        raise ExperienceError(
+            f"experience file {path} has version {header.get('version')!r}, this toolstudio "
+            f"reads version {VERSION}; use the toolstudio that wrote it, or start a new file"
+        )
 
 
 def _moves(path: Path, header: dict[str, Any], a: dict[str, NDArray]) -> list[ExecutedMove]:
