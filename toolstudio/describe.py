@@ -43,6 +43,10 @@ CATALOG: tuple[tuple[str, str], ...] = (
     ("guide.3mf", "the bending guide with its print settings (layer height, infill)"),
     ("preview.png", "everything above on one picture"),
     ("mujoco.xml", "the rig with this wire as MJCF, for MuJoCo"),
+    (
+        "rig.urdf",
+        "the arm with this wire as URDF (the robot only: the table and object are in mujoco.xml)",
+    ),
     ("evaluate.json", "the evaluation: every method on every task, and its verdict"),
     ("report.md", "the evaluation's report (tables and figures)"),
     ("settings.toml", "the run's effective settings (`--config settings.toml` runs it again)"),
@@ -55,6 +59,10 @@ CATALOG: tuple[tuple[str, str], ...] = (
 # How to open a file, by name pattern (first match wins).
 OPENERS: tuple[tuple[str, str], ...] = (
     ("mujoco.xml", "MuJoCo: `python -m mujoco.viewer --mjcf mujoco.xml`"),
+    (
+        "rig.urdf",
+        "MuJoCo: `python -m mujoco.viewer --mjcf rig.urdf`; ROS: `check_urdf rig.urdf`, RViz",
+    ),
     ("*.rrd", "Rerun: `toolstudio view FILE` (the native viewer, or the web viewer's address)"),
     ("*.svg", "a web browser; print at 100 % (the PDF is easier to print)"),
     ("*.pdf", "any PDF viewer; print at Actual size / 100 %, not Fit to page"),

@@ -41,6 +41,7 @@ from toolstudio.fabricate.verdict import VerdictStamp, stamp_of
 from toolstudio.inputs import load_json
 from toolstudio.results import OptimizeResult
 from toolstudio.rig.mujoco.mjcf import rig_mjcf
+from toolstudio.rig.mujoco.urdf import rig_urdf
 from toolstudio.wire import Wire, WireError
 
 GIVEN_SIMPLIFY = 0.001  # [m] corner tolerance when reading a foreign polyline as a bend plan
@@ -56,6 +57,7 @@ OUTPUTS = (
     "guide.3mf",
     "preview.png",
     "mujoco.xml",
+    "rig.urdf",
     "README.md",
 )
 
@@ -227,7 +229,7 @@ def write_outputs(
     preview: bool = True,
 ) -> dict[str, Path]:
     """wire.json, bend_table.csv, template pages (SVG, and all in template.pdf), guide.stl,
-    guide.3mf (with its print settings), preview.png, mujoco.xml, README.md.
+    guide.3mf (with its print settings), preview.png, mujoco.xml, rig.urdf, README.md.
 
     `preview` False leaves out preview.png, most of the time this takes (matplotlib): a
     cancelled studio run writes its answer at once, and `toolstudio fabricate DIR` draws it.
@@ -272,6 +274,9 @@ def write_outputs(
     # the rig with this very wire in MuJoCo's format: the second engine's world (docs/worlds.md)
     paths["mujoco.xml"] = out / "mujoco.xml"
     paths["mujoco.xml"].write_text(rig_mjcf(rig, report.wire))
+    # the arm and this wire as URDF, for robot tools (ROS, PyBullet, Drake); the scene is above
+    paths["rig.urdf"] = out / "rig.urdf"
+    paths["rig.urdf"].write_text(rig_urdf(rig, report.wire))
     for p in write_readme(out, report, verdict, layout, pages, opts.paper, opts.slicing):
         paths[p.name] = p
     report.files = list(paths)

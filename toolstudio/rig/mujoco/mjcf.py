@@ -14,6 +14,7 @@ import itertools
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
+from numpy.typing import NDArray
 
 from toolstudio.config import RigConfig
 from toolstudio.rig.base import ObjectVariation
@@ -23,6 +24,20 @@ OBJECT_HALF_HEIGHT = 0.015  # [m] of the cylinder; the planar task does not depe
 ARM_HEIGHT = 0.012  # [m] the links' and wire's height above the table (they touch the object)
 PARK = (5.0, 5.0)  # where the object waits while it is off the table (no contact with anything)
 KP = 50.0  # position actuators' stiffness [N·m/rad]: they track the constant-velocity reference
+LINK_MASSES = (0.2, 0.1)  # [kg] of link 1 and link 2 (a servo and its horn ride on link 1)
+WIRE_SEGMENT_MASS = 0.001  # [kg] of each straight piece of the wire
+JOINT_DAMPING = 0.5  # [N·m·s/rad] of each hinge (the servos' own friction, roughly)
+
+
+def wire_segments(wire: Wire) -> list[tuple[int, NDArray[np.float64], NDArray[np.float64]]]:
+    """(index, start, end) of each straight piece of `wire` in the tool frame (mount at the
+    origin, y_t along link 2); zero-length pieces left out (an engine refuses them)."""
+    pts = np.asarray(wire.points, dtype=float)
+    return [
+        (k, a, b)
+        for k, (a, b) in enumerate(itertools.pairwise(pts))
+        if np.linalg.norm(b - a) >= 1e-6
+    ]
 
 
 def rig_mjcf(config: RigConfig, wire: Wire | None, variation: ObjectVariation | None = None) -> str:
@@ -37,21 +52,20 @@ def rig_mjcf(config: RigConfig, wire: Wire | None, variation: ObjectVariation | 
     wire_geoms = []
     if wire is not None:
         r = config.tool.wire_diameter / 2
-        pts = wire.points + np.array([0.0, l2])
-        for k, (a, b) in enumerate(itertools.pairwise(pts)):
-            if np.linalg.norm(b - a) < 1e-6:
-                continue
+        mount = np.array([0.0, l2])
+        for k, a, b in ((k, a + mount, b + mount) for k, a, b in wire_segments(wire)):
             wire_geoms.append(
                 f'<geom name="wire{k}" type="capsule" size="{r:.6f}" '
                 f'fromto="{a[0]:.6f} {a[1]:.6f} 0 {b[0]:.6f} {b[1]:.6f} 0" '
-                f'friction="{contact_mu:.6f} 0.005 0.0001" mass="0.001" contype="2" conaffinity="0"/>'
+                f'friction="{contact_mu:.6f} 0.005 0.0001" mass="{WIRE_SEGMENT_MASS}" contype="2" '
+                'conaffinity="0"/>'
             )
     lo, hi = np.degrees(arm.theta_min), np.degrees(arm.theta_max)
     bx, by = arm.base
     return f"""<mujoco model={quoteattr("toolstudio rig")}>
   <compiler angle="degree"/>
   <option timestep="{config.sim.dt / 4:.6f}" cone="elliptic" impratio="10" gravity="0 0 -{o.gravity}"/>
-  <default><joint damping="0.5" armature="0.01"/></default>
+  <default><joint damping="{JOINT_DAMPING}" armature="0.01"/></default>
   <worldbody>
     <geom name="table" type="plane" size="1 1 0.01" friction="{table_mu:.6f} 0.005 0.0001"
           contype="1" conaffinity="1"/>
@@ -62,11 +76,11 @@ def rig_mjcf(config: RigConfig, wire: Wire | None, variation: ObjectVariation | 
     </body>
     <body name="link1" pos="{bx:.6f} {by:.6f} {z:.6f}">
       <joint name="j1" type="hinge" axis="0 0 1" range="{lo[0]:.4f} {hi[0]:.4f}"/>
-      <geom type="capsule" size="{lr:.6f}" fromto="0 0 0 0 {l1:.6f} 0" mass="0.2"
+      <geom type="capsule" size="{lr:.6f}" fromto="0 0 0 0 {l1:.6f} 0" mass="{LINK_MASSES[0]}"
             friction="{contact_mu:.6f} 0.005 0.0001" contype="2" conaffinity="0"/>
       <body name="link2" pos="0 {l1:.6f} 0">
         <joint name="j2" type="hinge" axis="0 0 1" range="{lo[1]:.4f} {hi[1]:.4f}"/>
-        <geom type="capsule" size="{lr:.6f}" fromto="0 0 0 0 {l2:.6f} 0" mass="0.1"
+        <geom type="capsule" size="{lr:.6f}" fromto="0 0 0 0 {l2:.6f} 0" mass="{LINK_MASSES[1]}"
               friction="{contact_mu:.6f} 0.005 0.0001" contype="2" conaffinity="0"/>
         {"".join(wire_geoms)}
       </body>
