@@ -9,6 +9,7 @@ changed or removed. The figures in docs/reliability.md count this list.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -934,6 +935,21 @@ BAD_INPUTS: list[BadInput] = [
     ),
     BadInput("script-fifo", lambda p: ["script", p.fifo("s.toml")], "FIFO"),
     BadInput(
+        "script-world-unknown",
+        lambda p: _script(p, 'world = "moon"\n[[step]]\naction = "optimize"\n'),
+        "'moon' is neither a file nor a shipped world",
+    ),
+    BadInput(
+        "script-world-not-text",
+        lambda p: _script(p, 'world = 3\n[[step]]\naction = "optimize"\n'),
+        "world must be a name",
+    ),
+    BadInput(
+        "script-world-flag-unknown",
+        lambda p: _script(p, '[[step]]\naction = "optimize"\n', "--world", "moon"),
+        "'moon' is neither a file nor a shipped world",
+    ),
+    BadInput(
         "script-unknown-action",
         lambda p: _script(p, '[[step]]\naction = "dance"\n'),
         "dance",
@@ -1009,6 +1025,21 @@ BAD_INPUTS: list[BadInput] = [
     ),
     BadInput("studio-port-out-of-range", lambda p: ["studio", "--port", "70000"], "--port"),
     BadInput("studio-model-missing", lambda p: ["studio", "--model", "no.pt"], "no.pt"),
+    BadInput(
+        "studio-world-unknown",
+        lambda p: ["studio", "--world", "moon"],
+        "'moon' is neither a file nor a shipped world",
+    ),
+    BadInput(
+        "studio-world-mujoco",
+        lambda p: ["studio", "--world", "mujoco"],
+        "live scene cannot show" if importlib.util.find_spec("mujoco") else "needs MuJoCo",
+    ),
+    BadInput(
+        "studio-world-on-a-real-rig",
+        lambda p: ["studio", "--world", "slippery", "--backend", "real"],
+        "--world is a simulated rig",
+    ),
     BadInput("view-missing-run", lambda p: ["view", str(p.dir / "none")], "none"),
     BadInput("view-not-a-recording", lambda p: ["view", p.file("r.json", "{}")], "r.json"),
     BadInput("view-port-out-of-range", lambda p: ["view", str(p.dir), "--port", "70000"], "--port"),

@@ -6,6 +6,7 @@ Rerun recordings, exports). The whole file is checked before the first step runs
 
     [studio]                      # optional; command-line options win
     layout = "layouts/push.toml"
+    world = "slippery"            # optional: execute in a world the model never saw
 
     [[step]]
     action = "settings"
@@ -44,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio.atomic import write_text
-from toolstudio.cli import UserError, progress, read_toml
+from toolstudio.cli import WORLD_HELP, UserError, progress, read_toml
 
 
 @dataclass(frozen=True)
@@ -91,7 +92,7 @@ ACTIONS: dict[str, Action] = {
 }
 SUMMARY_SCHEMA_VERSION = 1  # of the --summary JSON: {"schema_version", "steps": [...]}
 ALIASES = {"optimise": "optimize"}  # the British spelling, accepted as older scripts use it
-_STUDIO_KEYS = {"layout", "backend", "model", "record"}
+_STUDIO_KEYS = {"layout", "backend", "model", "record", "world"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -102,6 +103,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="which rig (default: the file's, or sim); see `toolstudio studio --help`",
     )
     p.add_argument("--rig-config", type=Path, help="--backend real: the real rig's TOML")
+    p.add_argument(
+        "--world",
+        metavar="NAME|FILE",
+        help=WORLD_HELP + " (default: the file's [studio] world, else none); every run's check "
+        "and confirmation and every execute step happen there",
+    )
     p.add_argument("--model", type=Path, help="Tool-Net checkpoint (default: the shipped model)")
     p.add_argument("--layouts", type=Path, default=Path("layouts"), help="layout folder")
     p.add_argument(
@@ -191,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
             layouts_dir=args.layouts,
             recordings_dir=args.recordings,
             record=not args.no_record and bool(studio.get("record", True)),
+            world=_world(args, studio),
         )
     except StudioError as exc:
         raise UserError(str(exc)) from exc
@@ -239,6 +247,14 @@ def run(args: argparse.Namespace) -> int:
         else f"verdict: {verdict} (worst of {len(runs)} runs: {worst['verdict_text']})"
     )
     return exit_code(verdict, args.allow_failure)
+
+
+def _world(args: argparse.Namespace, studio: dict[str, Any]) -> str | None:
+    """--world, else the file's [studio] world (a shipped name, or a file as `layout` is one)."""
+    world = args.world if args.world is not None else studio.get("world")
+    if world is not None and (not isinstance(world, str) or not world):
+        raise UserError(f'{args.file} [studio]: world must be a name or a file, like "slippery"')
+    return world
 
 
 # The step keys that name a file the step writes (a settings step's experience file is

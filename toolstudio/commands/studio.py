@@ -11,7 +11,7 @@ import argparse
 import time
 from pathlib import Path
 
-from toolstudio.cli import UserError
+from toolstudio.cli import WORLD_HELP, UserError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,6 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="ORIGIN",
         help="also accept pages served from ORIGIN (scheme://host:port), e.g. the address a "
         "remote browser uses with --host 0.0.0.0; repeatable (default: only the studio's own)",
+    )
+    p.add_argument(
+        "--world",
+        metavar="NAME|FILE",
+        help=WORLD_HELP + "; the scene, Execute and each run's check and confirmation happen "
+        "there (the simulator only; a MuJoCo world is refused: the scene cannot show it)",
     )
     p.add_argument("--no-record", action="store_true", help="do not write Rerun recordings")
     p.add_argument(
@@ -112,6 +118,7 @@ def _start(args: argparse.Namespace):
         record=not args.no_record,
         rerun_web=web,
         rig_options={"real_config": args.rig_config} if args.backend == "real" else None,
+        world=args.world,
     )
     try:
         controller.load_model()  # a wrong checkpoint is refused now, not at the first Optimize

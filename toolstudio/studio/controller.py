@@ -51,11 +51,18 @@ from toolstudio.layout import Layout, LayoutError, Task, confine
 from toolstudio.optimize.reach import Reach
 from toolstudio.rig.base import Rig
 from toolstudio.studio.editor import DEFAULT_LAYOUT, LayoutEditor
-from toolstudio.studio.inputs import default_trajectory, load_tool_file, make_rig
+from toolstudio.studio.inputs import (
+    default_trajectory,
+    load_tool_file,
+    make_rig,
+    open_world,
+    world_line,
+)
 from toolstudio.studio.rigworker import RigWorker
 from toolstudio.studio.running import TOP_K, RunActions
 from toolstudio.studio.state import ExecutionReport, Progress, RunSummary, Settings, StudioError
 from toolstudio.wire import Wire, WireError, random_wire, rasterize
+from toolstudio.world import World
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +100,7 @@ class StudioController(RunActions):
         record: bool = True,
         rerun_web: Any = None,
         rig_options: dict[str, Any] | None = None,
+        world: World | str | Path | None = None,
     ) -> None:
         """
         rig: the rig configuration (default: the project's default rig).
@@ -104,9 +112,13 @@ class StudioController(RunActions):
             `runs_dir` says otherwise.
         record: write a Rerun recording of each run (needs `toolstudio.record`).
         rerun_web: a `recording.WebViewer` every run also streams to (`--rerun-web`).
+        world: a world the model never saw (`toolstudio.world`: a World, a shipped name or a
+            world file), on the simulator only: the rig the scene shows and Execute runs on is
+            the world's, and each run's check, closed loop and confirmation happen there.
         """
         self.config = rig or DEFAULT_RIG
         self.backend = backend
+        self.world = open_world(world, self.config, backend)  # refused before the rig opens
         self.layouts_dir = Path(layouts_dir)
         self.recordings_dir = Path(recordings_dir)
         self.runs_dir = Path(runs_dir) if runs_dir is not None else self.recordings_dir / "runs"
@@ -130,7 +142,8 @@ class StudioController(RunActions):
         self._last_execution: ExecutionReport | None = None
         self._messages: deque[tuple[str, str]] = deque(maxlen=50)
 
-        self._rig = RigWorker(make_rig(backend, self.config, **(rig_options or {})))
+        live = self.config if self.world is None else self.world.rig
+        self._rig = RigWorker(make_rig(backend, live, **(rig_options or {})))
         self._wire: Wire | None = None
         self.editor = LayoutEditor(self.config, self.layouts_dir)
         if layout is not None:
@@ -173,6 +186,11 @@ class StudioController(RunActions):
     @property
     def rig(self) -> Rig:
         return self._rig.rig
+
+    @property
+    def world_line(self) -> str:
+        """Which world the executions happen in, in words (the panel shows it)."""
+        return world_line(self.world, self.backend)
 
     @property
     def layout(self) -> Layout:

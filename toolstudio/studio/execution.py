@@ -13,7 +13,7 @@ from typing import Any
 from numpy.typing import ArrayLike
 
 from toolstudio.config import RigConfig
-from toolstudio.execute import TaskExecution, execute_task, run_trial
+from toolstudio.execute import Perturbation, TaskExecution, execute_task, run_trial
 from toolstudio.imaging import chamfer
 from toolstudio.layout import Task
 from toolstudio.rig.base import Rig
@@ -41,10 +41,18 @@ def replay_task(rig: Rig, task: Task, theta_start: ArrayLike, theta_end: ArrayLi
 
 
 def perturbed_trials(
-    rig: Rig, config: RigConfig, wire: Wire, task_result: Any, task: Task, trials: int, seed: int
+    rig: Rig,
+    config: RigConfig,
+    wire: Wire,
+    task_result: Any,
+    task: Task,
+    trials: int,
+    seed: int,
+    perturbation: Perturbation | None = None,
 ) -> TaskExecution | None:
     """`toolstudio execute`'s perturbed trials where the studio's rig can be staged freely (the
-    simulator); on a physical rig its one execution is the answer (None)."""
+    simulator), on `config` (a world's rig, with its `perturbation`); on a physical rig its one
+    execution is the answer (None)."""
     if not rig.free_staging:
         return None
     ex = execute_task(
@@ -55,5 +63,6 @@ def perturbed_trials(
         task,
         trials=trials,
         seed=seed,
+        perturbation=perturbation,
     )
     return ex

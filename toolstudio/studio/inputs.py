@@ -1,4 +1,5 @@
-"""What the studio is handed: the rig behind it, tool files, and a default trajectory.
+"""What the studio is handed: the rig behind it, the world it executes in, tool files, and a
+default trajectory.
 
 Small pure helpers the controller calls and a user may call too (a notebook mounting a wire file
 checks it the same way the panel does).
@@ -7,6 +8,7 @@ checks it the same way the panel does).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +19,43 @@ from toolstudio.rig.base import Rig
 from toolstudio.studio.state import StudioError
 from toolstudio.wire import Wire, WireError
 from toolstudio.wire import load_tool_file as wire_tool_file
+
+if TYPE_CHECKING:
+    from toolstudio.world import World
+
+
+def open_world(world: World | str | Path | None, config: RigConfig, backend: str) -> World | None:
+    """The world the studio executes in (`toolstudio.world`), loaded against the studio's rig.
+
+    A world is a simulated rig: with a physical backend it is refused. A world on another
+    engine (MuJoCo) is refused too: the studio's live scene and camera are the pymunk
+    simulator's drawing of its own state, which cannot show where MuJoCo put the object;
+    `toolstudio optimize|execute --world` run such a world headless.
+    """
+    from toolstudio.world import World, WorldError, load_world
+
+    if world is None:
+        return None
+    if backend != "sim":
+        raise StudioError(f"--world is a simulated rig: drop --backend {backend}, or drop --world")
+    try:
+        opened = world if isinstance(world, World) else load_world(world, config)
+    except WorldError as exc:
+        raise StudioError(str(exc)) from exc
+    if opened.engine != "pymunk":
+        raise StudioError(
+            f"world {opened.name!r} runs on {opened.engine}, which the studio's live scene cannot "
+            f"show; run it with `toolstudio optimize|execute --world {opened.name}`"
+        )
+    return opened
+
+
+def world_line(world: World | None, backend: str) -> str:
+    """What the panel says of the world its executions happen in."""
+    if world is not None:
+        about = f": {world.description}" if world.description else ""
+        return f"world: {world.name} (not the training simulator){about}"
+    return "world: the training simulator" if backend == "sim" else f"world: the {backend} rig"
 
 
 def make_rig(backend: str, config: RigConfig, **options: object) -> Rig:

@@ -32,6 +32,7 @@ from toolstudio.studio import runs
 from toolstudio.studio.execution import perturbed_trials, replay_task
 from toolstudio.studio.state import ExecutionReport, RunSummary, Settings
 from toolstudio.wire import Wire
+from toolstudio.world import World
 
 Say = Callable[[str, str], None]  # (text, level)
 
@@ -47,6 +48,7 @@ class OptimizeJob:
     runs_dir: Path
     model: Any
     model_name: str
+    world: World | None = None  # where the run's check, closed loop and confirmation happen
 
 
 def recording_path(layout: Layout, recordings_dir: Path) -> Path:
@@ -119,6 +121,7 @@ def optimize(
         directory,
         recorder=factory if recorder is not None else None,
         should_stop=should_stop,
+        world=job.world,
     )
     made = recorders[0] if recorders else None
     fab = outcome.fabrication
@@ -139,12 +142,16 @@ def optimize(
     )
 
 
-def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> ExecutionReport:
+def execute(
+    rig: Rig, run: RunSummary, settings: Settings, lock: Any, world: World | None = None
+) -> ExecutionReport:
     """The run's wire on the rig, each task replayed frame by frame, then the perturbed trials.
 
     Runs on the rig worker; `lock` is held around each use of the rig so the views can read
-    it in between.
+    it in between. In a `world` the rig is the world's (the controller made it so) and the
+    trials draw from the world's trial model; the record names the world.
     """
+    perturbation = Perturbation() if world is None else world.perturbation
     layout = run.result.layout_obj()
     wire = run.wire
     assert wire is not None
@@ -154,7 +161,9 @@ def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> Executi
     for task, tr in zip(layout.tasks, run.result.tasks, strict=True):
         with lock:
             replays.append(replay_task(rig, task, tr.theta_start, tr.theta_end))
-        ex = perturbed_trials(rig, rig.config, wire, tr, task, settings.trials, settings.seed)
+        ex = perturbed_trials(
+            rig, rig.config, wire, tr, task, settings.trials, settings.seed, perturbation
+        )
         summaries[task.name] = {} if ex is None else ex.summary()
         if ex is not None:
             nominal = replays[-1]
@@ -182,9 +191,10 @@ def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> Executi
             ),
             settings.trials,
             settings.seed,
-            Perturbation(),  # `perturbed_trials`' own (execute_task's default)
+            perturbation,
             result=str(run.directory),
             result_verdict=run.sentence,
+            world=None if world is None else world.to_json(),
         )
         write_execution(run.directory / EXECUTION_FILE, record)
     return report

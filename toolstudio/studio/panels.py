@@ -102,6 +102,7 @@ class ControlPanel:
         gui.main_panel.dock_right()
         self.headline = gui.add_html(headline_html("idle", "no run yet: press Optimize"))
         self.status = gui.add_markdown("**toolstudio** · a robot designs its own tool")
+        self.world_md = gui.add_markdown(self.c.world_line)  # fixed when the studio starts
         self._build_run()
         self._build_settings()
         self._build_layout()

@@ -26,6 +26,7 @@ from toolstudio.studio import jobs, runs
 from toolstudio.studio.rigworker import RigWorker
 from toolstudio.studio.state import ExecutionReport, Progress, RunSummary, Settings, StudioError
 from toolstudio.wire import Wire
+from toolstudio.world import World
 
 TOP_K = 8  # candidate tools shown per iteration (the Rerun recording shows as many)
 SAME_TOOL_IOU = 0.8  # candidates whose images overlap more than this are shown once
@@ -73,6 +74,7 @@ class RunActions:
     record: bool
     rerun_web: Any
     config: Any
+    world: World | None
 
     if TYPE_CHECKING:  # what the controller defines for these actions
 
@@ -149,7 +151,9 @@ class RunActions:
         try:
             model = self.load_model(settings.variant)
             name = self._model_names[settings.variant]
-            job = jobs.OptimizeJob(layout, settings, tool, trajectory, self.runs_dir, model, name)
+            job = jobs.OptimizeJob(
+                layout, settings, tool, trajectory, self.runs_dir, model, name, self.world
+            )
             rrd = jobs.recording_path(layout, self.recordings_dir) if self.record else None
 
             def recorder(images: Any) -> Any:
@@ -288,7 +292,7 @@ class RunActions:
 
     def _execute_job(self, run: RunSummary) -> ExecutionReport:
         try:
-            report = jobs.execute(self.rig, run, self._settings, self._rig.lock)
+            report = jobs.execute(self.rig, run, self._settings, self._rig.lock, self.world)
             with self._lock:
                 self._last_execution = report
             for name, s in report.summary().items():

@@ -23,10 +23,12 @@ from toolstudio.run import RunOutcome, RunSettings, run_layout
 from toolstudio.run.service import RecorderFactory
 from toolstudio.studio.state import RunSummary, Settings, StudioError
 from toolstudio.wire import Wire
+from toolstudio.world import World
 
 
-def run_settings(settings: Settings) -> RunSettings:
-    """The run service's settings for the panel's (the rest keep the defaults every face shares)."""
+def run_settings(settings: Settings, world: World | None = None) -> RunSettings:
+    """The run service's settings for the panel's (the rest keep the defaults every face
+    shares), in the studio's `world` (None: the layout's rig)."""
     return RunSettings(
         mode=settings.mode,
         variant=settings.variant,
@@ -35,6 +37,7 @@ def run_settings(settings: Settings) -> RunSettings:
         seed=settings.seed,
         rounds=settings.rounds,
         experience=settings.experience or None,
+        world=world,
     )
 
 
@@ -49,11 +52,12 @@ def run_optimizer(
     directory: Path,
     recorder: RecorderFactory | None = None,
     should_stop: Callable[[], bool] | None = None,
+    world: World | None = None,
 ) -> RunOutcome:
     """The studio's one call into the run service: result and fabrication into `directory`."""
     return run_layout(
         layout,
-        run_settings(settings),
+        run_settings(settings, world),
         directory,
         model=model,
         name=model_name,
