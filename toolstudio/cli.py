@@ -343,7 +343,8 @@ def world_option(name: str | None, rig: Any) -> Any:
 
 WORLD_HELP = (
     "execute in a world the model never saw: a shipped one (slippery, sticky, heavy, "
-    "big-object, small-light, sloppy-arm, hand-bent) or a world file (docs/worlds.md)"
+    "big-object, small-light, sloppy-arm, hand-bent, square-object, camera-offset, worn-gears) "
+    "or a world file (docs/worlds.md)"
 )
 
 

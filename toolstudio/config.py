@@ -72,19 +72,35 @@ class ToolConfig:
     mount_radius: float = 0.008  # a wire must start within this distance of the mount
 
 
+OBJECT_SHAPES = ("circle", "square")  # the object's footprint on the table (`ObjectConfig.shape`)
+# A square's mean distance from its centre, per side: (√2 + ln(1 + √2)) / 6. Its Coulomb
+# friction torque on the table is μN times this mean lever arm (a disc's is ⅔ of its radius).
+SQUARE_MEAN_LEVER = (math.sqrt(2) + math.log(1 + math.sqrt(2))) / 6
+
+
 @dataclass(frozen=True)
 class ObjectConfig:
-    """The red cylinder pushed around the table."""
+    """The red object pushed around the table: a cylinder (`circle`) or a square block."""
 
-    diameter: float = 0.04
+    diameter: float = 0.04  # of a circle
     mass: float = 0.03
     table_mu: float = 0.4  # Coulomb friction object ↔ table
     contact_mu: float = 0.3  # friction object ↔ arm / wire
     gravity: float = 9.81
+    shape: str = "circle"  # one of OBJECT_SHAPES
+    side: float = 0.04  # of a square
 
     @property
     def radius(self) -> float:
-        return self.diameter / 2
+        """The radius of the circle that holds the object (a square's half-diagonal): what the
+        overlap tests, reach screens and placement margins keep clear, conservatively."""
+        return self.side / math.sqrt(2) if self.shape == "square" else self.diameter / 2
+
+    def scaled(self, factor: float) -> ObjectConfig:
+        """The object `factor` × its size (a trial's varied object), the rest as it is."""
+        if self.shape == "square":
+            return dataclasses.replace(self, side=self.side * factor)
+        return dataclasses.replace(self, diameter=self.diameter * factor)
 
 
 @dataclass(frozen=True)
@@ -133,7 +149,12 @@ class RigConfig:
 
     # -- serialisation ---------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The rig as plain data; a circle's object has no shape or side, so the rigs written
+        before there were squares keep their dict, fingerprint and stored comparisons."""
+        data = dataclasses.asdict(self)
+        if self.object.shape == "circle":
+            del data["object"]["shape"], data["object"]["side"]
+        return data
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -194,6 +215,13 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
             if not isinstance(value, bool):
                 raise ConfigError(f"{where}.{name}: expected true or false, got {echo(value)}")
             kwargs[name] = value
+        elif isinstance(default, str):
+            choices = _CHOICES[name]
+            if value not in choices:
+                raise ConfigError(
+                    f"{where}.{name}: expected one of {', '.join(choices)}, got {echo(value)}"
+                )
+            kwargs[name] = value
         elif isinstance(default, int):
             kwargs[name] = _number(value, f"{where}.{name}", int)
         else:
@@ -210,6 +238,7 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
 
 
 _PER_JOINT = frozenset({"link_lengths", "theta_min", "theta_max"})
+_CHOICES = {"shape": OBJECT_SHAPES}  # the rig's text values and what each may be
 # Values of a rig that may have any sign (positions, angles, the ranges of a frame); every other
 # number is a size, a mass, a speed, a count or a coefficient and must be > 0, or ≥ 0 for these.
 _SIGNED = frozenset({"base", "theta_min", "theta_max", "x_range", "y_range", "view_x", "view_y"})
@@ -222,7 +251,7 @@ def _check_physical(name: str, value: Any, where: str) -> None:
     """Refuse a rig value no rig can have (a negative link, a zero mass, an empty range), on
     load: a dataset, layout or rig file with one used to be collected from or trained on."""
     values = value if isinstance(value, tuple) else (value,)
-    if isinstance(value, bool):
+    if isinstance(value, bool | str):
         return
     if any(abs(v) > MAX_MAGNITUDE for v in values):
         raise ConfigError(f"{where} {echo(value)} is beyond ±{MAX_MAGNITUDE:g}; check the units")

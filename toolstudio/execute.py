@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from enum import IntEnum
 from pathlib import Path
@@ -30,7 +31,14 @@ from toolstudio.describe import EXECUTION_FILE as EXECUTION_FILE
 from toolstudio.describe import command_line, write_result_readme
 from toolstudio.imaging import SUCCESS_CHAMFER, Image, chamfer
 from toolstudio.layout import Task
-from toolstudio.rig.base import JointLimitError, MoveRecord, ObjectVariation, Rig, check_limits
+from toolstudio.rig.base import (
+    JointLimitError,
+    MoveRecord,
+    ObjectVariation,
+    Rig,
+    RigErrors,
+    check_limits,
+)
 from toolstudio.rig.sim import SimRig, render_object_image
 from toolstudio.wire import Wire, WireError, rasterize
 
@@ -83,6 +91,10 @@ class Perturbation:
     straight_mm: float = 2.0  # ± [mm] on each straight piece
     springback: float = 0.05  # every bend opens by up to this fraction (one draw per trial)
     tracking_deg: float = 0.5  # ± [°] on each joint at θ_end (the servos' tracking error)
+    # A world's own hardware, the same in every trial (`RigErrors`): none in the simulator's.
+    camera_offset: tuple[float, float] = (0.0, 0.0)  # [m] where the camera sees the table
+    camera_rotation_deg: float = 0.0  # [°] how it sees it turned, about the workspace's centre
+    backlash_deg: float = 0.0  # [°] the play of each joint's gears
 
     def __post_init__(self) -> None:
         lo, hi = self.mass
@@ -93,6 +105,20 @@ class Perturbation:
             raise ValueError("perturbation: mass factors 0 < lo ≤ hi, friction and diameter < 1")
         if not (0 <= self.springback < 1 and 0 <= self.tracking_deg < 10):
             raise ValueError("perturbation: springback in [0, 1), tracking under 10°")
+        if not math.hypot(*self.camera_offset) <= 0.05:  # NaN too
+            raise ValueError("perturbation: the camera offset must be within 50 mm")
+        if not abs(self.camera_rotation_deg) <= 30:
+            raise ValueError("perturbation: the camera rotation must be within ±30°")
+        if not 0 <= self.backlash_deg < 10:
+            raise ValueError("perturbation: the backlash must be in [0°, 10°)")
+
+    def rig_errors(self) -> RigErrors:
+        """What a simulated rig applies itself in every trial: the camera's and the gears'."""
+        return RigErrors(
+            self.camera_offset,
+            math.radians(self.camera_rotation_deg),
+            math.radians(self.backlash_deg),
+        )
 
     @classmethod
     def nominal(cls) -> Perturbation:
@@ -106,13 +132,14 @@ class Perturbation:
         return bool(self.bend_deg or self.straight_mm or self.springback)
 
     def to_json(self) -> dict:
-        return asdict(self) | {"mass": list(self.mass)}
+        return asdict(self) | {"mass": list(self.mass), "camera_offset": list(self.camera_offset)}
 
     @classmethod
     def from_json(cls, data: dict) -> Perturbation:
         data = dict(data)
-        if "mass" in data:
-            data["mass"] = tuple(data["mass"])
+        for key in ("mass", "camera_offset"):
+            if key in data:
+                data[key] = tuple(data[key])
         return cls(**data)
 
 
@@ -270,34 +297,49 @@ def execute_task(
     perturbation = perturbation or Perturbation()
     rig = rig or SimRig(rig_config)
     simulated = rig.free_staging  # only a simulator can vary its object, friction and servos
-    target = render_object_image(rig_config, task.target)
+    target = render_object_image(rig_config, task.target)  # where the task says: no camera error
     out = []
     attached: Wire | None = None
-    for k in range(first_trial, first_trial + trials):
-        rng = np.random.default_rng([seed, int(stream), k])
-        world = draw_trial(perturbation, rng, task.start, wire, rig_config)
-        tool = world.wire if simulated else wire
-        if tool is not attached:
-            rig.attach_tool(tool)
-            attached = tool
-        end = np.asarray(theta_end, dtype=float)
-        if simulated:
-            end = _within_limits(rig_config, end + np.asarray(world.theta_offset))
-        trial = run_trial(
-            rig,
-            theta_start,
-            end,
-            world.start,
-            target,
-            variation=world.variation if simulated else None,
-            record=on_move is not None,
-        )
-        if on_move is not None and trial.move is not None:
-            on_move(trial.move)
-        out.append(trial)
-    if attached is not wire:
-        rig.attach_tool(wire)
+    with _errors_of(rig, perturbation if simulated else None):
+        for k in range(first_trial, first_trial + trials):
+            rng = np.random.default_rng([seed, int(stream), k])
+            world = draw_trial(perturbation, rng, task.start, wire, rig_config)
+            tool = world.wire if simulated else wire
+            if tool is not attached:
+                rig.attach_tool(tool)
+                attached = tool
+            end = np.asarray(theta_end, dtype=float)
+            if simulated:
+                end = _within_limits(rig_config, end + np.asarray(world.theta_offset))
+            trial = run_trial(
+                rig,
+                theta_start,
+                end,
+                world.start,
+                target,
+                variation=world.variation if simulated else None,
+                record=on_move is not None,
+            )
+            if on_move is not None and trial.move is not None:
+                on_move(trial.move)
+            out.append(trial)
+        if attached is not wire:
+            rig.attach_tool(wire)
     return TaskExecution(task.name, out)
+
+
+@contextmanager
+def _errors_of(rig: Rig, perturbation: Perturbation | None) -> Iterator[None]:
+    """The world's camera and gear errors on a simulated `rig` while its trials run (None: a
+    physical rig, whose own are real); the rig is its plain self again afterwards."""
+    if perturbation is None:
+        yield
+        return
+    rig.set_errors(perturbation.rig_errors())
+    try:
+        yield
+    finally:
+        rig.set_errors(RigErrors())
 
 
 def _within_limits(rig_config: RigConfig, theta: NDArray[np.float64]) -> NDArray[np.float64]:

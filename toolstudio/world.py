@@ -39,6 +39,13 @@ _ERRORS = {
     "straight_mm": ("straight_mm", 1.0),
     "springback": ("springback", 1.0),
     "tracking_deg": ("tracking_deg", 1.0),
+    "camera_offset_mm": ("camera_offset", 1e-3),
+    "camera_rotation_deg": ("camera_rotation_deg", 1.0),
+    "backlash_deg": ("backlash_deg", 1.0),
+}
+_PAIRS = {  # [errors] keys that take two numbers, and what they look like
+    "mass": "two factors like [0.7, 1.5]",
+    "camera_offset_mm": "two numbers [x, y] in mm like [3.0, -2.0]",
 }
 
 
@@ -117,14 +124,7 @@ def world_from_dict(
             f"{where}: unknown key(s) {', '.join(unknown)}; a world has name, description and "
             f"the tables {', '.join(sorted(_TOP - {'name', 'description'}))}"
         )
-    for k in _RIG_TABLES:
-        if k in data and not isinstance(data[k], dict):
-            raise WorldError(f"{where}: [{k}] must be a table of keys, not {echo(data[k])}")
-    overrides = {k: dict(data[k]) for k in _RIG_TABLES if k in data}  # keys: the rig's builder
-    try:
-        rig = _apply(base, overrides)
-    except ConfigError as exc:
-        raise WorldError(f"{where}: {exc}") from None
+    rig, overrides = _rig_of(data, base, where)
     errors = data.get("errors", {})
     if not isinstance(errors, dict):
         raise WorldError(f"{where}: [errors] must be a table, not {echo(errors)}")
@@ -141,6 +141,27 @@ def world_from_dict(
     return World(name, rig, perturbation, description, overrides, engine)
 
 
+def _rig_of(
+    data: dict[str, Any], base: RigConfig, where: str
+) -> tuple[RigConfig, dict[str, dict[str, Any]]]:
+    """The world's rig (its tables over `base`) and the tables it changed; checked by the rig's
+    own builder, and a side given to a circle refused (it would be silently unused)."""
+    for k in _RIG_TABLES:
+        if k in data and not isinstance(data[k], dict):
+            raise WorldError(f"{where}: [{k}] must be a table of keys, not {echo(data[k])}")
+    overrides = {k: dict(data[k]) for k in _RIG_TABLES if k in data}  # keys: the rig's builder
+    try:
+        rig = _apply(base, overrides)
+    except ConfigError as exc:
+        raise WorldError(f"{where}: {exc}") from None
+    if "side" in overrides.get("object", {}) and rig.object.shape != "square":
+        raise WorldError(
+            f'{where}: [object] side is the side of a square object; add shape = "square" '
+            "or give the circle's diameter"
+        )
+    return rig, overrides
+
+
 def _errors(table: dict[str, Any], where: str) -> Perturbation:
     unknown = sorted(set(table) - set(_ERRORS))
     if unknown:
@@ -151,11 +172,13 @@ def _errors(table: dict[str, Any], where: str) -> Perturbation:
     values = {f.name: getattr(Perturbation(), f.name) for f in fields(Perturbation)}
     for key, value in table.items():
         field_name, scale = _ERRORS[key]
-        if key == "mass":
+        if key in _PAIRS:
             ok = isinstance(value, list) and len(value) == 2 and all(_finite(v) for v in value)
             if not ok:
-                raise WorldError(f"{where}: [errors] mass must be two factors like [0.7, 1.5]")
-            values[field_name] = (float(value[0]), float(value[1]))
+                raise WorldError(
+                    f"{where}: [errors] {key} must be {_PAIRS[key]}, not {echo(value)}"
+                )
+            values[field_name] = (float(value[0]) * scale, float(value[1]) * scale)
         elif not _finite(value):
             raise WorldError(f"{where}: [errors] {key} must be a finite number, not {echo(value)}")
         else:

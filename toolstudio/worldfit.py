@@ -18,6 +18,7 @@ import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -157,7 +158,7 @@ def fit_world(
         if not improved:
             step = {k: math.sqrt(s) for k, s in step.items()}
     o = _object(base, best).object
-    fitted = {k: round(float(getattr(o, k)), 5) for k in PARAMETERS}
+    fitted: dict[str, Any] = {k: round(float(getattr(o, k)), 5) for k in PARAMETERS}
     world = World(
         name,
         dataclasses.replace(base, object=dataclasses.replace(base.object, **fitted)),

@@ -204,7 +204,10 @@ class _ReplayFrames:
 
     @staticmethod
     def applies(rig: Rig) -> bool:
-        return rig.renders_states and rig.config.camera.noise_sigma == 0
+        """A noiseless rig that draws states, with a disc: a square's image turns with it, and
+        the frames keep where the object was, not how it was turned."""
+        cfg = rig.config
+        return rig.renders_states and cfg.camera.noise_sigma == 0 and cfg.object.shape == "circle"
 
     def before_move(self) -> Image | None:
         return None

@@ -51,6 +51,38 @@ class ObjectVariation:
         return cls(table_mu=friction_scale, contact_mu=friction_scale)
 
 
+@dataclass(frozen=True)
+class RigErrors:
+    """Errors of a simulated rig's own hardware, the same in every trial of a world: a camera
+    that sees the table a little off (a mis-calibrated camera), and gears with play.
+
+    The camera draws what is at p where R(rotation)·(p − c) + c + offset is, c the centre of the
+    task image's workspace, while the pipeline still reads its images with the calibration it
+    believes. Backlash: each joint's output lies within ± backlash / 2 of its motor and is
+    dragged along only once the motor has taken up the play, so a move that reverses a joint
+    ends short by the backlash (`through_play`).
+    """
+
+    camera_offset: tuple[float, float] = (0.0, 0.0)  # [m] on the table, x and y
+    camera_rotation: float = 0.0  # [rad] counter-clockwise, about the workspace's centre
+    backlash: float = 0.0  # [rad] on each joint: the width of the gears' play
+
+    @property
+    def camera_is_off(self) -> bool:
+        return self.camera_offset != (0.0, 0.0) or self.camera_rotation != 0.0
+
+
+def through_play(
+    output: NDArray[np.float64], command: NDArray[np.float64], backlash: float
+) -> NDArray[np.float64]:
+    """Where joints at `output` end when their motors go to `command` through gears with
+    `backlash` of play: they move only as far as the play drags them (a reversal loses it all)."""
+    if backlash == 0:
+        return np.asarray(command, dtype=float)
+    half = backlash / 2
+    return np.clip(np.asarray(output, dtype=float), command - half, command + half)
+
+
 class Arm(ABC):
     """A planar arm that moves at constant joint velocity (the paper's trajectory model)."""
 
@@ -171,8 +203,19 @@ class Rig(ABC):
         reseeds its camera noise with `seed`, so the episode depends on its own seed only)."""
         self.remove_object()
 
-    def render_task_images(self, thetas: ArrayLike, positions: ArrayLike) -> list[Image]:
-        """s with the arm at θ_j and the object at p_j, drawn without moving anything."""
+    def set_errors(self, errors: RigErrors) -> None:
+        """Give a simulated rig the camera and gear errors of a world (`RigErrors`); a physical
+        rig's camera and gears are what they are, so it takes only none."""
+        if errors != RigErrors():
+            raise RigCapabilityError(
+                f"{type(self).__name__} cannot simulate camera or gear errors; its own are real"
+            )
+
+    def render_task_images(
+        self, thetas: ArrayLike, positions: ArrayLike, angles: ArrayLike | None = None
+    ) -> list[Image]:
+        """s with the arm at θ_j and the object at p_j (turned by angles_j, default 0), drawn
+        without moving anything."""
         raise RigCapabilityError(
             f"{type(self).__name__} cannot draw states it is not in (renders_states is False); "
             "take its images from the camera during the move"

@@ -1,8 +1,8 @@
 """The rig with its wire as MJCF (MuJoCo's model format): a second physics engine's world.
 
 A design that only works in pymunk is a pymunk artefact. The same rig in MuJoCo: the table a
-plane with the object's table friction, the object a cylinder with a free joint (its mass and
-size), the arm two links on hinge joints about z driven by position actuators, the wire a chain
+plane with the object's table friction, the object a cylinder (or a box, for a square object)
+with a free joint (its mass and size), the arm two links on hinge joints about z driven by position actuators, the wire a chain
 of capsules on link 2 (the tool frame: mount at link 2's tip, y_t along the link). Friction in
 MuJoCo is the larger of two touching geoms' values, so the object's own is 0: the table then
 sets table ↔ object friction and the arm and wire set object ↔ tool friction, as in pymunk.
@@ -15,7 +15,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from toolstudio.config import RigConfig
+from toolstudio.config import ObjectConfig, RigConfig
 from toolstudio.rig.base import ObjectVariation
 from toolstudio.wire import Wire
 
@@ -25,11 +25,20 @@ PARK = (5.0, 5.0)  # where the object waits while it is off the table (no contac
 KP = 50.0  # position actuators' stiffness [N·m/rad]: they track the constant-velocity reference
 
 
+def _object_geom(o: ObjectConfig, factor: float) -> str:
+    """The object's geom type and size: a cylinder, or a box for a square (× `factor` in size)."""
+    placed = o.scaled(factor)
+    if placed.shape == "square":
+        half = placed.side / 2
+        return f'type="box" size="{half:.6f} {half:.6f} {OBJECT_HALF_HEIGHT}"'
+    return f'type="cylinder" size="{o.radius * factor:.6f} {OBJECT_HALF_HEIGHT}"'
+
+
 def rig_mjcf(config: RigConfig, wire: Wire | None, variation: ObjectVariation | None = None) -> str:
     """The MJCF of `config` with `wire` on the mount and the object as `variation` makes it."""
     v = variation or ObjectVariation()
     o, arm = config.object, config.arm
-    radius, mass = o.radius * v.diameter, o.mass * v.mass
+    mass = o.mass * v.mass
     table_mu, contact_mu = o.table_mu * v.table_mu, o.contact_mu * v.contact_mu
     l1, l2 = arm.link_lengths
     lr = arm.link_radius
@@ -57,7 +66,7 @@ def rig_mjcf(config: RigConfig, wire: Wire | None, variation: ObjectVariation | 
           contype="1" conaffinity="1"/>
     <body name="object" pos="{PARK[0]} {PARK[1]} {OBJECT_HALF_HEIGHT + 1e-4:.6f}">
       <freejoint name="object"/>
-      <geom name="object" type="cylinder" size="{radius:.6f} {OBJECT_HALF_HEIGHT}" mass="{mass:.6f}"
+      <geom name="object" {_object_geom(o, v.diameter)} mass="{mass:.6f}"
             friction="0 0 0" contype="1" conaffinity="3" rgba="0.8 0.1 0.1 1"/>
     </body>
     <body name="link1" pos="{bx:.6f} {by:.6f} {z:.6f}">

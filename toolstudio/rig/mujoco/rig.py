@@ -12,6 +12,7 @@ compiled), which keeps every trial a function of its own inputs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -20,7 +21,15 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.collision import clearance
 from toolstudio.config import RigConfig
 from toolstudio.imaging import Image
-from toolstudio.rig.base import Arm, FrameCallback, ObjectVariation, Rig, check_limits
+from toolstudio.rig.base import (
+    Arm,
+    FrameCallback,
+    ObjectVariation,
+    Rig,
+    RigErrors,
+    check_limits,
+    through_play,
+)
 from toolstudio.rig.mujoco.mjcf import OBJECT_HALF_HEIGHT, PARK, rig_mjcf
 from toolstudio.rig.sim import SimRig
 from toolstudio.wire import Wire
@@ -72,7 +81,13 @@ class MujocoRig(Rig):
         self.arm = MujocoArm(self)
         self._placed = False
         self._events: list[str] = []
+        self.errors = RigErrors()
         self._build()
+
+    def set_errors(self, errors: RigErrors) -> None:
+        """The world's camera errors (the simulator's camera draws) and its gears' backlash."""
+        self.errors = errors
+        self._view.set_errors(errors)
 
     # -- the model -------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -114,11 +129,9 @@ class MujocoRig(Rig):
             self._build()
         x, y = np.asarray(xy, dtype=float)
         events = []
-        o = self.config.object
-        seen = RigConfig.from_dict(
-            {**self.config.to_dict(), "object": {**self.config.to_dict()["object"],
-                                                 "diameter": o.diameter * variation.diameter}}
-        )  # fmt: skip
+        seen = dataclasses.replace(
+            self.config, object=self.config.object.scaled(variation.diameter)
+        )
         if clearance(seen, self.wire, self.theta, (x, y)) < 0:
             events.append("overlap")
         self.data.qpos[0:7] = [x, y, OBJECT_HALF_HEIGHT + 1e-4, 1, 0, 0, 0]
@@ -138,7 +151,7 @@ class MujocoRig(Rig):
     def go_to(self, theta: ArrayLike) -> None:
         theta = np.asarray(theta, dtype=float)
         check_limits(self.config, theta)
-        self.theta = theta.copy()
+        self.theta = through_play(np.zeros_like(theta), theta, self.errors.backlash)  # from home
         self._set_joints(self.theta)
 
     def take_events(self) -> list[str]:
@@ -150,15 +163,21 @@ class MujocoRig(Rig):
         if xy is None:
             self._view.remove_object()
         else:
-            self._view.place_object(xy, variation=self._variation)
+            self._view.place_object(xy, variation=self._variation, angle=self._yaw())
         return self._view.task_image()
+
+    def _yaw(self) -> float:
+        """The object's turn about z [rad], from its free joint's quaternion (w, x, y, z)."""
+        w, qx, qy, qz = (float(q) for q in self.data.qpos[3:7])
+        return math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
 
     # -- moving ----------------------------------------------------------------------------------
     def sweep(self, theta_end: NDArray[np.float64], on_frame: FrameCallback | None) -> None:
         """θ → θ_end at constant joint velocity through the position actuators, then rest."""
         mj, cfg = self.mujoco, self.config
         start = self.theta.copy()
-        delta = np.asarray(theta_end, dtype=float) - start
+        theta_end = through_play(start, np.asarray(theta_end, dtype=float), self.errors.backlash)
+        delta = theta_end - start
         duration = float(np.max(np.abs(delta))) / cfg.arm.joint_speed
         if duration > 0:
             dt = self.model.opt.timestep

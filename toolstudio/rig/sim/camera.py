@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from toolstudio.geometry import camera_homography, joint_positions
 from toolstudio.imaging import Window
-from toolstudio.rig.base import Camera
+from toolstudio.rig.base import Camera, RigErrors
 from toolstudio.rig.sim.world import SimWorld
 
 # Colours of the simulated camera (RGB): a black sheet, a dark arm (background for the
@@ -51,6 +51,30 @@ class SimCamera(Camera):
         self._blank = _blank_frame(cam.height, cam.width)  # read-only, shared: frames copy it
         self._link_px = max(1, round(2 * rig.arm.link_radius * self._px_per_m))
         self._wire_px = max(1, round(rig.tool.wire_diameter * self._px_per_m))
+        # What the camera really draws with; `camera_from_world` is what the pipeline believes
+        # (they differ in a world with a mis-calibrated camera, `set_errors`).
+        self._seen_from_world = self.camera_from_world
+        self._seen_from_true: NDArray[np.float64] | None = None  # None: the camera is right
+
+    def set_errors(self, errors: RigErrors) -> None:
+        """See the table through `errors`' camera offset and rotation (`RigErrors`)."""
+        if not errors.camera_is_off:
+            self._seen_from_world, self._seen_from_true = self.camera_from_world, None
+            return
+        ws = self.rig.workspace
+        centre = np.array([sum(ws.x_range) / 2, sum(ws.y_range) / 2])
+        c, s = np.cos(errors.camera_rotation), np.sin(errors.camera_rotation)
+        turn = np.array([[c, -s], [s, c]])
+        moved = np.eye(3)
+        moved[:2, :2] = turn
+        moved[:2, 2] = centre + np.asarray(errors.camera_offset) - turn @ centre
+        self._seen_from_true = moved
+        self._seen_from_world = self.camera_from_world @ moved
+
+    def seen(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Where on the table (as the pipeline reads the image) points at `xy` (…, 2) appear."""
+        m = self._seen_from_true
+        return xy if m is None else xy @ m[:2, :2].T + m[:2, 2]
 
     def _object_px16(self) -> int:
         """The object's radius in 1/16 px, as placed (a varied trial's object is drawn its size)."""
@@ -61,7 +85,8 @@ class SimCamera(Camera):
         self._rng = np.random.default_rng(seed)
 
     def _to_px(self, xy: NDArray) -> NDArray[np.int32]:
-        uv = xy @ self.camera_from_world[:2, :2].T + self.camera_from_world[:2, 2]
+        h = self._seen_from_world
+        uv = xy @ h[:2, :2].T + h[:2, 2]
         return np.round(uv * 16).astype(np.int32)  # 4 bits of sub-pixel precision
 
     def poses_px(
@@ -88,12 +113,38 @@ class SimCamera(Camera):
         arm: NDArray[np.int32],
         wire: NDArray[np.int32] | None,
         centre: tuple[int, int] | None,
+        corners: NDArray[np.int32] | None = None,
     ) -> None:
         cv2.polylines(frame, [arm], False, ARM_RGB, self._link_px, cv2.LINE_AA, 4)
         if wire is not None:
             cv2.polylines(frame, [wire], False, WIRE_RGB, self._wire_px, cv2.LINE_AA, 4)
         if centre is not None:
+            self._draw_object(frame, centre, corners)
+
+    def _draw_object(
+        self, frame: NDArray[np.uint8], centre: tuple[int, int], corners: NDArray[np.int32] | None
+    ) -> None:
+        """The red object: a disc about `centre`, or the square's `corners` (1/16 px)."""
+        if corners is None:
             cv2.circle(frame, centre, self._object_px16(), OBJECT_RGB, -1, cv2.LINE_AA, 4)
+        else:
+            cv2.fillConvexPoly(frame, corners, OBJECT_RGB, cv2.LINE_AA, 4)
+
+    def _corners_px(
+        self, positions: NDArray[np.float64], angles: NDArray[np.float64] | None
+    ) -> NDArray[np.int32] | None:
+        """A square object's corners (N, 4, 2) in 1/16 px at p_j turned by angles_j; None for a
+        disc, whose image does not turn."""
+        placed = self.world.placed
+        if placed.shape != "square":
+            return None
+        a = np.zeros(len(positions)) if angles is None else np.asarray(angles, dtype=float)
+        half = placed.side / 2
+        box = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+        c, s = np.cos(a)[:, None], np.sin(a)[:, None]
+        x = positions[:, None, 0] + c * box[None, :, 0] - s * box[None, :, 1]
+        y = positions[:, None, 1] + s * box[None, :, 0] + c * box[None, :, 1]
+        return self._to_px(np.stack([x, y], axis=-1))
 
     def read(self, window: Window | None = None) -> NDArray[np.uint8]:
         """The frame; with `window` (row0, col0, row1, col1) only that patch of it, same pixels.
@@ -111,7 +162,11 @@ class SimCamera(Camera):
         arm, wire = self.poses_px(w.theta[None])
         pos = w.object_position()
         centre = None if pos is None else _point(self._to_px(pos) - off)
-        self._draw(frame, arm[0] - off, None if wire is None else wire[0] - off, centre)
+        corners = None
+        if pos is not None:
+            square = self._corners_px(pos[None], np.array([w.object_angle()]))
+            corners = None if square is None else square[0] - off
+        self._draw(frame, arm[0] - off, None if wire is None else wire[0] - off, centre, corners)
         sigma = self.rig.camera.noise_sigma
         if sigma > 0:
             noise = self._rng.normal(0.0, sigma, frame.shape)
@@ -123,9 +178,11 @@ class SimCamera(Camera):
         thetas: NDArray[np.float64],
         positions: NDArray[np.float64],
         rects: list[Window | None],
+        angles: NDArray[np.float64] | None = None,
     ) -> list[NDArray[np.uint8] | None]:
         """Patches (v0, u0, v1, u1) [px] of the noiseless frame with the arm at θ_j (N, n) and the
-        object at p_j (N, 2), each with the pixels `read` gives in that state (None: no patch).
+        object at p_j (N, 2) turned by angles_j (N,) (default 0), each with the pixels `read`
+        gives in that state (None: no patch).
 
         What is shared is the geometry of all N poses (one vectorised computation) and the
         culling of arm and wire segments that cannot reach a patch: a thick polyline is drawn
@@ -145,6 +202,7 @@ class SimCamera(Camera):
         arm_runs = _runs_near(arm - off, local, self._link_px)
         wire_runs = None if wire is None else _runs_near(wire - off, local, self._wire_px)
         centres = (self._to_px(positions) - off[:, 0]).tolist()
+        squares = self._corners_px(positions, angles)
         out: list[NDArray[np.uint8] | None] = []
         for j, r in enumerate(rects):
             if r is None:
@@ -157,7 +215,7 @@ class SimCamera(Camera):
             if wire_runs is not None and wire_runs[j]:
                 cv2.polylines(patch, wire_runs[j], False, WIRE_RGB, self._wire_px, cv2.LINE_AA, 4)
             cx, cy = centres[j]
-            cv2.circle(patch, (cx, cy), self._object_px16(), OBJECT_RGB, -1, cv2.LINE_AA, 4)
+            self._draw_object(patch, (cx, cy), None if squares is None else squares[j] - off[j])
             out.append(patch)
         return out
 

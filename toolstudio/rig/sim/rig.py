@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.config import RigConfig
 from toolstudio.geometry import ImageFrame, task_frame
 from toolstudio.imaging import Image, Window, crop_footprint, crop_transform, segment
-from toolstudio.rig.base import Arm, FrameCallback, ObjectVariation, Rig, check_limits
+from toolstudio.rig.base import Arm, FrameCallback, ObjectVariation, Rig, RigErrors, check_limits
 from toolstudio.rig.sim.camera import SimCamera
 from toolstudio.rig.sim.world import SimWorld
 from toolstudio.wire import Wire
@@ -38,9 +38,10 @@ class SimRig(Rig):
         self.world = SimWorld(config)
         self.arm: SimArm = SimArm(self.world)
         self.camera: SimCamera = SimCamera(self.world, seed)
-        self._cache_key: tuple[float, float, float] | None = None
+        self._cache_key: tuple[float, float, float, float] | None = None
         self._cache_image: Image | None = None
         self._patch_key: tuple | None = None  # what the camera patch of a window depends on
+        self.errors = RigErrors()  # the world's camera and gear errors (`set_errors`)
 
     free_staging = True  # jumps, and nobody is asked to place anything
     live_camera = False  # the world changes only through this object
@@ -58,10 +59,22 @@ class SimRig(Rig):
         self.world.attach_wire(wire)
 
     def place_object(
-        self, xy: ArrayLike, friction_scale: float = 1.0, variation: ObjectVariation | None = None
+        self,
+        xy: ArrayLike,
+        friction_scale: float = 1.0,
+        variation: ObjectVariation | None = None,
+        angle: float = 0.0,
     ) -> list[str]:
+        """As on any rig; `angle` turns the object (a square) as it is put down."""
         variation = variation or ObjectVariation.uniform(friction_scale)
-        return self.world.place_object(np.asarray(xy, dtype=float), variation)
+        return self.world.place_object(np.asarray(xy, dtype=float), variation, angle)
+
+    def set_errors(self, errors: RigErrors) -> None:
+        """The world's camera offset and rotation and its gears' backlash, until set again."""
+        self.errors = errors
+        self.camera.set_errors(errors)
+        self.world.backlash = errors.backlash
+        self._cache_key, self._cache_image = None, None
 
     def remove_object(self) -> None:
         self.world.remove_object()
@@ -73,7 +86,7 @@ class SimRig(Rig):
         """Set the arm pose without sweeping through the world (a move with no object present)."""
         theta = np.asarray(theta, dtype=float)
         check_limits(self.config, theta)
-        self.world.set_pose(theta)
+        self.world.stage(theta)
 
     def go_to(self, theta: ArrayLike) -> None:
         self.teleport(theta)
@@ -91,6 +104,7 @@ class SimRig(Rig):
         """
         wire = self.world.wire
         self.world = SimWorld(self.config)
+        self.world.backlash = self.errors.backlash
         self.world.attach_wire(wire)
         self.arm.world = self.world
         self.camera.world = self.world
@@ -107,7 +121,8 @@ class SimRig(Rig):
             return super().task_image()
         pos = self.world.object_position()
         radius = self.world.object_radius
-        key = None if pos is None else (float(pos[0]), float(pos[1]), radius)
+        turn = self.world.object_angle() if self.world.placed.shape == "square" else 0.0
+        key = None if pos is None else (float(pos[0]), float(pos[1]), radius, turn)
         if self._cache_key != key or self._cache_image is None:
             self._cache_image = self.render_task_image()
             self._cache_key = key
@@ -118,10 +133,14 @@ class SimRig(Rig):
         pos = self.world.object_position()
         if self.config.camera.noise_sigma > 0 or pos is None:
             return super().task_image()
-        return self.render_task_images(self.world.theta[None], pos[None])[0]
+        angle = np.array([self.world.object_angle()])
+        return self.render_task_images(self.world.theta[None], pos[None], angle)[0]
 
-    def render_task_images(self, thetas: ArrayLike, positions: ArrayLike) -> list[Image]:
-        """`render_task_image` of the world with the arm at θ_j (N, n) and the object at p_j (N, 2).
+    def render_task_images(
+        self, thetas: ArrayLike, positions: ArrayLike, angles: ArrayLike | None = None
+    ) -> list[Image]:
+        """`render_task_image` of the world with the arm at θ_j (N, n) and the object at p_j (N, 2),
+        turned by angles_j (N,) (a square's image turns; default 0).
 
         Noiseless camera only. Each image is drawn (`SimCamera.read_patches`) and segmented on its
         own, with the pixels `render_task_image` gives with the world in that state; the camera
@@ -137,7 +156,8 @@ class SimRig(Rig):
         pad = radius / min(region.pixel_size) + 2
         windows: list[Window | None] = []
         plans: list[tuple[Window, NDArray[np.float64]] | None] = []
-        for col, row in region.to_pixel(positions).tolist():
+        # Around where the object appears: off where it is, for a mis-calibrated camera.
+        for col, row in region.to_pixel(cam.seen(positions)).tolist():
             c0, c1 = max(0, math.floor(col - pad)), min(size, math.ceil(col + pad))
             r0, r1 = max(0, math.floor(row - pad)), min(size, math.ceil(row + pad))
             if c1 <= c0 or r1 <= r0:  # entirely outside the task image
@@ -147,8 +167,9 @@ class SimRig(Rig):
             window = (r0, c0, r1, c1)
             windows.append(window)
             plans.append(self._patch_for(window))
+        turns = None if angles is None else np.asarray(angles, dtype=float).reshape(-1)
         patches = self.camera.read_patches(
-            thetas, positions, [None if plan is None else plan[0] for plan in plans]
+            thetas, positions, [None if plan is None else plan[0] for plan in plans], turns
         )
         cfg, thresholds = self.config.camera, cam.thresholds
         out: list[Image] = []

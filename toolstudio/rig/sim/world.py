@@ -23,9 +23,9 @@ import pymunk
 from numpy.typing import ArrayLike, NDArray
 
 from toolstudio.collision import clearance
-from toolstudio.config import RigConfig
+from toolstudio.config import SQUARE_MEAN_LEVER, ObjectConfig, RigConfig
 from toolstudio.geometry import joint_positions
-from toolstudio.rig.base import FrameCallback, ObjectVariation
+from toolstudio.rig.base import FrameCallback, ObjectVariation, through_play
 from toolstudio.wire import Wire
 
 try:  # pymunk's cffi bindings of chipmunk (what its property setters and Space.step call)
@@ -62,6 +62,8 @@ class SimWorld:
         self._wire_shapes: list[pymunk.Segment] = []
         self.object: pymunk.Body | None = None
         self.object_radius = rig.object.radius  # of the object as placed (a trial may vary it)
+        self.placed: ObjectConfig = rig.object  # the object as placed (its size varied)
+        self.backlash = 0.0  # [rad] the play of each joint's gears (`RigErrors.backlash`)
         self._object_parts: list[Any] = []
         self.events: list[str] = []
         self._touching = {_LINK1: 0, _LINK2: 0}
@@ -112,6 +114,11 @@ class SimWorld:
                 self.space.reindex_shapes_for_body(body)
         self.theta = np.array(theta, dtype=float)
 
+    def stage(self, theta: NDArray) -> None:
+        """Put the arm at θ as the staging move from home (θ = 0) leaves it: exactly there,
+        or within the gears' play of it on the side of home."""
+        self.set_pose(through_play(np.zeros_like(theta), theta, self.backlash))
+
     def attach_wire(self, wire: Wire | None) -> None:
         for shape in self._wire_shapes:
             self.space.remove(shape)
@@ -134,7 +141,8 @@ class SimWorld:
         """Constant joint velocity θ → θ_end in `frames_per_move` frames of exact poses."""
         cfg = self.rig.sim
         start = self.theta.copy()
-        delta = np.asarray(theta_end, dtype=float) - start
+        theta_end = through_play(start, np.asarray(theta_end, dtype=float), self.backlash)
+        delta = theta_end - start
         duration = float(np.max(np.abs(delta))) / self.rig.arm.joint_speed
         if duration <= 0:
             return
@@ -212,32 +220,35 @@ class SimWorld:
         self._object_parts, self.object = [], None
         self._touching = {_LINK1: 0, _LINK2: 0}
 
-    def place_object(self, xy: ArrayLike, variation: ObjectVariation | None = None) -> list[str]:
-        """Rebuild the object at xy (its frictions, mass and size varied by `variation`); reports
-        'overlap' when the arm or wire is already there."""
+    def place_object(
+        self, xy: ArrayLike, variation: ObjectVariation | None = None, angle: float = 0.0
+    ) -> list[str]:
+        """Rebuild the object at xy, turned by `angle` (its frictions, mass and size varied by
+        `variation`); reports 'overlap' when the arm or wire is already there."""
         self.remove_object()
         v = variation or ObjectVariation()
         nominal = self.rig.object
         mass, radius = nominal.mass * v.mass, nominal.radius * v.diameter
         events = []
         rig = self.rig
+        placed = nominal.scaled(v.diameter) if v.diameter != 1.0 else nominal
         if v.diameter != 1.0:  # the overlap test sees the object as it is
-            rig = dataclasses.replace(rig, object=dataclasses.replace(nominal, diameter=2 * radius))
+            rig = dataclasses.replace(rig, object=placed)
         if clearance(rig, self.wire, self.theta, xy) < 0:
             events.append("overlap")
-        moment = pymunk.moment_for_circle(mass, 0, radius)
-        body = pymunk.Body(mass, moment)
+        body, shape = _object_body(placed, mass, radius)
         x, y = np.asarray(xy, dtype=float)
         body.position = (float(x), float(y))
-        shape = pymunk.Circle(body, radius)
+        if angle:
+            body.angle = float(angle)
         shape.friction, shape.elasticity = nominal.contact_mu * v.contact_mu, 0.0
         shape.collision_type = _OBJECT
         normal = nominal.table_mu * v.table_mu * mass * nominal.gravity
         pivot = pymunk.PivotJoint(self.space.static_body, body, (0, 0), (0, 0))
         pivot.max_bias, pivot.max_force = 0.0, normal
         gear = pymunk.GearJoint(self.space.static_body, body, 0.0, 1.0)
-        gear.max_bias, gear.max_force = 0.0, 2.0 / 3.0 * normal * radius
-        self.object_radius = radius
+        gear.max_bias, gear.max_force = 0.0, _friction_torque(placed, normal, radius)
+        self.object_radius, self.placed = radius, placed
         self._object_parts = [body, shape, pivot, gear]
         self.space.add(*self._object_parts)
         self.object = body
@@ -248,6 +259,10 @@ class SimWorld:
         if self.object is None:
             return None
         return np.array([self.object.position.x, self.object.position.y])
+
+    def object_angle(self) -> float:
+        """How far the object has turned [rad] (a square's image turns with it)."""
+        return 0.0 if self.object is None else float(self.object.angle)
 
     def _object_speed(self) -> float:
         """|v| of the object, computed as pymunk's `Vec2d.length` does."""
@@ -264,6 +279,26 @@ class SimWorld:
     def _event(self, name: str) -> None:
         if name not in self.events:
             self.events.append(name)
+
+
+def _object_body(
+    placed: ObjectConfig, mass: float, radius: float
+) -> tuple[pymunk.Body, pymunk.Shape]:
+    """The object's body and shape: a disc of `radius`, or a box of the placed square's side."""
+    if placed.shape == "square":
+        size = (placed.side, placed.side)
+        body = pymunk.Body(mass, pymunk.moment_for_box(mass, size))
+        return body, pymunk.Poly.create_box(body, size)
+    body = pymunk.Body(mass, pymunk.moment_for_circle(mass, 0, radius))
+    return body, pymunk.Circle(body, radius)
+
+
+def _friction_torque(placed: ObjectConfig, normal: float, radius: float) -> float:
+    """The most torque the table's Coulomb friction (μN = `normal`) resists a turn with: μN
+    times the mean distance of the footprint from its centre (⅔ r for a disc)."""
+    if placed.shape == "square":
+        return SQUARE_MEAN_LEVER * placed.side * normal
+    return 2.0 / 3.0 * normal * radius
 
 
 def _set_velocity(body: pymunk.Body, v: list[float]) -> None:
