@@ -18,6 +18,7 @@ did, and every unfinished temporary is removed, each said in one line.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import fcntl
@@ -166,8 +167,12 @@ def _acquire(output: Path, parents: bool, say: Say) -> str:
             _remove_empty(made)
             raise
         stamp = {"pid": os.getpid(), "command": _command(), "since": time.strftime("%F %T")}
-        os.ftruncate(fd, 0)
-        os.write(fd, json.dumps(stamp).encode())
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, json.dumps(stamp).encode())
+        except OSError:  # a full disk: the lock holds without its note, the real write says why
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
         _registry[key] = _Held(fd, path, 1, made)
     try:
         recover_locked(output, say)
