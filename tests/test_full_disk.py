@@ -26,12 +26,15 @@ from toolstudio.data.dataset import Dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 DRIVER = Path(__file__).with_name("diskfull_driver.py")
-LAYOUT = str(ROOT / "layouts" / "reach-far.toml")  # out of reach: no confirmation, exit 4
+# A reachable layout (an out-of-reach one is refused before optimising: no tool to fabricate or
+# execute, and too small a recording to fill the disk); --allow-failure: any verdict exits 0.
+LAYOUT = str(ROOT / "layouts" / "push-lateral.toml")
 HANG_LIMIT_S = 420  # imports on a loaded 2-core machine take ~20 s; a hang never ends
 SMALL = ["--workers", "1", "--no-progress", "--c-changed", "3", "--c-unchanged", "2"]
 SMALL += ["--c-seq", "4", "--max-attempts", "80"]
 TINY = ["--workers", "1", "--no-progress", "--c-changed", "3", "--c-unchanged", "1", "--c-seq", "1"]
 OPTIMIZE = ["optimize", LAYOUT, "--variant", "paper", "--batch", "3", "--iters", "2"]
+OPTIMIZE += ["--allow-failure"]
 TRAIN = ["--epochs", "1", "--batch", "16", "--threads", "1", "--device", "cpu", "--quiet"]
 RRD_LIMITS = (0, 2_000, 100_000)  # the first write, the sink setup, the flush at the end
 
@@ -94,7 +97,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     steps = {s["name"]: s for s in map(json.loads, out.splitlines())}
     print({name: s["wall_s"] for name, s in steps.items()})
     runs = {"dir": w, "steps": steps, "stderr": err, "hung": hung}
-    for name, code in (("collect", 0), ("optimize", 4), ("fabricate", 0), ("execute", 0)):
+    for name, code in (("collect", 0), ("optimize", 0), ("fabricate", 0), ("execute", 0)):
         assert _step(runs, name)["code"] == code, _step(runs, name)  # the earlier outputs
     return runs
 
@@ -174,7 +177,7 @@ def test_a_recording_that_cannot_be_written_never_hangs_the_run(runs, limit: int
         "free space or choose another --rrd; the run goes on without the recording"
     )
     assert not (w / f"{limit}.rrd").exists()  # a partial recording would read as the run's
-    if step["code"] == 4:  # the result fitted: the run ended as it would have
+    if step["code"] == 0:  # the result fitted: the run ended as it would have
         assert (w / f"r{limit}" / "result.json").is_file()
     else:  # the result did not fit either: said in its own line, nothing left behind
         _full_disk_line(step, str(w / f"r{limit}"))

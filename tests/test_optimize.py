@@ -211,9 +211,10 @@ def checkpoint(tmp_path_factory, model) -> Path:
     return save_checkpoint(path, model, DEFAULT_RIG, {"note": "random weights, for the CLI test"})
 
 
-def test_cli_writes_a_well_formed_result(tmp_path, checkpoint, capsys) -> None:
+def test_cli_writes_a_well_formed_result(tmp_path, checkpoint) -> None:
+    """A reachable layout (an out-of-reach one is refused without a tool: test_reach_refusal)."""
     out = tmp_path / "res"
-    layout = LAYOUTS / "reach-far.toml"
+    layout = LAYOUTS / "push-lateral.toml"
     code = main(
         [
             "optimize",
@@ -228,20 +229,19 @@ def test_cli_writes_a_well_formed_result(tmp_path, checkpoint, capsys) -> None:
             str(checkpoint),
             "--out",
             str(out),
+            "--allow-failure",
         ]
     )
-    assert code == 4  # out of reach: the verdict's exit code
+    assert code == 0  # random weights: any verdict, and --allow-failure
     data = json.loads((out / "result.json").read_text())
-    assert data["verdict"] == "out_of_reach"
+    assert data["verdict"] in ("success", "failed_check")
     for key in ("mode", "tool_image", "tasks", "variant", "warnings"):
         assert key in data
     task = data["tasks"][0]
     for key in ("name", "theta_start", "theta_end", "loss", "predicted_chamfer"):
         assert key in task
     assert len(task["theta_start"]) == 2 and len(task["theta_end"]) == 2
-    assert task["reachable"] is False
-    assert any("unreachable" in w for w in data["warnings"])
-    assert "out of reach" in capsys.readouterr().err
+    assert task["reachable"] is True and task["nearest_target"] is None
     res = OptimizeResult.load(out)
     assert res.tool(out).shape == (64, 64)
     assert (out / "task-a.png").exists()
@@ -256,7 +256,7 @@ def test_cli_writes_a_well_formed_result(tmp_path, checkpoint, capsys) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
     # The directory says what it is: the verdict first, the command recorded, every file.
     command = f"toolstudio optimize {layout} --variant paper --batch 3 --iters 2 --model "
-    command += f"{checkpoint} --out {out}"
+    command += f"{checkpoint} --out {out} --allow-failure"
     assert data["extra"]["command"] == command
     assert (out / "README.md").read_text().startswith(f"# {data['verdict_text']}\n")
     assert_self_describing(out, command)

@@ -102,6 +102,21 @@ def test_dropping_handles_moves_the_object_or_snaps_back(app) -> None:
     assert "out of reach" in app.panel.reach_md.content
 
 
+def test_optimize_on_an_out_of_reach_target_answers_in_the_headline(app) -> None:
+    """Refused at once (tests/test_reach_refusal.py): the headline says why and where instead."""
+    p, c = app.panel, app.c
+    app.drop("a", "target", (0.0, 0.03))
+    p.optimize_btn.value = True
+    c.wait(60)
+    assert app.wait_drawn(30)
+    run = c.last_run
+    assert run is not None and run.verdict == "out_of_reach" and run.loss is None
+    assert "OUT OF REACH" in p.headline.content and "#f08c00" in p.headline.content
+    assert "nearest reachable target" in p.headline.content
+    assert "nothing optimised" in p.progress_md.content
+    assert p.execute_btn.disabled and p.export_btn.disabled
+
+
 def test_optimize_execute_export_through_the_buttons(app) -> None:
     p, c = app.panel, app.c
     c.set_settings(variant="paper", batch=4, iterations=4, trials=1)

@@ -147,8 +147,11 @@ def verdict_sentence(verdict: str, tasks: Sequence[TaskResult], why: str | None 
     if v is CANCELLED:
         return f"{v}: stopped early; the best answer so far, not confirmed"
     if v is OUT_OF_REACH:
-        far = ", ".join(f"'{t.name}'" for t in tasks if not t.reachable) or "a task"
-        return f"{v}: task {far} is beyond any tool's reach"
+        far = [t for t in tasks if not t.reachable]
+        if not any(t.reach_reason for t in far):  # a result written before reasons were kept
+            names = ", ".join(f"'{t.name}'" for t in far) or "a task"
+            return f"{v}: task {names} is beyond any tool's reach"
+        return f"{v}: " + "; ".join(t.out_of_reach() for t in far)
     confirmed = [(t.name, t.confirmation()) for t in tasks]
     parts = [
         (f"task '{name}' " if len(tasks) > 1 else "") + c.describe()
@@ -157,6 +160,14 @@ def verdict_sentence(verdict: str, tasks: Sequence[TaskResult], why: str | None 
     ]
     body = "; ".join(parts) if parts else "no confirmation trials"
     return f"{v}: {body}" + (f" ({why})" if why else "")
+
+
+def nearest_words(target: Sequence[float], nearest: Sequence[float] | None) -> str:
+    """E.g. `nearest reachable target: (0.012, 0.294) m, 1.8 cm short of yours`."""
+    if nearest is None:
+        return "no target helps: the object's start itself is out of reach; move the start"
+    short = math.dist(target, nearest) * 100
+    return f"nearest reachable target: ({nearest[0]:.3f}, {nearest[1]:.3f}) m, {short:.1f} cm short of yours"
 
 
 class ResultError(ValueError):
@@ -323,10 +334,10 @@ class TaskResult:
     name: str
     start: list[float]
     target: list[float]
-    theta_start: list[float]
+    theta_start: list[float]  # empty: refused, nothing was optimised
     theta_end: list[float]
-    loss: float
-    predicted_chamfer: float
+    loss: float | None  # None: nothing was optimised (so nothing predicted either)
+    predicted_chamfer: float | None
     feasible: bool = True  # the arm + tool at θ_start clear the object at `start`
     reachable: bool = True  # geometric reachability check passed
     predicted_success: bool = True  # the model predicts d_chamfer below the success threshold
@@ -337,6 +348,16 @@ class TaskResult:
     success_rate: float | None = None
     success_interval: list[float] | None = None
     confirmation_trials: list[float] | None = None
+    # Out of reach: why (`reach.check_task`), and the reachable target nearest to this one on
+    # the line from the start (None: none there, the start itself is out of reach).
+    reach_reason: str = ""
+    nearest_target: list[float] | None = None
+
+    def out_of_reach(self) -> str:
+        """The one wording of an out-of-reach task: the reason, then where the target could be."""
+        return f"task '{self.name}' is beyond any tool's reach: {self.reach_reason}; " + (
+            nearest_words(self.target, self.nearest_target)
+        )
 
     def confirmation(self) -> Confirmation | None:
         if self.confirmation_trials is None:
@@ -354,7 +375,9 @@ class TaskResult:
 class OptimizeResult:
     mode: str  # "tool" | "trajectory" | "both"
     variant: str  # "toolstudio" | "paper"
-    tool_image: str  # file name of the 64×64 PNG, relative to the result directory
+    # file name of the 64×64 PNG, relative to the result directory; None: no tool, the run was
+    # refused before optimising (`refused`)
+    tool_image: str | None
     tasks: list[TaskResult]
     layout: dict[str, Any]
     rig: dict[str, Any]
@@ -362,7 +385,7 @@ class OptimizeResult:
     seed: int
     batch: int
     iters: int
-    loss: float
+    loss: float | None  # None: nothing was optimised
     wire: str | None = None  # wire.json (relative) when the tool is a wire (given or fabricated)
     warnings: list[str] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -376,11 +399,13 @@ class OptimizeResult:
     schema_version: int = SCHEMA_VERSION
     versions: dict[str, str | None] = field(default_factory=writer_versions)
 
-    def save(self, directory: str | Path, tool: Image) -> Path:
-        """tool.png then result.json into an existing directory (inside `write_directory`)."""
+    def save(self, directory: str | Path, tool: Image | None) -> Path:
+        """tool.png (when there is a tool) then result.json into an existing directory (inside
+        `write_directory`)."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        write_image(directory / self.tool_image, (np.asarray(tool) > 0).astype(np.uint8) * 255)
+        if self.tool_image is not None and tool is not None:
+            write_image(directory / self.tool_image, (np.asarray(tool) > 0).astype(np.uint8) * 255)
         path = directory / "result.json"
         path.write_text(json.dumps(asdict(self), indent=2))
         return path
@@ -392,7 +417,7 @@ class OptimizeResult:
         fix = "run `toolstudio optimize ... --out DIR` (again) to write a complete result"
         data = load_json(path, "result", ResultError, fix)
         result = cls._from_dict(data, path, fix)
-        if not (path.parent / result.tool_image).is_file():
+        if result.tool_image is not None and not (path.parent / result.tool_image).is_file():
             raise ResultError(f"{path} names {result.tool_image}, which is missing: {fix}")
         if result.wire and not (path.parent / result.wire).is_file():
             raise ResultError(f"{path} names {result.wire}, which is missing: {fix}")
@@ -423,6 +448,11 @@ class OptimizeResult:
         directory = Path(directory)
         if not directory.is_dir():
             directory = directory.parent
+        if self.tool_image is None:
+            raise ResultError(
+                f"{directory} holds no tool: {self.sentence}. Nothing was optimised, so there is "
+                "nothing to fabricate or execute; move the target and optimise again"
+            )
         img = cv2.imread(str(directory / self.tool_image), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise ResultError(f"tool image {directory / self.tool_image} is missing or unreadable")
@@ -437,6 +467,11 @@ class OptimizeResult:
     @property
     def succeeded(self) -> bool:
         return self.verdict == SUCCESS
+
+    @property
+    def refused(self) -> bool:
+        """Refused before optimising (out of reach): no tool, no trajectory, no loss."""
+        return self.tool_image is None
 
     @property
     def sentence(self) -> str:

@@ -221,7 +221,7 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
     from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
     from toolstudio.results import ResultError
     from toolstudio.results import check_writable as check_result_dir
-    from toolstudio.run import RunSettings, exit_code, run_layout, verdict_line
+    from toolstudio.run import RunSettings, exit_code, run_layout, screen_reach, verdict_line
 
     rig = layout.rig
     try:
@@ -254,15 +254,18 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
     model, model_name = load_model_for(args.model, rig, settings.device, args.variant)
     rrd = _recording_path(args)
     recorder = None if rrd is None else _recorder_factory(args, rrd, layout, settings, model_name)
-    print(
-        f"optimising {layout.name} ({args.variant}, mode {args.mode}, batch "
-        f"{settings.batch_size}, {args.iters} iterations); Ctrl-C keeps the best so far",
-        file=sys.stderr,
-        flush=True,
-    )
+    screen = screen_reach(layout)  # a task out of reach: refused at once, nothing optimised
+    if not screen.refused:
+        print(
+            f"optimising {layout.name} ({args.variant}, mode {args.mode}, batch "
+            f"{settings.batch_size}, {args.iters} iterations); Ctrl-C keeps the best so far",
+            file=sys.stderr,
+            flush=True,
+        )
     recorded = {SETTINGS_FILE: settings_text(args, SETTINGS_FILE, exclude=_NOT_SETTINGS)}
     outcome = None
-    with _ctrl_c_stops() as stop, progress("optimize", "it", quiet=args.quiet) as bar:
+    quiet = args.quiet or screen.refused
+    with _ctrl_c_stops() as stop, progress("optimize", "it", quiet=quiet) as bar:
         try:
             outcome = run_layout(
                 layout,
@@ -280,6 +283,7 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
                 init_tools=init_tools,
                 force=args.force,
                 files=recorded,
+                screen=screen,
             )
         except ValueError as exc:  # OptimizeError, ResultError, ModelError, a bad tool
             raise UserError(str(exc)) from exc
@@ -288,9 +292,9 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
         finally:
             if rrd is not None and not args.rrd:
                 _move_recording(rrd, None if outcome is None else Path(args.out), outcome)
-        if not outcome.cancelled:
+        if not outcome.cancelled and not outcome.refused:
             bar.finish()
-    _report(outcome, args)
+    (_report_refusal if outcome.refused else _report)(outcome, args)
     print(verdict_line(outcome.result))
     return exit_code(outcome.verdict, args.allow_failure)
 
@@ -364,6 +368,20 @@ def _ctrl_c_stops() -> Iterator[threading.Event]:
         yield stop
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def _report_refusal(outcome, args: argparse.Namespace) -> None:
+    """A layout refused before optimising: each reason and nearest target went out as a
+    warning already; say that nothing ran and where the result and recording are."""
+    from toolstudio.record.paths import RUN_RECORDING
+
+    print(
+        f"refused {outcome.result.layout.get('name', 'the layout')}: a task is out of reach, so "
+        "nothing was optimised (move the target, e.g. to the nearest reachable one)"
+    )
+    print(f"wrote {Path(args.out) / 'result.json'} (no tool)")
+    if not args.no_record:
+        print(f"recording: {args.rrd or Path(args.out) / RUN_RECORDING}")
 
 
 def _report(outcome, args: argparse.Namespace) -> None:

@@ -216,7 +216,7 @@ class Evaluation:
         sub = single_task_layout(self.layout, tasks, scope)
         t0 = time.perf_counter()
         run = self._run(sub, self.cfg.run_settings(variant, "both"), d / "optimize")
-        sol, result = run.solution, run.result
+        sol, result = run.answer, run.result
         opt_wall = time.perf_counter() - t0
         t1 = time.perf_counter()
         made = fabricate_solution(sol, sub)
@@ -239,7 +239,7 @@ class Evaluation:
             wire=wire,
             result_dir=self._rel(d / "optimize"),
             fabricated=None if fab is None else self._rel(fab),
-            tool_image=self._rel(d / "optimize" / result.tool_image),
+            tool_image=self._rel(d / "optimize" / str(result.tool_image)),
             fabricated_image=None if fab_img is None else self._rel(fab_img),
             fidelity_chamfer=fidelity,
             optimize_wall_s=opt_wall,
@@ -291,7 +291,7 @@ class Evaluation:
         settings = self.cfg.run_settings(variant, "trajectory")
         t0 = time.perf_counter()
         init = None if guess is None or variant != "toolstudio" else np.asarray(guess)
-        sol = self._run(sub, settings, d / "trajectory", model, tool=wire, trajectory=init).solution
+        sol = self._run(sub, settings, d / "trajectory", model, tool=wire, trajectory=init).answer
         traj_wall = time.perf_counter() - t0
         th_s, th_e = sol.theta(0)
         entry |= {
@@ -312,7 +312,10 @@ class Evaluation:
     def _run(
         self, layout: Layout, settings: RunSettings, out: Path, model: ToolNet | None = None, **kw
     ) -> RunOutcome:
-        """One optimisation through the run service (a re-run evaluation replaces its files)."""
+        """One optimisation through the run service (a re-run evaluation replaces its files).
+
+        Never refused for a task out of reach: the evaluation measures what every method does
+        on it, the impossible case included, and scores it false (docs/optimizer.md)."""
         own, name = self.variant_models.get(settings.variant, (self.model, self.model_name))
         return run_layout(
             layout,
@@ -321,6 +324,7 @@ class Evaluation:
             model=model or own,
             name=name,
             force=True,
+            refuse_out_of_reach=False,
             **kw,
         )
 

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from toolstudio.config import RigConfig
 from toolstudio.geometry import ImageFrame, joint_positions, task_frame
-from toolstudio.layout import Task
+from toolstudio.layout import Layout, Task
 
 SUCCESS_TOLERANCE = 0.02  # [m] centre error that still scores below SUCCESS_CHAMFER (≈ 100 px)
 GRID_TOLERANCE = 0.006  # [m] the resolution of the tool-point grid below
@@ -46,10 +46,15 @@ GRID_TOLERANCE = 0.006  # [m] the resolution of the tool-point grid below
 
 @dataclass(frozen=True)
 class Reach:
+    """The screen's answer for one task. `decided` False: the screen does not model this rig
+    (not a 2-joint arm), so it proves nothing and `reachable` stays True: only a task the screen
+    can prove out of reach is ever flagged or refused."""
+
     reachable: bool
     reason: str  # empty when reachable
     radial_change: float  # |target| − |start| from the base [m]
     max_radial_carry: float  # the largest radial change any tool point can make in one move [m]
+    decided: bool = True
 
 
 def _tool_points(rig: RigConfig, n: int = 41) -> NDArray[np.float64]:
@@ -83,6 +88,16 @@ def _polar_sweeps(rig: RigConfig, q: NDArray, n_theta: int = 61) -> tuple[NDArra
     return r, bearing
 
 
+@lru_cache(maxsize=4)
+def _sweeps(rig: RigConfig) -> tuple[NDArray, NDArray]:
+    """`_polar_sweeps` of the tool-point grid, once per rig: half of a screen's cost, and the
+    nearest-target search screens a dozen targets on the same rig."""
+    r, bearing = _polar_sweeps(rig, _tool_points(rig))
+    r.setflags(write=False)
+    bearing.setflags(write=False)
+    return r, bearing
+
+
 def check_task(
     rig: RigConfig,
     task: Task,
@@ -90,8 +105,9 @@ def check_task(
     grid_tolerance: float = GRID_TOLERANCE,
 ) -> Reach:
     """Screen one task; `tolerance` is how far from the target the object may end."""
-    q = _tool_points(rig)
-    r, bearing = _polar_sweeps(rig, q)
+    if rig.arm.n_joints != 2:
+        return Reach(True, "", 0.0, 0.0, decided=False)
+    r, bearing = _sweeps(rig)
     base = np.asarray(rig.arm.base)
     th1_lo, th1_hi = rig.arm.theta_min[0], rig.arm.theta_max[0]
     radius = rig.object.radius
@@ -137,6 +153,68 @@ def check_task(
         change,
         carry,
     )
+
+
+NEAREST_SAMPLES = 8  # coarse steps along start → target, then bisection between two of them
+NEAREST_BISECTIONS = 8  # ≈ 0.5 mm on a 13 cm move
+
+
+def nearest_target(rig: RigConfig, task: Task) -> tuple[float, float] | None:
+    """The reachable target closest to `task.target` on the line from the object's start to it
+    (None: the start itself is out of reach, so no target helps; move the start).
+
+    Why along the line: a user who asked for a move wants as much of it as the rig can give,
+    in the same direction, and the screen is monotone enough along it that a coarse scan then
+    a bisection finds the far end of the reachable stretch in ~16 screens (≈ 0.1 s). The answer
+    is always one `check_task` accepts.
+    """
+    start, target = np.asarray(task.start, float), np.asarray(task.target, float)
+
+    def at(s: float) -> tuple[float, float]:
+        p = start + s * (target - start)
+        return float(p[0]), float(p[1])
+
+    def ok(s: float) -> bool:
+        return check_task(rig, Task(task.name, task.start, at(s))).reachable
+
+    if ok(1.0):
+        return at(1.0)
+    if not ok(0.0):
+        return None
+    steps = np.linspace(0.0, 1.0, NEAREST_SAMPLES + 1)
+    lo = next(float(s) for s in steps[-2::-1] if ok(float(s)))  # steps[0] is ok
+    hi = lo + 1.0 / NEAREST_SAMPLES
+    for _ in range(NEAREST_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return at(lo)
+
+
+@dataclass(frozen=True)
+class ReachScreen:
+    """The screen of a whole layout: each task's `Reach` and, for those out of reach, the
+    nearest reachable target (`nearest_target`). A layout is refused when any task is out of
+    reach: its tool must do every task (docs/optimizer.md, "Out of reach")."""
+
+    reach: dict[str, Reach]
+    nearest: dict[str, tuple[float, float] | None]
+
+    @property
+    def refused(self) -> bool:
+        return not all(r.reachable for r in self.reach.values())
+
+    def unreachable(self) -> dict[str, str]:
+        """Task name → why no tool can do it."""
+        return {name: r.reason for name, r in self.reach.items() if not r.reachable}
+
+
+def screen_layout(layout: Layout) -> ReachScreen:
+    """Every task screened, and the nearest target searched for each one out of reach."""
+    reach = {t.name: check_task(layout.rig, t) for t in layout.tasks}
+    nearest = {
+        t.name: nearest_target(layout.rig, t) for t in layout.tasks if not reach[t.name].reachable
+    }
+    return ReachScreen(reach, nearest)
 
 
 # --- the region, drawn ----------------------------------------------------------------------

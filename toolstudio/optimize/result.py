@@ -17,13 +17,14 @@ from numpy.typing import NDArray
 
 from toolstudio.describe import command_line, write_result_readme
 from toolstudio.imaging import SUCCESS_CHAMFER
-from toolstudio.layout import Layout, layout_to_dict
+from toolstudio.layout import Layout, Task, layout_to_dict
 from toolstudio.optimize.checks import ToolShape
 from toolstudio.optimize.objective import predicted_chamfer
 from toolstudio.optimize.problem import OptimizeConfig, Problem, Solution
-from toolstudio.optimize.reach import Reach, check_task
+from toolstudio.optimize.reach import Reach, ReachScreen, check_task
 from toolstudio.results import (
     CONFIRM_SUCCESS_RATE,
+    OUT_OF_REACH,
     ConfirmationRun,
     OptimizeResult,
     TaskCheck,
@@ -150,16 +151,9 @@ def write_result(
     command = command_line()
     stats = {k: v for k, v in sol.stats.items() if _jsonable(v)}
     result = OptimizeResult(
-        mode=config.mode,
-        variant=config.variant,
+        **_run_fields(layout, config, model_name),
         tool_image="tool.png",
         tasks=tasks,
-        layout=layout_to_dict(layout),
-        rig=problem.rig.to_dict(),
-        model=model_name,
-        seed=config.seed,
-        batch=config.batch_size,
-        iters=config.iters,
         loss=float(sol.loss),
         wire=wire_name,
         warnings=warnings,
@@ -192,6 +186,79 @@ def write_result(
     if directory is not None:
         write_directory(directory, write, force=force)
     return result
+
+
+def _run_fields(layout: Layout, config: OptimizeConfig, model_name: str) -> dict[str, Any]:
+    """What result.json says of the run whatever came of it: the layout, rig, model, settings."""
+    return {
+        "mode": config.mode,
+        "variant": config.variant,
+        "layout": layout_to_dict(layout),
+        "rig": layout.rig.to_dict(),
+        "model": model_name,
+        "seed": config.seed,
+        "batch": config.batch_size,
+        "iters": config.iters,
+    }
+
+
+# extra["refused"] of a refused result: what was not done, and why
+REFUSED = (
+    "out of reach: refused before optimising; no optimisation, check, confirmation or "
+    "fine-tuning ran"
+)
+
+
+def refused_result(
+    layout: Layout, config: OptimizeConfig, screen: ReachScreen, model_name: str
+) -> OptimizeResult:
+    """The result of a layout refused before optimising (a task out of reach): the verdict,
+    each task's reason and nearest reachable target, and no tool (`tool_image` None), no
+    trajectory, no loss, so nothing downstream can mistake it for an answer. Written like any
+    result (`save_refusal`)."""
+    tasks = [_refused_task(t, screen) for t in layout.tasks]
+    return OptimizeResult(
+        **_run_fields(layout, config, model_name),
+        tool_image=None,
+        tasks=tasks,
+        loss=None,
+        warnings=[t.out_of_reach() for t in tasks if not t.reachable],
+        extra={"config": asdict(config), "refused": REFUSED, "command": command_line()},
+        verdict=OUT_OF_REACH,
+        verdict_text=verdict_sentence(OUT_OF_REACH, tasks),
+    )
+
+
+def _refused_task(task: Task, screen: ReachScreen) -> TaskResult:
+    r, near = screen.reach[task.name], screen.nearest.get(task.name)
+    return TaskResult(
+        task.name,
+        list(task.start),
+        list(task.target),
+        [],
+        [],
+        None,
+        None,
+        reachable=r.reachable,
+        predicted_success=False,
+        notes=[] if r.reachable else [f"unreachable: {r.reason}"],
+        reach_reason=r.reason,
+        nearest_target=None if near is None else [float(near[0]), float(near[1])],
+    )
+
+
+def save_refusal(
+    directory: str | Path, result: OptimizeResult, force: bool, also: Callable | None = None
+) -> None:
+    """A refused result's directory, whole: `also`'s files, README.md, result.json."""
+
+    def write(d: Path) -> None:
+        if also is not None:
+            also(d, result)
+        write_result_readme(d, result.sentence, result.extra["command"], ("result.json",))
+        result.save(d, None)
+
+    write_directory(directory, write, force=force)
 
 
 def task_panel(problem: Problem, sol: Solution, k: int, scale: int = 4) -> NDArray[np.uint8]:

@@ -12,6 +12,7 @@ from toolstudio.run.service import (
     check_reach,
     fabricate_solution,
     run_layout,
+    screen_reach,
     unreachable,
 )
 from toolstudio.run.settings import RunSettings
@@ -27,6 +28,7 @@ __all__ = [
     "exit_code",
     "fabricate_solution",
     "run_layout",
+    "screen_reach",
     "unreachable",
     "verdict_line",
 ]

@@ -10,8 +10,11 @@ Order of work, and why:
 1. the output directory is locked (`outlock.hold`: one writer at a time, whatever a killed
    writer left recovered) and checked before anything runs (an existing result needs `force`);
 2. the task images are rendered once (`Problem.from_layout`) and handed to the recorder too;
-3. reach is screened, and each unreachable task is a warning before the minutes of optimising;
-   an experience file is opened (a foreign one refused) and the model fine-tuned on it;
+3. reach is screened (`screen_reach`); a layout with a task out of reach is refused there and
+   then, before any model is loaded: result.json says out_of_reach, each reason and the nearest
+   reachable target, with no tool (`optimize.result.refused_result`), in well under a second
+   instead of the minutes of optimising a tool that cannot exist. Otherwise an experience file
+   is opened (a foreign one refused) and the model fine-tuned on it;
 4. optimise; a cancel (the studio's button, Ctrl-C in the CLI) returns the best answer so far;
    with an experience file, the run's executions are appended to it, cancelled or not;
 5. make the answer into the wire a person bends (from memory, not from its files) and confirm
@@ -33,8 +36,9 @@ from numpy.typing import NDArray
 
 from toolstudio.layout import Layout
 from toolstudio.optimize.objective import TaskImages
-from toolstudio.optimize.optimizer import Problem, Solution, optimize, write_result
-from toolstudio.optimize.reach import Reach, check_task
+from toolstudio.optimize.optimizer import OptimizeConfig, Problem, Solution, optimize, write_result
+from toolstudio.optimize.reach import Reach, ReachScreen, screen_layout
+from toolstudio.optimize.result import refused_result, save_refusal
 from toolstudio.optimize.state import ExecutionCallback, IterationState
 from toolstudio.outlock import hold
 from toolstudio.results import SUCCESS, OptimizeResult, check_writable
@@ -56,7 +60,7 @@ class RunOutcome:
     """What a run produced: the result (as in result.json), the raw answer, where it went."""
 
     result: OptimizeResult
-    solution: Solution
+    solution: Solution | None  # None: refused before optimising (out of reach)
     problem: Problem
     directory: Path | None
     reach: dict[str, Reach]
@@ -73,7 +77,20 @@ class RunOutcome:
 
     @property
     def cancelled(self) -> bool:
-        return bool(self.solution.cancelled)
+        return self.solution is not None and bool(self.solution.cancelled)
+
+    @property
+    def refused(self) -> bool:
+        """Refused before optimising: a task out of reach, so nothing was optimised."""
+        return self.solution is None
+
+    @property
+    def answer(self) -> Solution:
+        """The optimised answer, for callers that never get a refusal (`refuse_out_of_reach`
+        False) or have checked `refused`."""
+        if self.solution is None:
+            raise RuntimeError(f"refused, nothing was optimised: {self.result.sentence}")
+        return self.solution
 
     @property
     def warnings(self) -> list[str]:
@@ -81,9 +98,15 @@ class RunOutcome:
         return list(self.result.warnings) + fab
 
 
+def screen_reach(layout: Layout) -> ReachScreen:
+    """The one reach screen of a layout (`optimize.reach.screen_layout`): what every face shows
+    and what `run_layout` refuses on; a face that screened already hands it to `run_layout`."""
+    return screen_layout(layout)
+
+
 def check_reach(layout: Layout) -> dict[str, Reach]:
     """Task name → the geometric reach screen (`optimize.reach.check_task`) of each task."""
-    return {t.name: check_task(layout.rig, t) for t in layout.tasks}
+    return screen_reach(layout).reach
 
 
 def unreachable(reach: Mapping[str, Reach]) -> dict[str, str]:
@@ -154,6 +177,8 @@ def run_layout(
     fabricate: bool = False,
     force: bool = False,
     files: Mapping[str, str] | None = None,
+    screen: ReachScreen | None = None,
+    refuse_out_of_reach: bool = True,
 ) -> RunOutcome:
     """Optimise `layout` with `settings` and write the result to `out` (None: write nothing).
 
@@ -165,14 +190,25 @@ def run_layout(
         existing result in `out`. tool / trajectory / init_tools: as `optimize.optimize`.
         files: name → text of more files for `out` (the CLI's settings.toml), written with the
         rest of the directory so they can never belong to another run.
+        screen: the layout's reach screen where the caller has it (`screen_reach`), else made
+        here. A task out of reach refuses the layout at once (`_refuse`), unless
+        `refuse_out_of_reach` is False (the evaluation, which scores every method on it).
     """
     settings = settings or RunSettings()
     if out is not None:
         check_writable(out, force)
+    screen = screen or screen_reach(layout)
     device = (model_device(model) if model is not None else None) or resolve_device(settings.device)
     config = settings.optimize_config(device)
     problem = Problem.from_layout(layout)
-    reach = check_reach(layout)
+    if screen.refused and refuse_out_of_reach:
+        name = name or (
+            "given model" if model is not None else model_name(settings.model, settings.variant)
+        )
+        return _refuse(
+            layout, problem, config, out, screen, name, recorder, on_warning, force, files
+        )
+    reach = screen.reach
     if model is None:
         model = load_run_model(settings.model, layout.rig, device, settings.variant)
         name = name or model_name(settings.model, settings.variant)
@@ -269,6 +305,39 @@ def run_layout(
     if rec is not None:
         _finish_recording(rec, outcome)
     return outcome
+
+
+def _refuse(
+    layout: Layout,
+    problem: Problem,
+    config: OptimizeConfig,
+    out: str | Path | None,
+    screen: ReachScreen,
+    name: str,
+    recorder: RecorderFactory | None,
+    on_warning: Warn | None,
+    force: bool,
+    files: Mapping[str, str] | None,
+) -> RunOutcome:
+    """A layout with a task out of reach: its result (the verdict, each reason and nearest
+    reachable target, no tool) written at once, the recording told so; nothing optimised,
+    checked, confirmed or fine-tuned, and no model loaded."""
+    also = _with_files(None, files) if files else None
+    result = refused_result(layout, config, screen, name)
+    if out is not None:
+        save_refusal(out, result, force, also)
+    rec = recorder(problem.images) if recorder is not None else None
+    for text in result.warnings:
+        if on_warning is not None:
+            on_warning(text)
+        if rec is not None:
+            rec.warning(text)
+    if rec is not None:
+        rec.event(f"verdict: {result.sentence}", "WARN")
+        rec.finished("refused: a task is out of reach, nothing was optimised")
+        rec.close()
+    directory = None if out is None else Path(out)
+    return RunOutcome(result, None, problem, directory, screen.reach, name)
 
 
 def _with_files(also: Callable | None, files: Mapping[str, str]) -> Callable:

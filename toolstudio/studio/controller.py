@@ -450,7 +450,11 @@ class StudioController(RunActions):
     def _fixed_trajectory(self, layout: Layout) -> NDArray[np.float64]:
         previous: dict[str, list[float]] = {}
         if self._last_run is not None:
-            previous = {t.name: t.theta_start + t.theta_end for t in self._last_run.result.tasks}
+            previous = {
+                t.name: t.theta_start + t.theta_end
+                for t in self._last_run.result.tasks
+                if t.theta_start  # a refused run has no trajectory
+            }
         return np.array(
             [previous.get(t.name, default_trajectory(self.config, t)) for t in layout.tasks],
             dtype=float,

@@ -26,6 +26,7 @@ from toolstudio.execute import (
     write_execution,
 )
 from toolstudio.layout import Layout
+from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.state import IterationState
 from toolstudio.rig.base import Rig
 from toolstudio.studio import runs
@@ -45,8 +46,9 @@ class OptimizeJob:
     tool: Wire | NDArray | None  # trajectory mode: the fixed tool
     trajectory: NDArray | None  # tool mode: the fixed trajectories
     runs_dir: Path
-    model: Any
+    model: Any  # None for a layout the screen refuses: nothing is optimised
     model_name: str
+    screen: ReachScreen | None = None  # the run service's reach screen, made when pressed
 
 
 def recording_path(layout: Layout, recordings_dir: Path) -> Path:
@@ -119,6 +121,7 @@ def optimize(
         directory,
         recorder=factory if recorder is not None else None,
         should_stop=should_stop,
+        screen=job.screen,
     )
     made = recorders[0] if recorders else None
     fab = outcome.fabrication
@@ -127,7 +130,7 @@ def optimize(
     return RunSummary(
         directory=directory,
         result=outcome.result,
-        tool=np.asarray(outcome.solution.tool, dtype=np.uint8),
+        tool=None if outcome.solution is None else np.asarray(outcome.solution.tool, np.uint8),
         cancelled=outcome.cancelled,
         seconds=time.perf_counter() - t0,
         recording=made.path if made is not None and made.enabled else None,
@@ -192,6 +195,8 @@ def execute(rig: Rig, run: RunSummary, settings: Settings, lock: Any) -> Executi
 
 def optimize_summary(run: RunSummary, counter: str) -> list[tuple[str, str]]:
     """The log lines of a finished run: its verdict and loss first, then what the loop did."""
+    if run.loss is None:  # refused before optimising: the verdict says why, and where instead
+        return [(f"optimization refused at once, nothing optimised: {run.sentence}", "warning")]
     lines = [
         (
             f"optimization {run.sentence} · L = {run.loss:.5f} · {counter} ({run.seconds:.1f} s); "

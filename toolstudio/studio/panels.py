@@ -56,6 +56,22 @@ def headline_html(state: str, note: str) -> str:
     )
 
 
+def _answer_note(run: Any) -> str:
+    """Below the buttons, for an answer that is not a success: what Execute and Export mean for
+    it, or (refused, nothing optimised) what to do instead."""
+    if run is None:
+        return ""
+    if run.loss is None:
+        return (
+            f"{GLYPHS['warning']} **{run.sentence}**: nothing was optimised; move the target "
+            "(e.g. to the nearest reachable one) and press Optimize again"
+        )
+    return (
+        f"{GLYPHS['warning']} **{run.sentence}**: Execute shows how this answer does, "
+        f"the export is marked `{run.verdict.replace('_', '-').upper()}`"
+    )
+
+
 class ControlPanel:
     def __init__(
         self,
@@ -308,12 +324,7 @@ class ControlPanel:
         self.legend.visible = p.best_u is not None
         self._sync_loss(p)
         self._sync_words(status, p, run)
-        self.answer_md.content = (
-            ""
-            if run is None or good or status != "idle"
-            else f"{GLYPHS['warning']} **{run.sentence}**: Execute shows how this answer does, "
-            f"the export is marked `{run.verdict.replace('_', '-').upper()}`"
-        )
+        self.answer_md.content = "" if good or status != "idle" else _answer_note(run)
         self.status.content = (
             f"**toolstudio** · {c.backend} rig · layout *{c.layout.name}* · {status}"
         )
@@ -330,8 +341,9 @@ class ControlPanel:
             self.progress_md.content = f"**{status}** · {p.counter}{loss}{earlier}"
             self.headline.content = headline_html(status, f"{p.counter}{loss}")
         elif run is not None:
+            answer = "nothing optimised" if run.loss is None else f"L of the answer {run.loss:.5f}"
             self.progress_md.content = (
-                f"**{run.verdict}** · {p.counter} · L of the answer {run.loss:.5f} · "
+                f"**{run.verdict}** · {p.counter} · {answer} · "
                 f"{run.seconds:.1f} s · `{run.directory.name}`"
             )
             sentence = run.sentence.split(": ", 1)[-1]

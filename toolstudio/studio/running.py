@@ -20,8 +20,10 @@ from numpy.typing import NDArray
 
 from toolstudio.atomic import write_bytes
 from toolstudio.layout import Layout, LayoutError, confine
+from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.state import IterationState
 from toolstudio.rig.base import Rig
+from toolstudio.run import screen_reach
 from toolstudio.studio import jobs, runs
 from toolstudio.studio.rigworker import RigWorker
 from toolstudio.studio.state import ExecutionReport, Progress, RunSummary, Settings, StudioError
@@ -82,7 +84,6 @@ class RunActions:
         def layout(self) -> Layout: ...
         def _say(self, text: str, level: str = "info") -> None: ...
         def _notify(self, *topics: str) -> None: ...
-        def unreachable_tasks(self) -> dict[str, str]: ...
         def _fixed_tool(self) -> Wire | NDArray[np.uint8]: ...
         def _fixed_trajectory(self, layout: Layout) -> NDArray[np.float64]: ...
 
@@ -91,13 +92,16 @@ class RunActions:
         """Start an optimisation of the current layout on the worker; returns its Future.
 
         The Future's result is a `RunSummary`; progress arrives through observers ("progress")
-        and `progress`. Unreachable tasks are reported first (the run still goes ahead: the user
-        may want to see the best the model can do). The last execution's results are cleared:
-        they belong to the run before.
+        and `progress`. The layout is screened first, once, by the run service's screen (which
+        the run then uses): a task out of reach refuses the layout at once, without loading or
+        running the optimiser, and the run's verdict (out_of_reach, the reason, the nearest
+        reachable target) is the headline. The last execution's results are cleared: they
+        belong to the run before.
         """
         with self._lock:
             self._refuse_if_busy("optimize")
             layout, settings = self.layout, self._settings
+            screen = screen_reach(layout)
             tool = self._fixed_tool() if settings.mode == "trajectory" else None
             trajectory = self._fixed_trajectory(layout) if settings.mode == "tool" else None
             self._cancel.clear()
@@ -110,10 +114,8 @@ class RunActions:
                 task_names=tuple(t.name for t in layout.tasks),
             )
             self._job = self._executor.submit(
-                self._optimize_job, layout, settings, tool, trajectory
+                self._optimize_job, layout, settings, tool, trajectory, screen
             )
-        for name, reason in self.unreachable_tasks().items():
-            self._say(f"task '{name}' is out of reach: {reason}", "warning")
         self._notify("run", "progress", "execution")
         return self._job
 
@@ -145,11 +147,17 @@ class RunActions:
         settings: Settings,
         tool: Wire | NDArray | None,
         trajectory: NDArray | None,
+        screen: ReachScreen,
     ) -> RunSummary:
         try:
-            model = self.load_model(settings.variant)
-            name = self._model_names[settings.variant]
-            job = jobs.OptimizeJob(layout, settings, tool, trajectory, self.runs_dir, model, name)
+            if screen.refused:  # answered without the model: nothing will be optimised
+                model, name = None, self._model_label(settings.variant)
+            else:
+                model = self.load_model(settings.variant)
+                name = self._model_names[settings.variant]
+            job = jobs.OptimizeJob(
+                layout, settings, tool, trajectory, self.runs_dir, model, name, screen
+            )
             rrd = jobs.recording_path(layout, self.recordings_dir) if self.record else None
 
             def recorder(images: Any) -> Any:
@@ -231,6 +239,17 @@ class RunActions:
             name = model_name(spec, variant)
         self._models[variant], self._model_names[variant] = model, name
         return model
+
+    def _model_label(self, variant: str) -> str:
+        """What result.json calls the model of `variant`, without loading it."""
+        from toolstudio.run.models import model_name
+
+        if variant in self._model_names:
+            return self._model_names[variant]
+        spec = self._model_spec
+        if spec is not None and not isinstance(spec, str | Path):
+            return str(getattr(spec, "name", "given model"))
+        return model_name(spec, variant)
 
     # == fabrication and export ====================================================================
     def export(self) -> bytes:

@@ -18,6 +18,7 @@ from typing import Any
 from numpy.typing import NDArray
 
 from toolstudio.layout import Layout
+from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.state import IterationState
 from toolstudio.run import RunOutcome, RunSettings, run_layout
 from toolstudio.run.service import RecorderFactory
@@ -49,6 +50,7 @@ def run_optimizer(
     directory: Path,
     recorder: RecorderFactory | None = None,
     should_stop: Callable[[], bool] | None = None,
+    screen: ReachScreen | None = None,
 ) -> RunOutcome:
     """The studio's one call into the run service: result and fabrication into `directory`."""
     return run_layout(
@@ -64,6 +66,7 @@ def run_optimizer(
         trajectory=trajectory,
         fabricate=True,
         force=True,  # `new_run_directory` reserved it, empty
+        screen=screen,
     )
 
 

@@ -166,7 +166,7 @@ class RunSummary:
 
     directory: Path  # holds result.json, the tool PNG, fabrication/ and (maybe) the .rrd
     result: OptimizeResult
-    tool: NDArray[np.uint8]
+    tool: NDArray[np.uint8] | None  # None: refused before optimising (out of reach)
     cancelled: bool
     seconds: float
     recording: Path | None = None
@@ -191,9 +191,10 @@ class RunSummary:
         return None
 
     @property
-    def loss(self) -> float:
-        """L of the answer: the one loss figure of a finished run, everywhere it is shown."""
-        return float(self.result.loss)
+    def loss(self) -> float | None:
+        """L of the answer: the one loss figure of a finished run, everywhere it is shown
+        (None: refused before optimising, there is no answer)."""
+        return None if self.result.loss is None else float(self.result.loss)
 
     @property
     def verdict(self) -> Verdict:
