@@ -17,6 +17,7 @@ import viser.transforms as vtf
 from toolstudio.model import ToolNet
 from toolstudio.studio.app import StudioApp
 from toolstudio.studio.controller import StudioController
+from toolstudio.studio.scene import VIEW_TITLES
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +151,7 @@ def test_optimize_execute_export_through_the_buttons(app) -> None:
     assert c.current_wire is c.last_run.wire  # the fabricated wire is on the arm now
     late = StudioApp(c, port=0)  # a server started after the run (a notebook cell) shows it
     try:
-        assert late.scene.view_labels["candidates"].text == "best candidates of the batch"
+        assert late.scene.view_labels["candidates"].text == VIEW_TITLES["candidates"]
         assert late.server.scene.get_handle_by_name("/views/candidates").visible
     finally:
         late.stop()
@@ -185,14 +186,15 @@ def test_a_busy_port_moves_to_the_next_free_one(app) -> None:
 def test_a_very_long_url_path_is_not_found_not_a_server_error(app) -> None:
     import http.client
 
-    for path in ("/" + "a" * 5000, "/a" * 2500, "/index.html"):
+    page = app.url.split(str(app.port), 1)[1]  # the studio's own page, with its token
+    for path in ("/" + "a" * 5000, "/a" * 2500, page):
         conn = http.client.HTTPConnection("127.0.0.1", app.port, timeout=10)
         try:
             conn.request("GET", path)
             status = conn.getresponse().status
         finally:
             conn.close()
-        assert status == (200 if path == "/index.html" else 404), (path[:20], status)
+        assert status == (200 if path == page else 404), (path[:20], status)
 
 
 def test_a_physical_camera_is_shown_live(tmp_path, model, monkeypatch) -> None:

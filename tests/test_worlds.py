@@ -6,6 +6,7 @@ the shipped model, and the pymunk world built from each world's rig.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -48,7 +49,11 @@ def test_the_shipped_worlds_load_and_each_differs_from_the_simulator() -> None:
     names = shipped_worlds()
     assert len(names) >= 6
     for name in names:
-        world = load_world(name, DEFAULT_RIG)
+        try:
+            world = load_world(name, DEFAULT_RIG)
+        except WorldError as exc:  # a second engine that is not installed (`.[test]` alone)
+            assert importlib.util.find_spec("mujoco") is None and "pip install" in str(exc)
+            continue
         assert world.name == name and world.description
         differs = world.rig != DEFAULT_RIG or world.perturbation != Perturbation()
         assert differs or world.engine != "pymunk", name

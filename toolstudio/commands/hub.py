@@ -31,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from toolstudio.cli import UserError
 
+    if args.action == "push" and not Path(args.file).is_file():  # the first thing to fix
+        raise UserError(f"no file at {args.file}; give the model or dataset to push")
     if importlib.util.find_spec("huggingface_hub") is None:
         raise UserError("hub needs huggingface_hub: pip install 'toolstudio[hub]'")
     from toolstudio.hub import HubError, pull, push
