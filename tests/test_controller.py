@@ -434,3 +434,27 @@ def test_progress_shows_rounds_as_rounds_and_distinct_candidates(studio) -> None
     assert p.round_curves()[0] == (0.9, 0.5) and p.round_bests == (0.2,)
     assert p.best_label == "best L in round 2" and p.counter.startswith("round 2 of 2")
     assert len(p.candidates) == 2  # five copies of one wire and three of another
+
+
+def test_the_studio_terminal_tells_of_every_run_success_or_not() -> None:
+    """`toolstudio studio` logs each line of the studio's log to its terminal, the info lines
+    (a success) as well as the warnings; before, only warnings reached it."""
+    import io
+    import logging
+
+    from toolstudio.commands.studio import terminal_log
+
+    stream = io.StringIO()
+    handler = terminal_log(stream)
+    try:
+        c = StudioController.__new__(StudioController)  # only the log: no rig, no model
+        c._lock, c._messages, c._subscribers = threading.RLock(), [], []
+        c._notify = lambda topic: None
+        c.say("optimization success: 10 of 10 confirmation trials")
+        c.say("optimization failed_check: 0 of 10 confirmation trials", "warning")
+    finally:
+        logging.getLogger("toolstudio.studio").removeHandler(handler)
+    assert stream.getvalue().splitlines() == [
+        "toolstudio studio: optimization success: 10 of 10 confirmation trials",
+        "toolstudio studio: warning: optimization failed_check: 0 of 10 confirmation trials",
+    ]

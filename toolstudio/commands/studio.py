@@ -8,8 +8,11 @@ may be open at once: they all show the same studio. Ctrl-C stops it.
 from __future__ import annotations
 
 import argparse
+import logging
+import sys
 import time
 from pathlib import Path
+from typing import TextIO
 
 from toolstudio.cli import WORLD_HELP, UserError
 
@@ -83,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             normal_origin(origin)
         except ValueError as exc:
             raise UserError(f"--allow-origin: {exc}") from exc
+    terminal_log()
     try:
         controller, app = _start(args)
     except StudioError as exc:
@@ -97,6 +101,25 @@ def run(args: argparse.Namespace) -> int:
     finally:
         app.stop()
         controller.close()
+
+
+class _TerminalLine(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        level = "" if record.levelno <= logging.INFO else f"{record.levelname.lower()}: "
+        return f"toolstudio studio: {level}{record.getMessage()}"
+
+
+def terminal_log(stream: TextIO | None = None) -> logging.Handler:
+    """Every line of the studio's log in its terminal as well, successes included: without a
+    handler only the warnings reached it (Python's last resort prints WARNING and above), so
+    the terminal told of some runs and not others."""
+    handler = logging.StreamHandler(stream or sys.stderr)
+    handler.setFormatter(_TerminalLine())
+    logger = logging.getLogger("toolstudio.studio")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    return handler
 
 
 def _start(args: argparse.Namespace):
