@@ -31,7 +31,8 @@ from toolstudio.imaging import blur_batch
 from toolstudio.model import ToolNet
 from toolstudio.noise import ToolNoise, add_noise_to_tool
 from toolstudio.training.data import SplitArrays, as_batch
-from toolstudio.training.loop import init_output_bias, make_optimizer, target_mean, train_step
+from toolstudio.training.epochs import train_step
+from toolstudio.training.loop import init_output_bias, make_optimizer, target_mean
 
 CPU = torch.device("cpu")
 

@@ -47,7 +47,8 @@ def one_run(
     from toolstudio.training.allocator import keep_freed_memory
     from toolstudio.training.config import TrainConfig
     from toolstudio.training.data import split_by_tool
-    from toolstudio.training.loop import make_optimizer, train_step
+    from toolstudio.training.epochs import train_step
+    from toolstudio.training.loop import make_optimizer
     from toolstudio.training.stream import Prefetcher, open_split
     from toolstudio.training.targets import TargetCache
 
