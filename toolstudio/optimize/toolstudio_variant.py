@@ -40,8 +40,10 @@ from numpy.typing import NDArray
 
 from toolstudio.model import ToolNet
 from toolstudio.optimize.chain import Chain, mutate, random_chain
-from toolstudio.optimize.check import CheckRun
 from toolstudio.optimize.checks import ToolShape, penalties
+from toolstudio.optimize.final_pick import FINALIST_TRIALS as FINALIST_TRIALS  # re-exported
+from toolstudio.optimize.final_pick import VERIFY_TRIALS as VERIFY_TRIALS  # re-exported
+from toolstudio.optimize.final_pick import final_pick
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.problem import OptimizeConfig, OptimizeError, Problem, Solution
 from toolstudio.optimize.rows import StopRequested, check_stop, stop_between_chunks
@@ -61,10 +63,6 @@ from toolstudio.optimize.trajectory import (
 from toolstudio.wire import Wire, rasterize
 
 INIT_DRAWS = 48  # random trajectories screened per wire and task for the contact-aware start
-VERIFY_TRIALS = 2  # perturbed simulator trials per verified candidate and task
-FINALISTS = 2  # best checked candidates that get FINALIST_TRIALS more trials before one answers
-FINALIST_TRIALS = 3  # … so the answer is judged on 5 trials, as an evaluation judges a tool
-DIVERSE_GAP = 0.1  # [rad] verified candidates differ by at least this in some joint angle
 GIVEN = -1  # archive key of a given trajectory as it came (mode 'trajectory')
 
 
@@ -134,178 +132,288 @@ def run_toolstudio(
     seeds: list[Checked] | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> Solution:
-    rig = problem.rig
-    rng = np.random.default_rng(cfg.seed)
-    n_tasks = problem.n_tasks
-    opt_tool, opt_u = cfg.mode in ("tool", "both"), cfg.mode in ("trajectory", "both")
-    starts = cfg.starts if opt_u else 1
-    pop_size = cfg.batch_size if opt_tool else max(1, cfg.batch_size // 4)
-    dev = torch.device(cfg.device)
-    obj = Objective(model, problem.images, dev, bf16=cfg.use_bf16(pop_size * starts * n_tasks))
-    u_min, u_max = limits(rig, dev)
-    moves = _moves(problem)
-    fixed_u = None if trajectory is None else np.asarray(trajectory, dtype=float)
+    """The search (`_Search`): a first population, `cfg.iters` generations scored through the
+    model, then the final pick among the archive's best (executed in the simulator)."""
+    search = _Search.open(model, problem, cfg, trajectory)
+    population = search.first_population(tool, list(seeds or [])[: search.pop_size])
+    found = search.iterate(population, callback, should_stop)
+    return _solution(problem, cfg, found, on_execution)
+
+
+@dataclass
+class _Found:
+    """What the iterations found: the best record per wire, the loss curve, the counts."""
+
+    archive: dict[int, Record] = dataclasses.field(default_factory=dict)
+    history: dict[str, list[float]] = dataclasses.field(
+        default_factory=lambda: {"best": [], "mean": []}
+    )
+    stats: dict[str, Any] = dataclasses.field(
+        default_factory=lambda: {"infeasible_starts": 0, "no_contact": 0, "rows_scored": 0}
+    )
+    cancelled: bool = False
+
+
+@dataclass
+class _Scored:
+    """One iteration's rows, `starts` per wire: refined (mode trajectory/both), scored per task."""
+
+    u: NDArray[np.float64]  # (p·starts, T, 2n), clipped to the joint limits
+    pred: NDArray[np.float32]  # (p·starts, T, H, W)
+    task_l: NDArray[np.float64]  # (p·starts, T): L per task, as reported
+    pen: NDArray[np.float64]  # (p·starts, T): penalties and lost object, scored beside L
+    n_infeasible: int
+    n_no_contact: int
+
+
+@dataclass
+class _PerWire:
+    """Each wire's best start per task, and the wire's score (the sum over its tasks)."""
+
+    score_rows: NDArray[np.float64]  # (p, starts, T)
+    scores: NDArray[np.float64]  # (p,)
+    u: NDArray[np.float64]  # (p, T, 2n)
+    pred: NDArray[np.float32]  # (p, T, H, W)
+    task_l: NDArray[np.float64]  # (p, T)
+
+    @classmethod
+    def pick(cls, scored: _Scored, p: int, starts: int, n_tasks: int) -> _PerWire:
+        score_rows = (scored.task_l + scored.pen).reshape(p, starts, n_tasks)
+        pick = score_rows.argmin(axis=1)  # best start per wire and task (p, T)
+        idx = np.arange(p)[:, None] * starts + pick
+        task_idx = np.arange(n_tasks)[None, :]
+        scores = np.take_along_axis(score_rows, pick[:, None, :], axis=1)[:, 0].sum(axis=1)
+        return cls(
+            score_rows,
+            scores,
+            scored.u[idx, task_idx],
+            scored.pred[idx, task_idx],
+            scored.task_l[idx, task_idx],
+        )
+
+
+@dataclass
+class _Search:
+    """One run's fixed parts: what is optimised, with how many starts, the objective, the RNG."""
+
+    model: ToolNet
+    problem: Problem
+    cfg: OptimizeConfig
+    rng: np.random.Generator
+    opt_tool: bool
+    opt_u: bool
+    starts: int
+    pop_size: int
+    obj: Objective
+    u_min: torch.Tensor
+    u_max: torch.Tensor
+    moves: list[bool]
+    fixed_u: NDArray | None
     # mode 'trajectory' with a given move (the evaluation's re-optimisation of a fabricated
     # wire): that move, already checked with the optimised wire, is checked again as it came
-    given = fixed_u if not opt_tool and opt_u else None
+    given: NDArray | None
 
-    def new_member(chain: Chain, u: NDArray | None = None) -> Member:
-        if fixed_u is not None:
-            u = fixed_u[None].repeat(starts, axis=0)
-        return _member(rng, problem, cfg, chain, u)
+    @classmethod
+    def open(
+        cls, model: ToolNet, problem: Problem, cfg: OptimizeConfig, trajectory: NDArray | None
+    ) -> _Search:
+        rng = np.random.default_rng(cfg.seed)
+        opt_tool, opt_u = cfg.mode in ("tool", "both"), cfg.mode in ("trajectory", "both")
+        starts = cfg.starts if opt_u else 1
+        pop_size = cfg.batch_size if opt_tool else max(1, cfg.batch_size // 4)
+        dev = torch.device(cfg.device)
+        bf16 = cfg.use_bf16(pop_size * starts * problem.n_tasks)
+        obj = Objective(model, problem.images, dev, bf16=bf16)
+        u_min, u_max = limits(problem.rig, dev)
+        fixed_u = None if trajectory is None else np.asarray(trajectory, dtype=float)
+        given = fixed_u if not opt_tool and opt_u else None
+        return cls(
+            model, problem, cfg, rng, opt_tool, opt_u, starts, pop_size, obj, u_min, u_max,
+            _moves(problem), fixed_u, given,
+        )  # fmt: skip
 
-    def seeded_u(shape: ToolShape, u: NDArray) -> NDArray:
-        out = _init_u(rng, problem, shape, starts, cfg)
+    @property
+    def dev(self) -> torch.device:
+        return self.u_min.device
+
+    def new_member(self, chain: Chain, u: NDArray | None = None) -> Member:
+        if self.fixed_u is not None:
+            u = self.fixed_u[None].repeat(self.starts, axis=0)
+        return _member(self.rng, self.problem, self.cfg, chain, u)
+
+    def seeded_u(self, shape: ToolShape, u: NDArray) -> NDArray:
+        out = _init_u(self.rng, self.problem, shape, self.starts, self.cfg)
         out[0] = u  # the checked move is the first start; the others are drawn as usual
         return out
 
-    seeds = list(seeds or [])[:pop_size]
-    if opt_tool:
-        population = []
-        for c in seeds:
-            if c.chain is not None:
-                m = new_member(c.chain)
-                if fixed_u is None:
-                    m.u = seeded_u(m.shape, c.u)
-                population.append(m)
-        population += [
-            new_member(random_chain(rng, rig)) for _ in range(pop_size - len(population))
-        ]
-    else:
-        population = [_fixed_member(rng, problem, cfg, tool, starts, fixed_u)]
+    def first_population(self, tool: NDArray | Wire | None, seeds: list[Checked]) -> list[Member]:
+        """Wires seeded by earlier checked ones, then random (modes tool, both); or the given
+        tool with drawn starts (mode trajectory), seeded moves first."""
+        if self.opt_tool:
+            population = []
+            for c in seeds:
+                if c.chain is not None:
+                    m = self.new_member(c.chain)
+                    if self.fixed_u is None:
+                        m.u = self.seeded_u(m.shape, c.u)
+                    population.append(m)
+            rig = self.problem.rig
+            fresh = self.pop_size - len(population)
+            return population + [self.new_member(random_chain(self.rng, rig)) for _ in range(fresh)]
+        first = _fixed_member(self.rng, self.problem, self.cfg, tool, self.starts, self.fixed_u)
+        population = [first]
         population += [
             Member(
-                population[0].chain,
-                population[0].wire,
-                population[0].image,
-                population[0].shape,
-                _init_u(rng, problem, population[0].shape, starts, cfg),
+                first.chain,
+                first.wire,
+                first.image,
+                first.shape,
+                _init_u(self.rng, self.problem, first.shape, self.starts, self.cfg),
             )
-            for _ in range(pop_size - 1)
+            for _ in range(self.pop_size - 1)
         ]
         for m, c in zip(population[1:], seeds, strict=False):
-            m.u = seeded_u(m.shape, c.u)
+            m.u = self.seeded_u(m.shape, c.u)
+        return population
 
-    archive: dict[int, Record] = {}
-    history: dict[str, list[float]] = {"best": [], "mean": []}
-    stats: dict[str, Any] = {"infeasible_starts": 0, "no_contact": 0, "rows_scored": 0}
-    cancelled = False
-    best: Best | None = None
-    with frozen_eval(model):
-        for it in range(cfg.iters + 1):
-            try:  # a stop between chunks discards this iteration (never the initial scoring)
-                with stop_between_chunks(should_stop if it > 0 else None):
-                    p = len(population)
-                    tools = torch.as_tensor(
-                        np.stack([m.image for m in population]), dtype=torch.float32, device=dev
-                    )
-                    with torch.no_grad():
-                        z_t = obj.encode_tools(tools).repeat_interleave(starts, dim=0)
-                    u = torch.as_tensor(
-                        np.concatenate([m.u for m in population]), dtype=torch.float32, device=dev
-                    )  # (p·starts, T, 2n)
-                    if opt_u and it > 0:
-                        for _ in range(cfg.traj_steps):
-                            u.requires_grad_(True)
-                            pred = obj.predict(z_t, u)
-                            loss = (
-                                obj.task_losses(pred) + cfg.keep_object * obj.lost_object(pred)
-                            ).sum()
-                            (g,) = torch.autograd.grad(loss, u)
-                            u = trajectory_step(u.detach(), g, u_min, u_max, cfg.gamma)
-                    with torch.no_grad():
-                        pred = obj.predict(z_t, u)
-                        task_l = obj.task_losses(pred).double().cpu().numpy()  # (p·starts, T)
-                        lost = (cfg.keep_object * obj.lost_object(pred)).double().cpu().numpy()
-                    u_np = clip_to_limits(rig, u.detach().cpu().numpy())
-                    n_infeasible = n_no_contact = 0
-                    pen = lost.copy()  # scored like the penalties below, not part of the reported L
-                    for i, m in enumerate(population):
-                        if i % 64 == 0:
-                            check_stop()  # a Python loop over the members: long at a large batch
-                        m.u = u_np[i * starts : (i + 1) * starts]
-                        for k, task in enumerate(problem.tasks):
-                            pk, inf, noc = penalties(
-                                m.shape,
-                                m.u[:, k],
-                                np.asarray(task.start),
-                                moves[k],
-                                cfg.start_margin,
-                                cfg.penalty,
-                            )
-                            pen[i * starts : (i + 1) * starts, k] += pk
-                            n_infeasible += int(inf.sum())
-                            n_no_contact += int(noc.sum())
-            except StopRequested:
-                cancelled = True
-                break
-            stats["infeasible_starts"] += n_infeasible
-            stats["no_contact"] += n_no_contact
-            stats["rows_scored"] += task_l.size
-            score_rows = (task_l + pen).reshape(p, starts, n_tasks)
-            pick = score_rows.argmin(axis=1)  # best start per wire and task (p, T)
-            idx = np.arange(p)[:, None] * starts + pick
-            task_idx = np.arange(n_tasks)[None, :]
-            scores = np.take_along_axis(score_rows, pick[:, None, :], axis=1)[:, 0].sum(axis=1)
-            best_u = u_np[idx, task_idx]  # (p, T, 2n)
-            pred_np = pred.cpu().numpy()
-            best_pred = pred_np[idx, task_idx]  # (p, T, H, W)
-            best_tl = task_l[idx, task_idx]  # (p, T)
-            if it == 0 and given is not None:  # the given trajectory as it came, unrefined
-                archive[GIVEN] = Record(
-                    population[0],
-                    u_np[0].copy(),
-                    float(task_l[0].sum()),
-                    task_l[0].copy(),
-                    float(score_rows[0, 0].sum()),
-                    pred_np[0],
-                    0,
-                    0,
-                )
-            for i, m in enumerate(population):
-                key = id(m) if m.chain is None else hash(m.chain)
-                rec = archive.get(key)
-                if rec is None or scores[i] < rec.score:
-                    archive[key] = Record(
-                        m,
-                        best_u[i],
-                        float(best_tl[i].sum()),
-                        best_tl[i],
-                        float(scores[i]),
-                        best_pred[i],
-                        it,
-                        i,
-                    )
-            top = min(archive.values(), key=lambda r: r.score)
-            if best is None or top.score < best.loss:
-                best = Best(
-                    top.score, top.iteration, top.index, top.member.image, top.u, top.prediction
-                )
-            history["best"].append(best.loss)
-            history["mean"].append(float(scores.mean()))
-            if callback is not None:
-                state = IterationState(
-                    iteration=it,
-                    iterations=cfg.iters,
-                    tools=np.stack([m.image for m in population]),
-                    u=best_u,
-                    losses=scores,
-                    predictions=best_pred,
-                    best=best,
-                    task_names=problem.images.names,
-                )
-                if callback(state):
-                    cancelled = True
+    def iterate(
+        self,
+        population: list[Member],
+        callback: IterationCallback | None,
+        should_stop: Callable[[], bool] | None,
+    ) -> _Found:
+        """Score the population `cfg.iters` + 1 times, breeding the next between (modes tool,
+        both); a stop or the callback's True ends it, marked cancelled."""
+        found, best = _Found(), None
+        with frozen_eval(self.model):
+            for it in range(self.cfg.iters + 1):
+                try:  # a stop between chunks discards this iteration (never the initial scoring)
+                    with stop_between_chunks(should_stop if it > 0 else None):
+                        scored = self.score(population, refine=self.opt_u and it > 0)
+                except StopRequested:
+                    found.cancelled = True
                     break
-            if it == cfg.iters:
-                break
-            if opt_tool:
-                population = _next_generation(rng, population, scores, cfg, new_member)
-    stats["iterations_run"] = len(history["best"]) - 1
+                per_wire = self._keep(found, population, scored, it)
+                top = min(found.archive.values(), key=lambda r: r.score)
+                if best is None or top.score < best.loss:
+                    best = Best(
+                        top.score, top.iteration, top.index, top.member.image, top.u, top.prediction
+                    )
+                found.history["best"].append(best.loss)
+                found.history["mean"].append(float(per_wire.scores.mean()))
+                if callback is not None and callback(self._state(it, population, per_wire, best)):
+                    found.cancelled = True
+                    break
+                if it == self.cfg.iters:
+                    break
+                if self.opt_tool:
+                    population = _next_generation(
+                        self.rng, population, per_wire.scores, self.cfg, self.new_member
+                    )
+        found.stats["iterations_run"] = len(found.history["best"]) - 1
+        return found
+
+    def score(self, population: list[Member], refine: bool) -> _Scored:
+        """Every member's starts through the model (refined by `cfg.traj_steps` trajectory
+        steps first if `refine`); the penalties of their starts. Sets each member's `u`."""
+        dev, obj, cfg = self.dev, self.obj, self.cfg
+        images = np.stack([m.image for m in population])
+        tools = torch.as_tensor(images, dtype=torch.float32, device=dev)
+        with torch.no_grad():
+            z_t = obj.encode_tools(tools).repeat_interleave(self.starts, dim=0)
+        u = torch.as_tensor(
+            np.concatenate([m.u for m in population]), dtype=torch.float32, device=dev
+        )  # (p·starts, T, 2n)
+        if refine:
+            u = self._refine(z_t, u)
+        with torch.no_grad():
+            pred = obj.predict(z_t, u)
+            task_l = obj.task_losses(pred).double().cpu().numpy()  # (p·starts, T)
+            lost = (cfg.keep_object * obj.lost_object(pred)).double().cpu().numpy()
+        u_np = clip_to_limits(self.problem.rig, u.detach().cpu().numpy())
+        pen, n_infeasible, n_no_contact = self._penalties(population, u_np, lost)
+        return _Scored(u_np, pred.cpu().numpy(), task_l, pen, n_infeasible, n_no_contact)
+
+    def _refine(self, z_t: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The paper's trajectory update through Tool-Net, with the lost-object term."""
+        obj, cfg = self.obj, self.cfg
+        for _ in range(cfg.traj_steps):
+            u.requires_grad_(True)
+            pred = obj.predict(z_t, u)
+            loss = (obj.task_losses(pred) + cfg.keep_object * obj.lost_object(pred)).sum()
+            (g,) = torch.autograd.grad(loss, u)
+            u = trajectory_step(u.detach(), g, self.u_min, self.u_max, cfg.gamma)
+        return u
+
+    def _penalties(
+        self, population: list[Member], u_np: NDArray, lost: NDArray
+    ) -> tuple[NDArray, int, int]:
+        """The lost-object term plus each start's penalties (infeasible start, no contact)."""
+        starts, cfg = self.starts, self.cfg
+        n_infeasible = n_no_contact = 0
+        pen = lost.copy()  # scored like the penalties below, not part of the reported L
+        for i, m in enumerate(population):
+            if i % 64 == 0:
+                check_stop()  # a Python loop over the members: long at a large batch
+            m.u = u_np[i * starts : (i + 1) * starts]
+            for k, task in enumerate(self.problem.tasks):
+                pk, inf, noc = penalties(
+                    m.shape, m.u[:, k], np.asarray(task.start), self.moves[k],
+                    cfg.start_margin, cfg.penalty,
+                )  # fmt: skip
+                pen[i * starts : (i + 1) * starts, k] += pk
+                n_infeasible += int(inf.sum())
+                n_no_contact += int(noc.sum())
+        return pen, n_infeasible, n_no_contact
+
+    def _keep(self, found: _Found, population: list[Member], scored: _Scored, it: int) -> _PerWire:
+        """Count the iteration's rows; keep each wire's best record in the archive."""
+        found.stats["infeasible_starts"] += scored.n_infeasible
+        found.stats["no_contact"] += scored.n_no_contact
+        found.stats["rows_scored"] += scored.task_l.size
+        per_wire = _PerWire.pick(scored, len(population), self.starts, self.problem.n_tasks)
+        if it == 0 and self.given is not None:  # the given trajectory as it came, unrefined
+            tl = scored.task_l[0]
+            score = float(per_wire.score_rows[0, 0].sum())
+            found.archive[GIVEN] = Record(
+                population[0], scored.u[0].copy(), float(tl.sum()), tl.copy(), score,
+                scored.pred[0], 0, 0,
+            )  # fmt: skip
+        for i, m in enumerate(population):
+            key = id(m) if m.chain is None else hash(m.chain)
+            rec = found.archive.get(key)
+            if rec is None or per_wire.scores[i] < rec.score:
+                tl = per_wire.task_l[i]
+                found.archive[key] = Record(
+                    m, per_wire.u[i], float(tl.sum()), tl, float(per_wire.scores[i]),
+                    per_wire.pred[i], it, i,
+                )  # fmt: skip
+        return per_wire
+
+    def _state(
+        self, it: int, population: list[Member], per_wire: _PerWire, best: Best
+    ) -> IterationState:
+        return IterationState(
+            iteration=it,
+            iterations=self.cfg.iters,
+            tools=np.stack([m.image for m in population]),
+            u=per_wire.u,
+            losses=per_wire.scores,
+            predictions=per_wire.pred,
+            best=best,
+            task_names=self.problem.images.names,
+        )
+
+
+def _solution(
+    problem: Problem, cfg: OptimizeConfig, found: _Found, on_execution: ExecutionCallback | None
+) -> Solution:
+    """The final pick among what was found, with the run's figures."""
+    archive, stats = found.archive, found.stats
     # A cancelled run is not checked: the check executes candidates (on a real rig, pushes a
     # person resets), and Cancel means stop now. Its answer is the model's best, marked cancelled.
-    pick_cfg = dataclasses.replace(cfg, verify=0) if cancelled else cfg
-    answer, executed, verified, checked = _final_pick(
+    pick_cfg = dataclasses.replace(cfg, verify=0) if found.cancelled else cfg
+    answer, executed, verified, checked = final_pick(
         problem, archive, pick_cfg, on_execution, pinned=archive.get(GIVEN)
     )
     stats["executions"] = executed
@@ -325,8 +433,8 @@ def run_toolstudio(
         iteration=answer.iteration,
         index=answer.index,
         wire=answer.member.wire,
-        cancelled=cancelled,
-        history=history,
+        cancelled=found.cancelled,
+        history=found.history,
         stats=stats,
         checked=checked,
     )
@@ -365,69 +473,3 @@ def _next_generation(rng, population, scores, cfg: OptimizeConfig, new_member) -
     while len(out) < p:
         out.append(new_member(random_chain(rng, population[0].shape.rig)))
     return out
-
-
-def _final_pick(
-    problem: Problem,
-    archive: dict[int, Record],
-    cfg: OptimizeConfig,
-    on_execution: ExecutionCallback | None = None,
-    pinned: Record | None = None,
-):
-    """The lowest score, or among the `verify` lowest the one that executes best in the sim.
-
-    `pinned` is checked whatever the model scores it, beside the `verify` − 1 best others: the
-    given move of a trajectory re-optimisation did what its check saw with the optimised wire,
-    and refining it through the model must not drop it unexecuted for the fabricated wire.
-
-    Every checked candidate gets `VERIFY_TRIALS` trials per task; the `FINALISTS` best of them get
-    `FINALIST_TRIALS` more, and the answer is the finalist that passes on most tasks
-    (`results.TaskCheck`), then ends closest. Why: two trials let a candidate that succeeds one
-    time in three pass for a solution (measured on the hard tier: checks of 2 trials passed, and
-    the answers then succeeded on 1 and 2 of 5 judging trials); judging the finalists on as many
-    trials as an evaluation does costs `FINALISTS` × `FINALIST_TRIALS` executions per task and
-    keeps the closed loop from stopping on a lucky draw.
-
-    Returns (record, executions, the record's check per task or None, every checked candidate
-    with its summed executed d_chamfer).
-    """
-    ranked = sorted(archive.values(), key=lambda r: r.score)
-    if cfg.verify <= 0 or ranked[0].member.wire is None:
-        return ranked[0], 0, None, []
-    if pinned is None:
-        ranked = _diverse(ranked, cfg.verify)
-    else:
-        ranked = [pinned, *_diverse([r for r in ranked if r is not pinned], cfg.verify - 1)]
-    run = CheckRun(
-        problem, cfg.seed + 7919, on_execution, cfg.perturbation, cfg.world_rig, cfg.world_engine
-    )
-    trials = [run.trials(rec, VERIFY_TRIALS) for rec in ranked]
-    # Finalists by their mean over 2 trials: one trial's pass or miss decides little (the rule's
-    # 4 of 5 needs the finalists' 5), while the mean says which candidates are near a solution.
-    order = sorted(range(len(ranked)), key=lambda i: trials[i].total)
-    for i in order[:FINALISTS]:
-        trials[i] = trials[i].extend(run.trials(ranked[i], FINALIST_TRIALS, first=VERIFY_TRIALS))
-    best = min(order[:FINALISTS], key=lambda i: trials[i].rank())
-    checked = [
-        Checked(rec.member.chain, rec.u.copy(), t.total)
-        for rec, t in zip(ranked, trials, strict=True)
-    ]
-    return ranked[best], run.executed, trials[best], checked
-
-
-def _diverse(ranked: list[Record], k: int, min_gap: float = DIVERSE_GAP) -> list[Record]:
-    """The k best records whose trajectories differ by ≥ min_gap rad somewhere (L∞).
-
-    Mutated children inherit their parent's trajectories, so the best few records are often one
-    lineage sharing one move: a model error there (e.g. a full sweep it wrongly trusts) would
-    fail every check. Checking distinct moves makes the check find the model's mistakes.
-    """
-    picked: list[Record] = []
-    if k <= 0:
-        return picked
-    for rec in ranked:
-        if all(np.max(np.abs(rec.u - p.u)) >= min_gap for p in picked):
-            picked.append(rec)
-            if len(picked) == k:
-                break
-    return picked
