@@ -16,7 +16,7 @@ project's targets:
   the best of the 4 random tools, and the paper's variant.
 
 A task "succeeds" by the run's one rule: its evaluation verdict is success (≥ 80 % of its
-executed trials below 100 px, 4 of 5; `evaluate.protocol.task_verdict`; before the confirmation
+executed trials below 100 px, 4 of 5; `evaluate.document.task_verdict`; before the confirmation
 round: at least half, 3 of 5). An
 execution is every push in the world the optimiser asks for (its checks and closed-loop rounds,
 the trajectory step's checks); the 5 trials that judge the answer are not counted.
