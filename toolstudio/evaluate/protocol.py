@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +54,7 @@ from toolstudio.evaluate.document import (
     task_verdict_text,
 )
 from toolstudio.evaluate.sim_objective import do_nothing_chamfer
-from toolstudio.evaluate.steps import EvaluationStep, Log, Step, Steps, ToolRecord
+from toolstudio.evaluate.steps import EvaluationStep, Log, OrderedMap, Step, Steps, ToolRecord
 from toolstudio.execute import (
     EXECUTION_SCHEMA_VERSION,
     Perturbation,
@@ -69,26 +69,10 @@ from toolstudio.rig.backends import simulator
 from toolstudio.wire import Wire, rasterize
 from toolstudio.world import world_rig_from_json
 
-# map(fn, items, labels) → [fn(item) ...] in the items' order, wherever each runs.
-OrderedMap = Callable[[Callable[[Step], Any], Sequence[Step], Sequence[str]], list[Any]]
-
 
 class Evaluation(Steps):
-    """One run of the protocol on one layout into one directory (see the module docstring)."""
-
-    def __init__(
-        self,
-        model: ToolNet,
-        layout: Layout,
-        config: EvaluateConfig,
-        out: str | Path,
-        model_name: str,
-        log: Log | None = None,
-        parallel: OrderedMap | None = None,
-        variant_models: Mapping[str, tuple[ToolNet, str]] | None = None,
-    ) -> None:
-        super().__init__(model, layout, config, out, model_name, log, variant_models)
-        self.parallel = parallel
+    """One run of the protocol on one layout into one directory (see the module docstring);
+    `parallel` runs its independent steps (None: one after another here)."""
 
     def _steps(self, jobs: list[Step], labels: list[str]) -> list[Any]:
         """The protocol's independent steps, in order: here, or through `parallel` (e.g. Ray tasks)."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -42,6 +42,8 @@ from toolstudio.world import World
 Log = Callable[[str], None]
 # One step of the protocol: an `Evaluation` method's name, its arguments and keyword arguments.
 Step = tuple[str, tuple, dict[str, Any]]
+# map(fn, items, labels) → [fn(item) ...] in the items' order, wherever each runs.
+OrderedMap = Callable[[Callable[[Step], Any], Sequence[Step], Sequence[str]], list[Any]]
 
 
 @dataclass
@@ -94,8 +96,10 @@ class Steps:
         out: str | Path,
         model_name: str,
         log: Log | None = None,
+        parallel: OrderedMap | None = None,
         variant_models: Mapping[str, tuple[ToolNet, str]] | None = None,
     ) -> None:
+        self.parallel = parallel  # how `Evaluation` runs its steps (a lone step runs none)
         self.model = model
         # each variant optimises with its own model (its shipped one unless --model says so)
         self.variant_models = dict(variant_models or {})
