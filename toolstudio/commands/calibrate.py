@@ -23,6 +23,14 @@ import argparse
 import dataclasses
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # imported where used, so --help stays instant
+    import numpy as np
+
+    from toolstudio.config import RigConfig
+    from toolstudio.rig.calibration import Calibration
+    from toolstudio.rig.realsense import RealSenseCamera
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -77,33 +85,46 @@ def parse_points(items: list[str]) -> tuple[list[tuple[float, float]], list[tupl
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
+    """Check the arguments, measure the table's points through the camera, write and report."""
     from toolstudio.cli import UserError
-    from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
-    from toolstudio.geometry import tool_frame_in_world_at_zero
-    from toolstudio.imaging import DEFAULT_THRESHOLDS
-    from toolstudio.rig.calibration import (
-        Calibration,
-        CalibrationError,
-        default_marker_positions,
-        detect_markers,
-        estimate_thresholds,
-        match_markers,
-        preview_image,
-        region_mask,
-        save_preview,
-    )
-    from toolstudio.rig.realsense import CameraError, RealSenseCamera, RealSenseConfig
+    from toolstudio.rig.calibration import CalibrationError
+    from toolstudio.rig.realsense import CameraError
 
     if args.frames < 1:
         raise UserError("--frames must be at least 1")
     if args.out.suffix not in (".json", ".toml"):
         raise UserError(f"--out must end in .json or .toml, not {args.out.name}")
+    rig = _rig(args)
+    world, pixel = _table_points(args, rig)
+    camera = _open_camera(args)
     try:
-        rig = RigConfig.load(args.rig) if args.rig else DEFAULT_RIG
+        with camera:
+            frame, pixel = _view(args, camera, world, pixel)
+            calibration, notes = _calibrate(args, camera, rig, frame, world, pixel)
+    except (CameraError, CalibrationError) as exc:
+        raise UserError(str(exc)) from exc
+    _write(args, rig, frame, calibration, len(world), notes)
+    return 0
+
+
+def _rig(args: argparse.Namespace) -> RigConfig:
+    from toolstudio.cli import UserError
+    from toolstudio.config import DEFAULT_RIG, ConfigError, RigConfig
+
+    try:
+        return RigConfig.load(args.rig) if args.rig else DEFAULT_RIG
     except ConfigError as exc:
         raise UserError(str(exc)) from exc
+
+
+Points = list[tuple[float, float]]
+
+
+def _table_points(args: argparse.Namespace, rig: RigConfig) -> tuple[Points, Points | None]:
+    """The table points (m) and, with --points, their pixels; ≥ 4 of them, or a UserError."""
+    from toolstudio.cli import UserError
+    from toolstudio.rig.calibration import default_marker_positions
+
     if args.points:
         world, pixel = parse_points(args.points)
         if len(world) < 4:
@@ -111,13 +132,19 @@ def run(args: argparse.Namespace) -> int:
                 f"--points needs at least 4 table-point:pixel pairs, got {len(world)} "
                 "(e.g. the four corners of the workspace)"
             )
+        return world, pixel
+    if args.marker_positions:
+        world = [_pair(t, "marker position") for t in args.marker_positions]
     else:
-        if args.marker_positions:
-            world = [_pair(t, "marker position") for t in args.marker_positions]
-        else:
-            world = [tuple(p) for p in default_marker_positions(rig).tolist()]
-        if len(world) < 4:
-            raise UserError(f"--marker-positions needs at least 4 positions, got {len(world)}")
+        world = [(float(x), float(y)) for x, y in default_marker_positions(rig).tolist()]
+    if len(world) < 4:
+        raise UserError(f"--marker-positions needs at least 4 positions, got {len(world)}")
+    return world, None
+
+
+def _open_camera(args: argparse.Namespace) -> RealSenseCamera:
+    from toolstudio.cli import UserError
+    from toolstudio.rig.realsense import CameraError, RealSenseCamera, RealSenseConfig
 
     try:
         config = RealSenseConfig(
@@ -127,61 +154,101 @@ def run(args: argparse.Namespace) -> int:
             fps=args.fps,
             playback_file=args.playback,
         )
-        camera = RealSenseCamera(config)
+        return RealSenseCamera(config)
     except (CameraError, ValueError) as exc:
         raise UserError(str(exc)) from exc
 
-    def capture() -> np.ndarray:
-        frames: list[np.ndarray] = []
-        while len(frames) < args.frames:
-            frame = camera.next_frame()
-            if frame is None:  # the recording has ended: its last frame stays
-                break
-            frames.append(frame.rgb)
-        if not frames:
-            frames.append(camera.read())
-        return np.median(np.stack(frames), axis=0).round().astype(np.uint8)
 
-    try:
-        with camera:
-            if args.place:
-                pixel, shots = [], []
-                for k, (x, y) in enumerate(world):
-                    print(
-                        f"[{k + 1}/{len(world)}] place the object at x={x:+.3f} y={y:.3f} m, then press Enter"
-                    )
-                    sys.stdout.flush()
-                    sys.stdin.readline()
-                    shots.append(capture())
-                    pixel.append(tuple(detect_markers(shots[-1], 1)[0]))
-                frame = shots[0]  # world holds at least 4 points (refused above otherwise)
-            else:
-                frame = capture()
-                if args.markers:
-                    pixel = match_markers(world, detect_markers(frame, len(world))).tolist()
-            calibration = Calibration.from_points(
-                world, pixel, (config.width, config.height), serial=camera.serial
+def _capture(camera: RealSenseCamera, frames_wanted: int) -> np.ndarray:
+    """The median of `frames_wanted` frames (fewer if a recording ends first)."""
+    import numpy as np
+
+    frames: list[np.ndarray] = []
+    while len(frames) < frames_wanted:
+        frame = camera.next_frame()
+        if frame is None:  # the recording has ended: its last frame stays
+            break
+        frames.append(frame.rgb)
+    if not frames:
+        frames.append(camera.read())
+    return np.median(np.stack(frames), axis=0).round().astype(np.uint8)
+
+
+def _view(
+    args: argparse.Namespace, camera: RealSenseCamera, world: Points, pixel: Points | None
+) -> tuple[np.ndarray, Points]:
+    """The frame the thresholds are estimated on, and the table points' pixels: given
+    (--points), found in one frame (--markers), or one placement at a time (--place)."""
+    from toolstudio.rig.calibration import detect_markers, match_markers
+
+    if args.place:
+        found, shots = [], []
+        for k, (x, y) in enumerate(world):
+            print(
+                f"[{k + 1}/{len(world)}] place the object at x={x:+.3f} y={y:.3f} m, then press Enter"
             )
-            notes: list[str] = []
-            if not args.keep_thresholds:
-                wire_region = region_mask(
-                    calibration.camera_from_world,
-                    tool_frame_in_world_at_zero(rig),
-                    calibration.image_size,
-                )
-                try:
-                    est = estimate_thresholds(frame, wire_region, DEFAULT_THRESHOLDS)
-                    calibration = dataclasses.replace(calibration, thresholds=est.thresholds)
-                    notes += [
-                        f"object pixels {est.object_pixels} (kept {est.object_recall:.0%}), wire "
-                        f"pixels {est.wire_pixels} (kept {est.wire_recall:.0%}), cross-talk "
-                        f"{est.cross_talk:.1%}",
-                        *est.notes,
-                    ]
-                except CalibrationError as exc:
-                    notes.append(f"colour thresholds kept at their defaults: {exc}")
-    except (CameraError, CalibrationError) as exc:
-        raise UserError(str(exc)) from exc
+            sys.stdout.flush()
+            sys.stdin.readline()
+            shots.append(_capture(camera, args.frames))
+            found.append(tuple(detect_markers(shots[-1], 1)[0]))
+        return shots[0], found  # world holds at least 4 points (refused above otherwise)
+    frame = _capture(camera, args.frames)
+    if args.markers:
+        pixel = match_markers(world, detect_markers(frame, len(world))).tolist()
+    assert pixel is not None  # neither --place nor --markers: --points gave them
+    return frame, pixel
+
+
+def _calibrate(
+    args: argparse.Namespace,
+    camera: RealSenseCamera,
+    rig: RigConfig,
+    frame: np.ndarray,
+    world: Points,
+    pixel: Points,
+) -> tuple[Calibration, list[str]]:
+    """The homography from the points; the colour thresholds estimated on `frame` unless
+    --keep-thresholds (their defaults stay, with a note, when the frame cannot give them)."""
+    from toolstudio.geometry import tool_frame_in_world_at_zero
+    from toolstudio.imaging import DEFAULT_THRESHOLDS
+    from toolstudio.rig.calibration import (
+        Calibration,
+        CalibrationError,
+        estimate_thresholds,
+        region_mask,
+    )
+
+    size = (camera.config.width, camera.config.height)
+    calibration = Calibration.from_points(world, pixel, size, serial=camera.serial)
+    notes: list[str] = []
+    if args.keep_thresholds:
+        return calibration, notes
+    wire_region = region_mask(
+        calibration.camera_from_world, tool_frame_in_world_at_zero(rig), calibration.image_size
+    )
+    try:
+        est = estimate_thresholds(frame, wire_region, DEFAULT_THRESHOLDS)
+    except CalibrationError as exc:
+        return calibration, [f"colour thresholds kept at their defaults: {exc}"]
+    notes += [
+        f"object pixels {est.object_pixels} (kept {est.object_recall:.0%}), wire "
+        f"pixels {est.wire_pixels} (kept {est.wire_recall:.0%}), cross-talk "
+        f"{est.cross_talk:.1%}",
+        *est.notes,
+    ]
+    return dataclasses.replace(calibration, thresholds=est.thresholds), notes
+
+
+def _write(
+    args: argparse.Namespace,
+    rig: RigConfig,
+    frame: np.ndarray,
+    calibration: Calibration,
+    n_points: int,
+    notes: list[str],
+) -> None:
+    """The calibration (an older one kept as .bak), its preview, and what was found."""
+    from toolstudio.rig.calibration import preview_image, save_preview
 
     if args.out.exists():
         args.out.replace(args.out.with_name(args.out.name + ".bak"))
@@ -190,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
     save_preview(preview, preview_image(frame, calibration, rig))
     residuals = ", ".join(f"{r:.2f}" for r in calibration.residuals_px())
     print(
-        f"camera {calibration.serial}: homography from {len(world)} points, RMS {calibration.rms_px:.2f} px ({residuals})"
+        f"camera {calibration.serial}: homography from {n_points} points, RMS {calibration.rms_px:.2f} px ({residuals})"
     )
     t = calibration.thresholds
     print(
@@ -200,4 +267,3 @@ def run(args: argparse.Namespace) -> int:
     for note in notes:
         print(f"  {note}")
     print(f"wrote {args.out} and {preview}")
-    return 0
