@@ -361,7 +361,30 @@ def reproduce(
         write_report(doc, d)
         docs.append((label, doc))
     wall = time.perf_counter() - t0
-    e = cfg.evaluate
+    lines = _sample_lines(cfg, model_name, wall, losses, trans) + _task_lines(cfg.evaluate, docs)
+    evaluations = {
+        doc["layout"]["name"]: f"evaluate/{doc['layout']['name']}/evaluate.json" for _, doc in docs
+    }
+    summary = {
+        "schema": "toolstudio-reproduce/1",
+        "wall_s": wall,
+        "quick": cfg.quick,
+        "samples": losses,
+        "evaluations": evaluations,
+    }
+    write_text(out / "reproduce.json", json.dumps(summary, indent=2))
+    path = out / "report.md"
+    return write_text(path, "\n".join(lines))
+
+
+def _sample_lines(
+    cfg: ReproduceConfig,
+    model_name: str,
+    wall: float,
+    losses: list[dict],
+    trans: Path | None,
+) -> list[str]:
+    """The report's head and the figures of the samples (predict, optimize, its transition)."""
     size = (
         "QUICK smoke-test sizes: these numbers show that the pipeline runs, not how well it works"
         if cfg.quick
@@ -399,7 +422,12 @@ def reproduce(
             f"![optimize-transition]({trans.name})",
             "",
         ]
-    lines += [
+    return lines
+
+
+def _task_lines(e: EvaluateConfig, docs: list[tuple[str, dict]]) -> list[str]:
+    """The evaluations' part of the report: the summary table, each layout's figures, findings."""
+    lines = [
         '## Tasks vs random tools (a)–(d) and the baselines (Fig. "optimize-eval")',
         "",
         f"{e.trials} perturbed executions per method and task (the same perturbations for "
@@ -427,21 +455,4 @@ def reproduce(
     lines += ["## Findings (computed from the numbers above)", ""]
     lines += [f"- {f}" for f in findings(docs)]
     lines += [""]
-    write_text(
-        out / "reproduce.json",
-        json.dumps(
-            {
-                "schema": "toolstudio-reproduce/1",
-                "wall_s": wall,
-                "quick": cfg.quick,
-                "samples": losses,
-                "evaluations": {
-                    doc["layout"]["name"]: f"evaluate/{doc['layout']['name']}/evaluate.json"
-                    for _, doc in docs
-                },
-            },
-            indent=2,
-        ),
-    )
-    path = out / "report.md"
-    return write_text(path, "\n".join(lines))
+    return lines
