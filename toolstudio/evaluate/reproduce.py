@@ -199,8 +199,31 @@ class ToolTrace:
         self.tools.append(state.tools.copy())
 
 
-def optimize_samples(model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig, out: Path):
-    """Fig. "optimize" (tool only / trajectory only / both) and Fig. "optimize-transition"."""
+def optimize_samples(
+    model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig: RigConfig, out: Path
+) -> tuple[list[dict], Path | None]:
+    """Fig. "optimize" (tool only / trajectory only / both) and Fig. "optimize-transition";
+    each sample's three losses, and the transition figure's path (None: no such sample)."""
+    rows, transitions = _optimize_rows(model, samples, cfg, rig)
+    _optimize_figure(samples, rows, out / "optimize.png")
+    trans_path = None
+    if transitions:
+        trans_path = out / "optimize-transition.png"
+        _transition_figure(transitions, trans_path)
+    losses = [
+        {"sample": r["sample"], **{m: r[m]["loss"] for m in ("tool", "trajectory", "both")}}
+        for r in rows
+    ]
+    return losses, trans_path
+
+
+Transition = tuple[str, list[np.ndarray], int]  # sample, its best tool per iteration, best at
+
+
+def _optimize_rows(
+    model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig: RigConfig
+) -> tuple[list[dict[str, Any]], list[Transition]]:
+    """Each sample optimised three ways (paper variant); the tool-only transitions kept."""
     rows, transitions = [], []
     for i, s in enumerate(samples):
         problem = _problem(rig, s)
@@ -228,6 +251,10 @@ def optimize_samples(model: ToolNet, samples: list[Sample], cfg: ReproduceConfig
                 steps = [tools[sol.index] for tools in trace.tools[: sol.iteration + 1]]
                 transitions.append((s.name, steps, sol.iteration))
         rows.append(row)
+    return rows, transitions
+
+
+def _optimize_figure(samples: list[Sample], rows: list[dict[str, Any]], path: Path) -> None:
     fig, axes = plt.subplots(len(rows), 7, figsize=(12, 1.9 * len(rows)), squeeze=False)
     titles = (
         "sample t",
@@ -259,35 +286,30 @@ def optimize_samples(model: ToolNet, samples: list[Sample], cfg: ReproduceConfig
         for j, mode in ((3, "tool"), (4, "trajectory"), (6, "both")):
             axes[i, j].set_xlabel(f"L={row[mode]['loss']:.4f}", fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "optimize.png", dpi=100)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
-    trans_path = None
-    if transitions:
-        n = 8
-        fig, axes = plt.subplots(
-            len(transitions), n, figsize=(1.6 * n, 1.9 * len(transitions)), squeeze=False
-        )
-        for i, (name, steps, best_it) in enumerate(transitions):
-            picks = np.unique(np.linspace(0, len(steps) - 1, n).round().astype(int))
-            for j in range(n):
-                ax = axes[i, j]
-                ax.set_xticks([])
-                ax.set_yticks([])
-                if j < len(picks):
-                    ax.imshow(steps[picks[j]], cmap="gray", vmin=0, vmax=1)
-                    ax.set_title(f"iter {picks[j]}", fontsize=8)
-                else:
-                    ax.axis("off")
-            axes[i, 0].set_ylabel(f"{name}\n(best at {best_it})", fontsize=8)
-        fig.tight_layout()
-        trans_path = out / "optimize-transition.png"
-        fig.savefig(trans_path, dpi=100)
-        plt.close(fig)
-    losses = [
-        {"sample": r["sample"], **{m: r[m]["loss"] for m in ("tool", "trajectory", "both")}}
-        for r in rows
-    ]
-    return losses, trans_path
+
+
+def _transition_figure(transitions: list[Transition], path: Path, n: int = 8) -> None:
+    """`n` evenly spaced iterations of each transition's best tool."""
+    fig, axes = plt.subplots(
+        len(transitions), n, figsize=(1.6 * n, 1.9 * len(transitions)), squeeze=False
+    )
+    for i, (name, steps, best_it) in enumerate(transitions):
+        picks = np.unique(np.linspace(0, len(steps) - 1, n).round().astype(int))
+        for j in range(n):
+            ax = axes[i, j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j < len(picks):
+                ax.imshow(steps[picks[j]], cmap="gray", vmin=0, vmax=1)
+                ax.set_title(f"iter {picks[j]}", fontsize=8)
+            else:
+                ax.axis("off")
+        axes[i, 0].set_ylabel(f"{name}\n(best at {best_it})", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _summary_rows(label: str, doc: dict) -> list[str]:
