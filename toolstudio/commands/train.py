@@ -24,6 +24,7 @@ import contextlib
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from toolstudio import paper
 from toolstudio.atomic import is_disk_full, write_bytes
@@ -41,6 +42,9 @@ from toolstudio.cli import (
 )
 from toolstudio.inputs import check_input_file
 from toolstudio.limits import SEED
+
+if TYPE_CHECKING:  # imported where used, so --help stays instant
+    from toolstudio.training import TrainConfig, TrainResult
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -143,11 +147,22 @@ def _rank_argv(args: argparse.Namespace) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio.checkpoint import CheckpointError
-    from toolstudio.data.dataset import DatasetError
-    from toolstudio.training import TrainConfig, TrainError, train
-    from toolstudio.training.data import TrainingDataError
+    """Check the arguments, then train here (one process, or one rank under torchrun) or
+    launch `--ddp N` local ranks that each run this command without --ddp."""
+    data, out, rank = _checked(args)
+    if args.ddp is not None:
+        return _launch(args, data)
+    result = _train_here(args, data, out, rank)
+    if result.best_epoch >= 0:  # not on the ranks of a DDP run that write nothing
+        print(
+            f"wrote {result.checkpoint} (best epoch {result.best_epoch}, "
+            f"val MSE {result.best_val_loss:.5f})"
+        )
+    return 0
 
+
+def _checked(args: argparse.Namespace) -> tuple[list[Any], Path, int]:
+    """The dataset files (str, from argparse or --config), the output and this process's rank, once every flag is checked."""
     for flag in ("data", "out"):
         if getattr(args, flag) is None:
             raise UserError(f"--{flag} is required (on the command line or in --config)")
@@ -176,26 +191,40 @@ def run(args: argparse.Namespace) -> int:
             "or choose another --out"
         )
     check_writable(out, "--out")
-    if args.ddp is not None:
-        from toolstudio.training.distributed import launch
+    return data, out, rank
 
-        if args.ddp < 1:
-            raise UserError(f"--ddp must be ≥ 1, got {args.ddp}")
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-            raise UserError("--ddp inside torchrun: give one of them, not both")
-        if args.batch % args.ddp:
-            raise UserError(
-                f"--batch {args.batch} does not split over --ddp {args.ddp} ranks; "
-                "choose a batch divisible by the number of ranks"
-            )
-        for part in data:
-            _check_dataset(part, args.accept_truncated)
-        try:
-            launch(args.ddp, _rank_argv(args))
-        except ValueError as exc:  # TrainError: a rank failed
-            raise UserError(str(exc)) from exc
-        print(f"wrote {args.out} ({args.ddp} ranks)")
-        return 0
+
+def _launch(args: argparse.Namespace, data: list[Any]) -> int:
+    """`--ddp N`: N local ranks, each this command line without --ddp."""
+    from toolstudio.training.distributed import launch
+
+    if args.ddp < 1:
+        raise UserError(f"--ddp must be ≥ 1, got {args.ddp}")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise UserError("--ddp inside torchrun: give one of them, not both")
+    if args.batch % args.ddp:
+        raise UserError(
+            f"--batch {args.batch} does not split over --ddp {args.ddp} ranks; "
+            "choose a batch divisible by the number of ranks"
+        )
+    for part in data:
+        _check_dataset(part, args.accept_truncated)
+    try:
+        launch(args.ddp, _rank_argv(args))
+    except ValueError as exc:  # TrainError: a rank failed
+        raise UserError(str(exc)) from exc
+    print(f"wrote {args.out} ({args.ddp} ranks)")
+    return 0
+
+
+def _train_here(args: argparse.Namespace, data: list[Any], out: Path, rank: int) -> TrainResult:
+    """The training in this process, its settings beside the checkpoint; a refused run leaves
+    nothing behind, a full disk leaves the checkpoints already written and their settings."""
+    from toolstudio.checkpoint import CheckpointError
+    from toolstudio.data.dataset import DatasetError
+    from toolstudio.training import TrainError, train
+    from toolstudio.training.data import TrainingDataError
+
     settings = settings_path(out)
     fresh = not settings.exists()
     before = _written(out, settings)
@@ -203,21 +232,11 @@ def run(args: argparse.Namespace) -> int:
         try:
             for part in data:
                 _check_dataset(part, args.accept_truncated)
-            cfg = TrainConfig(
-                epochs=args.epochs,
-                batch_size=args.batch,
-                noise=args.noise,
-                c_add_noise=args.c_add,
-                c_del_noise=args.c_del,
-                lr=args.lr,
-                val_fraction=args.val_fraction,
-                seed=args.seed,
-                precision=args.precision,
-            )
+            cfg = _train_config(args)
             extra = experience_samples(_listed(args.experience), data, args.seed, cfg.c_blur)
             if rank == 0:  # also for an interrupted run; the ranks of a DDP run write nothing
                 write_settings(args, settings, exclude=_NOT_SETTINGS)
-            result = train(
+            return train(
                 data if len(data) > 1 else data[0],
                 out,
                 cfg,
@@ -241,12 +260,22 @@ def run(args: argparse.Namespace) -> int:
             if rank == 0 and _written(out, settings)[0] == before[0]:  # no new checkpoint
                 _put_back(settings, before[1])
             raise write_error(exc, args) from exc
-    if result.best_epoch >= 0:  # not on the ranks of a DDP run that write nothing
-        print(
-            f"wrote {result.checkpoint} (best epoch {result.best_epoch}, "
-            f"val MSE {result.best_val_loss:.5f})"
-        )
-    return 0
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    from toolstudio.training import TrainConfig
+
+    return TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch,
+        noise=args.noise,
+        c_add_noise=args.c_add,
+        c_del_noise=args.c_del,
+        lr=args.lr,
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        precision=args.precision,
+    )
 
 
 def _written(out: Path, settings: Path) -> tuple[tuple[int, int] | None, bytes | None]:
