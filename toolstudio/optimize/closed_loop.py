@@ -236,38 +236,77 @@ def closed_loop(
             "the closed loop learns from the toolstudio variant's check: use --variant "
             "toolstudio with --verify > 0"
         )
-    log = log or (lambda _msg: None)
-    dev = torch.device(config.device)
-    rng = np.random.default_rng([config.seed, 0x100B])
-    experience = Experience(seed=config.seed)
-
-    def learn(image: NDArray, move: MoveRecord) -> None:
-        experience.add(image, move)
-        if on_execution is not None:
-            on_execution(image, move)
-
-    current = model
+    rounds = _Rounds(model, problem, config, loop, Experience(seed=config.seed), on_execution)
     best: Solution | None = None
-    checked: list[Checked] = []
-    rounds: list[LoopRound] = []
     for r in range(config.rounds):
+        sol, last = rounds.run(
+            r, tool, trajectory, callback, log or (lambda _msg: None), should_stop
+        )
+        if best is None or _rank(sol, loop) < _rank(best, loop):
+            best = sol
+        if last:
+            break
+    assert best is not None
+    result = LoopResult(best, rounds.rounds, best.model)
+    best.stats["loop"] = result.to_json()
+    best.stats["executions"] = result.executions
+    best.cancelled = sol.cancelled  # the last run asked to stop
+    return result
+
+
+@dataclass
+class _Rounds:
+    """The loop's state across rounds: the model now (fine-tuned after each round that learned
+    something), the experience, every checked candidate (the next round's seeds)."""
+
+    model: ToolNet  # the caller's: answers found with it carry no model of their own
+    problem: Problem
+    config: OptimizeConfig
+    loop: LoopConfig
+    experience: Experience
+    on_execution: ExecutionCallback | None
+    current: ToolNet = field(init=False)
+    checked: list[Checked] = field(default_factory=list)
+    rounds: list[LoopRound] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.current = self.model
+        self.dev = torch.device(self.config.device)
+        self.rng = np.random.default_rng([self.config.seed, 0x100B])
+
+    def learn(self, image: NDArray, move: MoveRecord) -> None:
+        self.experience.add(image, move)
+        if self.on_execution is not None:
+            self.on_execution(image, move)
+
+    def run(
+        self,
+        r: int,
+        tool: NDArray | Wire | None,
+        trajectory: NDArray | None,
+        callback: IterationCallback | None,
+        log: Callable[[str], None],
+        should_stop: Callable[[], bool] | None,
+    ) -> tuple[Solution, bool]:
+        """Round `r`: optimise and check, then fine-tune unless it is the last; its answer, and
+        whether it is the last (solved, cancelled, nothing learned, or out of rounds)."""
+        config, loop, experience = self.config, self.loop, self.experience
         t0 = time.perf_counter()
         before = experience.moves
-        cfg = dataclasses.replace(config, seed=config.seed + 1000 * r)
         sol = optimize_once(
-            current,
-            problem,
-            cfg,
+            self.current,
+            self.problem,
+            dataclasses.replace(config, seed=config.seed + 1000 * r),
             tool=tool,
             trajectory=trajectory,
             callback=_round_callback(callback, r, config),
-            on_execution=learn,
-            seeds=sorted(checked, key=lambda c: c.chamfer)[: loop.seeds],
+            on_execution=self.learn,
+            seeds=sorted(self.checked, key=lambda c: c.chamfer)[: loop.seeds],
             should_stop=should_stop,
         )
-        checked += sol.checked
+        self.checked += sol.checked
         sol.stats["loop_round"] = r
-        sol.model = None if current is model else current
+        sol.model = None if self.current is self.model else self.current
         verified = _verified(sol)
         ok = _rank(sol, loop)[0] == 0
         if should_stop is not None and should_stop():
@@ -276,10 +315,10 @@ def closed_loop(
         ft_loss = None
         last = ok or sol.cancelled or not learned or r == config.rounds - 1
         if not last and len(experience) and loop.steps:
-            current = copy.deepcopy(current).to(dev)  # earlier answers keep their own model
+            self.current = copy.deepcopy(self.current).to(self.dev)  # earlier answers keep theirs
             threads = config.cpu_threads(loop.batch)
-            ft_loss = fine_tune(current, experience, loop, rng, dev, threads)
-        rounds.append(
+            ft_loss = fine_tune(self.current, experience, loop, self.rng, self.dev, threads)
+        self.rounds.append(
             LoopRound(
                 round=r,
                 executions=int(sol.stats.get("executions", 0)),
@@ -290,18 +329,6 @@ def closed_loop(
                 wall_s=time.perf_counter() - t0,
             )
         )
-        log(
-            _round_line(
-                r, config.rounds, verified, experience.moves - before, ft_loss, len(experience)
-            )
-        )
-        if best is None or _rank(sol, loop) < _rank(best, loop):
-            best = sol
-        if last:
-            break
-    assert best is not None
-    result = LoopResult(best, rounds, best.model)
-    best.stats["loop"] = result.to_json()
-    best.stats["executions"] = result.executions
-    best.cancelled = sol.cancelled  # the last run asked to stop
-    return result
+        new_moves = experience.moves - before
+        log(_round_line(r, config.rounds, verified, new_moves, ft_loss, len(experience)))
+        return sol, last
