@@ -116,36 +116,11 @@ def write_result(
     with `force`); `also(tmp, result)` adds files (e.g. fabrication) before result.json, the
     last file. `directory` None writes nothing: the result only.
     """
-    tasks = judge(problem, sol)
-    recorded = task_checks(sol.stats)
-    checks: list[TaskCheck | None] = [None] * len(tasks) if recorded is None else list(recorded)
-    for t, c in zip(tasks, checks, strict=False):
-        t.checked_chamfer = None if c is None or not math.isfinite(c.mean) else c.mean
-    passed = [
-        t.predicted_success if c is None else c.passed()
-        for t, c in zip(tasks, checks, strict=False)
-    ]
-    why = None
-    if confirmation is not None:
-        why = confirmation.problem
-        for t, trials in zip(tasks, confirmation.tasks or (), strict=False):
-            t.confirm(trials)
-        if confirmation.problem is not None:
-            passed = [False] * len(tasks)
-        elif confirmation.tasks is not None:
-            passed = [c.passed() for c in confirmation.tasks]
+    tasks, passed = _checked_tasks(problem, sol)
+    why = None if confirmation is None else confirmation.problem
+    passed = _confirmed(tasks, passed, confirmation)
     verdict = verdict_of([t.reachable for t in tasks], passed, sol.cancelled)
-    spoke = confirmation is not None and confirmation.tasks is not None
-    warnings = warnings_for(tasks, sol, spoke)
-    if why is not None:
-        warnings.insert(0, why)
-    for t in tasks:
-        confirmed = t.confirmation()
-        if confirmed is not None and not confirmed.passed():
-            warnings.append(
-                f"task '{t.name}': the made wire failed its confirmation ({confirmed.describe()}; "
-                f"a success needs {100 * CONFIRM_SUCCESS_RATE:.0f} % below {SUCCESS_CHAMFER:.0f} px)"
-            )
+    warnings = _result_warnings(tasks, sol, confirmation)
     wire_name = None if sol.wire is None else "wire.json"
     command = command_line()
     stats = {k: v for k, v in sol.stats.items() if _jsonable(v)}
@@ -192,6 +167,56 @@ def write_result(
     if directory is not None:
         write_directory(directory, write, force=force)
     return result
+
+
+def _checked_tasks(problem: Problem, sol: Solution) -> tuple[list[TaskResult], list[bool]]:
+    """Each task judged on the prediction, its check's mean beside it; whether each passed
+    (its check where there is one, else the prediction)."""
+    tasks = judge(problem, sol)
+    recorded = task_checks(sol.stats)
+    checks: list[TaskCheck | None] = [None] * len(tasks) if recorded is None else list(recorded)
+    for t, c in zip(tasks, checks, strict=False):
+        t.checked_chamfer = None if c is None or not math.isfinite(c.mean) else c.mean
+    passed = [
+        t.predicted_success if c is None else c.passed()
+        for t, c in zip(tasks, checks, strict=False)
+    ]
+    return tasks, passed
+
+
+def _confirmed(
+    tasks: list[TaskResult], passed: list[bool], confirmation: ConfirmationRun | None
+) -> list[bool]:
+    """The confirmation's say, where it spoke: its trials per task decide (none pass when it
+    could not run); without one, `passed` stands."""
+    if confirmation is None:
+        return passed
+    for t, trials in zip(tasks, confirmation.tasks or (), strict=False):
+        t.confirm(trials)
+    if confirmation.problem is not None:
+        return [False] * len(tasks)
+    if confirmation.tasks is not None:
+        return [c.passed() for c in confirmation.tasks]
+    return passed
+
+
+def _result_warnings(
+    tasks: list[TaskResult], sol: Solution, confirmation: ConfirmationRun | None
+) -> list[str]:
+    """Why the confirmation could not run first, then the run's warnings, then each task whose
+    made wire failed its confirmation."""
+    spoke = confirmation is not None and confirmation.tasks is not None
+    warnings = warnings_for(tasks, sol, spoke)
+    if confirmation is not None and confirmation.problem is not None:
+        warnings.insert(0, confirmation.problem)
+    for t in tasks:
+        confirmed = t.confirmation()
+        if confirmed is not None and not confirmed.passed():
+            warnings.append(
+                f"task '{t.name}': the made wire failed its confirmation ({confirmed.describe()}; "
+                f"a success needs {100 * CONFIRM_SUCCESS_RATE:.0f} % below {SUCCESS_CHAMFER:.0f} px)"
+            )
+    return warnings
 
 
 def task_panel(problem: Problem, sol: Solution, k: int, scale: int = 4) -> NDArray[np.uint8]:
