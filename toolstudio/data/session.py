@@ -21,6 +21,7 @@ import datetime as dt
 import json
 import time
 import warnings
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -281,15 +282,7 @@ def collect_dataset(
     factory = rig_factory or SimRigFactory(rig, seed)
     header = make_header(rig, cfg, seed, tools, backend, shard)
     mine = set(shard_tools(tools, shard))
-    existing: Dataset | None = None
-    if out.exists() and not force:
-        if not resume:
-            raise DatasetExistsError(
-                f"{out} exists; pass --resume to continue it or --force to replace it"
-            )
-        existing = open_quietly(out)
-        check_resumable(out, existing.header, header)
-        existing.close()
+    existing = _existing(out, header, resume, force)
     jobs = plan_jobs(existing, tools, shard)
     if existing is not None:
         writer = DatasetWriter.append(out, existing._scanned)
@@ -298,39 +291,80 @@ def collect_dataset(
     per_tool = cfg.moves_per_tool
     have = 0 if existing is None else sum(1 for m in existing.move_meta() if m["tool"] in mine)
     bar = _progress(progress, total=len(mine) * per_tool, initial=have)
-    run_moves = run_tools = run_tried = 0
     try:
         with writer, contextlib.closing(run_parallel(jobs, factory, seed, cfg, workers)) as msgs:
-            for msg in msgs:
-                writer.write(msg.kind, msg.payload)
-                if msg.changed is not None:
-                    run_moves += 1
-                    if bar is not None:
-                        bar.update(1)
-                if msg.end is not None:
-                    run_tools += 1
-                    job = next(j for j in jobs if j.tool == msg.tool)
-                    run_tried += msg.end.attempts - job.first_attempt
-                    missing = per_tool - msg.end.kept_changed - msg.end.kept_unchanged
-                    if bar is not None:
-                        bar.total -= missing
-                        bar.set_postfix(tools=f"{run_tools}/{len(jobs)}", refresh=False)
-                        bar.refresh()
+            counts = _write_messages(writer, msgs, jobs, per_tool, bar)
     finally:
         if bar is not None:
             bar.close()
-    wall = time.perf_counter() - t0
+    summary = _summary(out, time.perf_counter() - t0, workers, seed, existing is not None, counts)
+    if write_summary:
+        write_text(summary_path(out), json.dumps(summary.to_json(), indent=2) + "\n")
+    return summary
+
+
+def _existing(out: Path, header: dict, resume: bool, force: bool) -> Dataset | None:
+    """The dataset at `out` that this run continues (--resume), closed; None: a new one."""
+    if not out.exists() or force:
+        return None
+    if not resume:
+        raise DatasetExistsError(
+            f"{out} exists; pass --resume to continue it or --force to replace it"
+        )
+    existing = open_quietly(out)
+    check_resumable(out, existing.header, header)
+    existing.close()
+    return existing
+
+
+@dataclass
+class _Counts:
+    """What this run added: tools finished, moves tried, moves kept."""
+
+    tools: int = 0
+    tried: int = 0
+    moves: int = 0
+
+
+def _write_messages(
+    writer: DatasetWriter, msgs: Iterable[Any], jobs: list[ToolJob], per_tool: int, bar: Any
+) -> _Counts:
+    """Every worker message into the file, in the order they come; the progress bar told."""
+    counts = _Counts()
+    for msg in msgs:
+        writer.write(msg.kind, msg.payload)
+        if msg.changed is not None:
+            counts.moves += 1
+            if bar is not None:
+                bar.update(1)
+        if msg.end is not None:
+            counts.tools += 1
+            job = next(j for j in jobs if j.tool == msg.tool)
+            counts.tried += msg.end.attempts - job.first_attempt
+            missing = per_tool - msg.end.kept_changed - msg.end.kept_unchanged
+            if bar is not None:
+                bar.total -= missing
+                bar.set_postfix(tools=f"{counts.tools}/{len(jobs)}", refresh=False)
+                bar.refresh()
+    return counts
+
+
+def _summary(
+    out: Path, wall: float, workers: int, seed: int, resumed: bool, counts: _Counts
+) -> CollectSummary:
+    """The collection's summary: the whole dataset's figures, and this run's."""
     ds = Dataset.open(out)
     stats = dataset_stats(ds)
+    run_moves, run_tried = counts.moves, counts.tried
     summary = CollectSummary(
         path=str(out),
         wall_s=round(wall, 4),
         workers=workers,
         seed=seed,
-        resumed=existing is not None,
+        resumed=resumed,
         content_hash=ds.content_hash(),
         this_run={
-            "tools": run_tools,
+            "tools": counts.tools,
             "moves_tried": run_tried,
             "kept_moves": run_moves,
             "samples": run_moves * ds.samples_per_move,
@@ -340,8 +374,6 @@ def collect_dataset(
         **stats,
     )
     ds.close()
-    if write_summary:
-        write_text(summary_path(out), json.dumps(summary.to_json(), indent=2) + "\n")
     return summary
 
 
