@@ -4,6 +4,7 @@ task panels.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -153,20 +154,30 @@ def write_result(
         confirmation=None if confirmation is None else confirmation.settings,
     )
 
-    def write(d: Path) -> None:
-        if sol.wire is not None:
-            (d / "wire.json").write_text(json.dumps(sol.wire.to_json(), indent=2))
-        for k, t in enumerate(tasks):
-            write_image(d / f"task-{_safe(t.name)}.png", task_panel(problem, sol, k))
-        if also is not None:
-            also(d, result)
-        # last but result.json and the tool image: the README lists what is there
-        write_result_readme(d, result.sentence, command, expected=("result.json", "tool.png"))
-        result.save(d, sol.tool)
-
     if directory is not None:
-        write_directory(directory, write, force=force)
+        files = functools.partial(_write_files, problem=problem, sol=sol, result=result, also=also)
+        write_directory(directory, files, force=force)
     return result
+
+
+def _write_files(
+    d: Path,
+    problem: Problem,
+    sol: Solution,
+    result: OptimizeResult,
+    also: Callable[[Path, OptimizeResult], None] | None,
+) -> None:
+    """The result's files into `d`, result.json last (`results.write_directory` renames `d`)."""
+    if sol.wire is not None:
+        (d / "wire.json").write_text(json.dumps(sol.wire.to_json(), indent=2))
+    for k, t in enumerate(result.tasks):
+        write_image(d / f"task-{_safe(t.name)}.png", task_panel(problem, sol, k))
+    if also is not None:
+        also(d, result)
+    # last but result.json and the tool image: the README lists what is there
+    command = result.extra["command"]
+    write_result_readme(d, result.sentence, command, expected=("result.json", "tool.png"))
+    result.save(d, sol.tool)
 
 
 def _checked_tasks(problem: Problem, sol: Solution) -> tuple[list[TaskResult], list[bool]]:
