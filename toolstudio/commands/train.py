@@ -48,6 +48,7 @@ if TYPE_CHECKING:  # imported where used, so --help stays instant
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Every flag of `toolstudio train`, one statement each: long, but a flat list to scan."""
     add_config_argument(parser)
     parser.add_argument(
         "--data",
