@@ -199,8 +199,31 @@ class ToolTrace:
         self.tools.append(state.tools.copy())
 
 
-def optimize_samples(model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig, out: Path):
-    """Fig. "optimize" (tool only / trajectory only / both) and Fig. "optimize-transition"."""
+def optimize_samples(
+    model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig: RigConfig, out: Path
+) -> tuple[list[dict], Path | None]:
+    """Fig. "optimize" (tool only / trajectory only / both) and Fig. "optimize-transition";
+    each sample's three losses, and the transition figure's path (None: no such sample)."""
+    rows, transitions = _optimize_rows(model, samples, cfg, rig)
+    _optimize_figure(samples, rows, out / "optimize.png")
+    trans_path = None
+    if transitions:
+        trans_path = out / "optimize-transition.png"
+        _transition_figure(transitions, trans_path)
+    losses = [
+        {"sample": r["sample"], **{m: r[m]["loss"] for m in ("tool", "trajectory", "both")}}
+        for r in rows
+    ]
+    return losses, trans_path
+
+
+Transition = tuple[str, list[np.ndarray], int]  # sample, its best tool per iteration, best at
+
+
+def _optimize_rows(
+    model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig: RigConfig
+) -> tuple[list[dict[str, Any]], list[Transition]]:
+    """Each sample optimised three ways (paper variant); the tool-only transitions kept."""
     rows, transitions = [], []
     for i, s in enumerate(samples):
         problem = _problem(rig, s)
@@ -228,6 +251,10 @@ def optimize_samples(model: ToolNet, samples: list[Sample], cfg: ReproduceConfig
                 steps = [tools[sol.index] for tools in trace.tools[: sol.iteration + 1]]
                 transitions.append((s.name, steps, sol.iteration))
         rows.append(row)
+    return rows, transitions
+
+
+def _optimize_figure(samples: list[Sample], rows: list[dict[str, Any]], path: Path) -> None:
     fig, axes = plt.subplots(len(rows), 7, figsize=(12, 1.9 * len(rows)), squeeze=False)
     titles = (
         "sample t",
@@ -259,35 +286,30 @@ def optimize_samples(model: ToolNet, samples: list[Sample], cfg: ReproduceConfig
         for j, mode in ((3, "tool"), (4, "trajectory"), (6, "both")):
             axes[i, j].set_xlabel(f"L={row[mode]['loss']:.4f}", fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "optimize.png", dpi=100)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
-    trans_path = None
-    if transitions:
-        n = 8
-        fig, axes = plt.subplots(
-            len(transitions), n, figsize=(1.6 * n, 1.9 * len(transitions)), squeeze=False
-        )
-        for i, (name, steps, best_it) in enumerate(transitions):
-            picks = np.unique(np.linspace(0, len(steps) - 1, n).round().astype(int))
-            for j in range(n):
-                ax = axes[i, j]
-                ax.set_xticks([])
-                ax.set_yticks([])
-                if j < len(picks):
-                    ax.imshow(steps[picks[j]], cmap="gray", vmin=0, vmax=1)
-                    ax.set_title(f"iter {picks[j]}", fontsize=8)
-                else:
-                    ax.axis("off")
-            axes[i, 0].set_ylabel(f"{name}\n(best at {best_it})", fontsize=8)
-        fig.tight_layout()
-        trans_path = out / "optimize-transition.png"
-        fig.savefig(trans_path, dpi=100)
-        plt.close(fig)
-    losses = [
-        {"sample": r["sample"], **{m: r[m]["loss"] for m in ("tool", "trajectory", "both")}}
-        for r in rows
-    ]
-    return losses, trans_path
+
+
+def _transition_figure(transitions: list[Transition], path: Path, n: int = 8) -> None:
+    """`n` evenly spaced iterations of each transition's best tool."""
+    fig, axes = plt.subplots(
+        len(transitions), n, figsize=(1.6 * n, 1.9 * len(transitions)), squeeze=False
+    )
+    for i, (name, steps, best_it) in enumerate(transitions):
+        picks = np.unique(np.linspace(0, len(steps) - 1, n).round().astype(int))
+        for j in range(n):
+            ax = axes[i, j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j < len(picks):
+                ax.imshow(steps[picks[j]], cmap="gray", vmin=0, vmax=1)
+                ax.set_title(f"iter {picks[j]}", fontsize=8)
+            else:
+                ax.axis("off")
+        axes[i, 0].set_ylabel(f"{name}\n(best at {best_it})", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _summary_rows(label: str, doc: dict) -> list[str]:
@@ -361,7 +383,30 @@ def reproduce(
         write_report(doc, d)
         docs.append((label, doc))
     wall = time.perf_counter() - t0
-    e = cfg.evaluate
+    lines = _sample_lines(cfg, model_name, wall, losses, trans) + _task_lines(cfg.evaluate, docs)
+    evaluations = {
+        doc["layout"]["name"]: f"evaluate/{doc['layout']['name']}/evaluate.json" for _, doc in docs
+    }
+    summary = {
+        "schema": "toolstudio-reproduce/1",
+        "wall_s": wall,
+        "quick": cfg.quick,
+        "samples": losses,
+        "evaluations": evaluations,
+    }
+    write_text(out / "reproduce.json", json.dumps(summary, indent=2))
+    path = out / "report.md"
+    return write_text(path, "\n".join(lines))
+
+
+def _sample_lines(
+    cfg: ReproduceConfig,
+    model_name: str,
+    wall: float,
+    losses: list[dict],
+    trans: Path | None,
+) -> list[str]:
+    """The report's head and the figures of the samples (predict, optimize, its transition)."""
     size = (
         "QUICK smoke-test sizes: these numbers show that the pipeline runs, not how well it works"
         if cfg.quick
@@ -399,7 +444,12 @@ def reproduce(
             f"![optimize-transition]({trans.name})",
             "",
         ]
-    lines += [
+    return lines
+
+
+def _task_lines(e: EvaluateConfig, docs: list[tuple[str, dict]]) -> list[str]:
+    """The evaluations' part of the report: the summary table, each layout's figures, findings."""
+    lines = [
         '## Tasks vs random tools (a)–(d) and the baselines (Fig. "optimize-eval")',
         "",
         f"{e.trials} perturbed executions per method and task (the same perturbations for "
@@ -427,21 +477,4 @@ def reproduce(
     lines += ["## Findings (computed from the numbers above)", ""]
     lines += [f"- {f}" for f in findings(docs)]
     lines += [""]
-    write_text(
-        out / "reproduce.json",
-        json.dumps(
-            {
-                "schema": "toolstudio-reproduce/1",
-                "wall_s": wall,
-                "quick": cfg.quick,
-                "samples": losses,
-                "evaluations": {
-                    doc["layout"]["name"]: f"evaluate/{doc['layout']['name']}/evaluate.json"
-                    for _, doc in docs
-                },
-            },
-            indent=2,
-        ),
-    )
-    path = out / "report.md"
-    return write_text(path, "\n".join(lines))
+    return lines

@@ -4,6 +4,7 @@ task panels.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -117,36 +118,11 @@ def write_result(
     with `force`); `also(tmp, result)` adds files (e.g. fabrication) before result.json, the
     last file. `directory` None writes nothing: the result only.
     """
-    tasks = judge(problem, sol)
-    recorded = task_checks(sol.stats)
-    checks: list[TaskCheck | None] = [None] * len(tasks) if recorded is None else list(recorded)
-    for t, c in zip(tasks, checks, strict=False):
-        t.checked_chamfer = None if c is None or not math.isfinite(c.mean) else c.mean
-    passed = [
-        t.predicted_success if c is None else c.passed()
-        for t, c in zip(tasks, checks, strict=False)
-    ]
-    why = None
-    if confirmation is not None:
-        why = confirmation.problem
-        for t, trials in zip(tasks, confirmation.tasks or (), strict=False):
-            t.confirm(trials)
-        if confirmation.problem is not None:
-            passed = [False] * len(tasks)
-        elif confirmation.tasks is not None:
-            passed = [c.passed() for c in confirmation.tasks]
+    tasks, passed = _checked_tasks(problem, sol)
+    why = None if confirmation is None else confirmation.problem
+    passed = _confirmed(tasks, passed, confirmation)
     verdict = verdict_of([t.reachable for t in tasks], passed, sol.cancelled)
-    spoke = confirmation is not None and confirmation.tasks is not None
-    warnings = warnings_for(tasks, sol, spoke)
-    if why is not None:
-        warnings.insert(0, why)
-    for t in tasks:
-        confirmed = t.confirmation()
-        if confirmed is not None and not confirmed.passed():
-            warnings.append(
-                f"task '{t.name}': the made wire failed its confirmation ({confirmed.describe()}; "
-                f"a success needs {100 * CONFIRM_SUCCESS_RATE:.0f} % below {SUCCESS_CHAMFER:.0f} px)"
-            )
+    warnings = _result_warnings(tasks, sol, confirmation)
     wire_name = None if sol.wire is None else "wire.json"
     command = command_line()
     stats = {k: v for k, v in sol.stats.items() if _jsonable(v)}
@@ -172,19 +148,9 @@ def write_result(
         confirmation=None if confirmation is None else confirmation.settings,
     )
 
-    def write(d: Path) -> None:
-        if sol.wire is not None:
-            (d / "wire.json").write_text(json.dumps(sol.wire.to_json(), indent=2))
-        for k, t in enumerate(tasks):
-            write_image(d / f"task-{_safe(t.name)}.png", task_panel(problem, sol, k))
-        if also is not None:
-            also(d, result)
-        # last but result.json and the tool image: the README lists what is there
-        write_result_readme(d, result.sentence, command, expected=("result.json", "tool.png"))
-        result.save(d, sol.tool)
-
     if directory is not None:
-        write_directory(directory, write, force=force)
+        files = functools.partial(_write_files, problem=problem, sol=sol, result=result, also=also)
+        write_directory(directory, files, force=force)
     return result
 
 
@@ -259,6 +225,76 @@ def save_refusal(
         result.save(d, None)
 
     write_directory(directory, write, force=force)
+
+
+def _write_files(
+    d: Path,
+    problem: Problem,
+    sol: Solution,
+    result: OptimizeResult,
+    also: Callable[[Path, OptimizeResult], None] | None,
+) -> None:
+    """The result's files into `d`, result.json last (`results.write_directory` renames `d`)."""
+    if sol.wire is not None:
+        (d / "wire.json").write_text(json.dumps(sol.wire.to_json(), indent=2))
+    for k, t in enumerate(result.tasks):
+        write_image(d / f"task-{_safe(t.name)}.png", task_panel(problem, sol, k))
+    if also is not None:
+        also(d, result)
+    # last but result.json and the tool image: the README lists what is there
+    command = result.extra["command"]
+    write_result_readme(d, result.sentence, command, expected=("result.json", "tool.png"))
+    result.save(d, sol.tool)
+
+
+def _checked_tasks(problem: Problem, sol: Solution) -> tuple[list[TaskResult], list[bool]]:
+    """Each task judged on the prediction, its check's mean beside it; whether each passed
+    (its check where there is one, else the prediction)."""
+    tasks = judge(problem, sol)
+    recorded = task_checks(sol.stats)
+    checks: list[TaskCheck | None] = [None] * len(tasks) if recorded is None else list(recorded)
+    for t, c in zip(tasks, checks, strict=False):
+        t.checked_chamfer = None if c is None or not math.isfinite(c.mean) else c.mean
+    passed = [
+        t.predicted_success if c is None else c.passed()
+        for t, c in zip(tasks, checks, strict=False)
+    ]
+    return tasks, passed
+
+
+def _confirmed(
+    tasks: list[TaskResult], passed: list[bool], confirmation: ConfirmationRun | None
+) -> list[bool]:
+    """The confirmation's say, where it spoke: its trials per task decide (none pass when it
+    could not run); without one, `passed` stands."""
+    if confirmation is None:
+        return passed
+    for t, trials in zip(tasks, confirmation.tasks or (), strict=False):
+        t.confirm(trials)
+    if confirmation.problem is not None:
+        return [False] * len(tasks)
+    if confirmation.tasks is not None:
+        return [c.passed() for c in confirmation.tasks]
+    return passed
+
+
+def _result_warnings(
+    tasks: list[TaskResult], sol: Solution, confirmation: ConfirmationRun | None
+) -> list[str]:
+    """Why the confirmation could not run first, then the run's warnings, then each task whose
+    made wire failed its confirmation."""
+    spoke = confirmation is not None and confirmation.tasks is not None
+    warnings = warnings_for(tasks, sol, spoke)
+    if confirmation is not None and confirmation.problem is not None:
+        warnings.insert(0, confirmation.problem)
+    for t in tasks:
+        confirmed = t.confirmation()
+        if confirmed is not None and not confirmed.passed():
+            warnings.append(
+                f"task '{t.name}': the made wire failed its confirmation ({confirmed.describe()}; "
+                f"a success needs {100 * CONFIRM_SUCCESS_RATE:.0f} % below {SUCCESS_CHAMFER:.0f} px)"
+            )
+    return warnings
 
 
 def task_panel(problem: Problem, sol: Solution, k: int, scale: int = 4) -> NDArray[np.uint8]:
