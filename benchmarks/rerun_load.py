@@ -67,13 +67,13 @@ def arrival(url: str, data_port: int, quiet_s: float, limit_s: float) -> dict:
         page.goto(url, wait_until="commit")
         while time.monotonic() - t0 < limit_s:
             page.wait_for_timeout(500)
-            last = got[-1][0] if got else t0
-            if time.monotonic() - last > quiet_s and time.monotonic() - t0 > quiet_s:
+            if got and time.monotonic() - got[-1][0] > quiet_s:  # it came, then stopped
                 break
         browser.close()
     last = got[-1][0] if got else t0
     return {
         "bytes_received": sum(n for _, n in got),
+        "to_first_byte_s": round(got[0][0] - t0, 2) if got else None,
         "to_last_byte_s": round(last - t0, 2),
         "timed_out": time.monotonic() - t0 >= limit_s,
     }
