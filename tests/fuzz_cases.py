@@ -147,13 +147,18 @@ def near(value: Any) -> st.SearchStrategy[Any]:
     if isinstance(value, int | float):
         scaled = st.sampled_from((1, -1, 0, 0.5, 2, 1e6)).map(lambda k: type(value)(value * k))
         return st.just(value) | scaled | NUMBERS | VALUES
+    if isinstance(value, str):  # a name: itself, another known one, or anything
+        return st.sampled_from((value, "circle", "triangle", "")) | VALUES
     return VALUES
 
 
 def _rig_defaults() -> dict[str, dict[str, Any]]:
     from toolstudio.config import DEFAULT_RIG
 
-    return DEFAULT_RIG.to_dict()
+    defaults = DEFAULT_RIG.to_dict()
+    # a circle's rig data leaves out the shape keys: draw a square's too (its shape and side)
+    defaults["object"] = {**defaults["object"], "shape": "square", "side": 0.04}
+    return defaults
 
 
 def rig_tables(sections: tuple[str, ...] | None = None) -> st.SearchStrategy[dict[str, Any]]:
