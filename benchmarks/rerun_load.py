@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
 import sys
@@ -100,10 +101,11 @@ def main() -> None:
         viewer.stop()
     grpc, web = free_port(), free_port()
     rerun = Path(sys.executable).with_name("rerun")
-    proc = subprocess.Popen(
+    proc = subprocess.Popen(  # a session of its own: the wrapper script starts the viewer binary
         [str(rerun), "--serve-web", str(rrd), "--port", str(grpc), "--web-viewer-port", str(web)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     try:
         time.sleep(3.0)  # the CLI binds its two ports
@@ -112,7 +114,7 @@ def main() -> None:
             f"http://127.0.0.1:{web}/?url={proxy}", grpc, args.quiet_s, args.limit_s
         )
     finally:
-        proc.terminate()
+        os.killpg(proc.pid, signal.SIGTERM)  # the binary too, not only its wrapper
         proc.wait(timeout=10)
     out["load_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out, indent=1))
