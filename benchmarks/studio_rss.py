@@ -22,17 +22,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from recording_rss import rss_mb  # the same /proc/self/statm reading (benchmarks/ is on the path)
 
 from toolstudio.layout import Layout
 from toolstudio.studio.controller import StudioController
 
-_PAGE = os.sysconf("SC_PAGE_SIZE")
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * _PAGE / 2**20
 
 
 def main() -> None:
