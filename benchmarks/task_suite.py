@@ -43,7 +43,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from toolstudio.checkpoint import load_model, shipped_model_for, shipped_model_path
+from toolstudio.checkpoint import load_model, shipped_model_path
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout
 from toolstudio.evaluate.task_suite import (
@@ -55,6 +55,7 @@ from toolstudio.evaluate.task_suite import (
     save_suite,
 )
 from toolstudio.model import ToolNet
+from toolstudio.optimize.variants import PAPER
 from toolstudio.scale.ray_pool import (
     PoolError,
     RayPool,
@@ -141,7 +142,7 @@ def run(args: argparse.Namespace, pool: RayPool | None) -> int:
     # The paper variant's row uses its own shipped model, as `optimize --variant paper` does.
     paper_model = None
     if args.model is None:
-        paper_path = shipped_model_for("paper")
+        paper_path = shipped_model_path(PAPER.model)
         paper_model = (load_model(paper_path, rig=DEFAULT_RIG)[0], paper_path.name)
     row_of = functools.partial(
         task_row,

@@ -160,10 +160,12 @@ def test_shipped_default_model_loads_for_the_default_rig() -> None:
 
 
 def test_each_variant_has_its_shipped_model() -> None:
-    from toolstudio.checkpoint import load_model, shipped_model_for
+    from toolstudio.checkpoint import DEFAULT_MODEL_NAME, load_model, shipped_model_path
+    from toolstudio.optimize.variants import PAPER, TOOLSTUDIO
 
-    default, paper_model = shipped_model_for("toolstudio"), shipped_model_for("paper")
+    default, paper_model = shipped_model_path(TOOLSTUDIO.model), shipped_model_path(PAPER.model)
     assert default.name == "toolnet-default.pt" and paper_model.name == "toolnet-paper.pt"
+    assert shipped_model_path() == default and TOOLSTUDIO.model == DEFAULT_MODEL_NAME
     _, info_default = load_model(default)
     _, info_paper = load_model(paper_model)
     # the default was trained with toolstudio's light noise, the paper's with Algorithm 1's

@@ -47,8 +47,7 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 # The default model was trained with toolstudio's light (connectivity-preserving) tool noise: with
 # the default (toolstudio) optimiser it succeeded most when executed (docs/optimizer.md). The
 # paper-noise model (Algorithm 1, 30 + 30) serves the faithful `--variant paper`.
-DEFAULT_MODEL_NAME = "toolnet-default.pt"
-PAPER_MODEL_NAME = "toolnet-paper.pt"
+DEFAULT_MODEL_NAME = "toolnet-default.pt"  # the toolstudio variant's (`optimize.variants`)
 
 _REQUIRED: tuple[str, ...] = (
     "format",
@@ -115,11 +114,6 @@ class CheckpointInfo:
 def shipped_model_path(name: str = DEFAULT_MODEL_NAME) -> Path:
     """Path of a model shipped inside the package (`toolstudio/models/`)."""
     return MODELS_DIR / name
-
-
-def shipped_model_for(variant: str) -> Path:
-    """The shipped model an optimiser variant uses when none is given."""
-    return shipped_model_path(PAPER_MODEL_NAME if variant == "paper" else DEFAULT_MODEL_NAME)
 
 
 def resolve_device(name: str | torch.device = "auto") -> torch.device:

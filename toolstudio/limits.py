@@ -50,6 +50,7 @@ ITERATIONS = Bound(
     0, 1_000_000, "0: the first candidates as they are; Ctrl-C keeps the best so far"
 )
 ROUNDS = Bound(1, 10, "1: no closed loop")
+VERIFY = Bound(0, BATCH.high, "candidates checked in the simulator; 0 trusts the model alone")
 TRIALS = Bound(1, 1000, "executions per task; a rate needs no more")
 CONFIRM = Bound(10, 1000, "fewer cannot tell 60 % from 95 %")
 TOOLS = Bound(1, 100_000, "random tools of a collection; the paper's is 48")

@@ -386,6 +386,9 @@ class OptimizeResult:
     batch: int
     iters: int
     loss: float | None  # None: nothing was optimised
+    # candidates per iteration as used: the batch, or trajectory mode's own population (None:
+    # a result written before it was recorded)
+    population: int | None = None
     wire: str | None = None  # wire.json (relative) when the tool is a wire (given or fabricated)
     warnings: list[str] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)

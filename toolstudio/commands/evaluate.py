@@ -38,7 +38,8 @@ from toolstudio.cli import (
     write_settings,
     writing,
 )
-from toolstudio.limits import BATCH, ITERATIONS, SEED, TRIALS
+from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED, TRIALS, VERIFY
+from toolstudio.optimize.variants import DEFAULT_VARIANT, TOOLSTUDIO, VARIANTS, batch_defaults
 from toolstudio.scale.ray_pool import (
     PoolError,
     RayUnavailable,
@@ -57,16 +58,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=number(SEED), default=0)
     p.add_argument(
         "--variant",
-        choices=("toolstudio", "paper", "both"),
-        default="toolstudio",
+        choices=(*VARIANTS, BOTH),
+        default=DEFAULT_VARIANT,
         help="optimiser variant (both: toolstudio and paper side by side)",
     )
     p.add_argument(
-        "--batch", type=number(BATCH), default=None, help="optimiser batch (variant default)"
+        "--batch",
+        type=number(BATCH),
+        default=None,
+        help=f"optimiser batch (default: {batch_defaults()})",
     )
     p.add_argument("--iters", type=number(ITERATIONS), default=paper.C_iter)
-    p.add_argument("--verify", type=int, default=None, help="toolstudio's simulator check (12)")
-    p.add_argument("--rounds", type=int, default=None, help="toolstudio's closed-loop rounds (3)")
+    p.add_argument(
+        "--verify",
+        type=number(VERIFY),
+        default=TOOLSTUDIO.verify,
+        help=f"toolstudio's simulator check (default {TOOLSTUDIO.verify})",
+    )
+    p.add_argument(
+        "--rounds",
+        type=number(ROUNDS),
+        default=TOOLSTUDIO.rounds,
+        help=f"toolstudio's closed-loop rounds (default {TOOLSTUDIO.rounds})",
+    )
     p.add_argument(
         "--oracle-budget",
         type=int,
@@ -88,8 +102,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_ray_arguments(p, gpus=True)
 
 
+BOTH = "both"  # --variant both: every variant side by side, the default one first
+
+
 def variants_of(name: str) -> tuple[str, ...]:
-    return ("toolstudio", "paper") if name == "both" else (name,)
+    return VARIANTS if name == BOTH else (name,)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,10 +134,6 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             f"--oracle-budget must be ≥ 0 simulator calls (0: off), got {args.oracle_budget}"
         )
-    if args.verify is not None and args.verify < 0:
-        raise UserError("--verify must be ≥ 0")
-    if args.rounds is not None and args.rounds < 1:
-        raise UserError("--rounds must be ≥ 1 (1: no closed loop)")
     try:
         config = EvaluateConfig(
             random_tools=args.random_tools,

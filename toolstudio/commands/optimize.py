@@ -6,8 +6,8 @@ wire, DIR/wire.json. Tasks that no tool can reach, answers predicted to fail and
 are printed as warnings and recorded in result.json, never presented as solutions.
 
 The default variant ("toolstudio") searches manufacturable wires; "paper" is the paper's pixel
-optimisation exactly as written. --batch defaults to 10 for the paper, 24 wires for toolstudio
-(`toolstudio.run.RunSettings`, the defaults every face shares).
+optimisation exactly as written (`toolstudio.optimize.variants`). The flags are the fields of
+`toolstudio.run.RunSettings`, with its defaults (each variant's own batch and model).
 
 DIR/settings.toml records the run's effective settings: `--config DIR/settings.toml` replays it
 (with --force into the same DIR, or with --out elsewhere; flags on the command line win). A bar
@@ -44,7 +44,15 @@ from toolstudio.cli import (
     write_error,
     writing,
 )
-from toolstudio.limits import BATCH, CONFIRM, ITERATIONS, ROUNDS, SEED
+from toolstudio.limits import BATCH, CONFIRM, ITERATIONS, ROUNDS, SEED, VERIFY
+from toolstudio.optimize.variants import (
+    DEFAULT_VARIANT,
+    MODES,
+    TOOLSTUDIO,
+    VARIANTS,
+    batch_defaults,
+    variant_of,
+)
 
 # How this invocation treats an existing DIR or the terminal, not what the run is.
 _NOT_SETTINGS = ("force", "quiet")
@@ -53,8 +61,13 @@ _NOT_SETTINGS = ("force", "quiet")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_argument(p)
     p.add_argument("layout", nargs="?", help="layout TOML (see layouts/) (required)")
-    p.add_argument("--mode", choices=("tool", "trajectory", "both"), default="both")
-    p.add_argument("--variant", choices=("toolstudio", "paper"), default="toolstudio")
+    p.add_argument("--mode", choices=MODES, default="both")
+    p.add_argument(
+        "--variant",
+        choices=VARIANTS,
+        default=DEFAULT_VARIANT,
+        help="; ".join(f"{v}: {variant_of(v).summary}" for v in VARIANTS),
+    )
     p.add_argument("--tool", help="fixed tool for --mode trajectory: a 64×64 PNG or a WIRE.json")
     p.add_argument(
         "--trajectory",
@@ -65,7 +78,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--batch",
         type=number(BATCH),
         default=None,
-        help="candidates (default: paper 10, toolstudio 24)",
+        help=f"candidates per iteration (default: {batch_defaults()})",
+    )
+    p.add_argument(
+        "--population",
+        type=number(BATCH),
+        default=None,
+        help="toolstudio, --mode trajectory: candidates per iteration, each with its own "
+        f"trajectories (default: the batch / {TOOLSTUDIO.trajectory_share})",
     )
     p.add_argument("--iters", type=number(ITERATIONS), default=paper.C_iter)
     p.add_argument("--seed", type=number(SEED), default=0)
@@ -78,17 +98,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument(
         "--verify",
-        type=number(low=0, high=BATCH.high),
-        default=None,
+        type=number(VERIFY),
+        default=TOOLSTUDIO.verify,
         help="toolstudio: best candidates executed once in the simulator to pick the answer "
-        "(default 12; 0 trusts the model alone)",
+        f"(default {TOOLSTUDIO.verify}; 0 trusts the model alone)",
     )
     p.add_argument(
         "--rounds",
         type=number(ROUNDS),
-        default=None,
+        default=TOOLSTUDIO.rounds,
         help="toolstudio: closed-loop rounds; when the simulator check fails, fine-tune on what "
-        "the checked candidates did and optimise again (default 3; 1: off)",
+        f"the checked candidates did and optimise again (default {TOOLSTUDIO.rounds}; 1: off)",
     )
     p.add_argument(
         "--world",
@@ -101,7 +121,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="N",
         help="confirmation trials per task of the made wire, fresh perturbations that decide "
-        "the verdict and its stated success rate (default 10, at least 10)",
+        f"the verdict and its stated success rate (default and least {CONFIRM.low:g})",
     )
     p.add_argument(
         "--experience",
@@ -160,7 +180,7 @@ def check_experience(path: str, rig, variant: str) -> None:
     from toolstudio.cli import check_writable
     from toolstudio.optimize.experience_file import ExperienceError, ExperienceFile
 
-    if variant != "toolstudio":
+    if not variant_of(variant).closed_loop:
         raise UserError("--experience learns from executed wires: use it with --variant toolstudio")
     check_writable(path, "--experience")
     try:
@@ -208,10 +228,6 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--tool is only used with --mode trajectory")
     if args.mode != "tool" and args.trajectory:
         raise UserError("--trajectory is only used with --mode tool")
-    if args.verify is not None and args.verify < 0:
-        raise UserError("--verify must be ≥ 0")
-    if args.rounds is not None and args.rounds < 1:
-        raise UserError("--rounds must be ≥ 1 (1: no closed loop)")
     with writing(args.out, "--out"):  # before any work: one run into --out at a time
         return _run_locked(args, layout, world)
 
@@ -221,25 +237,12 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
     from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
     from toolstudio.results import ResultError
     from toolstudio.results import check_writable as check_result_dir
-    from toolstudio.run import RunSettings, exit_code, run_layout, screen_reach, verdict_line
+    from toolstudio.run import exit_code, run_layout, screen_reach, verdict_line
 
     rig = layout.rig
     try:
         check_result_dir(args.out, args.force)
-        settings = RunSettings(
-            mode=args.mode,
-            variant=args.variant,
-            batch=args.batch,
-            iters=args.iters,
-            seed=args.seed,
-            verify=args.verify,
-            rounds=args.rounds,
-            device=_device(args.device),
-            model=args.model,
-            experience=args.experience,
-            world=world,
-            **({} if args.confirm is None else {"confirm": args.confirm}),
-        )
+        settings = settings_of(args, device=_device(args.device), world=world)
         trajectory = (
             parse_trajectory(args.trajectory, len(layout.tasks), rig.arm.n_joints)
             if args.trajectory
@@ -249,7 +252,7 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
         raise UserError(str(exc)) from exc
     tool = load_tool(args.tool, rig) if args.tool else None
     init_tools = init_tools_from(args.data)
-    if init_tools is not None and args.variant != "paper":
+    if init_tools is not None and settings.optimize_config("cpu").strategy.wires:
         print("note: --data only seeds the paper variant's initial tools; ignored", file=sys.stderr)
     model, model_name = load_model_for(args.model, rig, settings.device, args.variant)
     rrd = _recording_path(args)
@@ -297,6 +300,17 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
     (_report_refusal if outcome.refused else _report)(outcome, args)
     print(verdict_line(outcome.result))
     return exit_code(outcome.verdict, args.allow_failure)
+
+
+def settings_of(args: argparse.Namespace, **given: object):
+    """The run's `RunSettings` from the flags named as its fields: a flag left out (None) keeps
+    RunSettings' default, so a default lives there and nowhere else; `given` wins."""
+    from dataclasses import fields
+
+    from toolstudio.run import RunSettings
+
+    flags = {f.name: getattr(args, f.name, None) for f in fields(RunSettings)}
+    return RunSettings(**{k: v for k, v in flags.items() if v is not None} | given)
 
 
 def _recording_path(args: argparse.Namespace) -> Path | None:

@@ -12,7 +12,7 @@ Rerun recordings, exports). The whole file is checked before the first step runs
     action = "settings"
     mode = "both"
     batch = 8
-    iterations = 10
+    iters = 10
 
     [[step]]
     action = "optimize"
@@ -69,16 +69,21 @@ ACTIONS: dict[str, Action] = {
     "settings": Action(
         (),
         (
+            # `studio.state.Settings.settable()` and its aliases (tests/test_settings.py)
             "mode",
             "variant",
             "batch",
+            "population",
+            "iters",
             "iterations",
             "seed",
+            "verify",
+            "rounds",
+            "confirm",
+            "experience",
             "fixed_tool",
             "tool_file",
             "trials",
-            "rounds",
-            "experience",
         ),
         "change optimization settings",
     ),

@@ -7,11 +7,12 @@ service's settings for each optimisation of the protocol (`evaluate.protocol`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from toolstudio import paper
 from toolstudio.evaluate.oracle import DEFAULT_BUDGET
 from toolstudio.execute import SUCCESS_CHAMFER, Perturbation
-from toolstudio.optimize.optimizer import VARIANTS
+from toolstudio.optimize.variants import VARIANTS
 from toolstudio.run import RunSettings
 from toolstudio.world import World
 
@@ -63,15 +64,15 @@ class EvaluateConfig:
         return self.variants[0]
 
     def run_settings(self, variant: str, mode: str) -> RunSettings:
-        """The run service's settings for one optimisation of the protocol."""
+        """The run service's settings for one optimisation of the protocol (None: RunSettings'
+        default)."""
+        given: dict[str, Any] = {"batch": self.batch, "verify": self.verify, "rounds": self.rounds}
         return RunSettings(
-            mode=mode,
-            variant=variant,
-            batch=self.batch,
+            mode=mode,  # type: ignore[arg-type]  # the protocol's modes are MODES
+            variant=variant,  # type: ignore[arg-type]  # checked in __post_init__
             iters=self.iters,
             seed=self.seed,
-            verify=self.verify,
-            rounds=self.rounds,
             device=self.device,
             world=self.world,
+            **{k: v for k, v in given.items() if v is not None},
         )

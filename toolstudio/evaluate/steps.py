@@ -33,6 +33,7 @@ from toolstudio.execute import (
 )
 from toolstudio.layout import Layout, Task
 from toolstudio.model import ToolNet
+from toolstudio.optimize.variants import variant_of
 from toolstudio.results import write_image
 from toolstudio.rig.backends import simulator
 from toolstudio.run import RunOutcome, RunSettings, fabricate_solution, run_layout
@@ -195,7 +196,7 @@ class Steps:
         sub = single_task_layout(self.layout, (task,), task.name)
         settings = self.cfg.run_settings(variant, "trajectory")
         t0 = time.perf_counter()
-        init = None if guess is None or variant != "toolstudio" else np.asarray(guess)
+        init = None if guess is None or not variant_of(variant).wires else np.asarray(guess)
         sol = self._run(sub, settings, d / "trajectory", model, tool=wire, trajectory=init).answer
         traj_wall = time.perf_counter() - t0
         th_s, th_e = sol.theta(0)

@@ -16,9 +16,8 @@ _LAZY = {
     "optimize_once": "toolstudio.optimize.once",
     "judge": "toolstudio.optimize.result",
     "write_result": "toolstudio.optimize.result",
-    **dict.fromkeys(
-        ("MODES", "VARIANTS", "OptimizeConfig", "OptimizeError", "Problem", "Solution"), _PROBLEM
-    ),
+    **dict.fromkeys(("MODES", "VARIANTS"), "toolstudio.optimize.variants"),
+    **dict.fromkeys(("OptimizeConfig", "OptimizeError", "Problem", "Solution"), _PROBLEM),
     **dict.fromkeys(("parse_trajectory", "random_tool_images"), _PROBLEM),
 }
 

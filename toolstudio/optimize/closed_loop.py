@@ -231,7 +231,7 @@ def closed_loop(
     starts neither a fine-tuning nor another round's executions (on a real rig, real pushes).
     """
     loop = loop or LoopConfig()
-    if config.variant != "toolstudio" or config.verify <= 0:
+    if not config.strategy.closed_loop or config.verify <= 0:
         raise OptimizeError(
             "the closed loop learns from the toolstudio variant's check: use --variant "
             "toolstudio with --verify > 0"

@@ -53,7 +53,7 @@ def optimize(
     (e.g. the studio's Cancel) is asked between chunks of candidates, between iterations and
     between rounds: the iteration in progress is discarded and the best so far is the answer.
     """
-    if config.variant == "toolstudio" and config.rounds > 1 and config.verify > 0:
+    if config.strategy.closed_loop and config.rounds > 1 and config.verify > 0:
         return closed_loop(
             model,
             problem,

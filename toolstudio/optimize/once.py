@@ -59,15 +59,16 @@ def optimize_once(
             )
         check_trajectory_limits(problem.rig, trajectory)
     t0 = time.perf_counter()
-    rows = config.batch_size * problem.n_tasks * (config.starts if config.variant != "paper" else 1)
+    wires = config.strategy.wires
+    rows = config.batch_size * problem.n_tasks * (config.starts if wires else 1)
     with torch_threads(config.cpu_threads(rows)):
-        if config.variant == "paper":
-            sol = run_paper(
-                model, problem, config, tool, trajectory, init_tools, callback, should_stop
-            )
-        else:
+        if wires:
             sol = run_toolstudio(
                 model, problem, config, tool, trajectory, callback, on_execution, seeds, should_stop
+            )
+        else:
+            sol = run_paper(
+                model, problem, config, tool, trajectory, init_tools, callback, should_stop
             )
     sol.stats["wall_s"] = time.perf_counter() - t0
     return sol

@@ -7,9 +7,6 @@ The work itself lives in modules that import one way: `problem` (vocabulary) ←
 
 from toolstudio.optimize.dispatch import optimize as optimize
 from toolstudio.optimize.once import optimize_once as optimize_once
-from toolstudio.optimize.problem import DEFAULT_BATCH as DEFAULT_BATCH
-from toolstudio.optimize.problem import MODES as MODES
-from toolstudio.optimize.problem import VARIANTS as VARIANTS
 from toolstudio.optimize.problem import OptimizeConfig as OptimizeConfig
 from toolstudio.optimize.problem import OptimizeError as OptimizeError
 from toolstudio.optimize.problem import Problem as Problem
@@ -21,3 +18,5 @@ from toolstudio.optimize.result import judge as judge
 from toolstudio.optimize.result import task_panel as task_panel
 from toolstudio.optimize.result import warnings_for as warnings_for
 from toolstudio.optimize.result import write_result as write_result
+from toolstudio.optimize.variants import MODES as MODES
+from toolstudio.optimize.variants import VARIANTS as VARIANTS

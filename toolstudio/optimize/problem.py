@@ -24,11 +24,19 @@ from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, Bound
 from toolstudio.model import ToolNet
 from toolstudio.optimize.objective import TaskImages
 from toolstudio.optimize.state import Checked
+from toolstudio.optimize.variants import (
+    DEFAULT_VARIANT,
+    MODES,
+    TOOLSTUDIO,
+    VARIANTS,
+    ModeName,
+    Variant,
+    VariantName,
+    variant_of,
+)
 from toolstudio.wire import Wire
 
-MODES = ("tool", "trajectory", "both")
-VARIANTS = ("toolstudio", "paper")
-DEFAULT_BATCH = {"paper": paper.C_batch_optimize, "toolstudio": 24}
+__all__ = ["MODES", "VARIANTS"]  # re-exported: `optimize.variants` defines them
 
 
 class OptimizeError(ValueError):
@@ -37,9 +45,11 @@ class OptimizeError(ValueError):
 
 @dataclass(frozen=True)
 class OptimizeConfig:
-    mode: str = "both"
-    variant: str = "toolstudio"
-    batch: int | None = None  # None: the variant's default (paper C_batch^optimize = 10)
+    mode: ModeName = "both"
+    variant: VariantName = DEFAULT_VARIANT
+    batch: int | None = None  # None: the variant's default (`Variant.batch`)
+    # trajectory mode's candidates (toolstudio); None: the variant's share of the batch
+    population: int | None = None
     iters: int = paper.C_iter
     seed: int = 0
     device: str = "cpu"
@@ -60,8 +70,10 @@ class OptimizeConfig:
     immigrants: float = 0.15  # fraction of fresh random wires each generation
     start_margin: float = 0.003  # [m] clearance required between object and tool at θ_start
     penalty: float = 1.0  # added to L for an infeasible start or a move that never touches
-    verify: int = 12  # top candidates executed in the simulator to pick the answer (0: off)
-    rounds: int = 3  # closed loop: optimise + check rounds at most, fine-tuning between (1: off)
+    # top candidates executed in the simulator to pick the answer (0: off)
+    verify: int = TOOLSTUDIO.verify
+    # closed loop: optimise + check rounds at most, fine-tuning between (1: off)
+    rounds: int = TOOLSTUDIO.rounds
     keep_object: float = 0.1  # weight of the lost-object term (toolstudio: objects don't vanish)
     # the trial model of the check: candidates are chosen by their success over it
     perturbation: Perturbation = field(default_factory=Perturbation)
@@ -78,7 +90,8 @@ class OptimizeConfig:
                 f"variant must be one of {', '.join(VARIANTS)}, not {self.variant!r}"
             )
         # seed: ≥ 0 only; the closed loop derives seed + 1000·round from a user's SEED
-        for name, bound in (("batch", BATCH), ("iters", ITERATIONS), ("seed", Bound(0, None))):
+        checks = (("batch", BATCH), ("population", BATCH), ("iters", ITERATIONS))
+        for name, bound in (*checks, ("seed", Bound(0, None))):
             value = getattr(self, name)
             problem = None if value is None else bound.problem(value)
             if problem:
@@ -97,8 +110,23 @@ class OptimizeConfig:
         return 1 if rows < 512 else torch.get_num_threads()
 
     @property
+    def strategy(self) -> Variant:
+        """The variant's strategy object: its defaults and what applies to it."""
+        return variant_of(self.variant)
+
+    @property
     def batch_size(self) -> int:
-        return self.batch if self.batch is not None else DEFAULT_BATCH[self.variant]
+        return self.batch if self.batch is not None else self.strategy.batch
+
+    @property
+    def population_size(self) -> int:
+        """Candidates per iteration as used: the batch, or in trajectory mode (the tool fixed)
+        `population`, by default the variant's share of the batch; result.json records it."""
+        if self.mode != "trajectory":
+            return self.batch_size
+        if self.population is not None and self.strategy.wires:
+            return self.population
+        return self.strategy.trajectory_population(self.batch_size)
 
     def use_bf16(self, rows: int) -> bool:
         """Only when asked: "auto" is fp32. The frozen, BatchNorm-folded fp32 network

@@ -164,6 +164,7 @@ def _run_fields(layout: Layout, config: OptimizeConfig, model_name: str) -> dict
         "model": model_name,
         "seed": config.seed,
         "batch": config.batch_size,
+        "population": config.population_size,
         "iters": config.iters,
     }
 

@@ -220,7 +220,7 @@ class _Search:
         rng = np.random.default_rng(cfg.seed)
         opt_tool, opt_u = cfg.mode in ("tool", "both"), cfg.mode in ("trajectory", "both")
         starts = cfg.starts if opt_u else 1
-        pop_size = cfg.batch_size if opt_tool else max(1, cfg.batch_size // 4)
+        pop_size = cfg.population_size  # trajectory mode: `population`, not the batch
         dev = torch.device(cfg.device)
         bf16 = cfg.use_bf16(pop_size * starts * problem.n_tasks)
         obj = Objective(model, problem.images, dev, bf16=bf16)

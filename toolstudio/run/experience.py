@@ -27,6 +27,7 @@ from toolstudio.optimize.closed_loop import LoopConfig, learned_from
 from toolstudio.optimize.experience_file import ExecutedMove, ExperienceFile
 from toolstudio.optimize.problem import OptimizeConfig, OptimizeError
 from toolstudio.optimize.state import ExecutionCallback
+from toolstudio.optimize.variants import variant_of
 from toolstudio.rig.base import MoveRecord
 
 
@@ -42,7 +43,7 @@ class RunExperience:
 
     @classmethod
     def open(cls, path: str | Path, layout: Layout, variant: str) -> RunExperience:
-        if variant != "toolstudio":
+        if not variant_of(variant).closed_loop:
             raise OptimizeError(
                 "--experience learns from executed wires: use it with --variant toolstudio "
                 "(the paper variant is the paper as written)"

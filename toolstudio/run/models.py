@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio.config import RigConfig
+from toolstudio.optimize.variants import variant_of
 
 
 class ModelError(ValueError):
@@ -24,15 +25,13 @@ def resolve_device(name: str) -> str:
 
 def model_name(spec: str | Path | None, variant: str) -> str:
     """What result.json and the recording call the model."""
-    from toolstudio.checkpoint import shipped_model_for
-
-    return str(spec) if spec else f"shipped ({shipped_model_for(variant).name})"
+    return str(spec) if spec else f"shipped ({variant_of(variant).model})"
 
 
 def load_run_model(spec: str | Path | None, rig: RigConfig, device: str, variant: str) -> Any:
     """`spec` (a checkpoint, or "A.pt,B.pt" for their mean prediction), or the shipped model
     of `variant`, checked against `rig`."""
-    from toolstudio.checkpoint import load_model, shipped_model_for
+    from toolstudio.checkpoint import load_model, shipped_model_path
 
     try:
         text = str(spec) if spec else ""
@@ -40,7 +39,8 @@ def load_run_model(spec: str | Path | None, rig: RigConfig, device: str, variant
             from toolstudio.optimize.ensemble import load_ensemble
 
             return load_ensemble([p for p in text.split(",") if p], rig=rig, device=device)
-        return load_model(spec or shipped_model_for(variant), rig=rig, device=device)[0]
+        path = spec or shipped_model_path(variant_of(variant).model)
+        return load_model(path, rig=rig, device=device)[0]
     except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
         raise ModelError(f"cannot load the model: {exc}") from exc
 

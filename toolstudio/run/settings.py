@@ -1,17 +1,20 @@
 """The settings of one optimisation run, the same for every face (CLI, studio, script, evaluate).
 
-One dataclass with one set of defaults, so a run started from the command line, the studio's
-panel, a script or the evaluation gives the same answer for the same layout and settings.
+One dataclass holds every default (or names the variant's, `optimize.variants`) and one table
+every bound (`BOUNDS`, `toolstudio.limits`) and closed set (`CHOICES`), so a run started from
+the command line, the studio's panel, a script or the evaluation gives the same answer for the
+same layout and settings, and a value one face refuses every face refuses with the same words.
+The studio's `Settings` is this class plus what only the studio shows; the command line's flags
+are checked against it field by field (`tests/test_settings.py`).
 
 Why these defaults:
-- batch None: the variant's own default (`optimize.optimizer.DEFAULT_BATCH`): the paper's
-  C_batch^optimize = 10 pixel tools for "paper", 24 wires for "toolstudio". The studio used to
-  start at 10 for both; 24 is what the toolstudio variant was tuned and evaluated with
-  (docs/evaluation.md), so the studio now starts there too.
-- model None: the variant's own shipped model (`checkpoint.shipped_model_for`): the paper
-  variant's model is trained with the paper's noise, the default one with the lighter noise the
-  toolstudio variant is evaluated with. Loading the default model for `--variant paper` (as the
-  studio once did) silently mixed the two.
+- batch None: the variant's own (`Variant.batch`): 24 wires for "toolstudio", what it was
+  tuned and evaluated with (docs/evaluation.md), the paper's C_batch^optimize = 10 for "paper".
+- population None: trajectory mode keeps the variant's share of the batch (toolstudio: a
+  quarter, each wire with `starts` trajectories); result.json records the number used.
+- model None: the variant's own shipped model (`Variant.model`): the paper variant's model is
+  trained with the paper's noise, the default one with the lighter noise the toolstudio variant
+  is evaluated with; loading one for the other silently mixed the two.
 - device "auto": CUDA where there is one, else the CPU (the answer is the same up to float noise).
 - experience None: a run learns from no earlier run and keeps nothing, so the same settings give
   the same answer; with a file, answers depend on what the file held when the run started.
@@ -19,28 +22,53 @@ Why these defaults:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from toolstudio import paper
 from toolstudio.execute import Perturbation
-from toolstudio.limits import CONFIRM
+from toolstudio.limits import BATCH, CONFIRM, ITERATIONS, ROUNDS, SEED, VERIFY, Bound
 from toolstudio.optimize.optimizer import OptimizeConfig, OptimizeError
+from toolstudio.optimize.variants import (
+    DEFAULT_VARIANT,
+    MODES,
+    TOOLSTUDIO,
+    VARIANTS,
+    ModeName,
+    VariantName,
+)
 from toolstudio.results import CONFIRM_TRIALS
 from toolstudio.world import World
+
+DeviceName = Literal["auto", "cpu", "cuda"]
+DEVICES: tuple[DeviceName, ...] = get_args(DeviceName)
+
+# Every count and seed a user gives, with its one range (None stays "the variant's default").
+BOUNDS: dict[str, Bound] = {
+    "batch": BATCH,
+    "population": BATCH,
+    "iters": ITERATIONS,
+    "seed": SEED,
+    "verify": VERIFY,
+    "rounds": ROUNDS,
+    "confirm": CONFIRM,
+}
+CHOICES: dict[str, tuple[str, ...]] = {"mode": MODES, "variant": VARIANTS}
 
 
 @dataclass(frozen=True)
 class RunSettings:
-    mode: str = "both"  # "tool" | "trajectory" | "both"
-    variant: str = "toolstudio"  # "toolstudio" | "paper"
-    batch: int | None = None  # None: the variant's default (paper 10, toolstudio 24)
+    mode: ModeName = "both"
+    variant: VariantName = DEFAULT_VARIANT
+    batch: int | None = None  # None: the variant's default (`Variant.batch`)
+    # trajectory mode's candidates per iteration (toolstudio); None: the variant's share
+    population: int | None = None
     iters: int = paper.C_iter
     seed: int = 0
-    verify: int | None = None  # toolstudio: candidates checked in the simulator (None: 12)
-    rounds: int | None = None  # toolstudio: closed-loop rounds (None: 3; 1: off)
-    device: str = "auto"  # "auto" | "cpu" | "cuda"
+    verify: int = TOOLSTUDIO.verify  # toolstudio: candidates checked in the simulator (0: off)
+    rounds: int = TOOLSTUDIO.rounds  # toolstudio: closed-loop rounds (1: off)
+    device: str = "auto"  # one of DEVICES, or a device resolved from "auto"
     model: str | Path | None = None  # a checkpoint, "A.pt,B.pt" (ensemble); None: shipped
     # An experience file: start from the model fine-tuned on its earlier executions, append
     # this run's (`toolstudio.run.experience`); None: nothing is kept, as before.
@@ -55,31 +83,26 @@ class RunSettings:
     world: World | None = None
 
     def __post_init__(self) -> None:
-        self.optimize_config("cpu")  # refuses a bad mode, variant, batch, ... now
-        if isinstance(self.confirm, bool) or not isinstance(self.confirm, int):
-            raise OptimizeError(f"confirm must be a whole number of trials, not {self.confirm!r}")
-        problem = CONFIRM.problem(self.confirm)
+        problem = settings_problem(self)
         if problem:
-            raise OptimizeError(f"confirm {problem}")
+            raise OptimizeError(problem)
+        self.optimize_config("cpu")  # and whatever the optimiser refuses, now
 
     def optimize_config(self, device: str) -> OptimizeConfig:
         """The optimiser's configuration for these settings on `device` (resolved)."""
-        extra: dict[str, Any] = {}
-        if self.verify is not None:
-            extra["verify"] = self.verify
-        if self.rounds is not None:
-            extra["rounds"] = self.rounds
         return OptimizeConfig(
             mode=self.mode,
             variant=self.variant,
             batch=self.batch,
+            population=self.population,
             iters=self.iters,
             seed=self.seed,
             device=device,
+            verify=self.verify,
+            rounds=self.rounds,
             perturbation=self.trial_model,
             world_rig=None if self.world is None else self.world.rig,
             world_engine=World.engine_of(self.world),
-            **extra,
         )
 
     @property
@@ -91,5 +114,33 @@ class RunSettings:
     def batch_size(self) -> int:
         return self.optimize_config("cpu").batch_size
 
+    @property
+    def population_size(self) -> int:
+        """Candidates per iteration as used (trajectory mode: its population)."""
+        return self.optimize_config("cpu").population_size
+
     def with_(self, **changes: Any) -> RunSettings:
         return replace(self, **changes)
+
+    def run_settings(self, **changes: Any) -> RunSettings:
+        """Just the run's settings (a subclass's display-only fields dropped), with `changes`."""
+        values = {f.name: getattr(self, f.name) for f in fields(RunSettings)}
+        return RunSettings(**(values | changes))
+
+
+def settings_problem(settings: RunSettings) -> str | None:
+    """The first setting outside its closed set or bound, as one sentence; None: all fine."""
+    for name, choices in CHOICES.items():
+        value = getattr(settings, name)
+        if value not in choices:
+            return f"{name} {value!r} is unknown; choose one of {', '.join(choices)}"
+    for name, bound in BOUNDS.items():
+        value = getattr(settings, name)
+        if value is None and name in ("batch", "population"):
+            continue
+        if isinstance(value, bool) or not isinstance(value, int):
+            return f"{name} must be a whole number, not {value!r}"
+        problem = bound.problem(value)
+        if problem:
+            return f"{name} {problem}"
+    return None

@@ -184,8 +184,8 @@ class ControlPanel:
                 initial_value=s.variant,
                 hint="toolstudio: wire candidates, feasible starts; paper: as written",
             )
-            self.batch = gui.add_number("Batch", s.batch, min=1, max=4096, step=1)
-            self.iterations = gui.add_number("Iterations", s.iterations, min=1, max=10000, step=1)
+            self.batch = gui.add_number("Batch", s.batch_size, min=1, max=4096, step=1)
+            self.iterations = gui.add_number("Iterations", s.iters, min=1, max=10000, step=1)
             self.rounds = gui.add_number(
                 "Loop rounds",
                 s.rounds,
@@ -287,7 +287,7 @@ class ControlPanel:
     def _sync_settings(self) -> None:
         s = self.c.settings
         self.mode.value, self.variant.value = s.mode, s.variant  # type: ignore[misc]
-        self.batch.value, self.iterations.value, self.seed.value = s.batch, s.iterations, s.seed  # type: ignore[misc]
+        self.batch.value, self.iterations.value, self.seed.value = s.batch_size, s.iters, s.seed  # type: ignore[misc]
         self.rounds.value = s.rounds  # type: ignore[misc]
         self.fixed_tool.value, self.tool_file.value = s.fixed_tool, s.tool_file  # type: ignore[misc]
         self.fixed_tool.disabled = s.mode != "trajectory"

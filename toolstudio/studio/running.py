@@ -22,6 +22,7 @@ from toolstudio.atomic import write_bytes
 from toolstudio.layout import Layout, LayoutError, confine
 from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.state import IterationState
+from toolstudio.optimize.variants import variant_of
 from toolstudio.rig.base import Rig
 from toolstudio.run import screen_reach
 from toolstudio.studio import jobs, runs
@@ -109,7 +110,7 @@ class RunActions:
             self._cancel.clear()
             self._status = "optimizing"
             self._last_execution = None
-            rounds = settings.rounds if settings.variant == "toolstudio" else 1
+            rounds = settings.rounds if variant_of(settings.variant).closed_loop else 1
             self._progress = Progress(
                 iterations=rounds * (settings.iterations + 1) - 1,
                 rounds=rounds,

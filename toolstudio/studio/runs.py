@@ -30,16 +30,7 @@ from toolstudio.world import World
 def run_settings(settings: Settings, world: World | None = None) -> RunSettings:
     """The run service's settings for the panel's (the rest keep the defaults every face
     shares), in the studio's `world` (None: the layout's rig)."""
-    return RunSettings(
-        mode=settings.mode,
-        variant=settings.variant,
-        batch=settings.batch,
-        iters=settings.iterations,
-        seed=settings.seed,
-        rounds=settings.rounds,
-        experience=settings.experience or None,
-        world=world,
-    )
+    return settings.run_settings(world=world)
 
 
 def run_optimizer(

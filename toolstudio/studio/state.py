@@ -7,31 +7,42 @@ can never change under another. The controller owns the only mutable copy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from toolstudio import paper
 from toolstudio.inputs import echo
 from toolstudio.layout import Layout
-from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED, TRIALS
-from toolstudio.optimize.optimizer import DEFAULT_BATCH
+from toolstudio.limits import ROUNDS, TRIALS
+from toolstudio.optimize.optimizer import OptimizeError
+from toolstudio.optimize.variants import MODES as MODES
+from toolstudio.optimize.variants import VARIANTS as VARIANTS
+from toolstudio.optimize.variants import variant_of
 from toolstudio.results import CONFIRM_TRIALS, OptimizeResult, Verdict
+from toolstudio.run.settings import RunSettings
 from toolstudio.wire import Wire
 
-MODES = ("tool", "trajectory", "both")
-VARIANTS = ("toolstudio", "paper")
 FIXED_TOOLS = ("current", "file", "random")  # which tool trajectory mode keeps fixed
 
 MAX_ROUNDS = int(ROUNDS.high or 1)  # the panel's slider; every bound is `toolstudio.limits`'s
+# The run's settings the studio takes from its command line, not from the panel or a script:
+# its model is loaded once, its world and rig are the session's, the world's trial model
+# replaces the perturbation.
+NOT_SETTABLE = frozenset({"model", "device", "world", "perturbation"})
+ALIASES = {"iterations": "iters"}  # the panel's and older scripts' name of RunSettings.iters
 
 
-def _cast(current: Any, value: Any) -> Any:
+def _cast(current: Any, value: Any, optional: bool = False) -> Any:
     """`value` as the type of the setting; a whole-number setting refuses 2.5, inf and NaN
-    (int() would round the first and overflow on the others)."""
+    (int() would round the first and overflow on the others). An optional setting ("" or None:
+    its default) takes a whole number as one, a text as a text."""
+    if optional and (value is None or value == ""):
+        return None
+    if current is None:
+        current = 0 if isinstance(value, int | float) and not isinstance(value, bool) else ""
     if isinstance(current, int) and isinstance(value, float) and not value.is_integer():
         raise ValueError(f"{value} is not a whole number")
     return type(current)(value)
@@ -42,69 +53,68 @@ class StudioError(ValueError):
 
 
 @dataclass(frozen=True)
-class Settings:
-    """The optimisation settings of the panel (and of `toolstudio script`'s `settings` step).
+class Settings(RunSettings):
+    """The optimisation settings of the panel (and of `toolstudio script`'s `settings` step):
+    `RunSettings`, with its defaults and bounds, plus what only the studio uses.
 
-    Defaults are those of every face (`toolstudio.run.RunSettings`): the toolstudio variant
-    (the one that beats random tools once executed), its batch of 24 wires, the paper's C_iter;
-    switching the variant moves a batch still at the old variant's default to the new one's
-    (the paper's C_batch^optimize = 10), as `toolstudio optimize --variant` does. `fixed_tool` matters in trajectory mode only:
-    "current" keeps the tool on the rig, "file" a wire JSON or tool PNG (`tool_file`), "random" a
-    random wire drawn with `seed`.
+    The batch is always a number here (the panel shows it): None becomes the variant's default,
+    and switching the variant moves a batch still at the old variant's default to the new one's,
+    as `toolstudio optimize --variant` without --batch does. `fixed_tool` matters in trajectory
+    mode only: "current" keeps the tool on the rig, "file" a wire JSON or tool PNG
+    (`tool_file`), "random" a random wire drawn with `seed`.
     """
 
-    mode: str = "both"
-    variant: str = "toolstudio"
-    batch: int = DEFAULT_BATCH["toolstudio"]
-    iterations: int = paper.C_iter
-    seed: int = 0
     fixed_tool: str = "current"
     tool_file: str = ""
     # Execute's fresh trials per task: as many as a run's confirmation, so its rate and interval
     # read like the verdict's
     trials: int = CONFIRM_TRIALS
-    rounds: int = 3  # toolstudio: closed-loop rounds (optimise, check, fine-tune); 1 = off
-    experience: str = ""  # toolstudio: experience file to learn from and append to ("": none)
+
+    def __post_init__(self) -> None:
+        try:
+            super().__post_init__()
+        except OptimizeError as exc:
+            raise StudioError(str(exc)) from None
+        if self.batch is None:
+            object.__setattr__(self, "batch", self.batch_size)
+        if self.fixed_tool not in FIXED_TOOLS:
+            raise StudioError(
+                f"fixed tool {self.fixed_tool!r} is unknown; choose one of {', '.join(FIXED_TOOLS)}"
+            )
+        problem = TRIALS.problem(self.trials)
+        if problem:
+            raise StudioError(f"trials {problem}")
+
+    @classmethod
+    def settable(cls) -> frozenset[str]:
+        """The names `updated` (the panel, a script's `settings` step) changes."""
+        return frozenset(cls.__dataclass_fields__) - NOT_SETTABLE
+
+    @property
+    def iterations(self) -> int:
+        return self.iters
 
     def updated(self, **changes: Any) -> Settings:
         """A copy with `changes` applied and checked; unknown names are refused by name."""
-        known = set(self.__dataclass_fields__)
+        changes = {ALIASES.get(k, k): v for k, v in changes.items()}
+        known = self.settable()
         unknown = sorted(set(changes) - known)
         if unknown:
             raise StudioError(
                 f"unknown setting(s) {', '.join(unknown)}; settings are {', '.join(sorted(known))}"
             )
         try:
-            cast = {k: _cast(getattr(self, k), v) for k, v in changes.items()}
+            cast = {k: _cast(getattr(self, k), v, k in _OPTIONAL) for k, v in changes.items()}
         except (TypeError, ValueError, OverflowError) as exc:
             raise StudioError(f"bad setting value in {echo(changes)}: {exc}") from None
-        if "variant" in cast and "batch" not in cast and self.batch == DEFAULT_BATCH[self.variant]:
-            cast["batch"] = DEFAULT_BATCH.get(cast["variant"], self.batch)
-        return replace(self, **cast).checked()
+        old_default = variant_of(self.variant).batch
+        if "variant" in cast and "batch" not in cast and self.batch == old_default:
+            cast["batch"] = None  # the new variant's default (an unknown variant is refused)
+        return replace(self, **cast)
 
-    def checked(self) -> Settings:
-        if self.mode not in MODES:
-            raise StudioError(f"mode {self.mode!r} is unknown; choose one of {', '.join(MODES)}")
-        if self.variant not in VARIANTS:
-            raise StudioError(
-                f"variant {self.variant!r} is unknown; choose one of {', '.join(VARIANTS)}"
-            )
-        if self.fixed_tool not in FIXED_TOOLS:
-            raise StudioError(
-                f"fixed tool {self.fixed_tool!r} is unknown; choose one of {', '.join(FIXED_TOOLS)}"
-            )
-        bounds = {
-            "batch": BATCH,
-            "rounds": ROUNDS,
-            "iterations": ITERATIONS,
-            "trials": TRIALS,
-            "seed": SEED,
-        }
-        for name, bound in bounds.items():
-            problem = bound.problem(getattr(self, name))
-            if problem:
-                raise StudioError(f"{name} {problem}")
-        return self
+
+# The settings whose default is None ("the variant's", "none"): "" from a text field is that.
+_OPTIONAL = frozenset(f.name for f in fields(RunSettings) if f.default is None)
 
 
 @dataclass(frozen=True)
