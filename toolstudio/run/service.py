@@ -207,23 +207,36 @@ def run_layout(
         return _refuse(
             layout, problem, config, out, screen, name, recorder, on_warning, force, files
         )
-    reach = screen.reach
-    if model is None:
-        model = load_run_model(settings.model, layout.rig, device, settings.variant)
-        name = name or model_name(settings.model, settings.variant)
-    name = name or "given model"
-    kept, given = None, model
-    if settings.experience is not None:
-        kept = RunExperience.open(settings.experience, layout, config.variant)
-        model = kept.prepare(model, config)
-        on_execution = kept.recorder(on_execution)
-    rec = recorder(problem.images) if recorder is not None else None
-    for task, why in unreachable(reach).items():
-        text = f"task '{task}' is out of reach: {why}"
-        if on_warning is not None:
-            on_warning(text)
-        if rec is not None:
-            rec.warning(text)
+    run = _Run.start(layout, settings, config, problem, screen.reach, out, model, name)
+    on_execution = run.learn(on_execution)
+    run.rec = recorder(problem.images) if recorder is not None else None
+    run.warn_unreachable(on_warning)
+    try:
+        sol = run.optimize(
+            _iteration_callback(run.rec, on_iteration, should_stop),
+            tool=tool,
+            trajectory=trajectory,
+            init_tools=init_tools,
+            on_execution=on_execution,
+            log=log,
+            should_stop=should_stop,
+        )
+        fab, result = run.judge_and_write(sol, fabricate, force, files)
+    except KeyboardInterrupt:
+        run.recording_ends(None)
+        raise
+    except BaseException as exc:
+        run.recording_ends(exc)
+        raise
+    return run.outcome(sol, result, fab)
+
+
+def _iteration_callback(
+    rec: Any,
+    on_iteration: Callable[[IterationState], Any] | None,
+    should_stop: Callable[[], bool] | None,
+) -> Callable[[IterationState], bool]:
+    """Each iteration to the recorder and the caller; True (stop) when either asks."""
 
     def callback(state: IterationState) -> bool:
         if rec is not None:
@@ -231,79 +244,121 @@ def run_layout(
         stop = bool(on_iteration(state)) if on_iteration is not None else False
         return stop or (should_stop is not None and bool(should_stop()))
 
-    answer: Solution | None = None
-    try:
+    return callback
+
+
+@dataclass
+class _Run:
+    """One run past the reach screen, step by step: what each step needs from the ones before."""
+
+    layout: Layout
+    settings: RunSettings
+    config: OptimizeConfig
+    problem: Problem
+    reach: dict[str, Reach]
+    out: str | Path | None
+    model: Any
+    name: str
+    given: Any = None  # the model as loaded or given, before an experience file's fine-tuning
+    kept: RunExperience | None = None
+    rec: Any = None
+
+    @classmethod
+    def start(
+        cls,
+        layout: Layout,
+        settings: RunSettings,
+        config: OptimizeConfig,
+        problem: Problem,
+        reach: dict[str, Reach],
+        out: str | Path | None,
+        model: Any,
+        name: str | None,
+    ) -> _Run:
+        """The run with its model: the given one, else `settings.model` or the shipped one."""
+        if model is None:
+            model = load_run_model(settings.model, layout.rig, config.device, settings.variant)
+            name = name or model_name(settings.model, settings.variant)
+        name = name or "given model"
+        return cls(layout, settings, config, problem, reach, out, model, name, given=model)
+
+    def learn(self, on_execution: ExecutionCallback | None) -> ExecutionCallback | None:
+        """With an experience file (a foreign one refused): the model fine-tuned on its earlier
+        executions, and this run's executions kept for it."""
+        if self.settings.experience is None:
+            return on_execution
+        self.kept = RunExperience.open(self.settings.experience, self.layout, self.config.variant)
+        self.model = self.kept.prepare(self.model, self.config)
+        return self.kept.recorder(on_execution)
+
+    def warn_unreachable(self, on_warning: Warn | None) -> None:
+        for task, why in unreachable(self.reach).items():
+            text = f"task '{task}' is out of reach: {why}"
+            if on_warning is not None:
+                on_warning(text)
+            if self.rec is not None:
+                self.rec.warning(text)
+
+    def optimize(self, callback: Callable[[IterationState], bool], **given: Any) -> Solution:
+        """The optimiser's answer; an experience file keeps every push made, also when the run
+        is cancelled or interrupted."""
+        answer: Solution | None = None
         try:
-            sol = answer = optimize(
-                model,
-                problem,
-                config,
-                tool=tool,
-                trajectory=trajectory,
-                init_tools=init_tools,
-                callback=callback,
-                on_execution=on_execution,
-                log=log,
-                should_stop=should_stop,
-            )
-        finally:  # also cancelled or interrupted: every push made is kept
-            if kept is not None:
-                kept.save(config, cancelled=answer is None or answer.cancelled)
-        if kept is not None:
-            sol.stats["experience"] = kept.stats
-            if sol.model is None and model is not given:  # found with the fine-tuned model
-                sol.model = model
-        # The wire a person bends, made once: it is what the confirmation executes, what
-        # Execute mounts and (when asked) what is fabricated into the directory.
+            answer = optimize(self.model, self.problem, self.config, callback=callback, **given)
+        finally:
+            if self.kept is not None:
+                self.kept.save(self.config, cancelled=answer is None or answer.cancelled)
+        if self.kept is not None:
+            answer.stats["experience"] = self.kept.stats
+            if answer.model is None and self.model is not self.given:  # the fine-tuned model
+                answer.model = self.model
+        return answer
+
+    def judge_and_write(
+        self, sol: Solution, fabricate: bool, force: bool, files: Mapping[str, str] | None
+    ) -> tuple[Fabrication | None, OptimizeResult]:
+        """The wire a person bends, made once: it is what the confirmation executes (which
+        decides the verdict), what Execute mounts and (when asked) what is fabricated into the
+        directory; then the directory written whole."""
+        s, layout = self.settings, self.layout
         made = fabricate_solution(sol, layout)
         confirmation = confirm(
-            sol,
-            problem,
-            made,
-            reach,
-            settings.confirm,
-            settings.seed,
-            settings.perturbation,
-            settings.world,
+            sol, self.problem, made, self.reach, s.confirm, s.seed, s.perturbation, s.world
         )
         fab, also = None, None
         if fabricate:
-            fab = made
-            title_name = Path(out).name if out is not None else layout.name
             from toolstudio.fabricate.pipeline import result_title
 
-            title = result_title(title_name, config.mode, config.variant)
+            fab = made
+            title_name = Path(self.out).name if self.out is not None else layout.name
+            title = result_title(title_name, self.config.mode, self.config.variant)
             also = _write_fabrication(fab, sol, layout, title)
         if files:
             also = _with_files(also, files)
         result = write_result(
-            out,
-            problem,
-            layout,
-            config,
-            sol,
-            name,
-            force=force,
-            also=also,
-            confirmation=confirmation,
-        )
-    except KeyboardInterrupt:
-        if rec is not None:
-            rec.cancelled("interrupted before the answer was written")
-            rec.close()
-        raise
-    except BaseException as exc:
-        if rec is not None:
-            rec.failed(exc)
-            rec.close()
-        raise
-    directory = None if out is None else Path(out)
-    if fab is not None and directory is not None and (directory / FABRICATION_DIR).is_dir():
-        fab.directory = directory / FABRICATION_DIR
-    outcome = RunOutcome(result, sol, problem, directory, reach, name, fab)
-    if rec is not None:
-        _finish_recording(rec, outcome)
-    return outcome
+            self.out, self.problem, layout, self.config, sol, self.name,
+            force=force, also=also, confirmation=confirmation,
+        )  # fmt: skip
+        return fab, result
+
+    def recording_ends(self, exc: BaseException | None) -> None:
+        """The recording of a run that raised: interrupted (None) or failed with `exc`."""
+        if self.rec is None:
+            return
+        if exc is None:
+            self.rec.cancelled("interrupted before the answer was written")
+        else:
+            self.rec.failed(exc)
+        self.rec.close()
+
+    def outcome(self, sol: Solution, result: OptimizeResult, fab: Fabrication | None) -> RunOutcome:
+        directory = None if self.out is None else Path(self.out)
+        if fab is not None and directory is not None and (directory / FABRICATION_DIR).is_dir():
+            fab.directory = directory / FABRICATION_DIR
+        outcome = RunOutcome(result, sol, self.problem, directory, self.reach, self.name, fab)
+        if self.rec is not None:
+            _finish_recording(self.rec, outcome)
+        return outcome
 
 
 def _refuse(
