@@ -15,6 +15,9 @@ from files collected before (the move records themselves are byte-identical).
 
     python benchmarks/collect.py            # 48 tools on 1 and 2 workers, then 10× on 2
     python benchmarks/collect.py --scale 0  # skip the 10× run
+    python benchmarks/collect.py --prototype [--tools 48 --repeats 3]
+        # `toolstudio collect` as a whole CLI process beside benchmarks/collect_prototype.py
+        # (the same moves without crash safety), alternating, medians; target ≤ 1.5×
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toolstudio.data.collect import CollectConfig
 from toolstudio.data.dataset import Dataset
 from toolstudio.data.session import collect_dataset
 
@@ -98,12 +102,55 @@ def read_speed(path: Path, batch: int = 100, batches: int = 200) -> dict:
     }
 
 
+_CFG = CollectConfig()
+_SAMPLES_PER_TOOL = _CFG.moves_per_tool * 2 * _CFG.pairs_per_move  # paper: 15 × 50
+
+
+def _process(argv: list[str]) -> tuple[float, float]:
+    """(wall s, CPU s of it and its children) of one whole process."""
+    c0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
+    subprocess.run(argv, check=True, capture_output=True)
+    wall, c1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime
+
+
+def versus_prototype(tools: int, repeats: int) -> dict:
+    """The CLI and the prototype as whole processes, alternating, so both see the same load."""
+    here = Path(__file__).resolve().parent
+    runs: dict[str, list[tuple[float, float]]] = {"cli": [], "prototype": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        cli = [sys.executable, "-m", "toolstudio.cli", "collect", "--out", f"{tmp}/d.tsd"]
+        cli += ["--tools", str(tools), "--force"]
+        proto = [sys.executable, str(here / "collect_prototype.py"), "--tools", str(tools)]
+        for _ in range(repeats):
+            runs["prototype"].append(_process(proto))
+            runs["cli"].append(_process(cli))
+    out: dict = {"tools": tools, "samples": tools * _SAMPLES_PER_TOOL, "repeats": repeats}
+    for name, rs in runs.items():
+        out[f"{name}_wall_s"] = round(float(np.median([r[0] for r in rs])), 3)
+        out[f"{name}_cpu_s"] = round(float(np.median([r[1] for r in rs])), 3)
+        out[f"{name}_wall_all_s"] = [round(r[0], 2) for r in rs]
+    out["wall_ratio"] = round(out["cli_wall_s"] / out["prototype_wall_s"], 3)
+    out["cpu_ratio"] = round(out["cli_cpu_s"] / out["prototype_cpu_s"], 3)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tools", type=int, default=48)
     parser.add_argument("--scale", type=int, default=10, help="also run scale × tools (0: skip)")
     parser.add_argument("--read", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--prototype", action="store_true", help="CLI vs the prototype")
+    parser.add_argument("--repeats", type=int, default=3, help="with --prototype")
     args = parser.parse_args()
+    if args.prototype:
+        before = os.getloadavg()
+        result = versus_prototype(args.tools, args.repeats)
+        result.update(
+            cpu_count=os.cpu_count(), loadavg_before=before, loadavg_after=os.getloadavg()
+        )
+        print(json.dumps(result, indent=2))
+        return
     if args.read:
         print(json.dumps(read_speed(args.read)))
         return

@@ -14,6 +14,15 @@ What it measures (batch C_batch^train = 100 unless --batch):
 - `loss_check` (--loss-check N, needs --data): validation MSE after N steps from the same
   initial weights and batches in fp32 and in bf16, to show bf16 does not harm the loss.
 Numbers are best-of-repeats (the machine is shared; `load_avg` says how busy it was).
+
+    python benchmarks/train.py --versus-plain [--repeats 3] [--steps 20]
+
+`--versus-plain` times, alternating and as medians of --repeats: a plain eager PyTorch loop of
+the same net on the same in-RAM samples (a `torch.utils.data.Dataset` drawing Algorithm 1 noise
+per sample, a shuffling `DataLoader`, default Adam, `loss.item()` every step: what one writes
+first), toolstudio's training loop (`Batches.jobs` → `SplitArrays.batch` → `Stepper`), and the
+closed loop's `fine_tune` between rounds, each in samples/s; target: the loop ≥ 1.3× the plain
+one, fine-tuning no slower per sample than the loop.
 """
 
 from __future__ import annotations
@@ -176,6 +185,109 @@ def loss_check(arr: SplitArrays, val: SplitArrays, bs: int, steps: int) -> dict:
     return out
 
 
+class PlainSamples(torch.utils.data.Dataset):
+    """The same in-RAM samples served one at a time, Algorithm 1 noise per sample."""
+
+    def __init__(self, arr: SplitArrays, seed: int = 0) -> None:
+        self.arr, self.rng = arr, np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return len(self.arr)
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
+        a = self.arr
+        t = add_noise_to_tool(a.tools[a.tool_key[i]], self.rng)
+        return (
+            torch.from_numpy(a.s_initial[i]).float()[None],
+            torch.from_numpy(t).float()[None],
+            torch.from_numpy(a.u[i]),
+            torch.from_numpy(a.target[i].astype(np.float32))[None],
+        )
+
+
+def plain_loop(arr: SplitArrays, bs: int, steps: int) -> float:
+    """samples/s of the plain eager loop: DataLoader, default Adam, .item() every step."""
+    torch.manual_seed(0)
+    model = ToolNet()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    loader = torch.utils.data.DataLoader(PlainSamples(arr), batch_size=bs, shuffle=True)
+    batches = iter(loader)
+    model.train()
+
+    def one() -> None:
+        s, t, u, y = next(batches)
+        loss = torch.nn.functional.mse_loss(model(s, t, u), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        loss.item()
+
+    one()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        one()
+    return steps * bs / (time.perf_counter() - t0)
+
+
+def toolstudio_loop(arr: SplitArrays, bs: int, steps: int) -> float:
+    """samples/s of `toolstudio train`'s steps: Batches.jobs (ToolNoise) → batch → Stepper."""
+    from toolstudio.training.config import TrainConfig
+    from toolstudio.training.epochs import Batches, Learner, Stepper
+
+    cfg = TrainConfig(batch_size=bs)
+    torch.manual_seed(0)
+    model = ToolNet()
+    stepper = Stepper(model, make_optimizer(model, cfg.lr, CPU), "fp32")
+    learner = Learner(
+        model, model, stepper.optimizer, np.random.default_rng(0), ToolNoise(arr.tools)
+    )
+    batches = Batches.plan(len(arr), cfg, None)
+    model.train()
+
+    def jobs():
+        while True:
+            yield from batches.jobs(learner.rng.permutation(len(arr)), arr, learner)
+
+    feed = jobs()
+    for _ in range(2):  # warm-up (and compilation, where it compiles)
+        stepper.step(arr.batch(*next(feed), CPU))
+    t0 = time.perf_counter()
+    losses = [stepper.step(arr.batch(*next(feed), CPU)) for _ in range(steps)]
+    float(torch.stack(losses).sum())  # the loop reads its losses once per epoch
+    return steps * bs / (time.perf_counter() - t0)
+
+
+def fine_tune_rate(arr: SplitArrays, steps: int) -> float:
+    """samples/s of the closed loop's fine-tuning between rounds, on the same samples."""
+    from toolstudio.optimize.closed_loop import LoopConfig, fine_tune
+
+    class Executed:  # what `fine_tune` reads of an Experience
+        def arrays(self) -> SplitArrays:
+            return arr
+
+    cfg = LoopConfig(steps=steps, epochs=1e9)
+    torch.manual_seed(0)
+    model = ToolNet()
+    fine_tune(model, Executed(), LoopConfig(steps=2), np.random.default_rng(0), CPU)  # warm-up
+    t0 = time.perf_counter()
+    fine_tune(model, Executed(), cfg, np.random.default_rng(1), CPU)
+    return steps * cfg.batch / (time.perf_counter() - t0)
+
+
+def versus_plain(arr: SplitArrays, bs: int, steps: int, repeats: int) -> dict:
+    """The three loops alternating, so that each sees the same load; medians."""
+    rates: dict[str, list[float]] = {"plain_eager": [], "toolstudio_loop": [], "fine_tune": []}
+    for _ in range(repeats):
+        rates["plain_eager"].append(plain_loop(arr, bs, steps))
+        rates["toolstudio_loop"].append(toolstudio_loop(arr, bs, steps))
+        rates["fine_tune"].append(fine_tune_rate(arr, steps))
+    out: dict = {k: round(statistics.median(v)) for k, v in rates.items()}
+    out["all"] = {k: [round(x) for x in v] for k, v in rates.items()}
+    out["loop_vs_plain"] = round(out["toolstudio_loop"] / out["plain_eager"], 3)
+    out["fine_tune_vs_loop_per_sample"] = round(out["fine_tune"] / out["toolstudio_loop"], 3)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -185,6 +297,8 @@ def main() -> None:
     ap.add_argument("--data", help="a dataset (.tsd) for the loop and the loss check")
     ap.add_argument("--loss-check", type=int, default=0, metavar="STEPS")
     ap.add_argument("--no-speed", action="store_true", help="only the loss check")
+    ap.add_argument("--versus-plain", action="store_true", help="the loops against a plain one")
+    ap.add_argument("--repeats", type=int, default=3, help="with --versus-plain")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -208,7 +322,9 @@ def main() -> None:
         "batch": args.batch,
         "load_avg_before": round(load_before, 2),
     }
-    if not args.no_speed:
+    if args.versus_plain:
+        result["versus_plain"] = versus_plain(arr, args.batch, args.steps, args.repeats)
+    elif not args.no_speed:
         result["step_samples_per_s"] = step_variants(arr, args.batch, args.steps, args.compile)
         result["batch_ms"] = batch_costs(arr, args.batch, rng)
         result["loop_samples_per_s"] = {

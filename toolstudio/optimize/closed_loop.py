@@ -50,6 +50,8 @@ from toolstudio.optimize.state import (
 from toolstudio.results import CHECK_SUCCESS_RATE, TaskCheck, task_checks
 from toolstudio.rig.base import MoveRecord
 from toolstudio.training.data import as_batch
+from toolstudio.training.epochs import train_step
+from toolstudio.training.loop import make_optimizer
 from toolstudio.wire import Wire
 
 
@@ -136,19 +138,16 @@ def _fine_tune(
     steps = cfg.steps_for(len(arrays))
     noise = ToolNoise(arrays.tools, cfg.noise, cfg.c_noise, cfg.c_noise)
     model.requires_grad_(True)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    # training's step and optimiser (fused Adam where torch has it): the same per-sample cost
+    opt = make_optimizer(model, cfg.lr, device)
     model.eval()  # frozen BatchNorm statistics; gradients still flow through every layer
-    total = 0.0
+    losses = []
     for _ in range(steps):
         idx = rng.integers(0, len(arrays), min(cfg.batch, len(arrays)))
-        s, t, u, y = as_batch(arrays, idx, noise(arrays.tool_key[idx], rng), device)
-        loss = torch.nn.functional.mse_loss(model(s, t, u), y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        total += float(loss.detach())
+        batch = as_batch(arrays, idx, noise(arrays.tool_key[idx], rng), device)
+        losses.append(train_step(model, opt, batch, "fp32"))
     model.requires_grad_(False)
-    return total / max(steps, 1)
+    return float(torch.stack(losses).double().sum()) / steps if losses else 0.0
 
 
 def learned_from(

@@ -171,7 +171,12 @@ def train_step(
     optimizer: torch.optim.Optimizer,
     batch: tuple[torch.Tensor, ...],
     precision: str,
-) -> float:
+) -> torch.Tensor:
+    """Forward, MSE, backward, Adam; the detached loss as a tensor.
+
+    The loss is not read here: `.item()` every step makes a GPU wait for each step before the
+    next batch is queued; the loop sums the tensors and reads them when it reports.
+    """
     s, t, u, y = batch
     with torch.autocast(y.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
         pred = model(s, t, u)
@@ -179,7 +184,44 @@ def train_step(
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
-    return float(loss.detach())
+    return loss.detach()
+
+
+class Stepper:
+    """`train_step` on one model and optimiser, its forward optionally `torch.compile`d.
+
+    Compiling is a lever to measure, not a default: on the 2-core CPU it measured slower than
+    eager (docs/model.md) and costs ≈ 30 s before the first step. Where this torch cannot
+    compile (no compiler, an unsupported platform), the first step says why and the steps run
+    eagerly; the numbers are the same within float rounding (tests/test_training_step.py).
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        precision: str,
+        compile: bool = False,
+        log: Callable[[str], None] | None = None,
+        backend: Any = "inductor",
+    ) -> None:
+        self.model, self.optimizer, self.precision = model, optimizer, precision
+        self.log = log or (lambda msg: print(msg, file=sys.stderr))
+        net = torch.compile(model, backend=backend) if compile else model
+        self._net: torch.nn.Module = net  # type: ignore[assignment]
+        self.compiled = compile  # False again after a fallback
+        self._untried = compile
+
+    def step(self, batch: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        if not self._untried:
+            return train_step(self._net, self.optimizer, batch, self.precision)
+        self._untried = False  # compilation happens in the first step, and only there
+        try:
+            return train_step(self._net, self.optimizer, batch, self.precision)
+        except Exception as exc:  # any compiler's failure; a real error recurs eagerly below
+            self.log(f"torch.compile failed ({type(exc).__name__}: {exc!s:.120}); eager steps")
+            self._net, self.compiled = self.model, False
+            return train_step(self._net, self.optimizer, batch, self.precision)
 
 
 def run_epochs(
@@ -244,15 +286,16 @@ def _epoch(
     bar: Any,
 ) -> float:
     """One pass over the training split; the sum of its batches' losses."""
-    total = 0.0
+    stepper = Stepper(learner.stepped, learner.optimizer, run.precision)
+    losses: list[torch.Tensor] = []
     for step, batch in enumerate(steps):
-        loss = train_step(learner.stepped, learner.optimizer, batch, run.precision)
-        total += loss
+        losses.append(stepper.step(batch))
         if bar is not None:
             bar.update(size)
-            if step % 20 == 0:
+            if step % 20 == 0:  # the only per-step read of a loss, for the bar
+                loss = float(losses[-1])
                 bar.set_postfix_str(f"{epoch} loss {loss:.5f} best val {record.best_val:.5f}")
-    return total
+    return float(torch.stack(losses).double().sum()) if losses else 0.0
 
 
 def _after_epoch(
