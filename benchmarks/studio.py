@@ -11,6 +11,15 @@ them. During the studio run a GUI widget is changed every 50 ms from another thr
 is) and `panel_latency_ms` is how long the change took to reach the controller (median, max).
 
     nice python benchmarks/studio.py [--batch 10 100] [--iters 30]
+
+`--anytime` measures instead what a person pressing Optimize waits for, with the studio's own
+settings and shipped model (loaded at start-up, as `toolstudio studio` does) and a live
+`StudioApp`: seconds to the first candidate images (`first_candidates_s`: the controller holds
+them; the app draws them on its next redraw) and to the first checked answer, made and
+confirmed (`first_checked_s`: the closed loop's `AnswerSoFar`, or the run's verdict when round 1
+ends it), with the run's whole time and verdict; medians of `--repeats`, with the load average.
+
+    nice python benchmarks/studio.py --anytime [--layouts studio layouts/push-lateral.toml]
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import platform
 import statistics
 import sys
@@ -111,12 +121,77 @@ def bench(b: int, iters: int) -> dict:
     }
 
 
+def _press(c: StudioController) -> dict:
+    """One Optimize: when the first candidates and the first checked answer arrived."""
+    seen: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def watch(topic: str) -> None:
+        p = c.progress
+        if topic == "progress" and p.candidates is not None:
+            seen.setdefault("candidates", time.perf_counter() - t0)
+        if topic == "progress" and p.answer is not None:
+            seen.setdefault("checked", time.perf_counter() - t0)
+
+    with c.observing(watch):
+        run = c.optimize()
+    total = time.perf_counter() - t0
+    return {
+        "first_candidates_s": seen.get("candidates"),
+        "first_checked_s": seen.get("checked", total),  # round 1 ended the run: its verdict
+        "total_s": total,
+        "verdict": str(run.verdict),
+        "rounds": len(run.result.extra.get("stats", {}).get("loop", {}).get("rounds", [1])),
+    }
+
+
+def anytime(layout: str, repeats: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_path = Path(tmp)
+        c = StudioController(
+            layout=None if layout == "studio" else layout,
+            layouts_dir=tmp_path / "layouts",
+            recordings_dir=tmp_path / "recordings",
+        )
+        with contextlib.redirect_stdout(sys.stderr):
+            app = StudioApp(c, port=0)
+        try:
+            c.load_model()
+            presses = [_press(c) for _ in range(repeats)]
+        finally:
+            with contextlib.redirect_stdout(sys.stderr):
+                app.stop()
+            c.close()
+    keys = ("first_candidates_s", "first_checked_s", "total_s")
+    return {
+        "layout": layout,
+        **{k: round(statistics.median(p[k] for p in presses), 2) for k in keys},
+        "runs": [
+            {k: round(v, 2) if isinstance(v, float) else v for k, v in p.items()} for p in presses
+        ],
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, nargs="+", default=[10, 100])
     p.add_argument("--iters", type=int, default=30)
+    p.add_argument("--anytime", action="store_true", help="time to first candidates / answer")
+    p.add_argument("--layouts", nargs="+", default=["studio", "layouts/push-lateral.toml"])
+    p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     torch.set_num_threads(2)
+    if args.anytime:
+        load_before = os.getloadavg()
+        results = [anytime(layout, args.repeats) for layout in args.layouts]
+        out_any = {
+            "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
+            "load_before": [round(x, 2) for x in load_before],
+            "load_after": [round(x, 2) for x in os.getloadavg()],
+            "results": results,
+        }
+        print(json.dumps(out_any, indent=2))
+        return
     out = {
         "machine": f"{platform.machine()} {torch.get_num_threads()} torch threads",
         "results": [bench(b, args.iters) for b in args.batch],

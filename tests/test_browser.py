@@ -1,15 +1,20 @@
 """One end-to-end test in a real browser: Debian's chromium driven by Playwright.
 
-The page loads, the arm is in the scene, Optimize leads to a finished run, Export downloads the
+The page loads, the arm is in the scene, Optimize names its phase in the page and leads to a
+finished run, Export downloads the
 bend-template zip, a screenshot is left in test-artifacts/ (git-ignored) for a person to look at,
 and after the tab is closed a new one shows the same run. Never a downloaded browser: `.ci/run` installs Debian's `chromium` with apt.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
+import threading
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -63,6 +68,25 @@ def _connected(page) -> None:
     )
 
 
+@contextlib.contextmanager
+def _held_at_confirming(c: Any) -> Iterator[threading.Event]:
+    """The run held at its first confirmation trial until the event is set (or 120 s), so the
+    page can be seen showing that phase whatever the machine's speed."""
+    release = threading.Event()
+
+    def hold(topic: str) -> None:
+        phase = c.progress.phase
+        if topic == "progress" and phase is not None and phase.name == "confirming":
+            release.wait(120)
+
+    unsubscribe = c.subscribe(hold)
+    try:
+        yield release
+    finally:
+        release.set()
+        unsubscribe()
+
+
 def test_page_loads_optimizes_and_exports_in_chromium(studio, tmp_path) -> None:
     sync_api = _playwright()
     with sync_api.sync_playwright() as p:
@@ -75,7 +99,13 @@ def test_page_loads_optimizes_and_exports_in_chromium(studio, tmp_path) -> None:
             page = context.new_page()
             page.goto(studio.url)
             _connected(page)
-            page.get_by_role("button", name="Optimize").click()
+            with _held_at_confirming(studio.c) as release:
+                page.get_by_role("button", name="Optimize").click()
+                # the headline names the phase while it runs, not the last iteration
+                page.wait_for_function(
+                    "() => document.body.innerText.includes('confirming: trial')", timeout=120_000
+                )
+                release.set()
             page.wait_for_function(
                 "() => document.body.innerText.includes('L of the answer')", timeout=120_000
             )

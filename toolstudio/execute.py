@@ -280,6 +280,7 @@ def execute_task(
     on_move: Callable[[MoveRecord], None] | None = None,
     first_trial: int = 0,
     stream: Stream = Stream.EXECUTE,
+    on_trial: Callable[[int], None] | None = None,
 ) -> TaskExecution:
     """Run one task `trials` times; trial k draws from (seed, stream, k), so results are
     reproducible and the streams never share a draw.
@@ -289,7 +290,8 @@ def execute_task(
 
     `on_move` receives every feasible trial's move with θ and s at each frame: an execution is
     a data point like a collected move, which is how the closed loop (`optimize/closed_loop.py`)
-    learns from what its candidates really did.
+    learns from what its candidates really did. `on_trial(n)` hears that n trials of this call
+    are done (progress, with no move recorded for it).
 
     On a physical rig (`rig` not a SimRig) the arm moves to θ_start instead of jumping there, the
     object is placed at the perturbed start by whoever places objects, and friction cannot be
@@ -324,6 +326,8 @@ def execute_task(
             if on_move is not None and trial.move is not None:
                 on_move(trial.move)
             out.append(trial)
+            if on_trial is not None:
+                on_trial(len(out))
         if attached is not wire:
             rig.attach_tool(wire)
     return TaskExecution(task.name, out)

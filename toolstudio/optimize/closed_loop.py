@@ -46,6 +46,9 @@ from toolstudio.optimize.state import (
     ExecutionCallback,
     IterationCallback,
     IterationState,
+    LoopCallback,
+    Phase,
+    RoundChecked,
 )
 from toolstudio.results import CHECK_SUCCESS_RATE, TaskCheck, task_checks
 from toolstudio.rig.base import MoveRecord
@@ -114,6 +117,7 @@ def fine_tune(
     rng: np.random.Generator,
     device: torch.device,
     threads: int = 1,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> float:
     """Adam steps on the experience, BatchNorm statistics frozen; returns the mean loss.
 
@@ -122,7 +126,7 @@ def fine_tune(
     took 1.35 s instead of 0.16 s (measured), which made fine-tuning most of a run's wall time.
     """
     with torch_threads(threads if device.type == "cpu" else torch.get_num_threads()):
-        return _fine_tune(model, experience, cfg, rng, device)
+        return _fine_tune(model, experience, cfg, rng, device, on_step)
 
 
 def _fine_tune(
@@ -131,6 +135,7 @@ def _fine_tune(
     cfg: LoopConfig,
     rng: np.random.Generator,
     device: torch.device,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> float:
     arrays = experience.arrays()
     steps = cfg.steps_for(len(arrays))
@@ -139,7 +144,7 @@ def _fine_tune(
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     model.eval()  # frozen BatchNorm statistics; gradients still flow through every layer
     total = 0.0
-    for _ in range(steps):
+    for step in range(steps):
         idx = rng.integers(0, len(arrays), min(cfg.batch, len(arrays)))
         s, t, u, y = as_batch(arrays, idx, noise(arrays.tool_key[idx], rng), device)
         loss = torch.nn.functional.mse_loss(model(s, t, u), y)
@@ -147,6 +152,8 @@ def _fine_tune(
         loss.backward()
         opt.step()
         total += float(loss.detach())
+        if on_step is not None:  # whoever shows progress: step `step + 1` of `steps`
+            on_step(step + 1, steps)
     model.requires_grad_(False)
     return total / max(steps, 1)
 
@@ -223,12 +230,15 @@ def closed_loop(
     on_execution: ExecutionCallback | None = None,
     log: Callable[[str], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    progress: LoopCallback | None = None,
 ) -> LoopResult:
     """Up to `config.rounds` runs of the toolstudio variant, fine-tuning between them.
 
     The iteration callback can cancel only while a round optimises; `should_stop` (e.g. the
     studio's Cancel) is also asked after each round's check, so a cancel pressed during the check
     starts neither a fine-tuning nor another round's executions (on a real rig, real pushes).
+    `progress` hears each round's check (`RoundChecked`, before its fine-tuning: the best checked
+    answer so far can be shown while the loop goes on) and each fine-tuning step (`Phase`).
     """
     loop = loop or LoopConfig()
     if config.variant != "toolstudio" or config.verify <= 0:
@@ -236,16 +246,16 @@ def closed_loop(
             "the closed loop learns from the toolstudio variant's check: use --variant "
             "toolstudio with --verify > 0"
         )
-    rounds = _Rounds(model, problem, config, loop, Experience(seed=config.seed), on_execution)
-    best: Solution | None = None
+    rounds = _Rounds(
+        model, problem, config, loop, Experience(seed=config.seed), on_execution, progress
+    )
     for r in range(config.rounds):
         sol, last = rounds.run(
             r, tool, trajectory, callback, log or (lambda _msg: None), should_stop
         )
-        if best is None or _rank(sol, loop) < _rank(best, loop):
-            best = sol
         if last:
             break
+    best = rounds.best
     assert best is not None
     result = LoopResult(best, rounds.rounds, best.model)
     best.stats["loop"] = result.to_json()
@@ -265,7 +275,9 @@ class _Rounds:
     loop: LoopConfig
     experience: Experience
     on_execution: ExecutionCallback | None
+    progress: LoopCallback | None = None
     current: ToolNet = field(init=False)
+    best: Solution | None = None  # the best checked answer of the rounds so far
     checked: list[Checked] = field(default_factory=list)
     rounds: list[LoopRound] = field(default_factory=list)
 
@@ -314,10 +326,15 @@ class _Rounds:
         learned = experience.moves > before  # nothing executed (e.g. a fixed tool image): done
         ft_loss = None
         last = ok or sol.cancelled or not learned or r == config.rounds - 1
+        if self.best is None or _rank(sol, loop) < _rank(self.best, loop):
+            self.best = sol
+        if self.progress is not None:
+            self.progress(RoundChecked(r, self.best, last))
+            if not last and should_stop is not None and should_stop():  # heard meanwhile
+                sol.cancelled = last = True
         if not last and len(experience) and loop.steps:
             self.current = copy.deepcopy(self.current).to(self.dev)  # earlier answers keep theirs
-            threads = config.cpu_threads(loop.batch)
-            ft_loss = fine_tune(self.current, experience, loop, self.rng, self.dev, threads)
+            ft_loss = self._fine_tune(r)
         self.rounds.append(
             LoopRound(
                 round=r,
@@ -332,3 +349,18 @@ class _Rounds:
         new_moves = experience.moves - before
         log(_round_line(r, config.rounds, verified, new_moves, ft_loss, len(experience)))
         return sol, last
+
+    def _fine_tune(self, r: int) -> float:
+        """Fine-tune the current model on the experience so far, telling `progress` each step."""
+        samples, tell = len(self.experience), self.progress
+        on_step = None
+        if tell is not None:
+
+            def on_step(done: int, total: int) -> None:
+                tell(Phase("fine-tuning", r, done, total, samples))
+
+            on_step(0, self.loop.steps_for(samples))
+        threads = self.config.cpu_threads(self.loop.batch)
+        return fine_tune(
+            self.current, self.experience, self.loop, self.rng, self.dev, threads, on_step
+        )

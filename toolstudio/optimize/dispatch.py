@@ -21,7 +21,7 @@ from toolstudio.model import ToolNet
 from toolstudio.optimize.closed_loop import closed_loop
 from toolstudio.optimize.once import optimize_once
 from toolstudio.optimize.problem import OptimizeConfig, Problem, Solution
-from toolstudio.optimize.state import ExecutionCallback, IterationCallback
+from toolstudio.optimize.state import ExecutionCallback, IterationCallback, LoopCallback
 from toolstudio.wire import Wire
 
 
@@ -37,6 +37,7 @@ def optimize(
     on_execution: ExecutionCallback | None = None,
     log: Callable[[str], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    progress: LoopCallback | None = None,
 ) -> Solution:
     """Run the optimisation phase; `tool` for mode trajectory, `trajectory` (T, 2n) for mode tool.
 
@@ -52,6 +53,7 @@ def optimize(
     `on_execution(tool_image, move)` receives every move the check executes. `should_stop()`
     (e.g. the studio's Cancel) is asked between chunks of candidates, between iterations and
     between rounds: the iteration in progress is discarded and the best so far is the answer.
+    `progress` hears the closed loop's rounds and fine-tuning (`closed_loop`; nothing otherwise).
     """
     if config.variant == "toolstudio" and config.rounds > 1 and config.verify > 0:
         return closed_loop(
@@ -64,6 +66,7 @@ def optimize(
             trajectory=trajectory,
             callback=callback,
             on_execution=on_execution,
+            progress=progress,
         ).solution
     return optimize_once(
         model,

@@ -29,6 +29,7 @@ region, so a target outside it is one `check_task` flags, whoever shows it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -208,11 +209,18 @@ class ReachScreen:
         return {name: r.reason for name, r in self.reach.items() if not r.reachable}
 
 
-def screen_layout(layout: Layout) -> ReachScreen:
-    """Every task screened, and the nearest target searched for each one out of reach."""
-    reach = {t.name: check_task(layout.rig, t) for t in layout.tasks}
+def screen_layout(
+    layout: Layout,
+    check: Callable[[RigConfig, Task], Reach] = check_task,
+    nearest_of: Callable[[RigConfig, Task], tuple[float, float] | None] = nearest_target,
+) -> ReachScreen:
+    """Every task screened, and the nearest target searched for each one out of reach.
+
+    `check` / `nearest_of`: `check_task` / `nearest_target` or a cache of them (the studio's
+    editor: each task's screen is computed once per start and target)."""
+    reach = {t.name: check(layout.rig, t) for t in layout.tasks}
     nearest = {
-        t.name: nearest_target(layout.rig, t) for t in layout.tasks if not reach[t.name].reachable
+        t.name: nearest_of(layout.rig, t) for t in layout.tasks if not reach[t.name].reachable
     }
     return ReachScreen(reach, nearest)
 

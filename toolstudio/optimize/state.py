@@ -59,3 +59,34 @@ class Checked:
 IterationCallback = Callable[[IterationState], bool | None]
 # (tool image, the executed move with θ and s at every frame): see `optimize(on_execution=...)`
 ExecutionCallback = Callable[[NDArray[np.uint8], MoveRecord], None]
+
+
+@dataclass(frozen=True)
+class Phase:
+    """Work a run does outside its iterations, so whoever watches can say how far it is: the
+    check's executions, the closed loop's fine-tuning steps (on `samples` experience samples),
+    the confirmation's trials. `name` is one of `PHASES`; `done` of `total` so far."""
+
+    name: str
+    round: int
+    done: int
+    total: int
+    samples: int = 0
+
+
+PHASES = ("optimizing", "checking", "fine-tuning", "confirming")
+
+
+@dataclass(frozen=True)
+class RoundChecked:
+    """A closed-loop round has been checked: `best` (a `Solution`) is the best checked answer
+    of the rounds so far; `last` says no round follows (the loop ends with `best`)."""
+
+    round: int
+    best: Any
+    last: bool
+
+
+# What the closed loop tells between its rounds' iterations (`closed_loop(progress=...)`).
+LoopEvent = Phase | RoundChecked
+LoopCallback = Callable[[LoopEvent], None]

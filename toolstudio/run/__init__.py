@@ -5,12 +5,12 @@ outcome = run_layout(layout, RunSettings(iters=30), out="runs/push")
 print(outcome.verdict)      # success | failed_check | out_of_reach | cancelled
 """
 
+from toolstudio.run.confirm import Fabrication, fabricate_solution
 from toolstudio.run.models import ModelError
+from toolstudio.run.progress import AnswerSoFar, RunEvent
 from toolstudio.run.service import (
-    Fabrication,
     RunOutcome,
     check_reach,
-    fabricate_solution,
     run_layout,
     screen_reach,
     unreachable,
@@ -20,8 +20,10 @@ from toolstudio.run.verdict import EXIT_CODES, exit_code, verdict_line
 
 __all__ = [
     "EXIT_CODES",
+    "AnswerSoFar",
     "Fabrication",
     "ModelError",
+    "RunEvent",
     "RunOutcome",
     "RunSettings",
     "check_reach",

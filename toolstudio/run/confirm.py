@@ -16,7 +16,8 @@ loudly, and the verdict is failed_check whatever the trials say.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import functools
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -111,10 +112,12 @@ def confirm(
     seed: int,
     perturbation: Perturbation | None = None,
     world: World | None = None,
+    on_trial: Callable[[int, int], None] | None = None,
 ) -> ConfirmationRun:
     """The made wire on `trials` fresh trials per task (none for a cancelled answer or a task
     out of reach: their verdict is already known, and the trials would cost time for nothing), in
-    `world` where given (with its trial model), else on the layout's rig."""
+    `world` where given (with its trial model), else on the layout's rig. `on_trial(done,
+    total)` hears each trial (over all tasks) as it ends."""
     perturbation = world.perturbation if world is not None else perturbation or Perturbation()
     rig_config = problem.rig if world is None else world.rig
     settings = {
@@ -134,8 +137,12 @@ def confirm(
         return ConfirmationRun(None, fab.sha256, settings, problem_text)
     rig = simulator(rig_config, World.engine_of(world))
     out = []
+    total = trials * len(problem.tasks)
     for k, task in enumerate(problem.tasks):
         th_s, th_e = sol.theta(k)
+        tell = None
+        if on_trial is not None:
+            tell = functools.partial(_trial_done, on_trial, k * trials, total)
         ex = execute_task(
             rig_config,
             fab.wire,
@@ -147,6 +154,11 @@ def confirm(
             perturbation=perturbation,
             rig=rig,
             stream=Stream.CONFIRM,
+            on_trial=tell,
         )
         out.append(Confirmation(tuple(float(c) for c in ex.chamfers)))
     return ConfirmationRun(tuple(out), fab.sha256, settings)
+
+
+def _trial_done(on_trial: Callable[[int, int], None], before: int, total: int, n: int) -> None:
+    on_trial(before + n, total)

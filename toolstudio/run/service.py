@@ -18,7 +18,9 @@ Order of work, and why:
 4. optimise; a cancel (the studio's button, Ctrl-C in the CLI) returns the best answer so far;
    with an experience file, the run's executions are appended to it, cancelled or not;
 5. make the answer into the wire a person bends (from memory, not from its files) and confirm
-   it on fresh trials (`run.confirm`): that decides the verdict; fabricate it, when asked;
+   it on fresh trials (`run.confirm`): that decides the verdict; fabricate it, when asked. In a
+   closed loop each round's best checked answer is made and confirmed as soon as it is checked
+   and told (`run.progress`: the anytime answer); the end reuses it, and Cancel keeps it;
 6. write the directory whole (`results.write_directory`, result.json last), then tell the
    recorder the warnings, the verdict and how the run ended.
 """
@@ -36,15 +38,22 @@ from numpy.typing import NDArray
 
 from toolstudio.layout import Layout
 from toolstudio.optimize.objective import TaskImages
-from toolstudio.optimize.optimizer import OptimizeConfig, Problem, Solution, optimize, write_result
+from toolstudio.optimize.optimizer import (
+    OptimizeConfig,
+    Problem,
+    Solution,
+    optimize,
+    write_result,
+)
 from toolstudio.optimize.reach import Reach, ReachScreen, screen_layout
 from toolstudio.optimize.result import refused_result, save_refusal
 from toolstudio.optimize.state import ExecutionCallback, IterationState
 from toolstudio.outlock import hold
 from toolstudio.results import SUCCESS, OptimizeResult, check_writable
-from toolstudio.run.confirm import Fabrication, confirm, fabricate_solution
+from toolstudio.run.confirm import Fabrication
 from toolstudio.run.experience import RunExperience
 from toolstudio.run.models import load_run_model, model_device, model_name, resolve_device
+from toolstudio.run.progress import EventCallback, Watch
 from toolstudio.run.settings import RunSettings
 from toolstudio.wire import Wire
 
@@ -169,6 +178,7 @@ def run_layout(
     on_iteration: Callable[[IterationState], Any] | None = None,
     on_warning: Warn | None = None,
     on_execution: ExecutionCallback | None = None,
+    on_event: EventCallback | None = None,
     log: Callable[[str], None] | None = None,
     tool: Wire | NDArray | None = None,
     trajectory: NDArray | None = None,
@@ -185,6 +195,9 @@ def run_layout(
         the variant's shipped model. recorder: makes the run's Rerun recorder from the task
         images. should_stop / on_iteration (returning True) cancel: the answer is the best so
         far, marked cancelled. on_warning hears each unreachable task before optimising.
+        on_event hears the run's `progress.Phase`s (checking, fine-tuning, confirming) and, in
+        a closed loop, each round's best checked answer made and confirmed (`AnswerSoFar`);
+        a cancel after one keeps that answer, confirmed (`progress.Watch`).
         fabricate: also fabricate the answer into `out/fabrication`. force: replace an
         existing result in `out`. tool / trajectory / init_tools: as `optimize.optimize`.
         files: name → text of more files for `out` (the CLI's settings.toml), written with the
@@ -212,6 +225,9 @@ def run_layout(
         model = load_run_model(settings.model, layout.rig, device, settings.variant)
         name = name or model_name(settings.model, settings.variant)
     name = name or "given model"
+    watch = Watch(on_event, layout, problem, config, settings, reach, name)
+    if on_event is not None:  # the check's trials, counted (they are recorded for it)
+        on_execution = _both(on_execution, watch.execution)
     kept, given = None, model
     if settings.experience is not None:
         kept = RunExperience.open(settings.experience, layout, config.variant)
@@ -226,6 +242,7 @@ def run_layout(
             rec.warning(text)
 
     def callback(state: IterationState) -> bool:
+        watch.iteration(state)
         if rec is not None:
             rec(state)
         stop = bool(on_iteration(state)) if on_iteration is not None else False
@@ -245,6 +262,7 @@ def run_layout(
                 on_execution=on_execution,
                 log=log,
                 should_stop=should_stop,
+                progress=watch.loop,
             )
         finally:  # also cancelled or interrupted: every push made is kept
             if kept is not None:
@@ -255,17 +273,8 @@ def run_layout(
                 sol.model = model
         # The wire a person bends, made once: it is what the confirmation executes, what
         # Execute mounts and (when asked) what is fabricated into the directory.
-        made = fabricate_solution(sol, layout)
-        confirmation = confirm(
-            sol,
-            problem,
-            made,
-            reach,
-            settings.confirm,
-            settings.seed,
-            settings.perturbation,
-            settings.world,
-        )
+        watch.kept(sol)  # cancelled after a round's answer was confirmed: that answer, whole
+        made, confirmation = watch.confirmed(sol)
         fab, also = None, None
         if fabricate:
             fab = made
@@ -337,6 +346,17 @@ def _refuse(
         rec.close()
     directory = None if out is None else Path(out)
     return RunOutcome(result, None, problem, directory, screen.reach, name)
+
+
+def _both(first: ExecutionCallback | None, then: ExecutionCallback) -> ExecutionCallback:
+    """`first` (when given), then `then`, on each execution."""
+
+    def both(image: NDArray, move: Any) -> None:
+        if first is not None:
+            first(image, move)
+        then(image, move)
+
+    return both
 
 
 def _with_files(also: Callable | None, files: Mapping[str, str]) -> Callable:

@@ -22,7 +22,13 @@ from toolstudio.atomic import write_text
 from toolstudio.config import ConfigError, RigConfig
 from toolstudio.geometry import task_frame
 from toolstudio.layout import Layout, LayoutError, Task, confine
-from toolstudio.optimize.reach import Reach, check_task
+from toolstudio.optimize.reach import (
+    Reach,
+    ReachScreen,
+    check_task,
+    nearest_target,
+    screen_layout,
+)
 from toolstudio.studio.runs import slug
 from toolstudio.studio.state import StudioError
 
@@ -43,6 +49,7 @@ class LayoutEditor:
         self.layout = replace(DEFAULT_LAYOUT, rig=config)
         self.selected = self.layout.tasks[0].name
         self._reach_cache: dict[tuple, Reach] = {}
+        self._nearest_cache: dict[tuple, tuple[float, float] | None] = {}
         self._written: set[Path] = set()  # files saved by this editor: only these are saved over
 
     # -- the current layout ------------------------------------------------------------------------
@@ -170,11 +177,24 @@ class LayoutEditor:
     # -- reach -------------------------------------------------------------------------------------
     def reach(self, task: str | None = None) -> Reach:
         """The geometric reachability verdict of a task (cached per start/target)."""
-        t = self.task(task)
+        return self._check(self.config, self.task(task))
+
+    def screen(self) -> ReachScreen:
+        """The layout's reach screen (`run.screen_reach`'s), each task's computed once per start
+        and target: what the panel flags and what Optimize hands to the run service."""
+        return screen_layout(self.layout, self._check, self._nearest)
+
+    def _check(self, rig: RigConfig, t: Task) -> Reach:
         key = (t.start, t.target)
         if key not in self._reach_cache:
-            self._reach_cache[key] = check_task(self.config, t)
+            self._reach_cache[key] = check_task(rig, t)
         return self._reach_cache[key]
+
+    def _nearest(self, rig: RigConfig, t: Task) -> tuple[float, float] | None:
+        key = (t.start, t.target)
+        if key not in self._nearest_cache:
+            self._nearest_cache[key] = nearest_target(rig, t)
+        return self._nearest_cache[key]
 
     def unreachable(self) -> dict[str, str]:
         """Task name → reason, for the tasks of the layout that no tool can do."""

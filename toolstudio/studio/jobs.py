@@ -1,21 +1,20 @@
-"""What the studio's workers do for Optimize and Execute, apart from the controller's state.
+"""What the studio's workers do apart from the controller's state: Execute, and the pieces of
+an Optimize around its one call into the run service (its recorder, what is kept of it).
 
-Each job is a function of plain values (layout, settings, the model, the rig), so the controller
-only decides *when* one runs and what its outcome means for the views. Optimisation never
-touches the studio's rig (the optimiser checks candidates on its own simulator); execution only
-runs on the rig worker (`RigWorker`), after whatever the rig was asked to do before it.
+Each is a function of plain values (layout, settings, the rig), so the controller only decides
+*when* one runs and what its outcome means for the views. Optimisation never touches the
+studio's rig (the optimiser checks candidates on its own simulator); execution only runs on the
+rig worker (`RigWorker`), after whatever the rig was asked to do before it.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
-from numpy.typing import NDArray
 
 from toolstudio.execute import (
     EXECUTION_FILE,
@@ -26,31 +25,13 @@ from toolstudio.execute import (
     write_execution,
 )
 from toolstudio.layout import Layout
-from toolstudio.optimize.reach import ReachScreen
-from toolstudio.optimize.state import IterationState
 from toolstudio.rig.base import Rig
-from toolstudio.studio import runs
+from toolstudio.run import RunOutcome
 from toolstudio.studio.execution import perturbed_trials, replay_task
 from toolstudio.studio.state import ExecutionReport, RunSummary, Settings
-from toolstudio.wire import Wire
 from toolstudio.world import World
 
 Say = Callable[[str, str], None]  # (text, level)
-
-
-@dataclass(frozen=True)
-class OptimizeJob:
-    """Everything one optimisation needs, fixed when Optimize is pressed."""
-
-    layout: Layout
-    settings: Settings
-    tool: Wire | NDArray | None  # trajectory mode: the fixed tool
-    trajectory: NDArray | None  # tool mode: the fixed trajectories
-    runs_dir: Path
-    model: Any  # None for a layout the screen refuses: nothing is optimised
-    model_name: str
-    world: World | None = None  # where the run's check, closed loop and confirmation happen
-    screen: ReachScreen | None = None  # the run service's reach screen, made when pressed
 
 
 def recording_path(layout: Layout, recordings_dir: Path) -> Path:
@@ -85,63 +66,27 @@ def make_recorder(
     )
 
 
-def optimize(
-    job: OptimizeJob,
-    rrd: Path | None,
-    recorder: Callable[[Any], Any] | None,
-    on_iteration: Callable[[IterationState], None],
-    should_stop: Callable[[], bool],
-    say: Say,
+def run_summary(
+    outcome: RunOutcome,
+    layout: Layout,
+    settings: Settings,
+    seconds: float,
+    recording: Path | None,
 ) -> RunSummary:
-    """Optimise, write the run's files and fabricate, all through the run service.
-
-    The run service also ends the recording with the run's verdict, so a run made here and one
-    made by `toolstudio optimize` record the same events.
-    """
-    t0 = time.perf_counter()
-    stem = rrd.stem if rrd is not None else runs.run_stem(job.layout.name)
-    directory = runs.new_run_directory(job.runs_dir / stem)
-    recorders: list[Any] = []
-
-    def factory(images: Any) -> Any:
-        assert recorder is not None
-        recorders.append(recorder(images))
-        return recorders[-1]
-
-    def callback(state: IterationState) -> bool:
-        on_iteration(state)
-        return should_stop()
-
-    outcome = runs.run_optimizer(
-        job.model,
-        job.model_name,
-        job.layout,
-        job.settings,
-        job.tool,
-        job.trajectory,
-        callback,
-        directory,
-        recorder=factory if recorder is not None else None,
-        should_stop=should_stop,
-        world=job.world,
-        screen=job.screen,
-    )
-    made = recorders[0] if recorders else None
+    """What the studio keeps of a run the run service made (`run_layout`'s outcome)."""
     fab = outcome.fabrication
-    if fab is not None and fab.summary:
-        say(f"fabricated: {fab.summary}", "info")
     return RunSummary(
-        directory=directory,
+        directory=cast(Path, outcome.directory),  # the studio always gives one
         result=outcome.result,
         tool=None if outcome.solution is None else np.asarray(outcome.solution.tool, np.uint8),
         cancelled=outcome.cancelled,
-        seconds=time.perf_counter() - t0,
-        recording=made.path if made is not None and made.enabled else None,
+        seconds=seconds,
+        recording=recording,
         wire=None if fab is None else fab.wire,
         fabrication=None if fab is None else fab.directory,
         warnings=tuple(outcome.warnings),
-        layout=job.layout,
-        settings=job.settings,
+        layout=layout,
+        settings=settings,
     )
 
 

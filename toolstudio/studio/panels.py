@@ -56,6 +56,20 @@ def headline_html(state: str, note: str) -> str:
     )
 
 
+def running_headline(status: str, p: Any, loss: str = "") -> str:
+    """The headline while a job runs: the best checked answer so far with its verdict and rate
+    where a closed-loop round has one (`Progress.answer`), else the status; then the phase."""
+    if p.answer is None:
+        return headline_html(status, f"{p.banner}{loss}")
+    result = p.answer.result
+    sentence = result.sentence.split(": ", 1)[-1]
+    return headline_html(
+        result.verdict,
+        f"best checked answer so far (round {p.answer.round + 1}): {sentence} · "
+        f"still refining: {p.banner}",
+    )
+
+
 def _answer_note(run: Any) -> str:
     """Below the buttons, for an answer that is not a success: what Execute and Export mean for
     it, or (refused, nothing optimised) what to do instead."""
@@ -339,8 +353,8 @@ class ControlPanel:
             earlier = f" (earlier rounds ended at {earlier}; a new model each round)" * bool(
                 earlier
             )
-            self.progress_md.content = f"**{status}** · {p.counter}{loss}{earlier}"
-            self.headline.content = headline_html(status, f"{p.counter}{loss}")
+            self.progress_md.content = f"**{status}** · {p.banner}{loss}{earlier}"
+            self.headline.content = running_headline(status, p, loss)
         elif run is not None:
             answer = "nothing optimised" if run.loss is None else f"L of the answer {run.loss:.5f}"
             self.progress_md.content = (

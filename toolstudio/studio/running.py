@@ -9,7 +9,10 @@ export's name when it is not a success.
 
 from __future__ import annotations
 
+import functools
 import threading
+import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -23,8 +26,9 @@ from toolstudio.layout import Layout, LayoutError, confine
 from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.state import IterationState
 from toolstudio.rig.base import Rig
-from toolstudio.run import screen_reach
+from toolstudio.run import AnswerSoFar, RunEvent, run_layout
 from toolstudio.studio import jobs, runs
+from toolstudio.studio.editor import LayoutEditor
 from toolstudio.studio.rigworker import RigWorker
 from toolstudio.studio.state import ExecutionReport, Progress, RunSummary, Settings, StudioError
 from toolstudio.wire import Wire
@@ -77,6 +81,7 @@ class RunActions:
     rerun_web: Any
     config: Any
     world: World | None
+    editor: LayoutEditor
 
     if TYPE_CHECKING:  # what the controller defines for these actions
 
@@ -94,16 +99,17 @@ class RunActions:
         """Start an optimisation of the current layout on the worker; returns its Future.
 
         The Future's result is a `RunSummary`; progress arrives through observers ("progress")
-        and `progress`. The layout is screened first, once, by the run service's screen (which
-        the run then uses): a task out of reach refuses the layout at once, without loading or
-        running the optimiser, and the run's verdict (out_of_reach, the reason, the nearest
-        reachable target) is the headline. The last execution's results are cleared: they
-        belong to the run before.
+        and `progress`: each phase (`Progress.banner`) and, in a closed loop, the best checked
+        answer so far (`Progress.answer`). The layout's reach screen is the editor's (computed
+        once per task state) and is what the run service refuses on: a task out of reach refuses
+        the layout at once, without loading or running the optimiser, and the run's verdict
+        (out_of_reach, the reason, the nearest reachable target) is the headline. The last
+        execution's results are cleared: they belong to the run before.
         """
         with self._lock:
             self._refuse_if_busy("optimize")
             layout, settings = self.layout, self._settings
-            screen = screen_reach(layout)
+            screen = self.editor.screen()
             tool = self._fixed_tool() if settings.mode == "trajectory" else None
             trajectory = self._fixed_trajectory(layout) if settings.mode == "tool" else None
             self._cancel.clear()
@@ -115,9 +121,8 @@ class RunActions:
                 rounds=rounds,
                 task_names=tuple(t.name for t in layout.tasks),
             )
-            self._job = self._executor.submit(
-                self._optimize_job, layout, settings, tool, trajectory, screen
-            )
+            run = functools.partial(self._run, layout, settings, tool, trajectory, screen)
+            self._job = self._executor.submit(self._optimize_job, run)
         self._notify("run", "progress", "execution")
         return self._job
 
@@ -126,12 +131,23 @@ class RunActions:
         return self.start_optimize().result(timeout)
 
     def cancel(self) -> bool:
-        """Stop the running optimisation after its current iteration; False if none runs."""
+        """Stop the running optimisation after its current iteration; False if none runs.
+
+        A closed loop that has a confirmed answer already (`Progress.answer`) keeps it: it is
+        the run's answer, with its verdict; otherwise the answer is the best so far, cancelled.
+        """
         with self._lock:
             if self._status != "optimizing":
                 return False
             self._cancel.set()
-        self._say("cancelling: the optimization stops after this iteration")
+            answer = self._progress.answer
+        if answer is None:
+            self._say("cancelling: the optimization stops after this iteration")
+        else:
+            self._say(
+                f"cancelling: keeping the best checked answer so far (round {answer.round + 1}: "
+                f"{answer.result.sentence})"
+            )
         return True
 
     def _refuse_if_busy(self, what: str) -> None:
@@ -143,39 +159,10 @@ class RunActions:
                 + (" or Cancel it" if self._status == "optimizing" else "")
             )
 
-    def _optimize_job(
-        self,
-        layout: Layout,
-        settings: Settings,
-        tool: Wire | NDArray | None,
-        trajectory: NDArray | None,
-        screen: ReachScreen,
-    ) -> RunSummary:
+    def _optimize_job(self, optimize: Callable[[], RunSummary]) -> RunSummary:
+        """The worker's job around `optimize` (`_run`): the run kept, logged; the status back."""
         try:
-            if screen.refused:  # answered without the model: nothing will be optimised
-                model, name = None, self._model_label(settings.variant)
-            else:
-                model = self.load_model(settings.variant)
-                name = self._model_names[settings.variant]
-            job = jobs.OptimizeJob(
-                layout, settings, tool, trajectory, self.runs_dir, model, name, self.world, screen
-            )
-            rrd = jobs.recording_path(layout, self.recordings_dir) if self.record else None
-
-            def recorder(images: Any) -> Any:
-                assert rrd is not None
-                return jobs.make_recorder(
-                    layout, settings, rrd, name, TOP_K, self.rerun_web, images
-                )
-
-            run = jobs.optimize(
-                job,
-                rrd,
-                recorder if rrd is not None else None,
-                self._on_iteration,
-                self._cancel.is_set,
-                self._say,
-            )
+            run = optimize()
             with self._lock:
                 self._last_run = run
                 self._progress = replace(self._progress, done=True)
@@ -189,6 +176,60 @@ class RunActions:
             with self._lock:
                 self._status = "idle"
             self._notify("run", "progress")
+
+    def _run(
+        self,
+        layout: Layout,
+        settings: Settings,
+        tool: Wire | NDArray | None,
+        trajectory: NDArray | None,
+        screen: ReachScreen,
+    ) -> RunSummary:
+        """The studio's one call into the run service (`run_layout`, as `toolstudio optimize`
+        makes it): the result and its fabrication into a new run directory, the recording
+        beside it. A layout the screen refuses is answered without loading the model."""
+        if screen.refused:
+            model, name = None, self._model_label(settings.variant)
+        else:
+            model = self.load_model(settings.variant)
+            name = self._model_names[settings.variant]
+        t0 = time.perf_counter()
+        rrd = jobs.recording_path(layout, self.recordings_dir) if self.record else None
+        stem = rrd.stem if rrd is not None else runs.run_stem(layout.name)
+        directory = runs.new_run_directory(self.runs_dir / stem)
+        recorders: list[Any] = []
+
+        def recorder(images: Any) -> Any:
+            assert rrd is not None
+            recorders.append(
+                jobs.make_recorder(layout, settings, rrd, name, TOP_K, self.rerun_web, images)
+            )
+            return recorders[-1]
+
+        outcome = run_layout(
+            layout,
+            runs.run_settings(settings, self.world),
+            directory,
+            model=model,
+            name=name,
+            recorder=recorder if rrd is not None else None,
+            should_stop=self._cancel.is_set,
+            on_iteration=self._on_iteration,
+            on_event=self._on_event,
+            tool=tool,
+            trajectory=trajectory,
+            fabricate=True,
+            force=True,  # `new_run_directory` reserved it, empty
+            screen=screen,
+        )
+        fab = outcome.fabrication
+        if fab is not None and fab.summary:
+            self._say(f"fabricated: {fab.summary}")
+        made = recorders[0] if recorders and recorders[0].enabled else None
+        seconds = time.perf_counter() - t0
+        return jobs.run_summary(
+            outcome, layout, settings, seconds, None if made is None else made.path
+        )
 
     def _on_iteration(self, state: IterationState) -> None:
         """Copy what the views show out of the optimiser's arrays (they are reused)."""
@@ -214,6 +255,24 @@ class RunActions:
                 best_u=np.array(best.u, dtype=float),
                 candidates=candidates,
                 task_names=tuple(state.task_names) or p.task_names,
+                phase=None,  # optimizing
+            )
+        self._notify("progress")
+
+    def _on_event(self, event: RunEvent) -> None:
+        """The run service's progress: a phase for the banner, or the best checked answer so
+        far (made and confirmed) for the headline, said in the log too."""
+        with self._lock:
+            if isinstance(event, AnswerSoFar):
+                self._progress = replace(self._progress, answer=event)
+            else:
+                self._progress = replace(self._progress, phase=event)
+        answer = event if isinstance(event, AnswerSoFar) else None
+        if answer is not None:
+            self._say(
+                f"best checked answer so far (round {answer.round + 1}): "
+                f"{answer.result.sentence}; the closed loop goes on refining (Cancel keeps it)",
+                "info" if answer.result.verdict == "success" else "warning",
             )
         self._notify("progress")
 

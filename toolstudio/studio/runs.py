@@ -1,9 +1,10 @@
-"""One optimisation run of the studio: the panel's settings into the run service, and the export.
+"""The studio's runs on disk: the panel's settings for the run service, each run's directory,
+and the export.
 
-The studio owns no step of the data flow: `toolstudio.run.run_layout` renders, screens reach,
-optimises, fabricates and writes result.json exactly as `toolstudio optimize` does, into one
-directory per run, so a run made in the studio gives the CLI's answer for the same layout and
-settings and can be picked up by any later command.
+The studio owns no step of the data flow: `toolstudio.run.run_layout` (called once per Optimize,
+`RunActions._run`) renders, screens reach, optimises, fabricates and writes result.json exactly
+as `toolstudio optimize` does, into one directory per run, so a run made in the studio gives the
+CLI's answer for the same layout and settings and can be picked up by any later command.
 """
 
 from __future__ import annotations
@@ -11,19 +12,10 @@ from __future__ import annotations
 import io
 import time
 import zipfile
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
-from numpy.typing import NDArray
-
-from toolstudio.layout import Layout
-from toolstudio.optimize.reach import ReachScreen
-from toolstudio.optimize.state import IterationState
-from toolstudio.run import RunOutcome, RunSettings, run_layout
-from toolstudio.run.service import RecorderFactory
+from toolstudio.run import RunSettings
 from toolstudio.studio.state import RunSummary, Settings, StudioError
-from toolstudio.wire import Wire
 from toolstudio.world import World
 
 
@@ -39,38 +31,6 @@ def run_settings(settings: Settings, world: World | None = None) -> RunSettings:
         rounds=settings.rounds,
         experience=settings.experience or None,
         world=world,
-    )
-
-
-def run_optimizer(
-    model: Any,
-    model_name: str,
-    layout: Layout,
-    settings: Settings,
-    tool: Wire | NDArray | None,
-    trajectory: NDArray | None,
-    on_iteration: Callable[[IterationState], bool],
-    directory: Path,
-    recorder: RecorderFactory | None = None,
-    should_stop: Callable[[], bool] | None = None,
-    world: World | None = None,
-    screen: ReachScreen | None = None,
-) -> RunOutcome:
-    """The studio's one call into the run service: result and fabrication into `directory`."""
-    return run_layout(
-        layout,
-        run_settings(settings, world),
-        directory,
-        model=model,
-        name=model_name,
-        recorder=recorder,
-        should_stop=should_stop,
-        on_iteration=on_iteration,
-        tool=tool,
-        trajectory=trajectory,
-        fabricate=True,
-        force=True,  # `new_run_directory` reserved it, empty
-        screen=screen,
     )
 
 

@@ -19,7 +19,9 @@ from toolstudio.inputs import echo
 from toolstudio.layout import Layout
 from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED, TRIALS
 from toolstudio.optimize.optimizer import DEFAULT_BATCH
+from toolstudio.optimize.state import Phase
 from toolstudio.results import CONFIRM_TRIALS, OptimizeResult, Verdict
+from toolstudio.run.progress import AnswerSoFar
 from toolstudio.wire import Wire
 
 MODES = ("tool", "trajectory", "both")
@@ -132,6 +134,8 @@ class Progress:
     done: bool = False  # the run is over (a closed loop may end before its last round)
     round_start: int = 0  # index in best_losses where the current round's iterations begin
     round_bests: tuple[float, ...] = ()  # the best L each finished round ended at
+    phase: Phase | None = None  # work outside the iterations now (None: optimizing)
+    answer: AnswerSoFar | None = None  # the best checked answer so far, made and confirmed
 
     @property
     def fraction(self) -> float:
@@ -142,9 +146,30 @@ class Progress:
     @property
     def counter(self) -> str:
         """The one iteration counter every view shows: within the round, and which round."""
+        return self._in_round(self._iteration_text, self.round)
+
+    @property
+    def _iteration_text(self) -> str:
         per_round = max(1, (self.iterations + 1) // max(1, self.rounds))
-        text = f"iteration {self.iteration - self.round * per_round} / {per_round - 1}"
-        return text if self.rounds <= 1 else f"round {self.round + 1} of {self.rounds} · {text}"
+        return f"iteration {self.iteration - self.round * per_round} / {per_round - 1}"
+
+    def _in_round(self, text: str, rnd: int) -> str:
+        return text if self.rounds <= 1 else f"round {rnd + 1} of {self.rounds} · {text}"
+
+    @property
+    def banner(self) -> str:
+        """What the run is doing now, by phase, with its round: the headline during a run."""
+        ph = self.phase
+        if self.done:
+            return self.counter
+        if ph is None:
+            return self._in_round(f"optimizing: {self._iteration_text}", self.round)
+        what = {
+            "checking": f"checking: executed {ph.done} / {ph.total}",
+            "fine-tuning": f"fine-tuning: step {ph.done} / {ph.total} on {ph.samples} samples",
+            "confirming": f"confirming: trial {ph.done} / {ph.total}",
+        }.get(ph.name, f"{ph.name}: {ph.done} / {ph.total}")
+        return self._in_round(what, ph.round)
 
     @property
     def best_loss(self) -> float | None:
