@@ -4,41 +4,75 @@ A person's rig is not the simulator, and a verdict judged in the wrong world ove
 the rig will do. `toolstudio fit-world` executes up to 20 pushes of three known wires (a
 straight, an L and a hook, whose moves the nominal simulator shows to move the object 2–20 cm)
 on the rig, and searches the simulator's parameters that make the same pushes end where the
-rig's did: the object's table and contact friction and its diameter (the mass barely changes a
-quasi-static push, so it is not fitted). The search is a grid, then a coordinate refinement
-with shrinking steps; the cost is the mean distance [m] between simulated and observed final
-positions. The answer is a world file (`toolstudio.world`) that `optimize --world` then uses
-for its check, closed loop and confirmation; its `[errors]` stay the robust trial model, for
-what the fit does not capture.
-"""
+rig's did: the object's table and contact friction, its size (a disc's diameter, a square's
+side: the person says which shape, not what size) and the play of the arm's gears (the mass
+barely changes a quasi-static push, so it is not fitted). The search is a grid, then CMA-ES;
+the cost is the mean distance [m] between simulated and observed final positions. The answer
+is a world file (`toolstudio.world`) that `optimize --world` then uses for its check, closed
+loop and confirmation; the rest of its `[errors]` stays the robust trial model, for what the
+fit does not capture (the servos' tracking error among it: docs/worlds.md says why)."""
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import cma
 import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation, run_trial
 from toolstudio.fabricate.rules import BendPlan, BendRules
-from toolstudio.rig.base import Rig
+from toolstudio.rig.backends import simulator
+from toolstudio.rig.base import Rig, RigErrors
 from toolstudio.rig.sim import SimRig
 from toolstudio.wire import Wire
 from toolstudio.world import World
 
 MAX_PROBES = 20
 LOST = 0.2  # [m] the cost of a push that lost the object in one world and not the other
-# the fitted parameters: name → (low, high) as a factor of the nominal value, and the grid
-PARAMETERS = {
-    "table_mu": ((0.25, 2.5), 5),
-    "contact_mu": ((0.25, 2.5), 5),
-    "diameter": ((0.8, 1.25), 5),
-}
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One fitted parameter, searched on u ∈ [0, 1] (the grid spans it, CMA-ES stays in it).
+
+    An object parameter is a factor of the rig's value, geometric between `low` and `high`
+    (frictions and sizes are relative); an error is the value itself, linear (a backlash of 0
+    is the simulator's, and no factor of 0 reaches 2°)."""
+
+    name: str
+    table: str  # "object": a factor of the rig's object key; "errors": a `Perturbation` field
+    low: float
+    high: float
+    grid: int  # values on the search's grid (≥ 2)
+
+    def value(self, u: float) -> float:
+        if self.table == "object":
+            return self.low * (self.high / self.low) ** u
+        return self.low + (self.high - self.low) * u
+
+
+REFINE = 150  # replays of the probe set CMA-ES spends after the grid
+REFINE_SIGMA = 0.12  # its first step on u (a grid of 4 is 0.33 apart)
+SIZE = {"circle": "diameter", "square": "side"}  # the fitted size key of each object shape
+
+
+def parameters(shape: str) -> tuple[Parameter, ...]:
+    """What `fit_world` fits on a rig whose object has `shape`: the object's frictions and size
+    (a disc's diameter, a square's side), and the gears' play (fewer values: it shifts every
+    push's end alike)."""
+    return (
+        Parameter("table_mu", "object", 0.25, 2.5, 4),
+        Parameter("contact_mu", "object", 0.25, 2.5, 4),
+        Parameter(SIZE[shape], "object", 0.8, 1.25, 4),
+        Parameter("backlash_deg", "errors", 0.0, 4.0, 3),
+    )
 
 
 @dataclass(frozen=True)
@@ -57,6 +91,7 @@ class Fit:
     cost_m: float  # mean distance of the fitted simulator's final positions from the rig's
     nominal_cost_m: float  # … and of the nominal simulator's
     evaluations: int  # simulator replays of the probe set the search made
+    fitted: dict[str, float]  # parameter → fitted value (object keys, and `backlash_deg`)
 
 
 def known_wires(rig: RigConfig) -> list[Wire]:
@@ -72,7 +107,8 @@ def known_wires(rig: RigConfig) -> list[Wire]:
 
 def design_probes(rig: RigConfig, n: int = 14, seed: int = 0) -> list[Probe]:
     """Up to `n` sweeps of the known wires whose push moves the object 2–20 cm in the nominal
-    simulator (a push that misses the object says nothing of its friction)."""
+    simulator (a push that misses the object says nothing of its friction). Every sweep turns
+    joint 1 back from where staging (from home) took it, so the gears' play shows in it."""
     if not 1 <= n <= MAX_PROBES:
         raise ValueError(f"probes must be 1..{MAX_PROBES}, not {n}")
     rng = np.random.default_rng([seed, 0xF17])
@@ -106,17 +142,77 @@ def replay(rig: Rig, probes: list[Probe]) -> NDArray[np.float64]:
     return out
 
 
-def _cost(rig: RigConfig, probes: list[Probe], observed: NDArray) -> float:
-    simulated = replay(SimRig(rig), probes)
+def stand_in(world: World, probes: list[Probe], seed: int = 0) -> NDArray[np.float64]:
+    """What a shifted world standing in for a rig observes of the probes: its rig and engine,
+    its gears' play and camera (the same in every push), and its servos' tracking error drawn
+    afresh at each push's θ_end (a real arm's servos stop within their tolerance each time)."""
+    rng = np.random.default_rng([seed, 0x57A9D])
+    lo, hi = np.asarray(world.rig.arm.theta_min), np.asarray(world.rig.arm.theta_max)
+    off = np.radians(world.perturbation.tracking_deg) * rng.uniform(-1, 1, (len(probes), 2))
+    ends = [np.clip(np.add(p.theta_end, d), lo, hi) for p, d in zip(probes, off, strict=True)]
+    tracked = [
+        dataclasses.replace(p, theta_end=(float(e[0]), float(e[1])))
+        for p, e in zip(probes, ends, strict=True)
+    ]
+    rig = simulator(world.rig, World.engine_of(world))
+    try:
+        rig.set_errors(world.perturbation.rig_errors())
+        return replay(rig, tracked)
+    finally:
+        rig.close()
+
+
+def _cost(rig: RigConfig, backlash_deg: float, probes: list[Probe], observed: NDArray) -> float:
+    sim = SimRig(rig)
+    sim.set_errors(RigErrors(backlash=math.radians(backlash_deg)))
+    simulated = replay(sim, probes)
     d = np.linalg.norm(simulated - observed, axis=1)
     both_lost = np.isnan(simulated).any(axis=1) & np.isnan(observed).any(axis=1)
     return float(np.mean(np.where(both_lost, 0.0, np.nan_to_num(d, nan=LOST))))
 
 
-def _object(base: RigConfig, factors: dict[str, float]) -> RigConfig:
+def _rig_of(base: RigConfig, params: tuple[Parameter, ...], u: dict[str, float]) -> RigConfig:
     o = base.object
-    changed = {k: getattr(o, k) * f for k, f in factors.items()}
+    changed = {
+        p.name: getattr(o, p.name) * p.value(u[p.name]) for p in params if p.table == "object"
+    }
     return dataclasses.replace(base, object=dataclasses.replace(o, **changed))
+
+
+def _search(
+    cost: Callable[[dict[str, float]], float],
+    params: tuple[Parameter, ...],
+    grid: int | None,
+    refine: int,
+) -> tuple[dict[str, float], float]:
+    """A grid over every parameter (at most `grid` values each; None: theirs), then CMA-ES on u
+    from the grid's best for `refine` more replays. Why CMA and not coordinate steps: the cost
+    is a sum of contact pushes, flat in places and jumpy in others, and the play trades off
+    against the size and the table friction (measured: coordinate steps stopped at 1.7 mm where
+    the truth scores 1.3 on `big-object`, with a 45.6 mm object and 0.75° of play; CMA 1.3 mm,
+    47.0 mm and 0.1°)."""
+    counts = {p.name: min(grid or p.grid, p.grid) for p in params}
+    best, best_cost = {p.name: 0.0 for p in params}, math.inf
+    for values in itertools.product(*(np.linspace(0.0, 1.0, counts[p.name]) for p in params)):
+        u = {p.name: float(v) for p, v in zip(params, values, strict=True)}
+        c = cost(u)
+        if c < best_cost:
+            best, best_cost = u, c
+    if refine <= 0:
+        return best, best_cost
+    names = [p.name for p in params]
+    options = {"bounds": [0.0, 1.0], "seed": 0xF17, "verbose": -9, "maxfevals": refine}
+    es = cma.CMAEvolutionStrategy([best[k] for k in names], REFINE_SIGMA, options)
+    while not es.stop():
+        xs = es.ask()
+        scores = []
+        for x in xs:
+            u = dict(zip(names, map(float, x), strict=True))
+            scores.append(cost(u))
+            if scores[-1] < best_cost:
+                best, best_cost = u, scores[-1]
+        es.tell(xs, scores)
+    return best, best_cost
 
 
 def fit_world(
@@ -125,55 +221,66 @@ def fit_world(
     observed: NDArray,
     name: str = "fitted",
     grid: int | None = None,
+    refine: int = REFINE,
 ) -> Fit:
-    """The object's frictions and diameter that make the simulator's pushes end where the rig's
-    did: a grid over `PARAMETERS` (`grid` values per parameter; None: theirs), then coordinate
-    steps halved until under 1 %."""
+    """The object's frictions and size (`base`'s shape: a disc's diameter, a square's side) and
+    the gears' play that make the simulator's pushes end where the rig's did (`_search`;
+    at most `grid` values per parameter, None: theirs; `refine` replays after the grid)."""
     observed = np.asarray(observed, dtype=float)
+    params = parameters(base.object.shape)
     evaluations = 0
 
-    def cost(f: dict[str, float]) -> float:
+    def cost(u: dict[str, float]) -> float:
         nonlocal evaluations
         evaluations += 1
-        return _cost(_object(base, f), probes, observed)
+        backlash = next(p.value(u[p.name]) for p in params if p.name == "backlash_deg")
+        return _cost(_rig_of(base, params, u), backlash, probes, observed)
 
-    axes = {k: np.geomspace(lo, hi, grid or n) for k, ((lo, hi), n) in PARAMETERS.items()}
-    best, best_cost = {k: 1.0 for k in PARAMETERS}, math.inf
-    for values in itertools.product(*axes.values()):
-        f = dict(zip(axes, map(float, values), strict=True))
-        c = cost(f)
-        if c < best_cost:
-            best, best_cost = f, c
-    step = {
-        k: (hi / lo) ** (1 / (2 * ((grid or n) - 1))) for k, ((lo, hi), n) in PARAMETERS.items()
+    best, best_cost = _search(cost, params, grid, refine)
+    o = _rig_of(base, params, best).object
+    fitted_object: dict[str, Any] = {
+        p.name: round(float(getattr(o, p.name)), 5) for p in params if p.table == "object"
     }
-    while max(step.values()) > 1.01:
-        improved = False
-        for k in PARAMETERS:
-            for direction in (step[k], 1 / step[k]):
-                f = best | {k: best[k] * direction}
-                c = cost(f)
-                if c < best_cost - 1e-9:
-                    best, best_cost, improved = f, c, True
-        if not improved:
-            step = {k: math.sqrt(s) for k, s in step.items()}
-    o = _object(base, best).object
-    fitted: dict[str, Any] = {k: round(float(getattr(o, k)), 5) for k in PARAMETERS}
+    if base.object.shape != "circle":
+        fitted_object = {"shape": base.object.shape, **fitted_object}
+    backlash = round(next(p.value(best[p.name]) for p in params if p.table == "errors"), 2)
     world = World(
         name,
-        dataclasses.replace(base, object=dataclasses.replace(base.object, **fitted)),
-        Perturbation(),
+        dataclasses.replace(base, object=dataclasses.replace(base.object, **fitted_object)),
+        Perturbation(backlash_deg=backlash),
         f"fitted to {len(probes)} executed pushes (final positions {best_cost * 1000:.1f} mm "
         "from the rig's on average)",
-        {"object": fitted},
+        {"object": fitted_object},
     )
-    return Fit(world, best_cost, _cost(base, probes, observed), evaluations)
+    fitted = {k: v for k, v in fitted_object.items() if k != "shape"} | {"backlash_deg": backlash}
+    return Fit(world, best_cost, _cost(base, 0.0, probes, observed), evaluations, fitted)
+
+
+def with_shape(rig: RigConfig, shape: str) -> RigConfig:
+    """`rig` with an object of `shape`: a person knows their object's shape, not its size, so a
+    square starts at the side of the disc's diameter and the fit finds its side."""
+    o = rig.object
+    if shape == o.shape:
+        return rig
+    side = o.diameter if shape == "square" else o.side
+    return dataclasses.replace(rig, object=dataclasses.replace(o, shape=shape, side=side))
+
+
+def true_value(world: World, key: str) -> float:
+    """A stand-in world's true value of a fitted parameter (`Fit.fitted`'s keys)."""
+    if key == "backlash_deg":
+        return float(world.perturbation.backlash_deg)
+    return float(getattr(world.rig.object, key))
 
 
 def world_toml(world: World) -> str:
     """The world as a file `--world` reads back."""
     lines = [f"name = {_toml(world.name)}", f"description = {_toml(world.description)}"]
-    for table, keys in (world.overrides or {}).items():
+    tables = dict(world.overrides or {})
+    play = world.perturbation.backlash_deg
+    if play:  # the fitted gear play; the rest of [errors] stays the robust trial model
+        tables["errors"] = {"backlash_deg": play}
+    for table, keys in tables.items():
         lines += ["", f"[{table}]", *(f"{k} = {_toml(v)}" for k, v in keys.items())]
     return "\n".join(lines) + "\n"
 

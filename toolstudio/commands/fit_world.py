@@ -6,8 +6,9 @@ Examples:
   toolstudio optimize layouts/push-lateral.toml --world fitted.toml --out runs/lateral
 
 It executes --probes pushes (≤ 20) of three known wires (straight, L, hook) on the rig, then
-searches the object's table and contact friction and its diameter that make the simulator's
-pushes end where the rig's did (docs/worlds.md). The world file it writes is what `--world`
+searches the object's table and contact friction, its size (a disc's diameter, a square's side:
+--shape) and the gears' play that make the simulator's pushes end where the rig's did
+(docs/worlds.md). The world file it writes is what `--world`
 reads; with --stand-in the truth is known, and the fitted values are printed beside it.
 """
 
@@ -31,6 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--stand-in", metavar="NAME|FILE", help="sim: the world standing in for a rig")
     p.add_argument("--rig-config", metavar="TOML", help="--backend real: the real rig's config")
+    p.add_argument(
+        "--shape",
+        choices=("circle", "square"),
+        help="the rig's object (its size is fitted; default: the stand-in's, else circle)",
+    )
     p.add_argument("--probes", type=int, default=12, help="pushes to execute (1..20, default 12)")
     p.add_argument("--seed", type=number(SEED), default=0, help="seed of the probe design")
     p.add_argument("--name", default="fitted", help="the world's name in the file")
@@ -39,10 +45,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from toolstudio.config import DEFAULT_RIG
-    from toolstudio.rig.backends import simulator
     from toolstudio.rig.real import OperatorAbort, RealRigError
-    from toolstudio.world import World
-    from toolstudio.worldfit import MAX_PROBES, design_probes, fit_world, replay, world_toml
+    from toolstudio.worldfit import (
+        MAX_PROBES,
+        design_probes,
+        fit_world,
+        replay,
+        stand_in,
+        true_value,
+        with_shape,
+        world_toml,
+    )
 
     if not 1 <= args.probes <= MAX_PROBES:
         raise UserError(f"--probes must be 1..{MAX_PROBES}, got {args.probes}")
@@ -53,19 +66,21 @@ def run(args: argparse.Namespace) -> int:
     if args.backend != "sim" and args.stand_in is not None:
         raise UserError("--stand-in is for --backend sim: a real rig is what it is")
     out = check_writable(args.out, "--out")
-    base = DEFAULT_RIG
-    truth = world_option(args.stand_in, base)
+    truth = world_option(args.stand_in, DEFAULT_RIG)
+    base = with_shape(DEFAULT_RIG, args.shape or (truth.rig.object.shape if truth else "circle"))
     probes = design_probes(base, args.probes, args.seed)
     if not probes:
         raise UserError("no probe push moves the object on this rig's layout; check the rig")
-    sim = args.backend == "sim"
-    rig = simulator(truth.rig, World.engine_of(truth)) if sim else _open_rig(args, base)
-    try:
-        observed = replay(rig, probes)
-    except (RealRigError, OperatorAbort) as exc:
-        raise UserError(str(exc)) from exc
-    finally:
-        rig.close()
+    if truth is not None:
+        observed = stand_in(truth, probes, args.seed)
+    else:
+        rig = _open_rig(args, base)
+        try:
+            observed = replay(rig, probes)
+        except (RealRigError, OperatorAbort) as exc:
+            raise UserError(str(exc)) from exc
+        finally:
+            rig.close()
     fit = fit_world(base, probes, observed, args.name)
     tmp = out.with_name(f".{out.name}.tmp")
     try:  # whole or not at all: a full disk never leaves half a world file
@@ -74,10 +89,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise UserError(f"cannot write {out}: {exc}") from exc
-    fitted = fit.world.overrides["object"] if fit.world.overrides else {}
-    for key, value in fitted.items():
-        known = "" if truth is None else f" (truth {getattr(truth.rig.object, key):g})"
-        print(f"{key} = {value:g}{known}")
+    for key, value in fit.fitted.items():
+        print(f"{key} = {value:g}{'' if truth is None else f' (truth {true_value(truth, key):g})'}")
     print(
         f"{len(probes)} pushes: final positions {fit.cost_m * 1000:.1f} mm from the rig's "
         f"(the nominal simulator: {fit.nominal_cost_m * 1000:.1f} mm), {fit.evaluations} replays"

@@ -36,6 +36,14 @@ except ImportError:  # pragma: no cover - another pymunk layout: the public API 
 _LINK1, _LINK2, _OBJECT = 1, 2, 3
 
 
+def _link_of(arbiter: pymunk.Arbiter) -> int:
+    """The arm link's collision type in a contact with the object. Chipmunk may list either
+    shape first: it lists the object first when a square's contact ends as it is removed (a
+    KeyError in the callback, counted on no link, before)."""
+    a, b = arbiter.shapes
+    return int(b.collision_type if a.collision_type == _OBJECT else a.collision_type)
+
+
 class SimWorld:
     """The pymunk space with two kinematic arm bodies and one dynamic object."""
 
@@ -79,12 +87,12 @@ class SimWorld:
     # Contacts with both arm bodies at once mean the object is squeezed between two infinitely
     # heavy bodies: the solver then ejects it violently, which is no push worth learning from.
     def _contact_begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: dict) -> None:
-        self._touching[arbiter.shapes[1].collision_type] += 1
+        self._touching[_link_of(arbiter)] += 1
         if self._touching[_LINK1] and self._touching[_LINK2]:
             self._event("pinched")
 
     def _contact_end(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: dict) -> None:
-        kind = arbiter.shapes[1].collision_type
+        kind = _link_of(arbiter)
         self._touching[kind] = max(0, self._touching[kind] - 1)
 
     # -- arm -------------------------------------------------------------------------------------
