@@ -4,7 +4,7 @@ made in a simulator fitted to the world.
 
     python benchmarks/worlds.py [--worlds all|slippery,heavy,...] [--seeds 0] [--fresh 20]
                                 [--suites FILE.json ...] [--layouts FILE.toml ...]
-                                [--fitted] [--fit-probes 12] [--fitted-dir DIR]
+                                [--fitted] [--fit-probes 12] [--fitted-dir DIR] [--limit N]
                                 [--workers 2] [--out FILE.json]
 
 For every shipped layout (the out-of-reach example left out; `--layouts` picks others, none:
@@ -271,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--layouts", nargs="*", default=sorted(glob.glob(str(ROOT / "layouts" / "*.toml")))
     )
+    p.add_argument("--limit", type=int, default=0, help="only the first N answers (a smoke run)")
     p.add_argument("--fitted", action="store_true", help="also optimise in a fitted world")
     p.add_argument("--fit-probes", type=int, default=12, help="fit-world's pushes (≤ 20)")
     p.add_argument("--fitted-dir", type=Path, default=None, help="where the fitted worlds go")
@@ -279,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     worlds = shipped_worlds() if args.worlds == "all" else args.worlds.split(",")
     todo = jobs(args.layouts, args.suites, [int(s) for s in args.seeds.split(",")])
+    todo = todo[: args.limit] if args.limit else todo
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         fits = fit_worlds(pool, worlds, args) if args.fitted else {}

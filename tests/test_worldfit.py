@@ -14,7 +14,14 @@ import pytest
 
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.world import load_world, world_from_dict
-from toolstudio.worldfit import design_probes, fit_world, stand_in, with_shape, world_toml
+from toolstudio.worldfit import (
+    design_probes,
+    fit_tracking,
+    fit_world,
+    stand_in,
+    with_shape,
+    world_toml,
+)
 
 
 def _fit_and_reload(truth, base, tmp_path: Path):
@@ -32,6 +39,7 @@ def test_fit_world_recovers_the_gears_play_of_worn_gears(tmp_path: Path) -> None
     fit, back = _fit_and_reload(truth, DEFAULT_RIG, tmp_path)
     assert fit.fitted["backlash_deg"] == pytest.approx(2.0, abs=0.6)
     assert back.perturbation.backlash_deg == fit.fitted["backlash_deg"]
+    assert back.perturbation.tracking_deg == fit.fitted["tracking_deg"]
     assert fit.cost_m < fit.nominal_cost_m
 
 
@@ -45,3 +53,15 @@ def test_fit_world_recovers_a_square_objects_side(tmp_path: Path) -> None:
     assert fit.fitted["side"] == pytest.approx(0.046, abs=0.002)
     assert back.rig.object.shape == "square"
     assert back.rig.object.side == fit.fitted["side"]
+
+
+def test_fit_tracking_reads_the_servos_error_off_the_residual() -> None:
+    """sloppy-arm's servos stop within ±1.5° (the robust model's: ±0.5°): given the world's
+    deterministic part exactly, the residual its pushes leave says which, from 8 pushes."""
+    probes = design_probes(DEFAULT_RIG, 8)
+    estimates = {}
+    for name in ("sloppy-arm", "heavy"):  # tracking 1.5° and 0.5° (the default)
+        truth = load_world(name, DEFAULT_RIG)
+        estimates[name] = fit_tracking(truth, probes, stand_in(truth, probes))
+    assert estimates["sloppy-arm"] == pytest.approx(1.5, abs=0.5)
+    assert estimates["heavy"] == pytest.approx(0.5, abs=0.3)

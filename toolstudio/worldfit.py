@@ -10,7 +10,8 @@ barely changes a quasi-static push, so it is not fitted). The search is a grid, 
 the cost is the mean distance [m] between simulated and observed final positions. The answer
 is a world file (`toolstudio.world`) that `optimize --world` then uses for its check, closed
 loop and confirmation; the rest of its `[errors]` stays the robust trial model, for what the
-fit does not capture (the servos' tracking error among it: docs/worlds.md says why)."""
+fit does not capture. The servos' tracking error, drawn afresh at each push, is read off the
+residual the fit leaves (`fit_tracking`)."""
 
 from __future__ import annotations
 
@@ -165,7 +166,11 @@ def stand_in(world: World, probes: list[Probe], seed: int = 0) -> NDArray[np.flo
 def _cost(rig: RigConfig, backlash_deg: float, probes: list[Probe], observed: NDArray) -> float:
     sim = SimRig(rig)
     sim.set_errors(RigErrors(backlash=math.radians(backlash_deg)))
-    simulated = replay(sim, probes)
+    return _distance(replay(sim, probes), observed)
+
+
+def _distance(simulated: NDArray, observed: NDArray) -> float:
+    """The mean distance [m] of two sets of final positions (a push lost in one only: `LOST`)."""
     d = np.linalg.norm(simulated - observed, axis=1)
     both_lost = np.isnan(simulated).any(axis=1) & np.isnan(observed).any(axis=1)
     return float(np.mean(np.where(both_lost, 0.0, np.nan_to_num(d, nan=LOST))))
@@ -252,8 +257,39 @@ def fit_world(
         "from the rig's on average)",
         {"object": fitted_object},
     )
-    fitted = {k: v for k, v in fitted_object.items() if k != "shape"} | {"backlash_deg": backlash}
+    tracking = round(fit_tracking(world, probes, observed), 2)
+    world = _with_tracking(world, tracking)
+    fitted = {k: v for k, v in fitted_object.items() if k != "shape"}
+    fitted |= {"backlash_deg": backlash, "tracking_deg": tracking}
     return Fit(world, best_cost, _cost(base, 0.0, probes, observed), evaluations, fitted)
+
+
+TRACKING_DEG = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0)  # the tracking errors `fit_tracking` tries [°]
+TRACKING_DRAWS = 3  # stand-in draws of the probes per tried error
+
+
+def fit_tracking(world: World, probes: list[Probe], observed: NDArray) -> float:
+    """The servos' tracking error [°] whose scatter explains what `world` (the fit, noise-free)
+    leaves of the rig's pushes. The error is drawn afresh at each push, so the mean distance
+    cannot fit it (a noise-free simulator is its best match); instead its size is read off
+    the residual: `world` with a tracking error t scatters its own pushes by a distance that
+    grows with t (measured, 12 pushes: 1.1 mm at 0.5°, 3.4 mm at 1.5°), and the t whose
+    scatter equals the residual is the estimate (interpolated; the fit's own misfit counts as
+    scatter, so it errs high). Measured: 1.36° for sloppy-arm (1.5), 0.44° and 0.38° for
+    slippery and heavy (0.5)."""
+    clean = stand_in(_with_tracking(world, 0.0), probes)
+    residual = _distance(clean, np.asarray(observed, dtype=float))
+    scatter = [0.0]
+    for t in TRACKING_DEG:
+        noisy = _with_tracking(world, t)
+        draws = [_distance(stand_in(noisy, probes, s), clean) for s in range(1, TRACKING_DRAWS + 1)]
+        scatter.append(max(scatter[-1], float(np.mean(draws))))  # monotone, for interp
+    return float(np.interp(residual, scatter, (0.0, *TRACKING_DEG)))
+
+
+def _with_tracking(world: World, tracking_deg: float) -> World:
+    p = dataclasses.replace(world.perturbation, tracking_deg=tracking_deg)
+    return dataclasses.replace(world, perturbation=p)
 
 
 def with_shape(rig: RigConfig, shape: str) -> RigConfig:
@@ -268,8 +304,8 @@ def with_shape(rig: RigConfig, shape: str) -> RigConfig:
 
 def true_value(world: World, key: str) -> float:
     """A stand-in world's true value of a fitted parameter (`Fit.fitted`'s keys)."""
-    if key == "backlash_deg":
-        return float(world.perturbation.backlash_deg)
+    if key in ("backlash_deg", "tracking_deg"):
+        return float(getattr(world.perturbation, key))
     return float(getattr(world.rig.object, key))
 
 
@@ -277,9 +313,12 @@ def world_toml(world: World) -> str:
     """The world as a file `--world` reads back."""
     lines = [f"name = {_toml(world.name)}", f"description = {_toml(world.description)}"]
     tables = dict(world.overrides or {})
-    play = world.perturbation.backlash_deg
-    if play:  # the fitted gear play; the rest of [errors] stays the robust trial model
-        tables["errors"] = {"backlash_deg": play}
+    p = world.perturbation
+    errors = {"backlash_deg": p.backlash_deg} if p.backlash_deg else {}  # the fitted ones; the
+    if p.tracking_deg != Perturbation().tracking_deg:  # rest stays the robust trial model
+        errors["tracking_deg"] = p.tracking_deg
+    if errors:
+        tables["errors"] = errors
     for table, keys in tables.items():
         lines += ["", f"[{table}]", *(f"{k} = {_toml(v)}" for k, v in keys.items())]
     return "\n".join(lines) + "\n"
