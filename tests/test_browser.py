@@ -223,16 +223,13 @@ def test_only_the_studios_own_page_with_its_token_connects(studio, other_site) -
 
 
 def _field(page, label: str):
-    """The input a viser label names (its `for` attribute holds the input's id)."""
+    """The input a viser label names: the one in the row of that label (a number input's id is
+    the label's `for`; a text input has no id)."""
     page.wait_for_function(
         f"() => [...document.querySelectorAll('label')].some(l => l.textContent === '{label}')",
         timeout=60_000,
     )
-    input_id = page.evaluate(
-        f"() => [...document.querySelectorAll('label')].find(l => l.textContent === '{label}')"
-        ".htmlFor"
-    )
-    return page.locator(f"[id='{input_id}']")
+    return page.locator(f"xpath=//label[text()='{label}']/ancestor::div[.//input][1]//input").first
 
 
 def test_two_tabs_agree_on_every_setting(studio) -> None:
@@ -260,6 +257,19 @@ def test_two_tabs_agree_on_every_setting(studio) -> None:
                 sync_api.expect(field).to_have_value("7", timeout=30_000)
             assert studio.c.settings.batch == 7
             assert "batch must be" in studio.c.messages[-1][1]
+            # Letters, typed key by key: the field shows the value in force again (not a blank
+            # field) and the panel says what to type.
+            one.click(timeout=60_000, force=True)
+            one.press("Control+A")
+            one.press_sequentially("abc")
+            for field in (one, other):
+                sync_api.expect(field).to_have_value("7", timeout=30_000)
+            tabs[0].wait_for_function(
+                "() => document.body.innerText.includes('is not a whole number; type a whole "
+                "number in 1..4096')",
+                timeout=30_000,
+            )
+            assert studio.c.settings.batch == 7
         finally:
             browser.close()
 

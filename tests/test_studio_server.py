@@ -61,18 +61,26 @@ def test_the_scene_has_the_arm_tool_tasks_and_region(app) -> None:
 
 def test_settings_widgets_drive_the_controller_and_follow_it(app) -> None:
     p = app.panel
-    p.batch.value = 5
+    p.batch.value = "5"
     p.mode.value = "trajectory"
     assert app.c.settings.batch == 5 and app.c.settings.mode == "trajectory"
     app.c.set_settings(iterations=7, fixed_tool="file")  # e.g. another tab or a script
     assert app.wait_drawn()
-    assert p.iterations.value == 7 and not p.fixed_tool.disabled and not p.tool_file.disabled
+    assert p.iterations.value == "7" and not p.fixed_tool.disabled and not p.tool_file.disabled
     p.variant.value = "nonsense"  # a value no dropdown offers: refused, the widget is reset
     assert app.c.settings.variant == "toolstudio"
     assert app.wait_drawn() and "unknown" in app.c.messages[-1][1]
     assert p.variant.value == "toolstudio"
-    p.batch.value = 0  # refused: every tab is set back to the studio's value
-    assert app.wait_drawn() and app.c.settings.batch == 5 and p.batch.value == 5
+    p.batch.value = "0"  # refused: every tab is set back to the studio's value
+    assert app.wait_drawn() and app.c.settings.batch == 5 and p.batch.value == "5"
+    p.batch.value = "abc"  # letters: said in the panel, and the field shows the value in force
+    assert app.wait_drawn() and app.c.settings.batch == 5 and p.batch.value == "5"
+    assert app.c.messages[-1] == (
+        "warning",
+        "batch: 'abc' is not a whole number; type a whole number in 1..4096",
+    )
+    p.seed.value = ""  # a field cleared to be retyped: nothing changes, nothing is said
+    assert app.c.settings.seed == 0 and p.seed.value == "" and "seed" not in app.c.messages[-1][1]
 
 
 def test_add_and_remove_task_buttons_change_the_scene(app) -> None:

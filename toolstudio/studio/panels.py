@@ -18,14 +18,17 @@ import numpy as np
 import viser
 import viser.uplot
 
+from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED
 from toolstudio.results import Confirmation, Verdict
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.scene import PLAN_RGB, TIP_RGB, rgb_image
-from toolstudio.studio.state import FIXED_TOOLS, MAX_ROUNDS, MODES, VARIANTS
+from toolstudio.studio.state import FIXED_TOOLS, MODES, VARIANTS, StudioError
 
 Guard = Callable[[Any, Callable[[], Any]], bool]  # (event or None, action) → done (not refused)
 _NEW = "(current, unsaved)"
 LOSS_TITLE = "loss L"
+# The whole-number settings typed as text, with the bounds the settings check (`Settings.checked`)
+SETTING_BOUNDS = {"batch": BATCH, "iterations": ITERATIONS, "rounds": ROUNDS, "seed": SEED}
 
 # The headline's colour per state: a verdict a user must not miss before Execute.
 HEADLINE_RGB = {
@@ -103,6 +106,33 @@ class ControlPanel:
             # A refused value is put back to the controller's (no widget shows what is not so).
             if not self._syncing and not self.guard(event, lambda: action(handle.value)):
                 self.refresh()
+
+    def _whole(self, label: str, name: str, hint: str | None = None) -> viser.GuiTextHandle:
+        """A whole-number setting as a text field the studio parses. viser's number field sends
+        nothing for letters (the field goes blank while the old value stays in force, without a
+        word); here letters are answered in the panel and the field shows the value in force
+        again. An empty field (a value being retyped) changes nothing and is left as it is."""
+        bound = SETTING_BOUNDS[name]
+        handle = self.gui.add_text(
+            label,
+            str(getattr(self.c.settings, name)),
+            hint="; ".join(h for h in (hint, bound.describe()) if h),
+        )
+
+        def parse(text: str) -> None:
+            text = text.strip()
+            if not text:
+                return
+            try:
+                value = int(text)
+            except ValueError:
+                raise StudioError(
+                    f"{name}: {text!r} is not a whole number; type {bound.describe()}"
+                ) from None
+            self.c.set_settings(**{name: value})
+
+        self._bind(handle, parse)
+        return handle
 
     def _click(self, button: viser.GuiButtonHandle, action: Callable[[Any], Any]) -> None:
         @button.on_click
@@ -184,17 +214,20 @@ class ControlPanel:
                 initial_value=s.variant,
                 hint="toolstudio: wire candidates, feasible starts; paper: as written",
             )
-            self.batch = gui.add_number("Batch", s.batch, min=1, max=4096, step=1)
-            self.iterations = gui.add_number("Iterations", s.iterations, min=1, max=10000, step=1)
-            self.rounds = gui.add_number(
+            self.batch = self._whole("Batch", "batch", hint="candidates per iteration")
+            self.iterations = self._whole("Iterations", "iterations")
+            self.rounds = self._whole(
                 "Loop rounds",
-                s.rounds,
-                min=1,
-                max=MAX_ROUNDS,
-                step=1,
+                "rounds",
                 hint="toolstudio: when the simulator check fails, learn from it and optimize again",
             )
-            self.seed = gui.add_number("Seed", s.seed, min=0, step=1)
+            self.seed = self._whole("Seed", "seed")
+            self._wholes = {
+                "batch": self.batch,
+                "iterations": self.iterations,
+                "rounds": self.rounds,
+                "seed": self.seed,
+            }
             self.fixed_tool = gui.add_dropdown(
                 "Fixed tool",
                 FIXED_TOOLS,
@@ -207,10 +240,6 @@ class ControlPanel:
             self.random_btn = gui.add_button("Mount a random tool", icon=viser.Icon.DICE)
         self._bind(self.mode, lambda v: c.set_settings(mode=v))
         self._bind(self.variant, lambda v: c.set_settings(variant=v))
-        self._bind(self.batch, lambda v: c.set_settings(batch=int(v)))
-        self._bind(self.iterations, lambda v: c.set_settings(iterations=int(v)))
-        self._bind(self.rounds, lambda v: c.set_settings(rounds=int(v)))
-        self._bind(self.seed, lambda v: c.set_settings(seed=int(v)))
         self._bind(self.fixed_tool, lambda v: c.set_settings(fixed_tool=v))
         self._bind(self.tool_file, lambda v: c.set_settings(tool_file=v))
         self._click(
@@ -287,8 +316,8 @@ class ControlPanel:
     def _sync_settings(self) -> None:
         s = self.c.settings
         self.mode.value, self.variant.value = s.mode, s.variant  # type: ignore[misc]
-        self.batch.value, self.iterations.value, self.seed.value = s.batch, s.iterations, s.seed  # type: ignore[misc]
-        self.rounds.value = s.rounds  # type: ignore[misc]
+        for name, handle in self._wholes.items():
+            handle.value = str(getattr(s, name))  # type: ignore[misc]
         self.fixed_tool.value, self.tool_file.value = s.fixed_tool, s.tool_file  # type: ignore[misc]
         self.fixed_tool.disabled = s.mode != "trajectory"
         self.tool_file.disabled = s.mode != "trajectory" or s.fixed_tool != "file"
