@@ -59,6 +59,15 @@ def test_every_help_shows_the_defaults(name: str) -> None:
         )
 
 
+def test_the_british_spelling_of_optimize_is_the_same_command(capsys) -> None:
+    """Scripts accept `action = "optimise"`; the CLI answers to it too (issue 27)."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["optimise", "--help"])
+    assert exit_.value.code == 0
+    assert _command("optimise").prog == "toolstudio optimize"
+    assert "layout TOML" in capsys.readouterr().out
+
+
 def test_help_keeps_the_examples_line_by_line() -> None:
     help_text = _command("train").format_help()
     assert "\n  toolstudio train --data recordings/sim.tsd --out recordings/toolnet.pt" in help_text
