@@ -1,4 +1,4 @@
-"""How long a run's recording takes to reach Rerun's web viewer in a browser (JSON on stdout).
+"""How long a run's recording takes to load in Rerun's web viewer, to the last iteration (JSON).
 
 Two ways of serving the same `.rrd` to Debian's chromium (headless, software WebGL), each
 opened fresh:
@@ -8,31 +8,50 @@ opened fresh:
 - `serve-web`: `rerun --serve-web FILE` (the pinned wheel's CLI), opened at the address with
   `?url=rerun+http://…/proxy`, where the recording is streamed through its gRPC proxy.
 
-Measured through Chrome's DevTools network events: the seconds from opening the page until the
-recording's bytes stop arriving (no more for `--quiet-s`), the bytes received, and the seconds
-to the last byte. The canvas itself is not read: this is when the viewer has the data.
+What is timed, from opening the page:
 
-    python benchmarks/rerun_load.py RUN_DIR|FILE.rrd [--quiet-s 5] [--limit-s 240]
+- `to_last_byte_s`: the recording's bytes stop arriving (Chrome's DevTools network events);
+- `app_started_s`: the viewer's code has loaded and started (its page sets `window._handle`);
+- `to_first_iteration_s`, `to_all_iterations_s`: the viewer's store holds the first / the last
+  iteration of the file's `iteration` timeline and nothing is loading any more. Read from the
+  viewer itself: `window._handle.viewer_state()` is the encoded `GetStateResponse` of Rerun's
+  Viewer Control API (the recordings, their timelines' ranges, what is still loading), decoded
+  with the protobuf descriptors the pinned rerun-notebook ships;
+- `frame_s`: then three round trips of `viewer_control(get_state)`, which answers after the
+  viewer's next frame, drawn at the last iteration (the time panel follows the data): the
+  median is what one frame of this recording costs on this browser.
+
+    python benchmarks/rerun_load.py RUN_DIR|FILE.rrd [--limit-s 300] [--only view|serve-web]
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
 import platform
+import re
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 from toolstudio.record.viewing import find_recording, serve_file_viewer
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--disable-background-networking"]
+TIMELINE = "iteration"
+STATE_JS = "() => window._handle ? Array.from(window._handle.viewer_state()) : null"
+# ViewerControlRequest { get_state (field 3): GetStateRequest {} }, answered after a frame
+FRAME_JS = "async () => (await window._handle.viewer_control(new Uint8Array([26, 0]))).length"
 
 
 def free_port() -> int:
@@ -41,13 +60,58 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def arrival(url: str, data_port: int, quiet_s: float, limit_s: float) -> dict:
-    """Open `url`; follow the bytes of the responses from `data_port` (the recording, not the
-    viewer's own code) until none arrive for `quiet_s`."""
-    from playwright.sync_api import sync_playwright
+def state_decoder() -> Callable[[bytes], dict[str, Any]]:
+    """Decode `GetStateResponse` bytes to a dict. The protobuf descriptors are the ones
+    rerun-notebook's widget embeds (base64 `fileDesc(...)` calls, dependencies listed after)."""
+    import rerun_notebook
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from google.protobuf.json_format import MessageToDict
 
+    js = (Path(rerun_notebook.__file__).parent / "static" / "widget.js").read_text()
+    pool, names = descriptor_pool.DescriptorPool(), {}
+    pattern = r'var (file_\w+) = /\* @__PURE__ \*/ fileDesc\("([\w+/=]+)"(?:, \[([\w, ]*)\])?'
+    for var, b64, deps in re.findall(pattern, js):
+        fd = descriptor_pb2.FileDescriptorProto.FromString(
+            base64.b64decode(b64 + "=" * (-len(b64) % 4))
+        )
+        fd.dependency[:] = [names[d.strip()] for d in deps.split(",") if d.strip()]
+        names[var] = fd.name
+        pool.Add(fd)
+    desc = pool.FindMessageTypeByName("rerun.viewer_control.v1alpha1.GetStateResponse")
+    cls = message_factory.GetMessageClass(desc)
+    return lambda raw: MessageToDict(cls.FromString(raw))
+
+
+def iteration_range(state: dict[str, Any]) -> tuple[int | None, int | None]:
+    """(first, last) iteration the viewer holds; None while it holds none."""
+    for rec in state.get("recordings", []):
+        for tl in rec.get("timelines", []):
+            if tl["timeline"]["name"] == TIMELINE and "timeRange" in tl:
+                r = tl["timeRange"]
+                return int(r.get("start", 0)), int(r.get("end", 0))
+    return None, None
+
+
+def last_iteration(rrd: Path) -> int:
+    """The last `iteration` the file holds: what the viewer must reach."""
+    from rerun.chunk import RrdReader
+
+    last = -1
+    for chunk in RrdReader(str(rrd)).store().stream():
+        if TIMELINE in chunk.timeline_names:
+            col = chunk.to_record_batch().column(TIMELINE)
+            last = max(last, max(v for v in col.to_pylist() if v is not None))
+    return last
+
+
+@contextmanager
+def byte_counter(page: Any, data_port: int) -> Iterator[list[tuple[float, int]]]:
+    """(time, bytes) of each piece of the responses from `data_port` (the recording, not the
+    viewer's own code)."""
     got: list[tuple[float, int]] = []
-    data: set[str] = set()  # request ids of the recording's responses
+    data: set[str] = set()
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Network.enable")
 
     def sent(e: dict) -> None:
         if f":{data_port}/" in e["request"]["url"]:
@@ -57,48 +121,67 @@ def arrival(url: str, data_port: int, quiet_s: float, limit_s: float) -> dict:
         if e["requestId"] in data:
             got.append((time.monotonic(), e["dataLength"]))
 
+    cdp.on("Network.requestWillBeSent", sent)
+    cdp.on("Network.dataReceived", received)
+    yield got
+
+
+def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, float | None]:
+    """Poll the viewer's state until it holds iteration `last` with nothing left loading."""
+    decode = state_decoder()
+    marks: dict[str, float | None] = dict.fromkeys(
+        ["app_started_s", "to_first_iteration_s", "to_all_iterations_s"]
+    )
+    while time.monotonic() - t0 < limit_s:
+        raw = page.evaluate(STATE_JS)
+        now = round(time.monotonic() - t0, 2)
+        if raw is not None:
+            marks["app_started_s"] = marks["app_started_s"] or now
+            state = decode(bytes(raw))
+            _, end = iteration_range(state)
+            if end is not None:
+                marks["to_first_iteration_s"] = marks["to_first_iteration_s"] or now
+            if end == last and not state.get("loading"):
+                marks["to_all_iterations_s"] = now
+                return marks
+        page.wait_for_timeout(250)
+    return marks
+
+
+def load(url: str, data_port: int, last: int, limit_s: float) -> dict:
+    """Open `url` fresh; time the bytes, the viewer's ingest to iteration `last`, a frame."""
+    from playwright.sync_api import sync_playwright
+
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
         page = browser.new_page(viewport={"width": 1280, "height": 800})
-        cdp = page.context.new_cdp_session(page)
-        cdp.send("Network.enable")
-        cdp.on("Network.requestWillBeSent", sent)
-        cdp.on("Network.dataReceived", received)
-        t0 = time.monotonic()
-        page.goto(url, wait_until="commit")
-        while time.monotonic() - t0 < limit_s:
-            page.wait_for_timeout(500)
-            if got and time.monotonic() - got[-1][0] > quiet_s:  # it came, then stopped
-                break
+        with byte_counter(page, data_port) as got:
+            t0 = time.monotonic()
+            page.goto(url, wait_until="commit")
+            out: dict[str, Any] = follow(page, t0, last, limit_s)
+            frames = []
+            if out["to_all_iterations_s"] is not None:
+                for _ in range(3):
+                    t1 = time.monotonic()
+                    page.evaluate(FRAME_JS)
+                    frames.append(time.monotonic() - t1)
         browser.close()
-    last = got[-1][0] if got else t0
-    return {
-        "bytes_received": sum(n for _, n in got),
-        "to_first_byte_s": round(got[0][0] - t0, 2) if got else None,
-        "to_last_byte_s": round(last - t0, 2),
-        "timed_out": time.monotonic() - t0 >= limit_s,
-    }
+    out["frame_s"] = round(statistics.median(frames), 2) if frames else None
+    out["bytes_received"] = sum(n for _, n in got)
+    out["to_last_byte_s"] = round(got[-1][0] - t0, 2) if got else None
+    return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", type=Path)
-    ap.add_argument("--quiet-s", type=float, default=5.0)
-    ap.add_argument("--limit-s", type=float, default=240.0)
-    args = ap.parse_args()
-    rrd = find_recording(args.run)
-    out: dict = {
-        "benchmark": "rerun_load",
-        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}",
-        "recording": str(rrd),
-        "recording_bytes": rrd.stat().st_size,
-    }
+def via_view(rrd: Path, last: int, limit_s: float) -> dict:
     viewer = serve_file_viewer(rrd, port=0)
     try:
         port = int(viewer.file_url.split(":")[2].split("/")[0])
-        out["view"] = arrival(viewer.url, port, args.quiet_s, args.limit_s)
+        return load(viewer.url, port, last, limit_s)
     finally:
         viewer.stop()
+
+
+def via_serve_web(rrd: Path, last: int, limit_s: float) -> dict:
     grpc, web = free_port(), free_port()
     rerun = Path(sys.executable).with_name("rerun")
     proc = subprocess.Popen(  # a session of its own: the wrapper script starts the viewer binary
@@ -110,12 +193,31 @@ def main() -> None:
     try:
         time.sleep(3.0)  # the CLI binds its two ports
         proxy = quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
-        out["serve_web"] = arrival(
-            f"http://127.0.0.1:{web}/?url={proxy}", grpc, args.quiet_s, args.limit_s
-        )
+        return load(f"http://127.0.0.1:{web}/?url={proxy}", grpc, last, limit_s)
     finally:
         os.killpg(proc.pid, signal.SIGTERM)  # the binary too, not only its wrapper
         proc.wait(timeout=10)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--limit-s", type=float, default=300.0)
+    ap.add_argument("--only", choices=["view", "serve-web"])
+    args = ap.parse_args()
+    rrd = find_recording(args.run)
+    last = last_iteration(rrd)
+    out: dict = {
+        "benchmark": "rerun_load",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}",
+        "recording": str(rrd),
+        "recording_bytes": rrd.stat().st_size,
+        "last_iteration": last,
+    }
+    if args.only != "serve-web":
+        out["view"] = via_view(rrd, last, args.limit_s)
+    if args.only != "view":
+        out["serve_web"] = via_serve_web(rrd, last, args.limit_s)
     out["load_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out, indent=1))
 

@@ -3,33 +3,26 @@
     python scripts/rerun_screenshot.py [--model PATH] [--layout push-lateral] [--out docs/images/rerun.png]
 
 Records one optimisation with `RunRecorder` (the shipped model unless --model; an untrained
-ToolNet, said on stdout, when no model is available), serves the `.rrd` with the `rerun` CLI of
-the pinned wheel (`--web-viewer`, nothing opened), and screenshots it with Debian's chromium and
-Playwright on software WebGL. The viewer opens at the last iteration (the blueprint's time panel
-follows the data), so the picture shows the finished run in the committed layout.
+ToolNet, said on stdout, when no model is available), serves the `.rrd` as `toolstudio view`
+does (Rerun's web viewer and the file over HTTP), and screenshots it with Debian's chromium and
+Playwright on software WebGL once the viewer holds the last iteration and has drawn it (the
+blueprint's time panel follows the data), so the picture shows the finished run in the
+committed layout.
 """
 
 from __future__ import annotations
 
 import argparse
-import socket
-import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
-from urllib.parse import quote
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = [
     "--no-sandbox", "--disable-background-networking", "--disable-component-update",
     "--disable-sync", "--no-first-run", "--disable-quic", "--enable-unsafe-swiftshader",
 ]  # fmt: skip
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def record(args: argparse.Namespace, path: Path) -> None:
@@ -57,6 +50,39 @@ def record(args: argparse.Namespace, path: Path) -> None:
     meta = {"variant": args.variant, "batch": cfg.batch_size, "iters": args.iterations}
     with RunRecorder(layout, path, task_images=problem.images, meta={**meta, "model": name}) as rec:
         optimize(model, problem, cfg, callback=rec)
+        rec.finished(complete=True)  # the variant's own count of iterations is not `iters`
+
+
+def screenshot(rrd: Path, out: Path, limit_s: float) -> None:
+    """Open `rrd` as `toolstudio view` serves it; once the viewer holds the last iteration and
+    has drawn a frame of it (`benchmarks/rerun_load.py`'s reading of the viewer's state), shoot."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from playwright.sync_api import sync_playwright
+    from rerun_load import FRAME_JS, follow, last_iteration
+
+    from toolstudio.record.viewing import serve_file_viewer
+
+    last = last_iteration(rrd)
+    viewer = serve_file_viewer(rrd, port=0)
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(
+                executable_path="/usr/bin/chromium", headless=True, args=ARGS
+            )
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            t0 = time.monotonic()
+            page.goto(viewer.url + "&renderer=webgl", wait_until="commit")
+            marks = follow(page, t0, last, limit_s)
+            if marks["to_all_iterations_s"] is None:
+                raise SystemExit(f"the viewer did not reach iteration {last} in {limit_s:.0f} s")
+            page.evaluate(FRAME_JS)  # answered after a frame drawn at the last iteration
+            out.parent.mkdir(parents=True, exist_ok=True)
+            # a busy machine's software WebGL can take minutes for one frame
+            page.screenshot(path=str(out), timeout=1000 * limit_s)
+            browser.close()
+    finally:
+        viewer.stop()
+    print(f"iteration {last} drawn {marks['to_all_iterations_s']} s after opening the page")
 
 
 def main() -> int:
@@ -66,39 +92,13 @@ def main() -> int:
     p.add_argument("--variant", default="toolstudio", choices=["toolstudio", "paper"])
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--iterations", type=int, default=40)
-    p.add_argument("--wait", type=float, default=40.0, help="seconds for the viewer to draw")
+    p.add_argument("--limit", type=float, default=300.0, help="seconds for the viewer to draw")
     p.add_argument("--out", type=Path, default=ROOT / "docs/images/rerun.png")
     args = p.parse_args()
-
-    import rerun_cli  # the wheel's CLI; its binary is run directly so terminate() stops it
-    from playwright.sync_api import sync_playwright
-
-    rerun_bin = Path(rerun_cli.__file__).parent / "rerun"
     with tempfile.TemporaryDirectory() as tmp:
         rrd = Path(tmp) / "run.rrd"
         record(args, rrd)
-        grpc, web = _free_port(), _free_port()
-        cmd = [str(rerun_bin), str(rrd), "--web-viewer", "--bind", "127.0.0.1"]
-        cmd += ["--port", str(grpc), "--web-viewer-port", str(web)]
-        server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        try:
-            time.sleep(3)
-            url = f"rerun+http://127.0.0.1:{grpc}/proxy"
-            page_url = f"http://127.0.0.1:{web}/?url={quote(url, safe='')}&renderer=webgl"
-            with sync_playwright() as pw:
-                browser = pw.chromium.launch(
-                    executable_path="/usr/bin/chromium", headless=True, args=ARGS
-                )
-                page = browser.new_page(viewport={"width": 1600, "height": 1000})
-                page.goto(page_url)
-                time.sleep(args.wait)  # software WebGL: the first frames take a while
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                # a busy machine's software WebGL can take minutes for one frame
-                page.screenshot(path=str(args.out), timeout=1000 * max(30.0, 4 * args.wait))
-                browser.close()
-        finally:
-            server.terminate()
-            server.wait(timeout=10)
+        screenshot(rrd, args.out, args.limit)
     print(args.out)
     return 0
 

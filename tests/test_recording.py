@@ -249,6 +249,15 @@ def test_the_default_blueprint_is_the_committed_layout(recorded):
     assert {blueprint.TABLE, blueprint.BEST_TOOL, blueprint.EVENTS} <= set(origins)
 
 
+def test_the_file_holds_few_large_chunks_for_the_web_viewer(recorded):
+    """Compacted at close: one chunk per entity, not one per entity and iteration (the web
+    viewer ingests ≈10 ms of messages per frame, so ≈770 one-row chunks took minutes)."""
+    chunks = list(RrdReader(recorded[0]).stream().to_chunks())
+    best_tool = [c for c in chunks if str(c.entity_path) == blueprint.BEST_TOOL]
+    assert len(best_tool) == 1 and best_tool[0].num_rows == ITERS + 1
+    assert len(chunks) < 3 * len({str(c.entity_path) for c in chunks})
+
+
 def test_rerun_cli_verifies_the_files(recorded):
     for f in (recorded[0], COMMITTED_BLUEPRINT):
         out = subprocess.run([RERUN, "rrd", "verify", str(f)], capture_output=True, text=True)

@@ -67,6 +67,7 @@ from toolstudio.geometry import interpolate, joint_positions, tool_frame
 from toolstudio.layout import Layout
 from toolstudio.optimize.state import IterationState
 from toolstudio.record import blueprint as bp
+from toolstudio.record.compact import compact_recording
 from toolstudio.record.drawing import (
     LABEL_ROWS,
     RecordingError,
@@ -524,13 +525,16 @@ class RunRecorder:
 
     # -- lifetime ----------------------------------------------------------------------------------
     def close(self) -> Path:
-        """Log the finish event if needed, flush, write the footer and free Rerun's threads."""
+        """Log the finish event if needed, flush, write the footer, free Rerun's threads and
+        compact the file (`toolstudio.record.compact`)."""
         with self._lock:
             if self._closed:
                 return self.path
             self.finished()
             self._closed = True
             self._release()
+            if self.enabled and self.lost is None:
+                compact_recording(self.path)  # few large chunks: the web viewer loads it at once
             return self.path
 
     def _release(self) -> None:
