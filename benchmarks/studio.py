@@ -60,7 +60,7 @@ def _poke(app: StudioApp, stop: threading.Event, latencies: list[float]) -> None
     while not stop.is_set():
         seed = 1 - seed
         t0 = time.perf_counter()
-        app.panel.seed.value = seed
+        app.panel.seed.value = str(seed)  # a text field the studio parses
         while app.c.settings.seed != seed and time.perf_counter() - t0 < 5:
             time.sleep(0.0005)
         latencies.append((time.perf_counter() - t0) * 1000)
