@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from toolstudio.inputs import echo
 from toolstudio.layout import Layout
-from toolstudio.limits import ROUNDS, TRIALS
+from toolstudio.limits import TRIALS
 from toolstudio.optimize.optimizer import OptimizeError
 from toolstudio.optimize.state import Phase
 from toolstudio.optimize.variants import MODES as MODES
@@ -29,7 +29,6 @@ from toolstudio.wire import Wire
 
 FIXED_TOOLS = ("current", "file", "random")  # which tool trajectory mode keeps fixed
 
-MAX_ROUNDS = int(ROUNDS.high or 1)  # the panel's slider; every bound is `toolstudio.limits`'s
 # The run's settings the studio takes from its command line, not from the panel or a script:
 # its model is loaded once, its world and rig are the session's, the world's trial model
 # replaces the perturbation.
