@@ -33,6 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from toolstudio.optimize import compiled
+from toolstudio.optimize.hotpath import allocator_kept, flush_denormals
 from toolstudio.optimize.rows import checked_slices, default_workers, for_rows
 
 if TYPE_CHECKING:
@@ -255,7 +257,8 @@ class _Apply(torch.autograd.Function):
         parts, saved = [], []
         for sl in _chunks(x.shape[0]):
             acts: list = []
-            parts.append(net.forward(x[sl], acts))
+            with flush_denormals():
+                parts.append(net.forward(x[sl], acts))
             saved.append(acts)
         ctx.net, ctx.saved = net, saved
         return parts[0] if len(parts) == 1 else torch.cat(parts)
@@ -266,14 +269,15 @@ class _Apply(torch.autograd.Function):
         net, saved = ctx.net, ctx.saved  # kept for retain_graph; freed with the graph
         g = g.contiguous()
         n = sum(acts[-1].shape[0] for acts in saved)
-        parts = [net.backward(g[sl], acts) for sl, acts in zip(_chunks(n), saved, strict=True)]
+        with flush_denormals():
+            parts = [net.backward(g[sl], acts) for sl, acts in zip(_chunks(n), saved, strict=True)]
         return (parts[0] if len(parts) == 1 else torch.cat(parts)), None
 
 
 def _run(net: _FrozenEncoder | _FrozenDecoder, x: torch.Tensor) -> torch.Tensor:
     if torch.is_grad_enabled() and x.requires_grad:
         return _Apply.apply(x, net)
-    with torch.no_grad():
+    with torch.no_grad(), flush_denormals():
         parts = [net.forward(x[sl]) for sl in _chunks(x.shape[0])]
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
@@ -301,6 +305,7 @@ class FrozenToolNet:
         else:
             raise Unfreezable(f"not a ToolNet: {type(model).__name__}")
         self.members = [_Member(m) for m in members]
+        allocator_kept()  # the hot path's allocations reuse freed memory (hotpath.py)
         self.cfg = members[0].cfg
         dev = {p.device for m in members for p in m.parameters()}
         if len(dev) != 1:
@@ -401,10 +406,24 @@ def evaluate(
     n_m = len(net.members)
     backward = grad_t or grad_u
 
+    use_compiled = _compiled_wanted(net, dev)
+    if use_compiled:
+        workers = 1  # Dynamo compiles on the calling thread; its kernels use intra-op threads
+
     def rows(sl: slice) -> None:
         c = sl.stop - sl.start
         uu = u[sl].reshape(c * n_tasks, n_u).float()
         tt = None if t is None else t[sl].float()
+        if use_compiled:
+            tools = tt if tt is not None else _rows_of(cast(torch.Tensor, z_t), sl, c)
+            out = _compiled_rows(net, tools, uu, z_s, target, min(step, b), tt is not None)
+            if out is not None:
+                losses[sl], preds[sl] = out[0].view(c, n_tasks), out[1].view(c, n_tasks, *hw)
+                if g_u is not None:
+                    g_u[sl] = out[2].view(c, n_tasks, n_u)
+                if grad_t and t is not None:
+                    _store_grad_t(out[3], sl, t, g_t, new_t, tool_update)
+                return
         pred = None
         saved = []
         z_start = 0
@@ -457,12 +476,75 @@ def evaluate(
                 gt_sum = gt if gt_sum is None else gt_sum.add_(gt)
         if g_u is not None and gu_sum is not None:
             g_u[sl] = gu_sum.view(c, n_tasks, n_u)
-        if gt_sum is not None:
-            gt_img = gt_sum.view(c, *hw)
-            if g_t is not None:
-                g_t[sl] = gt_img
-            if new_t is not None and tool_update is not None and t is not None:
-                new_t[sl] = tool_update(t[sl], gt_img)
+        if gt_sum is not None and t is not None:
+            _store_grad_t(gt_sum.view(c, *hw), sl, t, g_t, new_t, tool_update)
 
-    for_rows(rows, b, step, default_workers(dev) if workers is None else workers)
+    def flushed(sl: slice) -> None:
+        with flush_denormals():
+            rows(sl)
+
+    for_rows(flushed, b, step, default_workers(dev) if workers is None else workers)
     return Evaluation(losses, preds, g_t, g_u, new_t)
+
+
+def _store_grad_t(
+    gt_img: torch.Tensor,
+    sl: slice,
+    t: torch.Tensor,
+    g_t: torch.Tensor | None,
+    new_t: torch.Tensor | None,
+    tool_update: ToolUpdate | None,
+) -> None:
+    """A chunk's dΣL/dt kept (g_t) or turned into its new tools at once (Algorithm 2)."""
+    if g_t is not None:
+        g_t[sl] = gt_img
+    if new_t is not None and tool_update is not None:
+        new_t[sl] = tool_update(t[sl], gt_img)
+
+
+def _rows_of(z_t: torch.Tensor, sl: slice, c: int) -> torch.Tensor:
+    return z_t.expand(c, -1) if z_t.shape[0] == 1 else z_t[sl]
+
+
+def _compiled_wanted(net: FrozenToolNet, dev: torch.device) -> bool:
+    """The compiled step is asked for and can run (else eager, the reason recorded)."""
+    if not compiled.wanted():
+        compiled.mark("eager")
+        return False
+    if len(net.members) != 1:
+        compiled.mark("eager")  # an ensemble's members run eagerly (not compiled yet)
+        return False
+    reason = compiled.unavailable(dev)
+    if reason is not None:
+        compiled.fall_back(reason)
+        return False
+    return True
+
+
+def _compiled_rows(
+    net: FrozenToolNet,
+    tools: torch.Tensor,
+    u: torch.Tensor,
+    z_s: torch.Tensor,
+    target: torch.Tensor,
+    size: int,
+    with_tools: bool,
+) -> tuple[torch.Tensor, ...] | None:
+    """One chunk through the compiled step, padded to `size` candidates (one graph); None when
+    compiling failed (then eager for the rest of the process)."""
+    c, n_tasks = tools.shape[0], target.shape[0]
+    if c < size:  # the last chunk: pad with copies of its first row, cut after
+        tools = torch.cat([tools, tools[:1].expand(size - c, *tools.shape[1:])])
+        u = torch.cat([u, u[:n_tasks].repeat(size - c, 1)])
+    zs = z_s.repeat(size, 1)
+    member = net.members[0]
+    key = (size, n_tasks, with_tools, id(member))
+    try:
+        step = compiled.compiled_step(key, lambda: compiled.pure_step(member, with_tools))
+        out = step(tools.contiguous(), u.contiguous(), zs, target)
+    except Exception as e:  # any compile failure means: run eagerly
+        compiled.fall_back(f"compile failed: {type(e).__name__}: {str(e)[:160]}")
+        return None
+    compiled.mark("compiled")
+    rows = c * n_tasks
+    return (out[0][:rows], out[1][:rows], out[2][:rows], *([out[3][:c]] if with_tools else []))
