@@ -134,7 +134,7 @@ def paper_eager(
     for it in range(iters + 1):
         tv, uv = t.unsqueeze(1).requires_grad_(True), u.requires_grad_(True)
         loss = ((model(s, tv, uv)[:, 0] - target) ** 2).mean(dim=(-2, -1))
-        best = min(best, float(loss.min()))
+        best = min(best, float(loss.detach().min()))
         if it == iters:
             break
         g_t, g_u = torch.autograd.grad(loss.sum(), [tv, uv])

@@ -4,7 +4,7 @@
 chunk's forward, L and input gradients run as one `torch.compile`d function; where compiling
 cannot work (no C++ compiler, a failing backend) the eager step runs instead and `status()`
 says why. By default the graph goes through Dynamo and AOTAutograd with the `aot_eager` backend
-(seconds); `TOOLSTUDIO_TEST_INDUCTOR=1` compiles it with Inductor (minutes on the 2-core machine).
+(tens of seconds on the loaded 2-core machine); `TOOLSTUDIO_TEST_INDUCTOR=1` compiles it with Inductor (minutes on the 2-core machine).
 """
 
 from __future__ import annotations
@@ -56,20 +56,20 @@ def test_compiled_and_eager_steps_give_the_same_answer(untrained_toolnet, two) -
     if reason := compiled.unavailable(torch.device("cpu")) if BACKEND == "inductor" else None:
         pytest.skip(f"compile unavailable: {reason}")
     model = untrained_toolnet()
-    compiled.use_compiled(False)
-    eager = _evaluate(model, two)
     cfg = OptimizeConfig(mode="both", variant="paper", batch=5, iters=3, seed=0)
-    eager_sol = optimize(model, two, cfg)
+    compiled.use_compiled(False)
+    eager = optimize(model, two, cfg)
     assert compiled.status() == "eager"
     compiled.use_compiled(True, BACKEND)
-    _assert_close(_evaluate(model, two), eager)
     sol = optimize(model, two, cfg)
     assert compiled.status() == "compiled"
-    # the same candidate, iteration, tool and trajectory; L within float rounding
-    assert (sol.iteration, sol.index) == (eager_sol.iteration, eager_sol.index)
-    np.testing.assert_array_equal(sol.tool, eager_sol.tool)
-    np.testing.assert_allclose(sol.u, eager_sol.u, atol=1e-5)
-    assert sol.loss == pytest.approx(eager_sol.loss, rel=1e-4)
+    # the same candidate, iteration, tool and trajectory; L within float rounding, at every
+    # iteration (the mean over the batch: every candidate's L, after steps by its gradients)
+    assert (sol.iteration, sol.index) == (eager.iteration, eager.index)
+    np.testing.assert_array_equal(sol.tool, eager.tool)
+    np.testing.assert_allclose(sol.u, eager.u, atol=1e-5)
+    for key in ("best", "mean"):
+        np.testing.assert_allclose(sol.history[key], eager.history[key], rtol=1e-4)
 
 
 def test_without_a_compiler_the_eager_step_runs_and_says_why(

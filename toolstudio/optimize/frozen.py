@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from toolstudio.optimize import compiled
-from toolstudio.optimize.hotpath import allocator_kept, flush_denormals
+from toolstudio.optimize.hotpath import allocator_kept
 from toolstudio.optimize.rows import checked_slices, default_workers, for_rows
 
 if TYPE_CHECKING:
@@ -257,8 +257,7 @@ class _Apply(torch.autograd.Function):
         parts, saved = [], []
         for sl in _chunks(x.shape[0]):
             acts: list = []
-            with flush_denormals():
-                parts.append(net.forward(x[sl], acts))
+            parts.append(net.forward(x[sl], acts))
             saved.append(acts)
         ctx.net, ctx.saved = net, saved
         return parts[0] if len(parts) == 1 else torch.cat(parts)
@@ -269,15 +268,14 @@ class _Apply(torch.autograd.Function):
         net, saved = ctx.net, ctx.saved  # kept for retain_graph; freed with the graph
         g = g.contiguous()
         n = sum(acts[-1].shape[0] for acts in saved)
-        with flush_denormals():
-            parts = [net.backward(g[sl], acts) for sl, acts in zip(_chunks(n), saved, strict=True)]
+        parts = [net.backward(g[sl], acts) for sl, acts in zip(_chunks(n), saved, strict=True)]
         return (parts[0] if len(parts) == 1 else torch.cat(parts)), None
 
 
 def _run(net: _FrozenEncoder | _FrozenDecoder, x: torch.Tensor) -> torch.Tensor:
     if torch.is_grad_enabled() and x.requires_grad:
         return _Apply.apply(x, net)
-    with torch.no_grad(), flush_denormals():
+    with torch.no_grad():
         parts = [net.forward(x[sl]) for sl in _chunks(x.shape[0])]
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
@@ -479,11 +477,7 @@ def evaluate(
         if gt_sum is not None and t is not None:
             _store_grad_t(gt_sum.view(c, *hw), sl, t, g_t, new_t, tool_update)
 
-    def flushed(sl: slice) -> None:
-        with flush_denormals():
-            rows(sl)
-
-    for_rows(flushed, b, step, default_workers(dev) if workers is None else workers)
+    for_rows(rows, b, step, default_workers(dev) if workers is None else workers)
     return Evaluation(losses, preds, g_t, g_u, new_t)
 
 
