@@ -421,19 +421,22 @@ def _iteration(i: int, rnd: int, best: float, tools: np.ndarray):
 
 def test_progress_shows_rounds_as_rounds_and_distinct_candidates(studio) -> None:
     """Each round has a new model: its curve starts afresh, the last best of the round before
-    is kept apart; a batch of copies of one wire is shown once."""
+    is kept apart; copies of one wire are shown once, and a near copy (the wire one pixel
+    over: no overlap, so an IoU rule showed it second) only fills up after the other wire
+    (`optimize.shown`, the rule the recording follows too)."""
     wire = np.zeros((64, 64), np.uint8)
     wire[10:50, 30] = 1
+    moved = np.roll(wire, 1, axis=1)
     other = np.zeros((64, 64), np.uint8)
     other[30, 5:60] = 1
-    tools = np.stack([wire] * 5 + [other] * 3)
+    tools = np.stack([wire] * 4 + [moved] + [other] * 3)  # best first
     studio._progress = replace(studio.progress, iterations=5, rounds=2)
     for i, (rnd, best) in enumerate([(0, 0.4), (0, 0.3), (0, 0.2), (1, 0.9), (1, 0.5)]):
         studio._on_iteration(_iteration(i, rnd, best, tools))
     p = studio.progress
     assert p.round_curves()[0] == (0.9, 0.5) and p.round_bests == (0.2,)
     assert p.best_label == "best L in round 2" and p.counter.startswith("round 2 of 2")
-    assert len(p.candidates) == 2  # five copies of one wire and three of another
+    np.testing.assert_array_equal(p.candidates, [wire, other, moved])
 
 
 def test_the_studio_terminal_tells_of_every_run_success_or_not() -> None:

@@ -24,12 +24,14 @@ import rerun as rr
 import rerun_cli
 import torch
 from rerun.chunk import RrdReader
+from wire_images import BENT, MOVED, OTHER, THIRD
 
 from toolstudio.geometry import joint_positions
 from toolstudio.layout import Layout
 from toolstudio.model import ToolNet
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
-from toolstudio.optimize.state import IterationState
+from toolstudio.optimize.shown import distinct_best, loss_order
+from toolstudio.optimize.state import Best, IterationState
 from toolstudio.record import RecordingError, RunRecorder, blueprint, serve_web
 from toolstudio.record.drawing import grid_columns, tile_images, tool_points_on_table
 
@@ -181,19 +183,43 @@ def test_losses_of_all_candidates_are_one_row_of_b_values(recorded):
     assert not [e for e in entities if e.startswith(entity + "/")]
 
 
-def test_top_k_candidates_are_the_batch_best_in_order(recorded):
+def test_top_k_candidates_are_the_batch_best_distinct_ones(recorded):
+    """The studio's rule (`optimize.shown.distinct_best`), each tile labelled with its rank in
+    the batch and its loss."""
     path, _, states, _ = recorded
     its, mosaics = images_of(path, f"{blueprint.CANDIDATES}/tools", "SegmentationImage")
     assert its == list(range(ITERS + 1))
-    cols = grid_columns(4)
-    for state, mosaic in zip(states, mosaics, strict=True):
-        order = np.argsort(state.losses, kind="stable")[:4]
-        for rank, idx in enumerate(order):
-            np.testing.assert_array_equal(tile(mosaic, rank, cols, row_gap=14), state.tools[idx])
     labels = table(path, f"{blueprint.CANDIDATES}/ranks")
-    first = labels.column(f"{blueprint.CANDIDATES}/ranks:Boxes2D:labels").to_pylist()[0]
-    assert first[0].startswith("#1 ") and len(first) == 4
+    rows = labels.column(f"{blueprint.CANDIDATES}/ranks:Boxes2D:labels").to_pylist()
+    for state, mosaic, row in zip(states, mosaics, rows, strict=True):
+        shown = distinct_best(state.tools, state.losses, 4)
+        cols = grid_columns(len(shown))
+        rank = np.argsort(loss_order(state.losses))
+        for n, idx in enumerate(shown):
+            np.testing.assert_array_equal(tile(mosaic, n, cols, row_gap=14), state.tools[idx])
+        assert row == [f"#{rank[i] + 1} {state.losses[i]:.3g}" for i in shown]
+    assert rows[0][0].startswith("#1 ")
     assert [grid_columns(k) for k in (1, 4, 8, 16)] == [1, 4, 4, 6]
+
+
+def test_top_k_skips_near_copies_of_a_better_candidate(tmp_path, problem):
+    """A wire one pixel over from the best (an IoU near 0: plain rank order showed it second)
+    is skipped for the next distinct wire, whose label keeps its batch rank."""
+    tools = np.stack([BENT, MOVED, OTHER, THIRD])
+    losses = np.array([0.1, 0.2, 0.3, 0.4])
+    u = np.zeros((4, len(LAYOUT.tasks), 4))
+    pred = np.zeros((4, len(LAYOUT.tasks), 64, 64), np.float32)
+    best = Best(0.1, 0, 0, BENT, u[0], pred[0])
+    path = tmp_path / "near.rrd"
+    with recorder_for(problem, path, top_k=2) as rec:
+        rec(IterationState(0, 1, tools, u, losses, pred, best, ("a", "b")))
+    _, (mosaic,) = images_of(path, f"{blueprint.CANDIDATES}/tools", "SegmentationImage")
+    for n, tool in enumerate((BENT, OTHER)):
+        np.testing.assert_array_equal(tile(mosaic, n, grid_columns(2), row_gap=14), tool)
+    labels = table(path, f"{blueprint.CANDIDATES}/ranks")
+    assert labels.column(f"{blueprint.CANDIDATES}/ranks:Boxes2D:labels").to_pylist() == [
+        ["#1 0.1", "#3 0.3"]
+    ]
 
 
 def test_task_images_predictions_and_the_arm_on_the_table(recorded, problem):

@@ -1,17 +1,19 @@
 """`RunRecorder`: an `IterationCallback` writing one optimisation run as a Rerun `.rrd`.
 
 Attach one to an optimisation and `recordings/<time>-<layout>.rrd` holds, on the timeline
-`iteration`: the best tool so far, the top-k candidates of the batch, the best candidate's
-predicted task images, the losses of ALL candidates (one `Scalars` row of B values per iteration,
-never one entity per candidate: that costs ≈200 ms per iteration at B = 1000) and their
-best/median/worst on a log scale, the best loss, the best candidate's θ and the arm + tool drawn
-at θ_start / θ_end on the table (metres), and text events (start, warnings, cancel, finish). The
-rig, the layout and the task images are static (`toolstudio.record.static`). The blueprint of
-`toolstudio.record.blueprint` is embedded as the default, so a stock viewer opens the right views.
+`iteration`: the best tool so far, the top-k distinct candidates of the batch (the studio's rule,
+`optimize.shown.distinct_best`), the best candidate's predicted task images, the losses of ALL
+candidates (one `Scalars` row of B values per iteration, never one entity per candidate: that
+costs ≈200 ms per iteration at B = 1000) and their best/median/worst on a log scale, the best
+loss, the best candidate's θ and the arm + tool drawn at θ_start / θ_end on the table (metres),
+and text events (start, warnings, cancel, finish). The rig, the layout and the task images are
+static (`toolstudio.record.static`). The blueprint of `toolstudio.record.blueprint` is embedded
+as the default, so a stock viewer opens the right views.
 
 Cost: with no recorder attached the optimiser calls nothing. Attached, only O(k) images and
 O(B) floats are logged per iteration: ≈4 ms alone, 6–12 ms inside a B = 1000 optimisation on a
-busy 2-core machine, i.e. ≈0.7 % of its 1.5–4 s iterations (`benchmarks/recording.py`). So the
+busy 2-core machine, i.e. ≈0.7 % of its 1.5–4 s iterations (`benchmarks/recording.py`); the
+distinct top-k adds at most ≈20 ms (B = 1000 near copies, load 6, `optimize.shown`). So the
 logging runs on the optimiser's thread: a background thread would need a copy of every array
 anyway (the state's arrays are the optimiser's own) and buys nothing at this size. Rerun
 serialises what is logged at the call, so the optimiser may overwrite its arrays right after.
@@ -65,6 +67,7 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.atomic import DISK_FULL_ERRNOS, is_disk_full, no_space
 from toolstudio.geometry import interpolate, joint_positions, tool_frame
 from toolstudio.layout import Layout
+from toolstudio.optimize.shown import TOP_K, distinct_best, loss_order
 from toolstudio.optimize.state import IterationState
 from toolstudio.record import blueprint as bp
 from toolstudio.record.compact import compact_recording
@@ -88,7 +91,7 @@ from toolstudio.record.static import (
 )
 from toolstudio.record.web import WebViewer
 
-DEFAULT_TOP_K = 8
+DEFAULT_TOP_K = TOP_K
 Ending = Literal["finished", "cancelled", "failed"]
 # event prefix and level of each ending, how a recording ended (the prefixes are what readers of
 # the file match on; a run's verdict is `results.Verdict`, said in an event before it)
@@ -394,14 +397,15 @@ class RunRecorder:
         rec.log(bp.BEST_THETA, rr.Scalars(np.degrees(u).reshape(-1)))
         self._log_table(rec, best.tool, u)
 
-        # Top-k of this iteration's batch, best first, each labelled with its rank and loss:
-        # short enough to fit under a 64-pixel tile (the candidate's batch index is not shown).
-        k = min(self.top_k, b)
-        order = np.argsort(np.where(finite, losses, np.inf), kind="stable")[:k]
-        tools = binary(np.asarray(state.tools)[order])
-        mosaic, origins = tile_images(tools, cols=grid_columns(k), row_gap=LABEL_ROWS)
+        # The top-k distinct candidates of this iteration's batch (the studio's rule), best
+        # first, each labelled with its rank in the batch and its loss: short enough to fit
+        # under a 64-pixel tile (the candidate's batch index is not shown).
+        shown = distinct_best(state.tools, losses, self.top_k)
+        rank = np.argsort(loss_order(losses))
+        tools = binary(np.asarray(state.tools)[shown])
+        mosaic, origins = tile_images(tools, cols=grid_columns(len(shown)), row_gap=LABEL_ROWS)
         rec.log(f"{bp.CANDIDATES}/tools", rr.SegmentationImage(mosaic))
-        labels = [f"#{r + 1} {losses[i]:.3g}" for r, i in enumerate(order)]
+        labels = [f"#{rank[i] + 1} {losses[i]:.3g}" for i in shown]
         rec.log(f"{bp.CANDIDATES}/ranks", tile_boxes(origins, tools.shape[1:], labels))
 
     def _log_table(self, rec: rr.RecordingStream, tool: ArrayLike, u: NDArray[np.float64]) -> None:

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from toolstudio.atomic import write_bytes
 from toolstudio.layout import Layout, LayoutError, confine
 from toolstudio.optimize.reach import ReachScreen
+from toolstudio.optimize.shown import TOP_K, distinct_best
 from toolstudio.optimize.state import IterationState
 from toolstudio.optimize.variants import variant_of
 from toolstudio.rig.base import Rig
@@ -34,28 +35,6 @@ from toolstudio.studio.rigworker import RigWorker
 from toolstudio.studio.state import ExecutionReport, Progress, RunSummary, Settings, StudioError
 from toolstudio.wire import Wire
 from toolstudio.world import World
-
-TOP_K = 8  # candidate tools shown per iteration (the Rerun recording shows as many)
-SAME_TOOL_IOU = 0.8  # candidates whose images overlap more than this are shown once
-
-
-def distinct_best(tools: NDArray, order: NDArray, k: int = TOP_K) -> NDArray[np.uint8]:
-    """Up to `k` tool images in `order` (best first), skipping any that overlaps a shown one
-    by more than `SAME_TOOL_IOU`: a converged batch is many copies of one wire, and eight
-    copies of it say less than the few different wires the batch still holds."""
-    shown: list[NDArray[np.bool_]] = []
-    for i in order:
-        img = np.asarray(tools[i]) > 0
-        if all(_iou(img, other) <= SAME_TOOL_IOU for other in shown):
-            shown.append(img)
-            if len(shown) == k:
-                break
-    return np.asarray(shown, dtype=np.uint8).reshape(-1, *np.shape(tools)[1:])
-
-
-def _iou(a: NDArray[np.bool_], b: NDArray[np.bool_]) -> float:
-    union = np.count_nonzero(a | b)
-    return 1.0 if union == 0 else np.count_nonzero(a & b) / union
 
 
 class RunActions:
@@ -236,8 +215,8 @@ class RunActions:
         """Copy what the views show out of the optimiser's arrays (they are reused)."""
         losses = np.asarray(state.losses, dtype=float)
         finite = np.where(np.isfinite(losses), losses, np.inf)
-        order = np.argsort(finite, kind="stable")
-        candidates = distinct_best(np.asarray(state.tools), order)
+        tools = np.asarray(state.tools)
+        candidates = (tools[distinct_best(tools, losses)] > 0).astype(np.uint8)
         best = state.best
         with self._lock:
             p = self._progress
