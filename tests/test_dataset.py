@@ -17,8 +17,22 @@ import pytest
 from toolstudio import paper
 from toolstudio.config import RigConfig
 from toolstudio.data.collect import CollectConfig
-from toolstudio.data.dataset import Dataset, DatasetError, SampleBatch, open_quietly
-from toolstudio.data.fileformat import MAGIC, PREAMBLE_SIZE, TruncatedTailWarning, scan
+from toolstudio.data.dataset import (
+    Dataset,
+    DatasetError,
+    SampleBatch,
+    hash_content,
+    open_quietly,
+)
+from toolstudio.data.fileformat import (
+    KIND_MOVE,
+    KIND_TOOL,
+    KIND_TOOL_END,
+    MAGIC,
+    PREAMBLE_SIZE,
+    TruncatedTailWarning,
+    scan,
+)
 from toolstudio.data.session import collect_dataset
 from toolstudio.imaging import chamfer, mirror
 
@@ -201,3 +215,31 @@ def test_open_quietly_opens_clean_and_truncated_files_without_warnings(
         warnings.simplefilter("error")
         assert open_quietly(small).n_moves == full.n_moves
         assert open_quietly(cut).n_moves == full.n_moves - 1  # the tail is still dropped
+
+
+# The content hash of the `small` fixture (seed 3, 3 tools, SMALL). A change here means a
+# collection no longer reproduces the datasets collected before it (the hashes in models' and
+# exports' metadata): change it only on purpose, and say so.
+SMALL_CONTENT_HASH = "c42696df8cc2c60109abdba1c090b14ac63d076b6c9b078083d82bfd439517c5"
+
+
+def _records(*tools: list[tuple[bytes, bytes]]):
+    return iter([(i, [(k, memoryview(p)) for k, p in recs]) for i, recs in enumerate(tools)])
+
+
+def test_the_content_hash_frames_each_record_by_kind_and_length() -> None:
+    """Without the framing, records that move bytes between them would hash alike."""
+    head = {"format_version": 1, "seed": 7, "rig": {"a": 1}, "created": "not content"}
+    tool = [(KIND_TOOL, b"tool"), (KIND_MOVE, b"move-0"), (KIND_TOOL_END, b"")]
+    golden = "5d2521cd69a01e40d7a28bdb931a13482b4f8778b1153791de8637c2a051b779"
+    assert hash_content(head, _records(tool, [(KIND_TOOL, b"t1")])) == golden
+    assert hash_content(head | {"created": "later"}, _records(tool, [(KIND_TOOL, b"t1")])) == golden
+    split = hash_content(head, _records([(KIND_TOOL, b"ab"), (KIND_MOVE, b"c")]))
+    assert split != hash_content(head, _records([(KIND_TOOL, b"abMc")]))  # the length frames
+    assert hash_content(head, _records([(KIND_TOOL, b"x")])) != hash_content(
+        head, _records([(KIND_MOVE, b"x")])
+    )  # the kind frames
+
+
+def test_a_seeded_collection_has_the_content_hash_it_always_had(small: Path) -> None:
+    assert Dataset.open(small).content_hash() == SMALL_CONTENT_HASH
