@@ -24,7 +24,12 @@ from toolstudio.evaluate.move_metric import score_move, summarize
 from toolstudio.evaluate.oracle import OracleConfig, decode, run_oracle
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout, reexecute_entry
 from toolstudio.evaluate.random_search import run_random_search
-from toolstudio.evaluate.reproduce import ReproduceConfig, reproduce
+from toolstudio.evaluate.reproduce import (
+    ReproduceConfig,
+    collect_samples,
+    reproduce,
+    sample_layout,
+)
 from toolstudio.evaluate.sim_objective import do_nothing_chamfer
 from toolstudio.evaluate.task_suite import (
     SuiteConfig,
@@ -295,6 +300,20 @@ def test_reproduce_writes_one_report(tmp_path, model) -> None:
     cross = json.loads((tmp_path / "evaluate" / "reversed-pushes" / "evaluate.json").read_text())
     assert cross["cross"]["toolstudio"]["tools"] == ["a", "b", "all"]
     assert (tmp_path / "predict.png").exists() and (tmp_path / "optimize.png").exists()
+
+
+def test_reproduce_optimises_each_sample_on_its_moves_own_frames(tmp_path) -> None:
+    """The samples go through the run service, which renders a layout's task images: for the
+    recorded moves those are the moves' own first and last frames, pixel for pixel."""
+    from toolstudio.optimize.problem import Problem
+
+    cfg = replace(ReproduceConfig.make(quick=True), data_tools=1, samples=3)
+    samples = collect_samples(tmp_path, cfg, DEFAULT_RIG, lambda _m: None)
+    assert len(samples) == 3
+    for s in samples:
+        images = Problem.from_layout(sample_layout(DEFAULT_RIG, s)).images
+        np.testing.assert_array_equal(images.s_current[0], s.s_initial)
+        np.testing.assert_array_equal(images.s_target[0], s.s_final)
 
 
 def test_a_task_suite_is_seeded_classified_and_saved(tmp_path) -> None:

@@ -34,12 +34,10 @@ from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout
 from toolstudio.evaluate.report import cross_markdown, methods, write_report
-from toolstudio.imaging import blur
 from toolstudio.layout import Layout, Task
 from toolstudio.model import ToolNet
-from toolstudio.optimize.objective import TaskImages
-from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
 from toolstudio.optimize.state import IterationState
+from toolstudio.run import RunSettings, run_layout
 
 LAYOUTS = Path(__file__).resolve().parents[2] / "layouts"
 KNOWN_FAILURES = "known-failures"  # layouts no method here does yet (their files say why)
@@ -158,9 +156,10 @@ def collect_samples(out: Path, cfg: ReproduceConfig, rig: RigConfig, log: Log) -
     return samples
 
 
-def _problem(rig: RigConfig, s: Sample) -> Problem:
-    images = TaskImages((s.task.name,), s.s_initial[None], s.s_final[None], blur(s.s_final)[None])
-    return Problem(rig, (s.task,), images)
+def sample_layout(rig: RigConfig, s: Sample) -> Layout:
+    """A sample's move as a one-task layout for the run service, which renders its task images
+    from the move's start and end: the move's own first and last frames."""
+    return Layout(s.task.name, (s.task,), rig)
 
 
 def predict_figure(model: ToolNet, samples: list[Sample], path: Path) -> Path:
@@ -223,13 +222,14 @@ Transition = tuple[str, list[np.ndarray], int]  # sample, its best tool per iter
 def _optimize_rows(
     model: ToolNet, samples: list[Sample], cfg: ReproduceConfig, rig: RigConfig
 ) -> tuple[list[dict[str, Any]], list[Transition]]:
-    """Each sample optimised three ways (paper variant); the tool-only transitions kept."""
+    """Each sample optimised three ways (paper variant) through the run service, writing no
+    files; the tool-only transitions kept."""
     rows, transitions = [], []
     for i, s in enumerate(samples):
-        problem = _problem(rig, s)
+        layout = sample_layout(rig, s)
         row: dict[str, Any] = {"sample": s.name}
         for mode in ("tool", "trajectory", "both"):
-            oc = OptimizeConfig(
+            settings = RunSettings(
                 mode=mode,
                 variant="paper",
                 batch=cfg.sample_batch,
@@ -238,14 +238,15 @@ def _optimize_rows(
                 device=cfg.evaluate.device,
             )
             trace = ToolTrace()
-            sol = optimize(
-                model,
-                problem,
-                oc,
+            sol = run_layout(
+                layout,
+                settings,
+                model=model,
                 tool=s.wire if mode == "trajectory" else None,
                 trajectory=s.u if mode == "tool" else None,
-                callback=trace,
-            )
+                on_iteration=trace,
+                refuse_out_of_reach=False,  # a recorded move: its tool did it
+            ).answer
             row[mode] = {"tool": sol.tool, "pred": sol.predictions[0], "loss": float(sol.loss)}
             if mode == "tool" and i in TRANSITION_SAMPLES:
                 steps = [tools[sol.index] for tools in trace.tools[: sol.iteration + 1]]
