@@ -326,18 +326,25 @@ def test_bad_arguments_are_refused_with_the_fix(tmp_path, problem):
 
 
 def test_an_unreachable_task_is_flagged_at_the_start(tmp_path, problem):
+    """The run service's one reach screen says so in the recording, whoever started the run."""
+    from toolstudio.run import run_layout
+
     far = Layout.from_dict(
         {"name": "far", "task": [{"name": "a", "start": [0.10, 0.40], "target": [0.00, 0.28]}]}
     )
-    images = (problem.images.s_current[:1], problem.images.s_target[:1])
-    with RunRecorder(far, tmp_path / "far.rrd", task_images=images) as rec:
-        pass
-    texts = events(rec.path)
+    recorders: list[RunRecorder] = []
+
+    def recorder(images) -> RunRecorder:
+        recorders.append(RunRecorder(far, tmp_path / "far.rrd", task_images=images))
+        return recorders[0]
+
+    run_layout(far, recorder=recorder)
+    texts = events(recorders[0].path)
     assert texts[0].startswith("start: layout 'far'")
-    assert texts[1].startswith("task 'a' is out of reach: the task needs a radial carry")
-    assert texts[2] == "finish: no iteration was recorded"
-    levels = event_table(rec.path).column("/events:TextLog:level").to_pylist()
-    assert [lv[0] for lv in levels] == ["INFO", "WARN", "WARN"]
+    assert re.match(r"task 'a' .*reach.*radial carry", texts[1]), texts[1]
+    assert texts[2].startswith("verdict: out_of_reach")
+    levels = event_table(recorders[0].path).column("/events:TextLog:level").to_pylist()
+    assert [lv[0] for lv in levels[:3]] == ["INFO", "WARN", "WARN"]
 
 
 def native_threads() -> int:

@@ -340,9 +340,7 @@ def _recorder_factory(args: argparse.Namespace, rrd: Path, layout, settings, mod
     def lost(line: str) -> None:  # the run goes on: its result is what the user asked for
         print(f"toolstudio optimize: warning: {line}", file=sys.stderr, flush=True)
 
-    return lambda images: RunRecorder(
-        layout, rrd, task_images=images, meta=meta, check_reach=False, on_lost=lost
-    )
+    return lambda images: RunRecorder(layout, rrd, task_images=images, meta=meta, on_lost=lost)
 
 
 def _position(state) -> tuple[int, int, str]:

@@ -207,7 +207,6 @@ class RunRecorder:
         meta: Mapping[str, Any] | None = None,
         web: WebViewer | None = None,
         recording_id: str | None = None,
-        check_reach: bool = True,
         on_lost: Callable[[str], None] | None = None,
     ) -> None:
         """
@@ -219,9 +218,6 @@ class RunRecorder:
             the images the optimiser uses, e.g. the real camera's on the real rig).
         meta: run settings shown in the viewer (mode, variant, batch, seed, model, ...).
         web: a `serve_web()` viewer to stream to as well.
-        check_reach: log a warning at iteration 0 for each task the geometric reachability
-            screen (`toolstudio.optimize.reach.check_task`) rejects, so the recording says
-            why a run could not succeed whoever started it.
         on_lost: told, in one line, when the recording cannot be written (a full disk) and the
             run goes on without it; default a `RecordingLostWarning`.
         """
@@ -260,13 +256,6 @@ class RunRecorder:
         except BaseException:
             self._release()  # a refused recorder keeps no threads either
             raise
-        if check_reach:
-            from toolstudio.optimize.reach import check_task
-
-            for task in layout.tasks:
-                reach = check_task(self.rig, task)
-                if not reach.reachable:
-                    self.warning(f"task '{task.name}' is out of reach: {reach.reason}")
 
     def _start(
         self,

@@ -81,7 +81,6 @@ def make_recorder(
         task_images=images,
         meta=meta,
         web=web,
-        check_reach=False,  # the run service logs the one reach screen
     )
 
 
