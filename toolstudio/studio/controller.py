@@ -136,7 +136,7 @@ class StudioController(RunActions):
         self._closed = False
 
         self._settings = Settings()
-        self._status = "idle"  # idle | optimizing | fabricating | executing
+        self._status = "idle"  # idle | optimizing | executing
         self._progress = Progress()
         self._last_run: RunSummary | None = None
         self._last_execution: ExecutionReport | None = None
