@@ -204,7 +204,7 @@ def test_poses_are_clamped_and_a_start_on_the_arm_is_refused(studio) -> None:
         pytest.approx(y0, abs=1e-4),
     )
     before = studio.selected_task.start
-    with pytest.raises(StudioError, match="overlaps the arm"):
+    with pytest.raises(StudioError, match=r"overlaps the arm at rest .*drag it away"):
         studio.set_start((0.0, 0.10))
     assert studio.selected_task.start == before
     assert studio.object_position() == pytest.approx(before)  # the object stays where it was

@@ -15,6 +15,7 @@ key and the fix, before anything expensive runs.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +33,11 @@ from toolstudio.limits import TASKS
 
 class LayoutError(ConfigError):
     """A layout that cannot be optimised as written."""
+
+
+class StartOnArmError(LayoutError):
+    """A task's start under the resting arm: the object cannot be placed there (the studio
+    answers a drag onto the arm with its own words)."""
 
 
 _TASK_KEYS = {"name", "start", "target"}
@@ -153,7 +159,7 @@ class Layout:
                 # The object is placed at `start` with the arm at rest (θ = 0) as in the paper's
                 # procedure; a target under the resting arm is fine, the arm is elsewhere then.
                 if key == "start" and clearance(self.rig, None, zero, xy) < 0:
-                    raise LayoutError(
+                    raise StartOnArmError(
                         f"{where}: task '{t.name}' start {list(xy)} overlaps the arm at θ = 0; "
                         "move it away from the arm's links"
                     )
@@ -200,3 +206,11 @@ def layout_to_dict(layout: Layout) -> dict[str, Any]:
         ],
         "rig": layout.rig.to_dict(),
     }
+
+
+def slug(name: str) -> str:
+    """A name (a layout's, a task's, an evaluation key) as a file-name part: letters, digits
+    and `._-`, every other run of characters one `-`. One definition, so a run's directory and
+    its recording share their stem."""
+    text = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.")
+    return text or "layout"

@@ -21,9 +21,8 @@ from numpy.typing import ArrayLike
 from toolstudio.atomic import write_text
 from toolstudio.config import ConfigError, RigConfig
 from toolstudio.geometry import task_frame
-from toolstudio.layout import Layout, LayoutError, Task, confine
+from toolstudio.layout import Layout, LayoutError, StartOnArmError, Task, confine, slug
 from toolstudio.optimize.reach import Reach, check_task
-from toolstudio.studio.runs import slug
 from toolstudio.studio.state import StudioError
 
 DEFAULT_LAYOUT = Layout(
@@ -157,12 +156,12 @@ class LayoutEditor:
         )
         try:
             layout.validate(f"layout '{layout.name}'")
+        except StartOnArmError as exc:
+            raise StudioError(
+                f"START {list(new.start)} of task '{task.name}' overlaps the arm at rest "
+                "(θ = 0, where the object is placed); drag it away from the links"
+            ) from exc
         except LayoutError as exc:
-            if "overlaps the arm" in str(exc):
-                raise StudioError(
-                    f"START {list(new.start)} of task '{task.name}' overlaps the arm at rest "
-                    "(θ = 0, where the object is placed); drag it away from the links"
-                ) from exc
             raise StudioError(str(exc)) from exc
         self.layout = layout
         return new
