@@ -273,7 +273,7 @@ def write_image(path: Path, image: NDArray) -> None:
     write_bytes(path, encoded.tobytes())
 
 
-def check_writable(
+def check_output_dir(
     directory: str | Path, force: bool = False, marker: str = "result.json", what: str = "result"
 ) -> Path:
     """Refuse an output directory before any work: an existing output (the directory holds
@@ -317,7 +317,7 @@ def write_directory(
     """
     directory = Path(directory)
     with hold(directory):
-        check_writable(directory, force, marker, what)
+        check_output_dir(directory, force, marker, what)
         directory.parent.mkdir(parents=True, exist_ok=True)
         tmp = sibling(directory, "tmp")
         try:

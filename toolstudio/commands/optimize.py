@@ -219,13 +219,12 @@ def run(args: argparse.Namespace) -> int:
 def _run_locked(args: argparse.Namespace, layout, world) -> int:
     """The run, once --out is this process's (`cli.writing`)."""
     from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
-    from toolstudio.results import ResultError
-    from toolstudio.results import check_writable as check_result_dir
+    from toolstudio.results import ResultError, check_output_dir
     from toolstudio.run import RunSettings, exit_code, run_layout, screen_reach, verdict_line
 
     rig = layout.rig
     try:
-        check_result_dir(args.out, args.force)
+        check_output_dir(args.out, args.force)
         settings = RunSettings(
             mode=args.mode,
             variant=args.variant,

@@ -41,7 +41,7 @@ from toolstudio.optimize.reach import Reach, ReachScreen, screen_layout
 from toolstudio.optimize.result import refused_result, save_refusal
 from toolstudio.optimize.state import ExecutionCallback, IterationState
 from toolstudio.outlock import hold
-from toolstudio.results import SUCCESS, OptimizeResult, check_writable
+from toolstudio.results import SUCCESS, OptimizeResult, check_output_dir
 from toolstudio.run.confirm import Fabrication, confirm, fabricate_solution
 from toolstudio.run.experience import RunExperience
 from toolstudio.run.models import load_run_model, model_device, model_name, resolve_device
@@ -195,7 +195,7 @@ def run_layout(
     """
     settings = settings or RunSettings()
     if out is not None:
-        check_writable(out, force)
+        check_output_dir(out, force)
     screen = screen or screen_reach(layout)
     device = (model_device(model) if model is not None else None) or resolve_device(settings.device)
     config = settings.optimize_config(device)
