@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toolstudio.layout import Layout, LayoutError
+from toolstudio.layout import Layout, LayoutError, slug
 from toolstudio.noise import add_noise_to_tool, count_adjacent_white
 
 
@@ -49,6 +49,18 @@ def line_tool() -> np.ndarray:
     t = np.zeros((64, 64), np.uint8)
     t[20:60, 32] = 1
     return t
+
+
+def test_a_name_becomes_one_file_name_part_everywhere(tmp_path) -> None:
+    """The studio's run directory, the recording and the evaluation's folders share `slug`."""
+    from toolstudio.record.paths import default_recording_path
+    from toolstudio.studio.runs import run_stem
+
+    assert slug("push far: über/..") == "push-far-ber"
+    assert slug("toolstudio:all") == "toolstudio-all" and slug("v1.2_a-b") == "v1.2_a-b"
+    assert slug("..") == slug("") == "layout"
+    assert run_stem("a: b").endswith("-a-b")  # the run directory's stem is the recording's
+    assert default_recording_path("a: b", tmp_path).stem.endswith("-a-b")
 
 
 def test_noise_adds_only_pixels_touching_the_original_tool_and_removes_only_its_pixels() -> None:

@@ -31,7 +31,7 @@ from toolstudio.execute import (
     wire_info,
     write_execution,
 )
-from toolstudio.layout import Layout, Task
+from toolstudio.layout import Layout, Task, slug
 from toolstudio.model import ToolNet
 from toolstudio.results import write_image
 from toolstudio.rig.backends import simulator
@@ -80,10 +80,6 @@ def single_task_layout(layout: Layout, tasks: tuple[Task, ...], suffix: str) -> 
     return Layout(f"{layout.name}-{suffix}", tasks, layout.rig, layout.description)
 
 
-def _slug(key: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "-" for c in key)
-
-
 class Steps:
     """The protocol's steps on one layout into one directory, each standing alone: what one
     needs is the evaluation's settings and the files under `out`."""
@@ -117,7 +113,7 @@ class Steps:
     def optimize_tool(self, variant: str, scope: str, tasks: tuple[Task, ...]) -> ToolRecord:
         """Steps 1–2: optimise tool + trajectory for `tasks`, then fabricate the wire."""
         key = f"{variant}:{scope}"
-        d = self.out / "tools" / _slug(key)
+        d = self.out / "tools" / slug(key)
         sub = single_task_layout(self.layout, tasks, scope)
         t0 = time.perf_counter()
         run = self._run(sub, self.cfg.run_settings(variant, "both"), d / "optimize")
@@ -184,7 +180,7 @@ class Steps:
         trajectory the tool was optimised with, one of the toolstudio variant's starts (the
         paper variant starts from random trajectories, as written).
         """
-        d = self.out / "tasks" / _slug(task.name) / _slug(key)
+        d = self.out / "tasks" / slug(task.name) / slug(key)
         d.mkdir(parents=True, exist_ok=True)
         entry: dict[str, Any] = {"method": key, "variant": variant, **(extra or {})}
         if wire is None:  # no tool was made: the object stays where it is
@@ -235,7 +231,7 @@ class Steps:
 
     def search_entry(self, search: SearchResult, task: Task) -> dict:
         """An oracle / random-search answer, executed on the evaluation's seeds."""
-        d = self.out / "tasks" / _slug(task.name) / search.method
+        d = self.out / "tasks" / slug(task.name) / search.method
         d.mkdir(parents=True, exist_ok=True)
         n = search.u.shape[1] // 2
         entry = {"method": search.method, "search": search.to_json()}

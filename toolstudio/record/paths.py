@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import os
-import re
 import uuid
 from datetime import datetime
 from pathlib import Path
 
+from toolstudio.layout import slug
 from toolstudio.record.drawing import RecordingError
 
 DEFAULT_DIRECTORY = Path("recordings")
@@ -26,12 +26,6 @@ def pending_recording(out: str | Path) -> Path:
     """
     out = Path(out).absolute()
     return out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-
-
-def slug(name: str) -> str:
-    """A layout name as a file-name part (letters, digits, `._-`)."""
-    text = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.")
-    return text or "layout"
 
 
 def default_recording_path(

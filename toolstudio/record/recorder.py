@@ -64,7 +64,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from toolstudio.atomic import DISK_FULL_ERRNOS, is_disk_full, no_space
 from toolstudio.geometry import interpolate, joint_positions, tool_frame
-from toolstudio.layout import Layout
+from toolstudio.layout import Layout, slug
 from toolstudio.optimize.state import IterationState
 from toolstudio.record import blueprint as bp
 from toolstudio.record.drawing import (
@@ -77,7 +77,7 @@ from toolstudio.record.drawing import (
     tool_points_on_table,
     xyz,
 )
-from toolstudio.record.paths import DEFAULT_DIRECTORY, default_recording_path, slug
+from toolstudio.record.paths import DEFAULT_DIRECTORY, default_recording_path
 from toolstudio.record.static import (
     GHOST_ALPHA,
     log_settings,

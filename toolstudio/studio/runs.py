@@ -17,7 +17,7 @@ from typing import Any
 
 from numpy.typing import NDArray
 
-from toolstudio.layout import Layout
+from toolstudio.layout import Layout, slug
 from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.state import IterationState
 from toolstudio.run import RunOutcome, RunSettings, run_layout
@@ -86,10 +86,6 @@ def export_zip(run: RunSummary) -> bytes:
                 z.write(path, path.relative_to(run.fabrication).as_posix())
         z.write(run.directory / "result.json", "result.json")
     return buf.getvalue()
-
-
-def slug(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "-" for c in name).strip("-.") or "layout"
 
 
 def run_stem(layout_name: str) -> str:
