@@ -35,7 +35,7 @@ from toolstudio.evaluate.reproduce import layout_file
 from toolstudio.execute import SUCCESS_CHAMFER, Perturbation, execute_task
 from toolstudio.layout import Layout, Task
 from toolstudio.optimize.chain import random_chain
-from toolstudio.optimize.checks import ToolShape, penalties
+from toolstudio.optimize.geometry_checks import ToolShape, penalties
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
 from toolstudio.optimize.reach import check_task
 from toolstudio.optimize.trajectory import random_trajectories

@@ -24,7 +24,7 @@ from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation, execute_task
 from toolstudio.imaging import chamfer
 from toolstudio.layout import Task
-from toolstudio.optimize.checks import ToolShape, penalties
+from toolstudio.optimize.geometry_checks import ToolShape, penalties
 from toolstudio.optimize.trajectory import random_trajectories
 from toolstudio.rig.sim import SimRig, render_object_image
 from toolstudio.wire import Wire

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from toolstudio.describe import command_line, write_result_readme
 from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.layout import Layout, Task, layout_to_dict
-from toolstudio.optimize.checks import ToolShape
+from toolstudio.optimize.geometry_checks import ToolShape
 from toolstudio.optimize.objective import predicted_chamfer
 from toolstudio.optimize.problem import OptimizeConfig, Problem, Solution
 from toolstudio.optimize.reach import Reach, ReachScreen, check_task

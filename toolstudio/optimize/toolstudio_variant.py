@@ -11,7 +11,7 @@ executed effect is measured in `benchmarks/optimize_executed.py` (figures in doc
   and the answer needs no tracing to become a wire.
 - **Model-guided trajectories**: every wire carries `starts` trajectories per task, each refined
   by eq. (traj-opt) steps through Tool-Net (the paper's trajectory update, unchanged).
-- **Contact-aware, feasible starts** (`checks.py`): initial trajectories are drawn among moves
+- **Contact-aware, feasible starts** (`geometry_checks.py`): initial trajectories are drawn among moves
   whose θ_start clears the object and whose sweep touches it; any candidate whose start overlaps
   the object, or whose move never touches an object that must move, pays `penalty` on L.
 - **Objects do not vanish** (`keep_object`, `Objective.lost_object`): a prediction that loses
@@ -40,10 +40,10 @@ from numpy.typing import NDArray
 
 from toolstudio.model import ToolNet
 from toolstudio.optimize.chain import Chain, mutate, random_chain
-from toolstudio.optimize.checks import ToolShape, penalties
 from toolstudio.optimize.final_pick import FINALIST_TRIALS as FINALIST_TRIALS  # re-exported
 from toolstudio.optimize.final_pick import VERIFY_TRIALS as VERIFY_TRIALS  # re-exported
 from toolstudio.optimize.final_pick import final_pick
+from toolstudio.optimize.geometry_checks import ToolShape, penalties
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.problem import OptimizeConfig, OptimizeError, Problem, Solution
 from toolstudio.optimize.rows import StopRequested, check_stop, stop_between_chunks
