@@ -159,7 +159,7 @@ def test_evaluate_json_is_well_formed(single: Path) -> None:
     assert task["oracle"]["sim_calls"] == 12 + 2
     assert task["random_search"]["search"]["calls"] == 12
     report = (single / "report.md").read_text()
-    assert "| a | Tool-Net optimised (toolstudio) |" in report
+    assert "| a | Tool-Net optimized (toolstudio) |" in report
     assert "oracle: CMA-ES" in report and "success (< 100 px)" in report
     assert (single / "optimize-eval.png").stat().st_size > 10_000
 
@@ -221,7 +221,7 @@ def test_out_of_reach_task_is_reported_not_scored(multi) -> None:
     text = write_report(doc, out).read_text()
     assert "Task far is beyond any tool's reach" in text
     assert "not scored (out of reach)" in text
-    assert "Tool optimised for each task alone vs for all tasks" in text
+    assert "Tool optimized for each task alone vs for all tasks" in text
 
 
 def test_oracle_improves_over_its_initial_guess() -> None:

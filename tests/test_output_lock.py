@@ -72,7 +72,7 @@ def test_a_second_run_into_the_same_out_is_refused_at_once_naming_the_first(
         capsys.readouterr()
         assert optimize(out) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1, err  # one line, before any work ("optimising ..." never printed)
+        assert len(err) == 1, err  # one line, before any work ("optimizing ..." never printed)
         assert f"--out {out} is being written by pid {first.pid} (optimize " in err[0]
         assert "--iters 100000" in err[0] and "since" in err[0] and "another --out" in err[0]
         assert orphan.is_dir() and not out.exists()  # a live holder's siblings are its own

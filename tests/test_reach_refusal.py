@@ -121,7 +121,7 @@ def test_cli_exits_4_with_the_reason_and_nearest_target_and_later_steps_refuse(
     assert last.startswith(f"verdict: {OUT_OF_REACH}: task 'a'")
     assert "radial carry" in last and "nearest reachable target: (" in last
     assert "cm short of yours" in captured.err  # the warning, as it is found
-    assert "optimising" not in captured.err  # nothing was started
+    assert "optimizing" not in captured.err  # nothing was started
     data = json.loads((out / "result.json").read_text())
     assert data["tool_image"] is None and data["tasks"][0]["nearest_target"]
     store = RrdReader(out / "recording.rrd").stream().collect()

@@ -114,7 +114,7 @@ def test_optimize_on_an_out_of_reach_target_answers_in_the_headline(app) -> None
     assert run is not None and run.verdict == "out_of_reach" and run.loss is None
     assert "OUT OF REACH" in p.headline.content and "#f08c00" in p.headline.content
     assert "nearest reachable target" in p.headline.content
-    assert "nothing optimised" in p.progress_md.content
+    assert "nothing optimized" in p.progress_md.content
     assert p.execute_btn.disabled and p.export_btn.disabled
 
 

@@ -30,7 +30,7 @@ CATALOG: tuple[tuple[str, str], ...] = (
         "the answer: its verdict, each task's figures, rig, layout and settings "
         "(what fabricate, execute and the studio read)",
     ),
-    ("tool.png", "the optimised 64 × 64 tool image"),
+    ("tool.png", "the optimized 64 × 64 tool image"),
     ("task-*.png", "one task: start | predicted | target | overlay (predicted green, target red)"),
     ("wire.json", "the wire as a polyline from the mount (a toolstudio wire)"),
     ("execution.json", "the record of `toolstudio execute`: every trial and its verdict"),
@@ -51,7 +51,7 @@ CATALOG: tuple[tuple[str, str], ...] = (
     ("report.md", "the evaluation's report (tables and figures)"),
     ("settings.toml", "the run's effective settings (`--config settings.toml` runs it again)"),
     ("*.png", "a figure"),
-    ("tools", "the optimised tools, one result directory each"),
+    ("tools", "the optimized tools, one result directory each"),
     ("tasks", "each task's runs, one directory per method"),
     ("random-tools", "the random tools' executions"),
     ("FAILED-CHECK.txt", "marks a wire whose answer failed its check"),

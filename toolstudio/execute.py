@@ -562,7 +562,7 @@ def execute_result(
         rig = simulator(where, engine)
     elif rig.config != where:
         raise ResultError(
-            f"{result_dir} was optimised for another rig than the one to execute on: "
+            f"{result_dir} was optimized for another rig than the one to execute on: "
             + "; ".join(where.differences(rig.config))
         )
     tasks = []

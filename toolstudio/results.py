@@ -450,8 +450,8 @@ class OptimizeResult:
             directory = directory.parent
         if self.tool_image is None:
             raise ResultError(
-                f"{directory} holds no tool: {self.sentence}. Nothing was optimised, so there is "
-                "nothing to fabricate or execute; move the target and optimise again"
+                f"{directory} holds no tool: {self.sentence}. Nothing was optimized, so there is "
+                "nothing to fabricate or execute; move the target and optimize again"
             )
         img = cv2.imread(str(directory / self.tool_image), cv2.IMREAD_GRAYSCALE)
         if img is None:

@@ -1,18 +1,18 @@
-"""The paper's evaluation, executed in the simulator: optimised vs random tools, and baselines.
+"""The paper's evaluation, executed in the simulator: optimized vs random tools, and baselines.
 
-For each task: optimise tool + trajectory, fabricate the wire, re-optimise the trajectory for the
+For each task: optimize tool + trajectory, fabricate the wire, re-optimize the trajectory for the
 fabricated wire, execute --trials times (perturbed) → d_chamfer mean / variance. Random tools
-(a)–(d), drawn from --seed and the same for every task, get only their trajectory optimised; the
+(a)–(d), drawn from --seed and the same for every task, get only their trajectory optimized; the
 oracle (CMA-ES, simulator in the loop) and random search spend --oracle-budget simulator calls
 each; do-nothing is d_chamfer(start, target). Multi-task layouts add the paper's cross table
-(tool optimised for each task alone and for all, executed on every task).
+(tool optimized for each task alone and for all, executed on every task).
 
 Writes DIR/evaluate.json, DIR/report.md, DIR/optimize-eval.png (+ DIR/multitask.png) and every
 artefact the numbers come from (tools/, tasks/<task>/<method>/wire.json + execution.json).
-The last line is the verdict (a task succeeds when its optimised tool succeeds on more than half
+The last line is the verdict (a task succeeds when its optimized tool succeeds on more than half
 of its trials): exit 0, or 3 (failed_check) / 4 (out_of_reach) unless --allow-failure.
 
---ray [ADDRESS] runs the protocol's independent steps as Ray tasks: each tool's optimisation,
+--ray [ADDRESS] runs the protocol's independent steps as Ray tasks: each tool's optimization,
 then each (task, method) — trajectory, execution, or the oracle's and random search's answer.
 evaluate.json holds the same numbers as without it (only the wall times differ); --out must
 be a folder every node can write.
@@ -59,10 +59,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--variant",
         choices=("toolstudio", "paper", "both"),
         default="toolstudio",
-        help="optimiser variant (both: toolstudio and paper side by side)",
+        help="optimizer variant (both: toolstudio and paper side by side)",
     )
     p.add_argument(
-        "--batch", type=number(BATCH), default=None, help="optimiser batch (variant default)"
+        "--batch", type=number(BATCH), default=None, help="optimizer batch (variant default)"
     )
     p.add_argument("--iters", type=number(ITERATIONS), default=paper.C_iter)
     p.add_argument("--verify", type=int, default=None, help="toolstudio's simulator check (12)")

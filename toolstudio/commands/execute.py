@@ -1,14 +1,14 @@
-"""Run an optimised tool and trajectory in the simulator, as it would run on the rig.
+"""Run an optimized tool and trajectory in the simulator, as it would run on the rig.
 
 The tool is the *made* wire: the wire `fabricate` writes (for the toolstudio variant the very
-wire its check executed), else the wire traced from the optimised image, or --wire (a wire.json
+wire its check executed), else the wire traced from the optimized image, or --wire (a wire.json
 of `fabricate`). Each task: the arm goes to θ_start, the object is placed at the task's start (a
 trial where the arm or wire already covers it is infeasible and counts as "object not moved"),
 then the arm moves to θ_end. --trials executions per task differ by the robust perturbation
 model (`execute.Perturbation`: placement, frictions, the object's mass and size, hand bending,
 tracking), drawn from Execute's own random stream. Writes the execution record
 (`execution.json`, default RESULT_DIR/execution.json), prints a table and, last, the verdict in
-the optimiser's words: success (exit 0) when every task succeeds on ≥ 80 % of its trials, else
+the optimizer's words: success (exit 0) when every task succeeds on ≥ 80 % of its trials, else
 failed_check (exit 3; --allow-failure: 0). --as-given runs the result's wire exactly as stored
 (no fabrication), for simulator studies.
 """
@@ -182,7 +182,7 @@ def _table(report: dict) -> str:
     lines = [
         f"wire: {w['source']}, {w['length_m'] * 1000:.0f} mm, {w['bends']} bend(s)"
         + (
-            f", shape fidelity {w['fidelity_chamfer']:.0f} px (to the optimised tool image)"
+            f", shape fidelity {w['fidelity_chamfer']:.0f} px (to the optimized tool image)"
             if w.get("fidelity_chamfer") is not None
             else ""
         ),

@@ -1,6 +1,6 @@
-"""Turn an optimised tool image into a wire a person can bend.
+"""Turn an optimized tool image into a wire a person can bend.
 
-Writes to --out: wire.json (the bent wire, its length, bends and d_chamfer against the optimised
+Writes to --out: wire.json (the bent wire, its length, bends and d_chamfer against the optimized
 image, the answer's verdict), bend_table.csv (feed / bend sequence from the mount end),
 template.svg (1:1 on A4 or Letter pages, template-2.svg ... when it takes more, each with a 100
 mm scale bar; all pages in template.pdf, to print at actual size), guide.stl and guide.3mf (a

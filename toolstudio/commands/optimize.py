@@ -1,4 +1,4 @@
-"""Optimise the tool and/or the trajectory for a layout's tasks with Tool-Net.
+"""Optimize the tool and/or the trajectory for a layout's tasks with Tool-Net.
 
 Writes DIR/result.json (the schema of `toolstudio.results`), DIR/tool.png, one
 DIR/task-<name>.png per task (current | predicted | target | overlay) and, when the answer is a
@@ -6,7 +6,7 @@ wire, DIR/wire.json. Tasks that no tool can reach, answers predicted to fail and
 are printed as warnings and recorded in result.json, never presented as solutions.
 
 The default variant ("toolstudio") searches manufacturable wires; "paper" is the paper's pixel
-optimisation exactly as written. --batch defaults to 10 for the paper, 24 wires for toolstudio
+optimization exactly as written. --batch defaults to 10 for the paper, 24 wires for toolstudio
 (`toolstudio.run.RunSettings`, the defaults every face shares).
 
 DIR/settings.toml records the run's effective settings: `--config DIR/settings.toml` replays it
@@ -16,7 +16,7 @@ on a terminal shows the iterations of every round (--quiet: none).
 The directory is written whole or not at all (an existing result needs --force); a second run
 into the same DIR is refused at once, naming the first. The last line
 is the verdict: success (exit 0), failed_check (3), out_of_reach (4); --allow-failure exits 0
-for those two. Ctrl-C stops the optimisation, writes the best answer so far marked cancelled
+for those two. Ctrl-C stops the optimization, writes the best answer so far marked cancelled
 and exits 130; a second Ctrl-C aborts at once.
 """
 
@@ -88,7 +88,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=number(ROUNDS),
         default=None,
         help="toolstudio: closed-loop rounds; when the simulator check fails, fine-tune on what "
-        "the checked candidates did and optimise again (default 3; 1: off)",
+        "the checked candidates did and optimize again (default 3; 1: off)",
     )
     p.add_argument(
         "--world",
@@ -256,7 +256,7 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
     screen = screen_reach(layout)  # a task out of reach: refused at once, nothing optimised
     if not screen.refused:
         print(
-            f"optimising {layout.name} ({args.variant}, mode {args.mode}, batch "
+            f"optimizing {layout.name} ({args.variant}, mode {args.mode}, batch "
             f"{settings.batch_size}, {args.iters} iterations); Ctrl-C keeps the best so far",
             file=sys.stderr,
             flush=True,
@@ -374,7 +374,7 @@ def _report_refusal(outcome, args: argparse.Namespace) -> None:
 
     print(
         f"refused {outcome.result.layout.get('name', 'the layout')}: a task is out of reach, so "
-        "nothing was optimised (move the target, e.g. to the nearest reachable one)"
+        "nothing was optimized (move the target, e.g. to the nearest reachable one)"
     )
     print(f"wrote {Path(args.out) / 'result.json'} (no tool)")
     if not args.no_record:
@@ -388,7 +388,7 @@ def _report(outcome, args: argparse.Namespace) -> None:
 
     result, solution = outcome.result, outcome.solution
     print(
-        f"{args.variant} optimisation, mode {args.mode}: L = {result.loss:.5f} "
+        f"{args.variant} optimization, mode {args.mode}: L = {result.loss:.5f} "
         f"(iteration {solution.iteration}, candidate {solution.index}, "
         f"{solution.stats.get('wall_s', 0):.1f} s)"
     )

@@ -1,6 +1,6 @@
 """Rerun the paper's experiments on the shipped layouts into one report (DIR/report.md).
 
-Fig. "predict" (from a small dataset collected now), Samples 1–5 optimised tool only /
+Fig. "predict" (from a small dataset collected now), Samples 1–5 optimized tool only /
 trajectory only / both (Fig. "optimize"), the best tool's transition over the iterations, Tasks
 1–3 (+ a push away from the base and an out-of-reach pull) against random tools (a)–(d), the
 oracle, random search and do-nothing, and the reversed tasks (a), (b) and both. --quick runs

@@ -31,7 +31,7 @@ def methods(task: dict, variants: list[str]) -> list[tuple[str, dict]]:
     """(label, entry) in report order: optimised per variant, random, the model's pick, baselines."""
     rows: list[tuple[str, dict]] = []
     for v in variants:
-        rows.append((f"Tool-Net optimised ({v})", task["variants"][v]))
+        rows.append((f"Tool-Net optimized ({v})", task["variants"][v]))
     if "optimized_alone" in task:
         rows.append(
             (f"Tool-Net, tool for this task alone ({variants[0]})", task["optimized_alone"])
@@ -78,7 +78,7 @@ def cross_markdown(doc: dict) -> str:
     out = []
     for v, c in doc.get("cross", {}).items():
         out.append(
-            f"Variant {v}: rows are the tool (optimised for one task, or for all), columns "
+            f"Variant {v}: rows are the tool (optimized for one task, or for all), columns "
             "the task it is executed on; d_chamfer mean ± sd [px], success rate.\n"
         )
         out.append("| tool \\ task | " + " | ".join(c["tasks"]) + " |")
@@ -131,7 +131,7 @@ def figure(doc: dict, out: Path, path: Path) -> Path:
         reach = "" if t["reachable"] else "\nout of reach"
         axes[i, 0].set_title(f"task {t['name']}: start → target{reach}", fontsize=9)
         for ax, rel, title in (
-            (axes[i, 1], tool["tool_image"], f"optimised ({primary})"),
+            (axes[i, 1], tool["tool_image"], f"optimized ({primary})"),
             (axes[i, 2], tool["fabricated_image"], "fabricated wire"),
         ):
             img = _png(out, rel)
@@ -192,10 +192,10 @@ def multitask_figure(doc: dict, path: Path) -> Path | None:
 
 
 def _short(label: str) -> str:
-    if label.startswith("Tool-Net optimised"):
-        return label.replace("Tool-Net optimised ", "optimised ")
+    if label.startswith("Tool-Net optimized"):
+        return label.replace("Tool-Net optimized ", "optimized ")
     if label.startswith("Tool-Net, tool for this task alone"):
-        return "optimised, alone"
+        return "optimized, alone"
     if label.startswith("random tool"):
         return label.replace("random tool ", "tool ")
     if label.startswith("model's pick"):
@@ -224,7 +224,7 @@ def markdown(doc: dict, figure_rel: str, multitask_rel: str | None, heading: str
         "",
         f"Model: `{doc['model']}`. Seed {doc['seed']}, {doc['trials']} perturbed executions per "
         f"method and task (the same perturbations for every method). Success: executed d_chamfer "
-        f"< {doc['success_chamfer']:.0f} px (≈ 2 cm for this object). Optimiser variants: "
+        f"< {doc['success_chamfer']:.0f} px (≈ 2 cm for this object). Optimizer variants: "
         f"{', '.join(doc['variants'])}; random tools' trajectories by the {doc['primary_variant']} "
         f"variant. Oracle and random search: {doc['oracle_budget']} simulator calls each "
         "(search), then the same executions.",
@@ -240,7 +240,7 @@ def markdown(doc: dict, figure_rel: str, multitask_rel: str | None, heading: str
     lines += [table(doc), "", f"![optimize-eval]({figure_rel})", ""]
     if doc.get("cross"):
         lines += [
-            f"{heading}# Tool optimised for each task alone vs for all tasks",
+            f"{heading}# Tool optimized for each task alone vs for all tasks",
             "",
             cross_markdown(doc),
         ]

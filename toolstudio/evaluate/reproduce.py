@@ -456,7 +456,7 @@ def _task_lines(e: EvaluateConfig, docs: list[tuple[str, dict]]) -> list[str]:
         f"{e.trials} perturbed executions per method and task (the same perturbations for "
         f"every method), success = d_chamfer < {e.success_chamfer:.0f} px; oracle and random "
         f"search {e.oracle_budget} simulator calls each. Wall time and simulator calls include "
-        "each method's own optimisation and its evaluation trials.",
+        "each method's own optimization and its evaluation trials.",
         "",
         "| task | method | d_chamfer mean ± sd [px] | success | wall [s] | simulator calls |",
         "|---|---|---|---|---|---|",
@@ -469,7 +469,7 @@ def _task_lines(e: EvaluateConfig, docs: list[tuple[str, dict]]) -> list[str]:
         lines += [f"### {label}: `{name}`", "", f"![{name}](evaluate/{name}/optimize-eval.png)", ""]
         if doc.get("cross"):
             lines += [
-                "Tool optimised for task (a) alone, (b) alone, and both:",
+                "Tool optimized for task (a) alone, (b) alone, and both:",
                 "",
                 cross_markdown(doc),
                 f"![multitask](evaluate/{name}/multitask.png)",

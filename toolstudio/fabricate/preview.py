@@ -48,7 +48,7 @@ def write_preview(
     ax.imshow(image, cmap="gray", extent=extent, origin="upper", interpolation="nearest")
     ax.plot(wire_mm[:, 0], wire_mm[:, 1], "-", color="tab:orange", lw=1.5, label="wire")
     ax.plot([0], [0], "o", color="tab:red", ms=5, label="mount")
-    ax.set_title("optimised tool image + wire")
+    ax.set_title("optimized tool image + wire")
     ax.legend(loc="upper right", fontsize=7)
 
     raster = rasterize(report.wire, rig) > 0

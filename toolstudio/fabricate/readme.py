@@ -44,7 +44,7 @@ def write_readme(
     """README.md (the shared writer, `describe.write_readme`) and, for a failed answer, its
     marker file; stale markers are removed. Called last, so every output is listed."""
     written = _markers(directory, verdict)
-    head = verdict.headline if verdict else "from a tool image: no optimisation result, no verdict"
+    head = verdict.headline if verdict else "from a tool image: no optimization result, no verdict"
     sheets = f"{len(pages)} {PAPER_NAMES[paper]} page(s)"
     files = {
         "wire.json": "the bent wire (a toolstudio wire: `optimize --tool wire.json`), its "

@@ -56,7 +56,7 @@ class FabricationReport:
         verdict = "accepted" if self.accepted else "BEST EFFORT (above the paper's acceptance)"
         return (
             f"wire {self.length_m * 1000:.0f} mm, {self.bends} bend(s), shape fidelity "
-            f"{self.fidelity_chamfer:.0f} px (d_chamfer of the wire's image to the optimised tool "
+            f"{self.fidelity_chamfer:.0f} px (d_chamfer of the wire's image to the optimized tool "
             f"image; < {self.acceptance_chamfer:.0f} px: {verdict}), covers {self.coverage:.0%} of it"
         )
 
@@ -94,10 +94,10 @@ def measure(plan: BendPlan, image: Image, rig: RigConfig) -> tuple[float, float,
     warnings = []
     if d >= paper.d_chamfer_same_tool:
         warnings.append(
-            f"shape fidelity {d:.0f} px (d_chamfer between the wire and the optimised image) is "
+            f"shape fidelity {d:.0f} px (d_chamfer between the wire and the optimized image) is "
             "above the paper's "
-            f"{paper.d_chamfer_same_tool:.0f} px: this is a best effort, not the optimised tool; "
-            "re-optimise the trajectory for this wire (optimize --mode trajectory --tool "
+            f"{paper.d_chamfer_same_tool:.0f} px: this is a best effort, not the optimized tool; "
+            "re-optimize the trajectory for this wire (optimize --mode trajectory --tool "
             "wire.json) before trusting an execution"
         )
     pieces, _ = cv2.connectedComponents((image > 0).astype(np.uint8), connectivity=8)

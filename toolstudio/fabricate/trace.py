@@ -71,7 +71,7 @@ def binarize(tool_image: NDArray, rig: RigConfig) -> Image:
     if img.shape != (size, size):
         raise FabricationError(
             f"tool image has shape {img.shape}; expected {size}×{size} (the rig's tool image "
-            "size): pass the optimiser's tool image, not a camera frame"
+            "size): pass the optimizer's tool image, not a camera frame"
         )
     if not np.all(np.isfinite(img)):
         raise FabricationError("tool image has non-finite values")
@@ -109,7 +109,7 @@ def _bridge(g: nx.Graph, max_gap: float) -> None:
 def _start_node(g: nx.Graph, img: Image, frame: ImageFrame, cfg: TraceConfig) -> Node:
     if not img.any():
         raise FabricationError(
-            "the tool image is empty: there is no tool to fabricate (did the optimisation "
+            "the tool image is empty: there is no tool to fabricate (did the optimization "
             "delete every pixel? rerun it, or give a tool with --tool)"
         )
     rows, cols = np.nonzero(img)
@@ -121,7 +121,7 @@ def _start_node(g: nx.Graph, img: Image, frame: ImageFrame, cfg: TraceConfig) ->
             f"the tool image does not touch the mount: its nearest white pixel (row {rows[k]}, "
             f"col {cols[k]}) is {dist[k] * 1000:.0f} mm from the mount at the bottom centre, "
             f"more than {cfg.mount_reach * 1000:.0f} mm; a wire must start at the mount, so "
-            "re-optimise with the tool connected to it"
+            "re-optimize with the tool connected to it"
         )
     nodes = list(g.nodes)
     xy = np.array([g.nodes[n]["xy"] for n in nodes])
@@ -331,7 +331,7 @@ def trace(
     if fitted or unbendable:
         raise FabricationError(
             "no wire that obeys the bending rules follows this tool image (every path from the "
-            "mount needs bends the rules forbid); re-optimise with the connected variant"
+            "mount needs bends the rules forbid); re-optimize with the connected variant"
         )
     raise FabricationError(
         "the white pixels connected to the mount are shorter than the shortest straight a "

@@ -170,7 +170,7 @@ def _run_fields(layout: Layout, config: OptimizeConfig, model_name: str) -> dict
 
 # extra["refused"] of a refused result: what was not done, and why
 REFUSED = (
-    "out of reach: refused before optimising; no optimisation, check, confirmation or "
+    "out of reach: refused before optimizing; no optimization, check, confirmation or "
     "fine-tuning ran"
 )
 

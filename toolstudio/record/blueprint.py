@@ -201,7 +201,7 @@ def blueprint_contents(path: str | Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m toolstudio.record.blueprint",
-        description="Write the Rerun layout of optimisation recordings (layouts/optimization.rbl).",
+        description="Write the Rerun layout of optimization recordings (layouts/optimization.rbl).",
     )
     parser.add_argument("path", nargs="?", default=str(DEFAULT_PATH), help="where to write")
     parser.add_argument(

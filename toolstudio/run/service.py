@@ -89,7 +89,7 @@ class RunOutcome:
         """The optimised answer, for callers that never get a refusal (`refuse_out_of_reach`
         False) or have checked `refused`."""
         if self.solution is None:
-            raise RuntimeError(f"refused, nothing was optimised: {self.result.sentence}")
+            raise RuntimeError(f"refused, nothing was optimized: {self.result.sentence}")
         return self.solution
 
     @property
@@ -333,7 +333,7 @@ def _refuse(
             rec.warning(text)
     if rec is not None:
         rec.event(f"verdict: {result.sentence}", "WARN")
-        rec.finished("refused: a task is out of reach, nothing was optimised")
+        rec.finished("refused: a task is out of reach, nothing was optimized")
         rec.close()
     directory = None if out is None else Path(out)
     return RunOutcome(result, None, problem, directory, screen.reach, name)

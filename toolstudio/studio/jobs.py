@@ -205,7 +205,7 @@ def execute(
 def optimize_summary(run: RunSummary, counter: str) -> list[tuple[str, str]]:
     """The log lines of a finished run: its verdict and loss first, then what the loop did."""
     if run.loss is None:  # refused before optimising: the verdict says why, and where instead
-        return [(f"optimization refused at once, nothing optimised: {run.sentence}", "warning")]
+        return [(f"optimization refused at once, nothing optimized: {run.sentence}", "warning")]
     lines = [
         (
             f"optimization {run.sentence} · L = {run.loss:.5f} · {counter} ({run.seconds:.1f} s); "

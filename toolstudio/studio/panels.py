@@ -63,7 +63,7 @@ def _answer_note(run: Any) -> str:
         return ""
     if run.loss is None:
         return (
-            f"{GLYPHS['warning']} **{run.sentence}**: nothing was optimised; move the target "
+            f"{GLYPHS['warning']} **{run.sentence}**: nothing was optimized; move the target "
             "(e.g. to the nearest reachable one) and press Optimize again"
         )
     return (
@@ -342,7 +342,7 @@ class ControlPanel:
             self.progress_md.content = f"**{status}** · {p.counter}{loss}{earlier}"
             self.headline.content = headline_html(status, f"{p.counter}{loss}")
         elif run is not None:
-            answer = "nothing optimised" if run.loss is None else f"L of the answer {run.loss:.5f}"
+            answer = "nothing optimized" if run.loss is None else f"L of the answer {run.loss:.5f}"
             self.progress_md.content = (
                 f"**{run.verdict}** · {p.counter} · {answer} · "
                 f"{run.seconds:.1f} s · `{run.directory.name}`"
