@@ -261,8 +261,8 @@ def progress_log(desc: str, unit: str, *, quiet: bool = False) -> Iterator[Calla
 def check_writable(path: str | Path, flag: str, *, folder: bool = False) -> Path:
     """Refuse an output that cannot be written, before any work starts; returns the path.
 
-    A run that fails at its first write loses everything before it (training used to fail only
-    after a whole epoch). The probe creates and removes a temporary file in the nearest folder
+    A run that fails at its first write loses everything before it (for training, a whole
+    epoch). The probe creates and removes a temporary file in the nearest folder
     that exists, which also catches read-only mounts and the permissions `os.access` misreports
     for root. Nothing is created when the check fails.
     """

@@ -1,7 +1,7 @@
 """One writer per output, and nothing a killed writer left behind is lost or kept by mistake.
 
-Two runs into one `--out` used to both pass the check at their start, optimise for minutes, and
-then replace each other's result; both said "wrote". So every writer of an output holds its
+Without a lock, two runs into one `--out` both pass the check at their start, optimize for
+minutes, then replace each other's result, and both say "wrote". So every writer of an output holds its
 lock (`hold`) from before any work until the output is in place: `.NAME.lock` beside it, an
 flock that the kernel drops however the process ends, holding who took it (pid, command, since
 when) so the loser can say whom it waits for. A lock file left by a dead process blocks nothing:

@@ -3,18 +3,10 @@
 fabricate, execute, evaluate and the studio all start from a result directory, so its schema is
 defined once here. Paths inside are relative to the directory, so a result can be moved whole.
 
-A result directory is written whole or not at all (`write_directory`): everything goes to a
-hidden temporary sibling, result.json last, and the sibling is renamed into place. So a reader
-that finds a complete, valid result.json knows every file it names is the same run's, and a
-failure part-way leaves an earlier result untouched. One writer at a time holds the
-directory's lock, and a kill part-way is recovered by the next one (`outlock`).
-`OptimizeResult.load` refuses anything else with one line saying what is wrong and how to get
-a good one.
-
-Every result carries one `verdict` (`Verdict`), the same word the CLI prints last and the studio
-shows: what a person needs to know before bending a wire from it. It is decided on confirmation
-trials of the wire a person bends, trials that played no part in choosing the answer, and it
-says how often that wire worked there, with an interval (`Confirmation`, `verdict_sentence`).
+A result directory is written whole or not at all (`write_directory`, result.json last, under
+the directory's lock): a complete result.json means every file it names is the same run's.
+Every result carries one `verdict` (`Verdict`), decided on confirmation trials of the wire a
+person bends, trials that chose nothing, with how often it worked (`verdict_sentence`).
 """
 
 from __future__ import annotations

@@ -66,7 +66,7 @@ MAX_IMAGE_SIZE = 1024  # pixels a side: a record claiming more is corrupt (the p
 
 def _count(meta: dict[str, Any], key: str, what: str, low: int = 1, high: int | None = None) -> int:
     """A whole number of a record's meta inside [low, high], or one DatasetError naming it: a
-    missing or negative count used to surface as a KeyError or a numpy shape error."""
+    missing or negative count would otherwise surface as a KeyError or a numpy shape error."""
     value = meta.get(key)
     if isinstance(value, bool) or not isinstance(value, int):
         raise DatasetError(f"{what} record lacks a whole-number {key!r}; the file is corrupt")

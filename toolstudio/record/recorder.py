@@ -9,31 +9,14 @@ at θ_start / θ_end on the table (metres), and text events (start, warnings, ca
 rig, the layout and the task images are static (`toolstudio.record.static`). The blueprint of
 `toolstudio.record.blueprint` is embedded as the default, so a stock viewer opens the right views.
 
-Cost: with no recorder attached the optimiser calls nothing. Attached, only O(k) images and
-O(B) floats are logged per iteration: ≈4 ms alone, 6–12 ms inside a B = 1000 optimisation on a
-busy 2-core machine, i.e. ≈0.7 % of its 1.5–4 s iterations (`benchmarks/recording.py`). So the
-logging runs on the optimiser's thread: a background thread would need a copy of every array
-anyway (the state's arrays are the optimiser's own) and buys nothing at this size. Rerun
-serialises what is logged at the call, so the optimiser may overwrite its arrays right after.
-
-Lifetime: each recording stream owns native threads (its batcher and its sink), and so does the
-blueprint stream that carries the default layout. `close()` flushes, writes the footer, drops
-the stream and has Rerun free every stream no longer referenced; the blueprint stream is
-disconnected as soon as its layout is handed over (`blueprint.blueprint_storage`). So a process
-that records many runs (the studio) keeps a flat thread count and RSS
-(`benchmarks/recording_rss.py`). Dropping the last Python reference is not enough: Rerun keeps
-each stream in a registry until its orphans are swept.
-
-Rules:
-- The default file name is `<YYYYmmdd-HHMMSS>-<layout>.rrd`; two runs in the same second get
-  `-2`, `-3`, ... (never overwritten). An explicit path is overwritten, like any output file.
-- A run that ends before its last iteration is logged as cancelled ("stopped at i of N").
-- The last event is written once: `finish(ending, message)`; later calls are ignored.
-- `RERUN=off` disables the recorder: nothing is written and `path` says where it would have been.
-- A recording that cannot be written (a full disk) never stops or hangs the run: Rerun's sink
-  setup, flush and close run with a time limit (`SINK_TIMEOUT_S`; Rerun 0.41 can wait for ever
-  on a file sink whose writer thread died), the partial `.rrd` is removed, `lost` says why in
-  one line (also given to `on_lost`, else warned), and the run goes on unrecorded.
+Logging runs on the optimizer's thread: only O(k) images and O(B) floats per iteration, ≈0.7 %
+of an iteration at B = 1000 (`benchmarks/recording.py`), and Rerun serialises at the call, so
+a background thread would only add a copy of every array. `close()` frees the stream's native
+threads (Rerun keeps a stream until its orphans are swept), so the studio recording run after
+run keeps a flat thread count and RSS (`benchmarks/recording_rss.py`). A recording that cannot
+be written (a full disk) never stops or hangs the run: sink setup, flush and close have a time
+limit (`SINK_TIMEOUT_S`), the partial `.rrd` is removed and `lost` says why in one line. A run
+that ends early is logged as cancelled; `RERUN=off` writes nothing (docs/recording.md).
 
 Example::
 
