@@ -116,6 +116,10 @@ def test_get_takes_any_order_and_refuses_bad_indices(small: Path) -> None:
         ds.get([len(ds)])
     with pytest.raises(IndexError):
         ds.get([-1])
+    assert len(ds.get([])) == 0  # an empty list is float64 to numpy: no index, no error
+    for bad in (np.zeros((2, 2), dtype=np.int64), [0.5], [1.0]):
+        with pytest.raises(IndexError, match="1-D array of sample indices"):
+            ds.get(bad)
 
 
 def test_pickles_without_the_file_contents(small: Path) -> None:

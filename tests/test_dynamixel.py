@@ -304,6 +304,18 @@ def test_profile_velocities_keep_the_joints_on_the_straight_path():
     assert vs == [20, 10] and accels == [10, 5]  # the same ramp time for both joints
 
 
+def test_a_goal_at_a_servos_own_limit_is_allowed_one_tick_past_it_refused(emulator):
+    min1, max2 = tick(-30.0), tick(30.0)
+    limits = [f"1:min_position_limit={min1}", f"2:max_position_limit={max2}"]
+    emu = emulator(set_registers=limits)
+    mid = tick(0.0)
+    with DynamixelArm(RIG, config_for(emu)) as arm:
+        for at, past in (([min1, mid], [min1 - 1, mid]), ([mid, max2], [mid, max2 + 1])):
+            assert list(arm.check_servo_limits(arm.config.angles_from_ticks(np.array(at)))) == at
+            with pytest.raises(JointLimitError, match="outside its Min/Max Position Limit"):
+                arm.check_servo_limits(arm.config.angles_from_ticks(np.array(past)))
+
+
 def test_out_of_limit_goals_never_reach_the_bus(emulator):
     """Fuzz: random commands, some outside the rig's ±45° or servo 2's own tighter limit."""
     max2 = tick(30.0)

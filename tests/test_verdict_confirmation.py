@@ -212,3 +212,11 @@ def test_the_verdicts_precedence(reachable, passed, cancelled, verdict) -> None:
     from toolstudio.results import verdict_of
 
     assert verdict_of(reachable, passed, cancelled) == verdict
+
+
+def test_no_confirmation_trials_say_nothing_and_pass_nothing() -> None:
+    """Zero trials: the interval is all of 0..1, the rate 0 and the task not confirmed."""
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    none = Confirmation(())
+    assert none.rate == 0.0 and not none.passed()
+    assert none.describe() == "0 of 0 confirmation trials (0 %, 0–100 %)"
