@@ -42,10 +42,10 @@ COMMANDS: dict[str, str] = {
     "collect": "collect a Tool-Net dataset with the paper's procedure (a)-(h)",
     "merge": "join the shards of one collection (`collect --shard I/N`) into one dataset",
     "train": "train Tool-Net on a dataset",
-    "optimize": "optimise tool and/or trajectory for a layout's tasks",
-    "fabricate": "turn an optimised tool image into a bendable wire, bend table and guide",
-    "execute": "run an optimised (fabricated) tool and trajectory on the rig",
-    "evaluate": "the paper's evaluation: optimised vs random tools, executed",
+    "optimize": "optimize tool and/or trajectory for a layout's tasks",
+    "fabricate": "turn an optimized tool image into a bendable wire, bend table and guide",
+    "execute": "run an optimized (fabricated) tool and trajectory on the rig",
+    "evaluate": "the paper's evaluation: optimized vs random tools, executed",
     "fit-world": "fit the simulator to a rig from a few executed pushes: a world file",
     "reproduce": "rerun the paper's experiments on the shipped layouts",
     "script": "run a sequence of studio actions headless from a TOML file",
@@ -261,8 +261,8 @@ def progress_log(desc: str, unit: str, *, quiet: bool = False) -> Iterator[Calla
 def check_writable(path: str | Path, flag: str, *, folder: bool = False) -> Path:
     """Refuse an output that cannot be written, before any work starts; returns the path.
 
-    A run that fails at its first write loses everything before it (training used to fail only
-    after a whole epoch). The probe creates and removes a temporary file in the nearest folder
+    A run that fails at its first write loses everything before it (for training, a whole
+    epoch). The probe creates and removes a temporary file in the nearest folder
     that exists, which also catches read-only mounts and the permissions `os.access` misreports
     for root. Nothing is created when the check fails.
     """

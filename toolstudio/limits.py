@@ -54,4 +54,4 @@ VERIFY = Bound(0, BATCH.high, "candidates checked in the simulator; 0 trusts the
 TRIALS = Bound(1, 1000, "executions per task; a rate needs no more")
 CONFIRM = Bound(10, 1000, "fewer cannot tell 60 % from 95 %")
 TOOLS = Bound(1, 100_000, "random tools of a collection; the paper's is 48")
-TASKS = Bound(1, 64, "tasks of one layout share one tool; each adds a trajectory to optimise")
+TASKS = Bound(1, 64, "tasks of one layout share one tool; each adds a trajectory to optimize")

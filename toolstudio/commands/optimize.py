@@ -1,4 +1,4 @@
-"""Optimise the tool and/or the trajectory for a layout's tasks with Tool-Net.
+"""Optimize the tool and/or the trajectory for a layout's tasks with Tool-Net.
 
 Writes DIR/result.json (the schema of `toolstudio.results`), DIR/tool.png, one
 DIR/task-<name>.png per task (current | predicted | target | overlay) and, when the answer is a
@@ -6,7 +6,7 @@ wire, DIR/wire.json. Tasks that no tool can reach, answers predicted to fail and
 are printed as warnings and recorded in result.json, never presented as solutions.
 
 The default variant ("toolstudio") searches manufacturable wires; "paper" is the paper's pixel
-optimisation exactly as written (`toolstudio.optimize.variants`). The flags are the fields of
+optimization exactly as written (`toolstudio.optimize.variants`). The flags are the fields of
 `toolstudio.run.RunSettings`, with its defaults (each variant's own batch and model).
 
 DIR/settings.toml records the run's effective settings: `--config DIR/settings.toml` replays it
@@ -16,7 +16,7 @@ on a terminal shows the iterations of every round (--quiet: none).
 The directory is written whole or not at all (an existing result needs --force); a second run
 into the same DIR is refused at once, naming the first. The last line
 is the verdict: success (exit 0), failed_check (3), out_of_reach (4); --allow-failure exits 0
-for those two. Ctrl-C stops the optimisation, writes the best answer so far marked cancelled
+for those two. Ctrl-C stops the optimization, writes the best answer so far marked cancelled
 and exits 130; a second Ctrl-C aborts at once.
 """
 
@@ -108,7 +108,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=number(ROUNDS),
         default=TOOLSTUDIO.rounds,
         help="toolstudio: closed-loop rounds; when the simulator check fails, fine-tune on what "
-        f"the checked candidates did and optimise again (default {TOOLSTUDIO.rounds}; 1: off)",
+        f"the checked candidates did and optimize again (default {TOOLSTUDIO.rounds}; 1: off)",
     )
     p.add_argument(
         "--world",
@@ -235,13 +235,12 @@ def run(args: argparse.Namespace) -> int:
 def _run_locked(args: argparse.Namespace, layout, world) -> int:
     """The run, once --out is this process's (`cli.writing`)."""
     from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
-    from toolstudio.results import ResultError
-    from toolstudio.results import check_writable as check_result_dir
+    from toolstudio.results import ResultError, check_output_dir
     from toolstudio.run import exit_code, run_layout, screen_reach, verdict_line
 
     rig = layout.rig
     try:
-        check_result_dir(args.out, args.force)
+        check_output_dir(args.out, args.force)
         settings = settings_of(args, device=_device(args.device), world=world)
         trajectory = (
             parse_trajectory(args.trajectory, len(layout.tasks), rig.arm.n_joints)
@@ -260,7 +259,7 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
     screen = screen_reach(layout)  # a task out of reach: refused at once, nothing optimised
     if not screen.refused:
         print(
-            f"optimising {layout.name} ({args.variant}, mode {args.mode}, batch "
+            f"optimizing {layout.name} ({args.variant}, mode {args.mode}, batch "
             f"{settings.batch_size}, {args.iters} iterations); Ctrl-C keeps the best so far",
             file=sys.stderr,
             flush=True,
@@ -354,9 +353,7 @@ def _recorder_factory(args: argparse.Namespace, rrd: Path, layout, settings, mod
     def lost(line: str) -> None:  # the run goes on: its result is what the user asked for
         print(f"toolstudio optimize: warning: {line}", file=sys.stderr, flush=True)
 
-    return lambda images: RunRecorder(
-        layout, rrd, task_images=images, meta=meta, check_reach=False, on_lost=lost
-    )
+    return lambda images: RunRecorder(layout, rrd, task_images=images, meta=meta, on_lost=lost)
 
 
 def _position(state) -> tuple[int, int, str]:
@@ -391,7 +388,7 @@ def _report_refusal(outcome, args: argparse.Namespace) -> None:
 
     print(
         f"refused {outcome.result.layout.get('name', 'the layout')}: a task is out of reach, so "
-        "nothing was optimised (move the target, e.g. to the nearest reachable one)"
+        "nothing was optimized (move the target, e.g. to the nearest reachable one)"
     )
     print(f"wrote {Path(args.out) / 'result.json'} (no tool)")
     if not args.no_record:
@@ -405,7 +402,7 @@ def _report(outcome, args: argparse.Namespace) -> None:
 
     result, solution = outcome.result, outcome.solution
     print(
-        f"{args.variant} optimisation, mode {args.mode}: L = {result.loss:.5f} "
+        f"{args.variant} optimization, mode {args.mode}: L = {result.loss:.5f} "
         f"(iteration {solution.iteration}, candidate {solution.index}, "
         f"{solution.stats.get('wall_s', 0):.1f} s)"
     )

@@ -10,32 +10,14 @@ and text events (start, warnings, cancel, finish). The rig, the layout and the t
 static (`toolstudio.record.static`). The blueprint of `toolstudio.record.blueprint` is embedded
 as the default, so a stock viewer opens the right views.
 
-Cost: with no recorder attached the optimiser calls nothing. Attached, only O(k) images and
-O(B) floats are logged per iteration: ≈4 ms alone, 6–12 ms inside a B = 1000 optimisation on a
-busy 2-core machine, i.e. ≈0.7 % of its 1.5–4 s iterations (`benchmarks/recording.py`); the
-distinct top-k adds at most ≈20 ms (B = 1000 near copies, load 6, `optimize.shown`). So the
-logging runs on the optimiser's thread: a background thread would need a copy of every array
-anyway (the state's arrays are the optimiser's own) and buys nothing at this size. Rerun
-serialises what is logged at the call, so the optimiser may overwrite its arrays right after.
-
-Lifetime: each recording stream owns native threads (its batcher and its sink), and so does the
-blueprint stream that carries the default layout. `close()` flushes, writes the footer, drops
-the stream and has Rerun free every stream no longer referenced; the blueprint stream is
-disconnected as soon as its layout is handed over (`blueprint.blueprint_storage`). So a process
-that records many runs (the studio) keeps a flat thread count and RSS
-(`benchmarks/recording_rss.py`). Dropping the last Python reference is not enough: Rerun keeps
-each stream in a registry until its orphans are swept.
-
-Rules:
-- The default file name is `<YYYYmmdd-HHMMSS>-<layout>.rrd`; two runs in the same second get
-  `-2`, `-3`, ... (never overwritten). An explicit path is overwritten, like any output file.
-- A run that ends before its last iteration is logged as cancelled ("stopped at i of N").
-- The last event is written once: `finish(ending, message)`; later calls are ignored.
-- `RERUN=off` disables the recorder: nothing is written and `path` says where it would have been.
-- A recording that cannot be written (a full disk) never stops or hangs the run: Rerun's sink
-  setup, flush and close run with a time limit (`SINK_TIMEOUT_S`; Rerun 0.41 can wait for ever
-  on a file sink whose writer thread died), the partial `.rrd` is removed, `lost` says why in
-  one line (also given to `on_lost`, else warned), and the run goes on unrecorded.
+Logging runs on the optimizer's thread: only O(k) images and O(B) floats per iteration, ≈0.7 %
+of an iteration at B = 1000 (`benchmarks/recording.py`), and Rerun serialises at the call, so
+a background thread would only add a copy of every array. `close()` frees the stream's native
+threads (Rerun keeps a stream until its orphans are swept), so the studio recording run after
+run keeps a flat thread count and RSS (`benchmarks/recording_rss.py`). A recording that cannot
+be written (a full disk) never stops or hangs the run: sink setup, flush and close have a time
+limit (`SINK_TIMEOUT_S`), the partial `.rrd` is removed and `lost` says why in one line. A run
+that ends early is logged as cancelled; `RERUN=off` writes nothing (docs/recording.md).
 
 Example::
 
@@ -66,7 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from toolstudio.atomic import DISK_FULL_ERRNOS, is_disk_full, no_space
 from toolstudio.geometry import interpolate, joint_positions, tool_frame
-from toolstudio.layout import Layout
+from toolstudio.layout import Layout, slug
 from toolstudio.optimize.shown import TOP_K, distinct_best, loss_order
 from toolstudio.optimize.state import IterationState
 from toolstudio.record import blueprint as bp
@@ -81,7 +63,7 @@ from toolstudio.record.drawing import (
     tool_points_on_table,
     xyz,
 )
-from toolstudio.record.paths import DEFAULT_DIRECTORY, default_recording_path, slug
+from toolstudio.record.paths import DEFAULT_DIRECTORY, default_recording_path
 from toolstudio.record.static import (
     GHOST_ALPHA,
     log_settings,
@@ -211,7 +193,6 @@ class RunRecorder:
         meta: Mapping[str, Any] | None = None,
         web: WebViewer | None = None,
         recording_id: str | None = None,
-        check_reach: bool = True,
         on_lost: Callable[[str], None] | None = None,
     ) -> None:
         """
@@ -223,9 +204,6 @@ class RunRecorder:
             the images the optimiser uses, e.g. the real camera's on the real rig).
         meta: run settings shown in the viewer (mode, variant, batch, seed, model, ...).
         web: a `serve_web()` viewer to stream to as well.
-        check_reach: log a warning at iteration 0 for each task the geometric reachability
-            screen (`toolstudio.optimize.reach.check_task`) rejects, so the recording says
-            why a run could not succeed whoever started it.
         on_lost: told, in one line, when the recording cannot be written (a full disk) and the
             run goes on without it; default a `RecordingLostWarning`.
         """
@@ -264,13 +242,6 @@ class RunRecorder:
         except BaseException:
             self._release()  # a refused recorder keeps no threads either
             raise
-        if check_reach:
-            from toolstudio.optimize.reach import check_task
-
-            for task in layout.tasks:
-                reach = check_task(self.rig, task)
-                if not reach.reachable:
-                    self.warning(f"task '{task.name}' is out of reach: {reach.reason}")
 
     def _start(
         self,

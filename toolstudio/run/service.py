@@ -43,7 +43,7 @@ from toolstudio.optimize.reach import Reach, ReachScreen, screen_layout
 from toolstudio.optimize.result import refused_result, save_refusal
 from toolstudio.optimize.state import ExecutionCallback, IterationState
 from toolstudio.outlock import hold
-from toolstudio.results import SUCCESS, OptimizeResult, check_writable
+from toolstudio.results import SUCCESS, OptimizeResult, check_output_dir
 from toolstudio.run.confirm import Fabrication
 from toolstudio.run.experience import RunExperience
 from toolstudio.run.models import load_run_model, model_device, model_name, resolve_device
@@ -92,7 +92,7 @@ class RunOutcome:
         """The optimised answer, for callers that never get a refusal (`refuse_out_of_reach`
         False) or have checked `refused`."""
         if self.solution is None:
-            raise RuntimeError(f"refused, nothing was optimised: {self.result.sentence}")
+            raise RuntimeError(f"refused, nothing was optimized: {self.result.sentence}")
         return self.solution
 
     @property
@@ -202,7 +202,7 @@ def run_layout(
     """
     settings = settings or RunSettings()
     if out is not None:
-        check_writable(out, force)
+        check_output_dir(out, force)
     screen = screen or screen_reach(layout)
     device = (model_device(model) if model is not None else None) or resolve_device(settings.device)
     config = settings.optimize_config(device)
@@ -401,7 +401,7 @@ def _refuse(
             rec.warning(text)
     if rec is not None:
         rec.event(f"verdict: {result.sentence}", "WARN")
-        rec.finished("refused: a task is out of reach, nothing was optimised")
+        rec.finished("refused: a task is out of reach, nothing was optimized")
         rec.close()
     directory = None if out is None else Path(out)
     return RunOutcome(result, None, problem, directory, screen.reach, name)

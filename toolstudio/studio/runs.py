@@ -14,6 +14,7 @@ import time
 import zipfile
 from pathlib import Path
 
+from toolstudio.layout import slug
 from toolstudio.run import RunSettings
 from toolstudio.studio.state import RunSummary, Settings, StudioError
 from toolstudio.world import World
@@ -37,10 +38,6 @@ def export_zip(run: RunSummary) -> bytes:
                 z.write(path, path.relative_to(run.fabrication).as_posix())
         z.write(run.directory / "result.json", "result.json")
     return buf.getvalue()
-
-
-def slug(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "-" for c in name).strip("-.") or "layout"
 
 
 def run_stem(layout_name: str) -> str:
