@@ -27,6 +27,8 @@ import torch
 from toolstudio.evaluate.protocol import EvaluateConfig, evaluate_layout
 from toolstudio.layout import Layout
 from toolstudio.model import ToolNet
+from toolstudio.optimize.variants import VARIANTS, variant_of
+from toolstudio.run import RunSettings
 
 LAYOUTS = Path(__file__).resolve().parents[1] / "layouts"
 
@@ -55,14 +57,12 @@ def main() -> None:
     p.add_argument("--out", help="keep the evaluation directories here (default: a temp dir)")
     args = p.parse_args()
     model, model_name = _model(args.model)
-    variants = ("toolstudio", "paper") if args.variant == "both" else (args.variant,)
+    variants = VARIANTS if args.variant == "both" else (variant_of(args.variant).name,)
     cfg = EvaluateConfig(
         random_tools=args.random_tools,
         trials=args.trials,
-        seed=args.seed,
         variants=variants,
-        batch=args.batch,
-        iters=args.iters,
+        run=RunSettings(batch=args.batch, iters=args.iters, seed=args.seed, device="cpu"),
         oracle_budget=args.budget,
     )
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-evaluate-"))

@@ -55,7 +55,8 @@ from toolstudio.evaluate.task_suite import (
     save_suite,
 )
 from toolstudio.model import ToolNet
-from toolstudio.optimize.variants import PAPER
+from toolstudio.optimize.variants import PAPER, VARIANTS
+from toolstudio.run import RunSettings
 from toolstudio.scale.ray_pool import (
     PoolError,
     RayPool,
@@ -136,9 +137,12 @@ def run(args: argparse.Namespace, pool: RayPool | None) -> int:
     model = load_model(model_path, rig=DEFAULT_RIG)[0]
     world = None if args.world is None else load_world(args.world, DEFAULT_RIG)
     ecfg = EvaluateConfig(
-        random_tools=4, trials=5, oracle_budget=0, seed=0, rounds=args.rounds, world=world
+        random_tools=4,
+        trials=5,
+        oracle_budget=0,
+        run=RunSettings(seed=0, rounds=args.rounds, world=world, device="cpu"),
     )
-    hard_cfg = replace(ecfg, variants=("toolstudio", "paper"))
+    hard_cfg = replace(ecfg, variants=VARIANTS)
     # The paper variant's row uses its own shipped model, as `optimize --variant paper` does.
     paper_model = None
     if args.model is None:

@@ -48,6 +48,7 @@ from toolstudio.model import ToolNet
 from toolstudio.optimize.chain import fits
 from toolstudio.optimize.reach import check_task
 from toolstudio.results import VERDICTS, OptimizeResult
+from toolstudio.run import RunSettings
 from toolstudio.wire import Wire
 
 LATERAL = """name = "tiny"
@@ -65,7 +66,10 @@ MULTI = {
     ],
 }
 TINY = EvaluateConfig(
-    random_tools=2, trials=2, batch=4, iters=3, verify=1, rounds=2, oracle_budget=12, seed=3
+    random_tools=2,
+    trials=2,
+    run=RunSettings(batch=4, iters=3, verify=1, rounds=2, seed=3),
+    oracle_budget=12,
 )
 
 
@@ -288,7 +292,7 @@ def test_reproduce_writes_one_report(tmp_path, model) -> None:
         data_tools=1,
         samples=2,
         sample_iters=2,
-        evaluate=replace(quick.evaluate, random_tools=1, trials=1, iters=1, oracle_budget=0),
+        evaluate=quick.evaluate.with_(random_tools=1, trials=1, iters=1, oracle_budget=0),
     )
     path = reproduce(model, tmp_path, cfg, "random weights")
     text = path.read_text()

@@ -30,7 +30,6 @@ from toolstudio.cli import (
     WORLD_HELP,
     UserError,
     add_config_argument,
-    check_range,
     check_writable,
     number,
     progress_log,
@@ -39,7 +38,14 @@ from toolstudio.cli import (
     writing,
 )
 from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED, TRIALS, VERIFY
-from toolstudio.optimize.variants import DEFAULT_VARIANT, TOOLSTUDIO, VARIANTS, batch_defaults
+from toolstudio.optimize.variants import (
+    DEFAULT_VARIANT,
+    TOOLSTUDIO,
+    VARIANTS,
+    VariantName,
+    batch_defaults,
+    variant_of,
+)
 from toolstudio.scale.ray_pool import (
     PoolError,
     RayUnavailable,
@@ -105,8 +111,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 BOTH = "both"  # --variant both: every variant side by side, the default one first
 
 
-def variants_of(name: str) -> tuple[str, ...]:
-    return VARIANTS if name == BOTH else (name,)
+def variants_of(name: str) -> tuple[VariantName, ...]:
+    return VARIANTS if name == BOTH else (variant_of(name).name,)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -114,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
     from toolstudio.evaluate.oracle import DEFAULT_BUDGET
     from toolstudio.evaluate.protocol import EvaluateConfig, EvaluateError
     from toolstudio.layout import Layout, LayoutError
+    from toolstudio.optimize.optimizer import OptimizeError
+    from toolstudio.run import RunSettings
 
     try:  # first: a layout path after a bare --ray is taken for its ADDRESS
         on_ray = ray_settings(args, _device(args.device))
@@ -127,7 +135,6 @@ def run(args: argparse.Namespace) -> int:
     except LayoutError as exc:
         raise UserError(str(exc)) from exc
     out = check_writable(Path(args.out), "--out", folder=True)
-    check_range("--iters", args.iters, 1)
     if args.random_tools < 0:
         raise UserError(f"--random-tools must be ≥ 0, got {args.random_tools}")
     if args.oracle_budget is not None and args.oracle_budget < 0:
@@ -135,20 +142,23 @@ def run(args: argparse.Namespace) -> int:
             f"--oracle-budget must be ≥ 0 simulator calls (0: off), got {args.oracle_budget}"
         )
     try:
-        config = EvaluateConfig(
-            random_tools=args.random_tools,
-            trials=args.trials,
-            seed=args.seed,
-            variants=variants_of(args.variant),
+        run = RunSettings(
             batch=args.batch,
             iters=args.iters,
+            seed=args.seed,
             verify=args.verify,
             rounds=args.rounds,
-            oracle_budget=DEFAULT_BUDGET if args.oracle_budget is None else args.oracle_budget,
             device=_device(args.device),
             world=world_option(args.world, layout.rig),
         )
-    except EvaluateError as exc:
+        config = EvaluateConfig(
+            random_tools=args.random_tools,
+            trials=args.trials,
+            variants=variants_of(args.variant),
+            run=run,
+            oracle_budget=DEFAULT_BUDGET if args.oracle_budget is None else args.oracle_budget,
+        )
+    except (EvaluateError, OptimizeError) as exc:
         raise UserError(str(exc)) from exc
     with writing(out, "--out"):  # before any work: one evaluation into --out at a time
         return _evaluate(args, layout, config, out, on_ray)

@@ -1,48 +1,55 @@
 """What an evaluation is asked to do (`EvaluateConfig`), checked when it is made.
 
-One line per bad value naming the fix (`EvaluateError`); `run_settings` turns it into the run
-service's settings for each optimisation of the protocol (`evaluate.protocol`).
+The settings every optimisation of the protocol shares are one `RunSettings` (`run`), with its
+defaults and bounds, so an evaluated run is the run `toolstudio optimize` makes with the same
+values; the rest is what only the evaluation has (trials, random tools, the oracle's budget).
+One line per bad value naming the fix (`EvaluateError`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from toolstudio import paper
 from toolstudio.evaluate.oracle import DEFAULT_BUDGET
 from toolstudio.execute import SUCCESS_CHAMFER, Perturbation
-from toolstudio.optimize.variants import VARIANTS
+from toolstudio.optimize.variants import DEFAULT_VARIANT, VARIANTS, VariantName
 from toolstudio.run import RunSettings
 from toolstudio.world import World
+
+_RUN_FIELDS = frozenset(f.name for f in fields(RunSettings))
+# evaluate.json's "config": RunSettings' fields it has always named (its other fields have keys
+# of their own in the document, or are set per optimisation)
+_RECORDED = ("seed", "batch", "iters", "verify", "rounds", "device")
 
 
 class EvaluateError(ValueError):
     """An evaluation that cannot run as asked; the message says what to change."""
 
 
+def iters_problem(iters: int) -> str | None:
+    """Evaluate's one rule on top of RunSettings' bound: the evaluation measures what
+    optimising buys over random tools, and 0 iterations optimise nothing."""
+    if iters >= 1:
+        return None
+    return (
+        f"--iters {iters} optimizes nothing (the answer is the best first candidate), so "
+        "evaluate would compare random tools with random tools; give --iters 1 or more"
+    )
+
+
 @dataclass(frozen=True)
 class EvaluateConfig:
     random_tools: int = paper.C_random_tools
     trials: int = paper.C_trials
-    seed: int = 0
-    variants: tuple[str, ...] = ("toolstudio",)  # the first is the primary ("optimized")
-    batch: int | None = None  # None: each variant's default
-    iters: int = paper.C_iter
-    verify: int | None = None  # toolstudio variant's simulator check (None: its default)
-    rounds: int | None = None  # toolstudio variant's closed-loop rounds (None: its default)
+    variants: tuple[VariantName, ...] = (DEFAULT_VARIANT,)  # the first is the primary
+    # What every optimisation of the protocol shares: batch, iters, seed (also the random
+    # tools', the oracle's and the trials' seed), verify, rounds, device, perturbation, world
+    # (every method executes there). Its mode and variant are set per optimisation.
+    run: RunSettings = field(default_factory=RunSettings)
     oracle_budget: int = DEFAULT_BUDGET  # simulator calls of the oracle and of random search
-    device: str = "cpu"
-    perturbation: Perturbation = field(default_factory=Perturbation)
     success_chamfer: float = SUCCESS_CHAMFER
-    # a world the model never saw (`toolstudio.world`): every execution of every method happens
-    # there, with its trial model (the oracle and random search search with its rig, in pymunk
-    # whatever its engine); None: the layout's rig with `perturbation`
-    world: World | None = None
-
-    @property
-    def trial_model(self) -> Perturbation:
-        return self.perturbation if self.world is None else self.world.perturbation
 
     def __post_init__(self) -> None:
         if self.trials < 1:
@@ -56,23 +63,41 @@ class EvaluateConfig:
                 raise EvaluateError(f"unknown variant {v!r}; known: {', '.join(VARIANTS)}")
         if self.oracle_budget < 0:
             raise EvaluateError(f"the oracle budget must be ≥ 0 calls, got {self.oracle_budget}")
-        if self.iters < 0:
-            raise EvaluateError(f"iters must be ≥ 0, got {self.iters}")
+        problem = iters_problem(self.run.iters)
+        if problem:
+            raise EvaluateError(problem)
+
+    def with_(self, **changes: Any) -> EvaluateConfig:
+        """A copy with `changes`; RunSettings' names (iters=1) change `run`."""
+        run = {k: v for k, v in changes.items() if k in _RUN_FIELDS}
+        own = {k: v for k, v in changes.items() if k not in _RUN_FIELDS}
+        return replace(self, run=self.run.with_(**run), **own)
 
     @property
-    def primary(self) -> str:
+    def primary(self) -> VariantName:
         return self.variants[0]
 
+    @property
+    def seed(self) -> int:
+        return self.run.seed
+
+    @property
+    def device(self) -> str:
+        return self.run.device
+
+    @property
+    def world(self) -> World | None:
+        return self.run.world
+
+    @property
+    def trial_model(self) -> Perturbation:
+        return self.run.trial_model
+
     def run_settings(self, variant: str, mode: str) -> RunSettings:
-        """The run service's settings for one optimisation of the protocol (None: RunSettings'
-        default)."""
-        given: dict[str, Any] = {"batch": self.batch, "verify": self.verify, "rounds": self.rounds}
-        return RunSettings(
-            mode=mode,  # type: ignore[arg-type]  # the protocol's modes are MODES
-            variant=variant,  # type: ignore[arg-type]  # checked in __post_init__
-            iters=self.iters,
-            seed=self.seed,
-            device=self.device,
-            world=self.world,
-            **{k: v for k, v in given.items() if v is not None},
-        )
+        """The run service's settings for one optimisation of the protocol (checked there)."""
+        return self.run.with_(variant=variant, mode=mode)
+
+    def to_json(self) -> dict[str, Any]:
+        """evaluate.json's "config": the evaluation's own values and the run's shared ones."""
+        own = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "run"}
+        return own | {k: getattr(self.run, k) for k in _RECORDED}

@@ -7,7 +7,6 @@ verdict or a cross-table cell means is read in one place.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict
 from typing import Any
 
 from toolstudio.evaluate.baselines import do_nothing, model_pick
@@ -80,7 +79,7 @@ def evaluation_document(
         "perturbation": cfg.trial_model.to_json(),
         "world": None if cfg.world is None else cfg.world.to_json(),
         "oracle_budget": cfg.oracle_budget,
-        "config": {k: v for k, v in asdict(cfg).items() if k not in ("perturbation", "world")},
+        "config": cfg.to_json(),
         "random_tools": random_tools,
         "tools": tools,
         "tasks": tasks,

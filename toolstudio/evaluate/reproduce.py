@@ -37,6 +37,7 @@ from toolstudio.evaluate.report import cross_markdown, methods, write_report
 from toolstudio.layout import Layout, Task
 from toolstudio.model import ToolNet
 from toolstudio.optimize.state import IterationState
+from toolstudio.optimize.variants import MODES, PAPER, VARIANTS
 from toolstudio.run import RunSettings, run_layout
 
 LAYOUTS = Path(__file__).resolve().parents[2] / "layouts"
@@ -68,28 +69,19 @@ class ReproduceConfig:
     samples: int = 5
     sample_batch: int | None = None  # paper variant for Figs. optimize / transition (10)
     sample_iters: int = 50
-    evaluate: EvaluateConfig = field(
-        default_factory=lambda: EvaluateConfig(variants=("toolstudio", "paper"))
-    )
+    evaluate: EvaluateConfig = field(default_factory=lambda: EvaluateConfig(variants=VARIANTS))
     layouts_dir: Path = LAYOUTS
 
     @classmethod
     def make(cls, quick: bool, seed: int = 0, device: str = "cpu") -> ReproduceConfig:
         if quick:
+            # rounds 1: a smoke test (the closed loop has its own tests)
+            run = RunSettings(batch=4, iters=3, verify=2, rounds=1, seed=seed, device=device)
             ev = EvaluateConfig(
-                random_tools=2,
-                trials=2,
-                seed=seed,
-                variants=("toolstudio", "paper"),
-                batch=4,
-                iters=3,
-                verify=2,
-                rounds=1,  # a smoke test: the closed loop has its own tests
-                oracle_budget=40,
-                device=device,
+                random_tools=2, trials=2, variants=VARIANTS, run=run, oracle_budget=40
             )
             return cls(True, seed, 2, 5, 4, 3, ev)
-        ev = EvaluateConfig(seed=seed, variants=("toolstudio", "paper"), device=device)
+        ev = EvaluateConfig(variants=VARIANTS, run=RunSettings(seed=seed, device=device))
         return cls(False, seed, 8, 5, None, 50, ev)
 
 
@@ -209,10 +201,7 @@ def optimize_samples(
     if transitions:
         trans_path = out / "optimize-transition.png"
         _transition_figure(transitions, trans_path)
-    losses = [
-        {"sample": r["sample"], **{m: r[m]["loss"] for m in ("tool", "trajectory", "both")}}
-        for r in rows
-    ]
+    losses = [{"sample": r["sample"], **{m: r[m]["loss"] for m in MODES}} for r in rows]
     return losses, trans_path
 
 
@@ -228,10 +217,10 @@ def _optimize_rows(
     for i, s in enumerate(samples):
         layout = sample_layout(rig, s)
         row: dict[str, Any] = {"sample": s.name}
-        for mode in ("tool", "trajectory", "both"):
+        for mode in MODES:
             settings = RunSettings(
                 mode=mode,
-                variant="paper",
+                variant=PAPER.name,
                 batch=cfg.sample_batch,
                 iters=cfg.sample_iters,
                 seed=cfg.seed,
