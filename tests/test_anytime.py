@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from toolstudio.layout import Layout
-from toolstudio.optimize.state import Phase
+from toolstudio.optimize.state import Phase, PhaseName
 from toolstudio.results import CONFIRM_TRIALS, OptimizeResult
 from toolstudio.run import AnswerSoFar, RunSettings, run_layout
 from toolstudio.studio.controller import StudioController
@@ -42,13 +42,15 @@ def test_the_best_checked_answer_is_told_before_the_next_round_starts(untrained_
     assert answer.round == 0 and answer.result.verdict in ("success", "failed_check")
     assert str(CONFIRM_TRIALS) in answer.result.sentence  # its rate: k of 10 trials
     phases = [(e.name, e.round) for e in events if isinstance(e, Phase)]
-    assert ("checking", 0) in phases and ("fine-tuning", 0) in phases
-    assert ("confirming", 0) in phases and ("checking", 1) in phases
+    checking, fine_tuning = PhaseName.CHECKING, PhaseName.FINE_TUNING
+    confirming = PhaseName.CONFIRMING
+    assert (checking, 0) in phases and (fine_tuning, 0) in phases
+    assert (confirming, 0) in phases and (checking, 1) in phases
     # confirming round 1's answer comes before round 2, fine-tuning after the answer is told
-    assert phases.index(("confirming", 0)) < phases.index(("fine-tuning", 0))
+    assert phases.index((confirming, 0)) < phases.index((fine_tuning, 0))
     if outcome.answer.stats["loop_round"] == 0:  # the same answer: the same verdict, once
         assert outcome.result.sentence == answer.result.sentence
-        assert sum(1 for e in events if isinstance(e, Phase) and e.name == "confirming") == (
+        assert sum(1 for e in events if isinstance(e, Phase) and e.name is confirming) == (
             CONFIRM_TRIALS
         )
 
@@ -91,18 +93,26 @@ def test_cancel_after_the_first_checked_answer_keeps_it(untrained_toolnet, tmp_p
     ("phase", "text"),
     [
         (None, "round 2 of 3 · optimizing: iteration 4 / 50"),
-        (Phase("checking", 1, 7, 30), "round 2 of 3 · checking: executed 7 / 30"),
+        (Phase(PhaseName.CHECKING, 1, 7, 30), "round 2 of 3 · checking: executed 7 / 30"),
         (
-            Phase("fine-tuning", 1, 12, 40, 620),
+            Phase(PhaseName.FINE_TUNING, 1, 12, 40, 620),
             "round 2 of 3 · fine-tuning: step 12 / 40 on 620 samples",
         ),
-        (Phase("confirming", 1, 3, 10), "round 2 of 3 · confirming: trial 3 / 10"),
+        (Phase(PhaseName.CONFIRMING, 1, 3, 10), "round 2 of 3 · confirming: trial 3 / 10"),
     ],
 )
 def test_the_banner_names_each_phase_with_its_round(phase: Phase | None, text: str) -> None:
     p = Progress(iteration=55, iterations=3 * 51 - 1, rounds=3, round=1, phase=phase)
     assert p.banner == text
     assert text in running_headline("optimizing", p)
+
+
+def test_a_phase_is_one_of_the_closed_set() -> None:
+    """Each watcher words every phase (`studio.state._phase_words`), so a new name must be a
+    `PhaseName` (and mypy then asks each watcher for its words), never a free string."""
+    assert Phase("confirming", 0, 1, 10).name is PhaseName.CONFIRMING  # a recorded name reads
+    with pytest.raises(ValueError, match="optimising"):
+        Phase("optimising", 0, 1, 10)
 
 
 def test_the_headline_shows_the_best_checked_answer_while_the_loop_goes_on() -> None:
@@ -112,7 +122,7 @@ def test_the_headline_shows_the_best_checked_answer_while_the_loop_goes_on() -> 
         verdict_text="failed_check: 3 of 10 confirmation trials (30 %, 14–53 %)",
     )  # fmt: skip
     answer = AnswerSoFar(0, result, np.zeros((64, 64), np.uint8), None)
-    p = Progress(rounds=3, round=1, phase=Phase("checking", 1, 2, 30), answer=answer)
+    p = Progress(rounds=3, round=1, phase=Phase(PhaseName.CHECKING, 1, 2, 30), answer=answer)
     html = running_headline("optimizing", p)
     assert "FAILED CHECK" in html and "best checked answer so far (round 1)" in html
     assert "3 of 10 confirmation trials" in html and "checking: executed 2 / 30" in html

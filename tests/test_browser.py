@@ -18,6 +18,8 @@ from typing import Any
 
 import pytest
 
+from toolstudio.optimize.state import PhaseName
+
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 # Flags for a headless chromium in a container.
@@ -76,7 +78,7 @@ def _held_at_confirming(c: Any) -> Iterator[threading.Event]:
 
     def hold(topic: str) -> None:
         phase = c.progress.phase
-        if topic == "progress" and phase is not None and phase.name == "confirming":
+        if topic == "progress" and phase is not None and phase.name is PhaseName.CONFIRMING:
             release.wait(120)
 
     unsubscribe = c.subscribe(hold)

@@ -48,6 +48,7 @@ from toolstudio.optimize.state import (
     IterationState,
     LoopCallback,
     Phase,
+    PhaseName,
     RoundChecked,
 )
 from toolstudio.results import CHECK_SUCCESS_RATE, TaskCheck, task_checks
@@ -356,7 +357,7 @@ class _Rounds:
         if tell is not None:
 
             def on_step(done: int, total: int) -> None:
-                tell(Phase("fine-tuning", r, done, total, samples))
+                tell(Phase(PhaseName.FINE_TUNING, r, done, total, samples))
 
             on_step(0, self.loop.steps_for(samples))
         threads = self.config.cpu_threads(self.loop.batch)

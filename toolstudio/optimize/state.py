@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -61,20 +62,29 @@ IterationCallback = Callable[[IterationState], bool | None]
 ExecutionCallback = Callable[[NDArray[np.uint8], MoveRecord], None]
 
 
+class PhaseName(StrEnum):
+    """The work a run does outside its iterations (a closed set: each watcher words each one;
+    while it optimises there is no phase)."""
+
+    CHECKING = "checking"  # the check's executions of the top candidates
+    FINE_TUNING = "fine-tuning"  # the closed loop's fine-tuning steps
+    CONFIRMING = "confirming"  # the made wire's confirmation trials
+
+
 @dataclass(frozen=True)
 class Phase:
     """Work a run does outside its iterations, so whoever watches can say how far it is: the
     check's executions, the closed loop's fine-tuning steps (on `samples` experience samples),
-    the confirmation's trials. `name` is one of `PHASES`; `done` of `total` so far."""
+    the confirmation's trials; `done` of `total` so far."""
 
-    name: str
+    name: PhaseName
     round: int
     done: int
     total: int
     samples: int = 0
 
-
-PHASES = ("optimizing", "checking", "fine-tuning", "confirming")
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "name", PhaseName(self.name))  # an unknown name: ValueError
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from toolstudio.layout import Layout
 from toolstudio.optimize.final_pick import FINALIST_TRIALS, FINALISTS, VERIFY_TRIALS
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, Solution, write_result
 from toolstudio.optimize.reach import Reach
-from toolstudio.optimize.state import IterationState, LoopEvent, Phase, RoundChecked
+from toolstudio.optimize.state import IterationState, LoopEvent, Phase, PhaseName, RoundChecked
 from toolstudio.results import ConfirmationRun, OptimizeResult
 from toolstudio.rig.base import MoveRecord
 from toolstudio.run.confirm import Fabrication, confirm, fabricate_solution
@@ -79,7 +79,7 @@ class Watch:
         """One executed trial of the check (`optimize(on_execution=...)`)."""
         self.executed += 1
         total = self._check_total()
-        self.tell(Phase("checking", self.round, min(self.executed, total), total))
+        self.tell(Phase(PhaseName.CHECKING, self.round, min(self.executed, total), total))
 
     def loop(self, event: LoopEvent) -> None:
         """The closed loop's event: a fine-tuning step is passed on; a checked round that
@@ -117,7 +117,7 @@ class Watch:
         made = fabricate_solution(sol, self.layout)
 
         def on_trial(done: int, total: int) -> None:
-            self.tell(Phase("confirming", rnd, done, total))
+            self.tell(Phase(PhaseName.CONFIRMING, rnd, done, total))
 
         confirmation = confirm(
             sol,

@@ -9,21 +9,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, assert_never
 
 import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio.inputs import echo
 from toolstudio.layout import Layout
-from toolstudio.limits import TRIALS
+from toolstudio.limits import TRIALS, Bound
 from toolstudio.optimize.optimizer import OptimizeError
-from toolstudio.optimize.state import Phase
+from toolstudio.optimize.state import Phase, PhaseName
 from toolstudio.optimize.variants import MODES as MODES
 from toolstudio.optimize.variants import VARIANTS as VARIANTS
 from toolstudio.optimize.variants import variant_of
 from toolstudio.results import CONFIRM_TRIALS, OptimizeResult, Verdict
 from toolstudio.run.progress import AnswerSoFar
+from toolstudio.run.settings import BOUNDS as RUN_BOUNDS
 from toolstudio.run.settings import RunSettings
 from toolstudio.wire import Wire
 
@@ -34,6 +35,8 @@ FIXED_TOOLS = ("current", "file", "random")  # which tool trajectory mode keeps 
 # replaces the perturbation.
 NOT_SETTABLE = frozenset({"model", "device", "world", "perturbation"})
 ALIASES = {"iterations": "iters"}  # the panel's and older scripts' name of RunSettings.iters
+# Every whole-number setting's one range: the run's, and Execute's trials (the studio's own).
+BOUNDS: dict[str, Bound] = RUN_BOUNDS | {"trials": TRIALS}
 
 
 def _cast(current: Any, value: Any, optional: bool = False) -> Any:
@@ -82,7 +85,7 @@ class Settings(RunSettings):
             raise StudioError(
                 f"fixed tool {self.fixed_tool!r} is unknown; choose one of {', '.join(FIXED_TOOLS)}"
             )
-        problem = TRIALS.problem(self.trials)
+        problem = BOUNDS["trials"].problem(self.trials)
         if problem:
             raise StudioError(f"trials {problem}")
 
@@ -116,6 +119,20 @@ class Settings(RunSettings):
 
 # The settings whose default is None ("the variant's", "none"): "" from a text field is that.
 _OPTIONAL = frozenset(f.name for f in fields(RunSettings) if f.default is None)
+
+
+def _phase_words(ph: Phase) -> str:
+    """A phase and how far it is, as the headline says it (every `PhaseName` has its words:
+    mypy checks the match is exhaustive)."""
+    match ph.name:
+        case PhaseName.CHECKING:
+            return f"checking: executed {ph.done} / {ph.total}"
+        case PhaseName.FINE_TUNING:
+            return f"fine-tuning: step {ph.done} / {ph.total} on {ph.samples} samples"
+        case PhaseName.CONFIRMING:
+            return f"confirming: trial {ph.done} / {ph.total}"
+        case _:
+            assert_never(ph.name)
 
 
 @dataclass(frozen=True)
@@ -173,12 +190,7 @@ class Progress:
             return self.counter
         if ph is None:
             return self._in_round(f"optimizing: {self._iteration_text}", self.round)
-        what = {
-            "checking": f"checking: executed {ph.done} / {ph.total}",
-            "fine-tuning": f"fine-tuning: step {ph.done} / {ph.total} on {ph.samples} samples",
-            "confirming": f"confirming: trial {ph.done} / {ph.total}",
-        }.get(ph.name, f"{ph.name}: {ph.done} / {ph.total}")
-        return self._in_round(what, ph.round)
+        return self._in_round(_phase_words(ph), ph.round)
 
     @property
     def best_loss(self) -> float | None:
