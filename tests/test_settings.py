@@ -19,6 +19,7 @@ import pytest
 from toolstudio.layout import Layout
 from toolstudio.optimize.variants import MODES, PAPER, TOOLSTUDIO, VARIANTS, variant_of
 from toolstudio.run import RunSettings, run_layout
+from toolstudio.run.settings import BOUNDS
 from toolstudio.studio.state import ALIASES, NOT_SETTABLE, Settings, StudioError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,8 +65,23 @@ def test_the_evaluation_shares_the_run_defaults() -> None:
         assert flag is None or flag == _defaults()[name], name
     from toolstudio.evaluate.config import EvaluateConfig
 
-    made = EvaluateConfig().run_settings(TOOLSTUDIO.name, "both")
-    assert made == RunSettings(device="cpu")
+    assert EvaluateConfig().run == RunSettings()  # one set of defaults and bounds
+    made = EvaluateConfig().run_settings(PAPER.name, "tool")
+    assert made == RunSettings(variant=PAPER.name, mode="tool")
+    assert actions["iters"].type.bound == BOUNDS["iters"]  # the run's bound, no second one
+
+
+def test_evaluate_alone_refuses_zero_iterations_and_says_why() -> None:
+    """0 iterations is a run (the first candidates as they are), not an evaluation of what
+    optimising buys: one rule, in `EvaluateConfig`, one line naming the fix."""
+    from toolstudio.evaluate.config import EvaluateConfig, EvaluateError
+
+    assert RunSettings(iters=0).iters == 0
+    with pytest.raises(EvaluateError) as refused:
+        EvaluateConfig(run=RunSettings(iters=0))
+    message = str(refused.value)
+    assert "\n" not in message and "give --iters 1 or more" in message
+    assert EvaluateConfig(run=RunSettings(iters=1)).run.iters == 1
 
 
 def test_the_help_says_each_variants_own_batch() -> None:
@@ -86,6 +102,40 @@ def test_the_studio_settings_are_the_run_settings_plus_display_fields() -> None:
         assert name in settable or name in NOT_SETTABLE, f"the studio cannot set {name}"
     assert Settings().updated(iterations=5).iters == 5  # the panel's old name still works
     assert Settings().updated(variant=PAPER.name).batch == PAPER.batch
+
+
+def test_every_studio_setting_has_a_widget_or_a_written_reason(untrained_toolnet, tmp_path) -> None:
+    """The panel of a real viser server: each setting a script can set has a field there (or
+    `NO_WIDGET` says why not), and the fields added for verify, confirm, Execute's trials and
+    trajectory mode's population drive the studio's settings."""
+    from toolstudio.studio.app import StudioApp
+    from toolstudio.studio.controller import StudioController
+    from toolstudio.studio.panels import NO_WIDGET
+
+    c = StudioController(
+        model=untrained_toolnet(0), layouts_dir=tmp_path / "layouts", recordings_dir=tmp_path
+    )
+    app = StudioApp(c, port=0)
+    try:
+        p = app.panel
+        assert not set(p.widgets) & set(NO_WIDGET)
+        assert set(p.widgets) | set(NO_WIDGET) == Settings.settable()
+        for name, text in (("verify", "3"), ("confirm", "20"), ("trials", "7")):
+            p.widgets[name].value = text
+            assert getattr(c.settings, name) == int(text), name
+        population = p.widgets["population"]
+        assert population.value == "" and population.disabled  # mode both: not used
+        c.set_settings(mode="trajectory")
+        assert app.wait_drawn() and not population.disabled
+        population.value = "5"
+        assert c.settings.population == 5 and c.settings.run_settings().population_size == 5
+        population.value = ""  # empty: the variant's share of the batch again
+        assert c.settings.population is None
+        c.set_settings(variant=PAPER.name)  # the paper variant has no population
+        assert app.wait_drawn() and population.disabled
+    finally:
+        app.stop()
+        c.close()
 
 
 def test_script_keys_are_the_studio_settings() -> None:

@@ -18,15 +18,20 @@ import numpy as np
 import viser
 import viser.uplot
 
+from toolstudio.optimize.variants import TOOLSTUDIO, variant_of
 from toolstudio.results import Confirmation, Verdict
-from toolstudio.run.settings import BOUNDS
 from toolstudio.studio.controller import StudioController
 from toolstudio.studio.scene import PLAN_RGB, TIP_RGB, rgb_image
-from toolstudio.studio.state import ALIASES, FIXED_TOOLS, MODES, VARIANTS, StudioError
+from toolstudio.studio.state import ALIASES, BOUNDS, FIXED_TOOLS, MODES, VARIANTS, StudioError
 
 Guard = Callable[[Any, Callable[[], Any]], bool]  # (event or None, action) → done (not refused)
 _NEW = "(current, unsaved)"
 LOSS_TITLE = "loss L"
+# The settings a script can set that the panel shows no field for, and why.
+NO_WIDGET = {
+    "experience": "a file every run appends its executions to and learns from: a script names "
+    "it once, in the open, rather than a field a stray edit points elsewhere",
+}
 
 # The headline's colour per state: a verdict a user must not miss before Execute.
 HEADLINE_RGB = {
@@ -45,6 +50,11 @@ PLAN_LEGEND = (
     f"<b style='color:rgb{PLAN_RGB['end']}'>━ arm at θ_end</b> · "
     f"<b style='color:rgb{TIP_RGB}'>━ path of the tip</b></small>"
 )
+
+
+def _shown(value: int | None) -> str:
+    """A whole-number setting in its field: None (the variant's default) is an empty one."""
+    return "" if value is None else str(value)
 
 
 def headline_html(state: str, note: str) -> str:
@@ -104,6 +114,9 @@ class ControlPanel:
         self.on_export = on_export
         self.rerun_url = rerun_url
         self._local = threading.local()
+        # every setting's widget by its `Settings` name; the whole-number ones by the name read
+        self.widgets: dict[str, Any] = {}
+        self._wholes: dict[str, viser.GuiTextHandle] = {}
 
     # -- helpers -------------------------------------------------------------------------------------
     @property
@@ -119,21 +132,26 @@ class ControlPanel:
             if not self._syncing and not self.guard(event, lambda: action(handle.value)):
                 self.refresh()
 
-    def _whole(self, label: str, name: str, hint: str | None = None) -> viser.GuiTextHandle:
+    def _whole(
+        self, label: str, name: str, hint: str | None = None, optional: bool = False
+    ) -> viser.GuiTextHandle:
         """A whole-number setting as a text field the studio parses. viser's number field sends
         nothing for letters (the field goes blank while the old value stays in force, without a
         word); here letters are answered in the panel and the field shows the value in force
-        again. An empty field (a value being retyped) changes nothing and is left as it is."""
+        again. An empty field changes nothing (a value being retyped), or for an `optional`
+        setting is its default (None: the variant's)."""
         bound = BOUNDS[ALIASES.get(name, name)]  # the one range `RunSettings` checks
         handle = self.gui.add_text(
             label,
-            str(getattr(self.c.settings, name)),
+            _shown(getattr(self.c.settings, name)),
             hint="; ".join(h for h in (hint, bound.describe()) if h),
         )
 
         def parse(text: str) -> None:
             text = text.strip()
             if not text:
+                if optional:
+                    self.c.set_settings(**{name: None})
                 return
             try:
                 value = int(text)
@@ -144,6 +162,7 @@ class ControlPanel:
             self.c.set_settings(**{name: value})
 
         self._bind(handle, parse)
+        self._wholes[name] = self.widgets[ALIASES.get(name, name)] = handle
         return handle
 
     def _click(self, button: viser.GuiButtonHandle, action: Callable[[Any], Any]) -> None:
@@ -226,20 +245,7 @@ class ControlPanel:
                 initial_value=s.variant,
                 hint="toolstudio: wire candidates, feasible starts; paper: as written",
             )
-            self.batch = self._whole("Batch", "batch", hint="candidates per iteration")
-            self.iterations = self._whole("Iterations", "iterations")
-            self.rounds = self._whole(
-                "Loop rounds",
-                "rounds",
-                hint="toolstudio: when the simulator check fails, learn from it and optimize again",
-            )
-            self.seed = self._whole("Seed", "seed")
-            self._wholes = {
-                "batch": self.batch,
-                "iterations": self.iterations,
-                "rounds": self.rounds,
-                "seed": self.seed,
-            }
+            self._build_counts()
             self.fixed_tool = gui.add_dropdown(
                 "Fixed tool",
                 FIXED_TOOLS,
@@ -250,6 +256,12 @@ class ControlPanel:
                 "Tool file", s.tool_file, hint="wire .json or 64×64 tool .png"
             )
             self.random_btn = gui.add_button("Mount a random tool", icon=viser.Icon.DICE)
+        self.widgets |= {
+            "mode": self.mode,
+            "variant": self.variant,
+            "fixed_tool": self.fixed_tool,
+            "tool_file": self.tool_file,
+        }
         self._bind(self.mode, lambda v: c.set_settings(mode=v))
         self._bind(self.variant, lambda v: c.set_settings(variant=v))
         self._bind(self.fixed_tool, lambda v: c.set_settings(fixed_tool=v))
@@ -258,6 +270,36 @@ class ControlPanel:
             self.random_btn,
             lambda _e: c.random_tool(int(np.random.default_rng().integers(1 << 31))),
         )
+
+    def _build_counts(self) -> None:
+        """The whole-number settings, in the order a user tunes a run: its size, its loop, its
+        check and confirmation, its seed."""
+        self.batch = self._whole("Batch", "batch", hint="candidates per iteration")
+        self.population = self._whole(
+            "Population",
+            "population",
+            hint=f"trajectory mode, {TOOLSTUDIO.name}: candidates per iteration; empty: "
+            f"the batch / {TOOLSTUDIO.trajectory_share}",
+            optional=True,
+        )
+        self.iterations = self._whole("Iterations", "iterations")
+        self.rounds = self._whole(
+            "Loop rounds",
+            "rounds",
+            hint="toolstudio: when the simulator check fails, learn from it and optimize again",
+        )
+        self.verify = self._whole(
+            "Simulator check",
+            "verify",
+            hint="toolstudio: top candidates executed in the simulator before the answer "
+            "is picked; 0 trusts the model alone",
+        )
+        self.confirm = self._whole(
+            "Confirmation trials",
+            "confirm",
+            hint="fresh trials per task of the made wire: they decide the verdict",
+        )
+        self.seed = self._whole("Seed", "seed")
 
     def _build_run(self) -> None:
         gui, c = self.gui, self.c
@@ -292,6 +334,11 @@ class ControlPanel:
             )
             self.answer_md = gui.add_markdown("")
             self.execute_btn = gui.add_button("Execute", icon=viser.Icon.ROBOT, disabled=True)
+            self.trials = self._whole(
+                "Execute trials",
+                "trials",
+                hint="Execute's fresh perturbed trials per task (the answer does not change)",
+            )
             self.execution_md = gui.add_markdown("")
             self.export_btn = gui.add_button(
                 "Export bend template", icon=viser.Icon.DOWNLOAD, disabled=True
@@ -329,9 +376,11 @@ class ControlPanel:
         s = self.c.settings
         self.mode.value, self.variant.value = s.mode, s.variant  # type: ignore[misc]
         for name, handle in self._wholes.items():
-            handle.value = str(getattr(s, name))  # type: ignore[misc]
+            handle.value = _shown(getattr(s, name))  # type: ignore[misc]
         self.fixed_tool.value, self.tool_file.value = s.fixed_tool, s.tool_file  # type: ignore[misc]
         self.fixed_tool.disabled = s.mode != "trajectory"
+        # the population is trajectory mode's, of a variant whose candidates are wires
+        self.population.disabled = s.mode != "trajectory" or not variant_of(s.variant).wires
         self.tool_file.disabled = s.mode != "trajectory" or s.fixed_tool != "file"
 
     def _sync_layout(self) -> None:
