@@ -1,10 +1,10 @@
 """The bounds of every user-given count and seed: one source of truth for CLI, studio and script.
 
 A bound is there because a value outside it is a typo, not a plan: `--batch 1000000000` or
-`--trials 1000000000` ran for ever (the studio refused them, the command line did not), a layout
-of 10,000 tasks never finished loading its first round, `--tools 1000000000` filled memory, and a
-negative seed reached numpy as a traceback. Each face refuses a value outside with the same
-range in its message (`Bound.problem`), the command line through `toolstudio.cli.number`.
+`--trials 1000000000` would run for ever, a layout of 10,000 tasks would not finish loading its
+first round, `--tools 1000000000` would fill memory, and a negative seed is no numpy seed. Each
+face refuses a value outside with the same range in its message (`Bound.problem`), the command
+line through `toolstudio.cli.number`, so what one face refuses every face refuses alike.
 """
 
 from __future__ import annotations

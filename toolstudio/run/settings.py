@@ -4,8 +4,9 @@ One dataclass holds every default (or names the variant's, `optimize.variants`) 
 every bound (`BOUNDS`, `toolstudio.limits`) and closed set (`CHOICES`), so a run started from
 the command line, the studio's panel, a script or the evaluation gives the same answer for the
 same layout and settings, and a value one face refuses every face refuses with the same words.
-The studio's `Settings` is this class plus what only the studio shows; the command line's flags
-are checked against it field by field (`tests/test_settings.py`).
+The studio's `Settings` is this class plus what only the studio shows, and the evaluation's
+`EvaluateConfig.run` is one of these; the command line's flags, the studio's fields and a
+script's keys are checked against it field by field (`tests/test_settings.py`).
 
 Why these defaults:
 - batch None: the variant's own (`Variant.batch`): 24 wires for "toolstudio", what it was
@@ -14,7 +15,7 @@ Why these defaults:
   quarter, each wire with `starts` trajectories); result.json records the number used.
 - model None: the variant's own shipped model (`Variant.model`): the paper variant's model is
   trained with the paper's noise, the default one with the lighter noise the toolstudio variant
-  is evaluated with; loading one for the other silently mixed the two.
+  is evaluated with; one model for both would mix the two.
 - device "auto": CUDA where there is one, else the CPU (the answer is the same up to float noise).
 - experience None: a run learns from no earlier run and keeps nothing, so the same settings give
   the same answer; with a file, answers depend on what the file held when the run started.
@@ -71,7 +72,7 @@ class RunSettings:
     device: str = "auto"  # one of DEVICES, or a device resolved from "auto"
     model: str | Path | None = None  # a checkpoint, "A.pt,B.pt" (ensemble); None: shipped
     # An experience file: start from the model fine-tuned on its earlier executions, append
-    # this run's (`toolstudio.run.experience`); None: nothing is kept, as before.
+    # this run's (`toolstudio.run.experience`); None: nothing is kept.
     experience: str | Path | None = None
     # Confirmation trials per task of the made wire, on fresh perturbations: they decide the
     # verdict and its stated success rate (`run.confirm`); at least 10, or a rate means little.
