@@ -114,7 +114,7 @@ def layouts(per_family: int, seed: int) -> dict:
 
 
 def results(dirs: list[str], trials: int, seed: int) -> dict:
-    from toolstudio.execute import execute_result
+    from toolstudio.execution_record import execute_result
 
     out = {}
     for d in dirs:

@@ -49,7 +49,7 @@ WORK = (
     ("toolstudio.data.session", "collect_dataset"),
     ("toolstudio.training", "train"),
     ("toolstudio.worldfit", "replay"),
-    ("toolstudio.execute", "execute_result"),
+    ("toolstudio.execution_record", "execute_result"),
     ("toolstudio.studio.controller", "StudioController"),
 )
 

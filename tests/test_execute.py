@@ -14,7 +14,8 @@ from readme_check import assert_self_describing
 
 from toolstudio.cli import main
 from toolstudio.config import DEFAULT_RIG
-from toolstudio.execute import SUCCESS_CHAMFER, execute_result
+from toolstudio.execution_record import execute_result
+from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.results import OptimizeResult
 from toolstudio.wire import Wire, rasterize
 

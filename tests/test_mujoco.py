@@ -82,7 +82,7 @@ def test_execute_in_the_mujoco_world(tmp_path: Path, capsys) -> None:
     record = json.loads((result / "execution.json").read_text())
     assert record["world"]["engine"] == "mujoco" and record["runs"] == 2
     # the trials are MuJoCo's: the same draws on a MuJoCo rig give the same distances
-    from toolstudio.execute import execute_result
+    from toolstudio.execution_record import execute_result
 
     again = execute_result(result, trials=2, rig=MujocoRig(DEFAULT_RIG))
     pymunk = execute_result(result, trials=2)

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from lxml import etree
 
 from toolstudio.config import RigConfig
-from toolstudio.execute import execute_result
+from toolstudio.execution_record import execute_result
 from toolstudio.fabricate.pipeline import wire_for_result, wire_for_tool
 from toolstudio.layout import Layout
 from toolstudio.optimize.chain import Chain, fits, mutate, random_chain

@@ -141,7 +141,9 @@ def write_readme(
     return path
 
 
-EXECUTION_FILE = "execution.json"  # execute's record in a result directory (execute.EXECUTION_FILE)
+EXECUTION_FILE = (
+    "execution.json"  # execute's record in a result directory (execution_record.write_execution)
+)
 # 2: one record for `toolstudio execute`, the studio's Execute and the evaluation's methods
 # (here, below both execute and the data exports, so the exports can check a record's version)
 EXECUTION_SCHEMA_VERSION = 2

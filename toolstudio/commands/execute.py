@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio.execute import EXECUTION_FILE
+    from toolstudio.describe import EXECUTION_FILE
     from toolstudio.outlock import recover
     from toolstudio.results import CONFIRM_TRIALS
 
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
 def _execute(args: argparse.Namespace, result_dir: Path, out: Path, trials: int) -> int:
     """Execute and write the record (the output's lock held)."""
     from toolstudio.config import ConfigError
-    from toolstudio.execute import execute_result, write_execution
+    from toolstudio.execution_record import execute_result, write_execution
     from toolstudio.fabricate import FabricationError
     from toolstudio.results import ResultError
     from toolstudio.rig.base import JointLimitError

@@ -41,6 +41,7 @@ from typing import Any
 
 from toolstudio.atomic import write_text
 from toolstudio.config import RigConfig
+from toolstudio.describe import EXECUTION_SCHEMA_VERSION
 from toolstudio.evaluate.baselines import random_tools
 from toolstudio.evaluate.config import EvaluateConfig, EvaluateError
 from toolstudio.evaluate.document import (
@@ -55,12 +56,7 @@ from toolstudio.evaluate.document import (
 )
 from toolstudio.evaluate.sim_objective import do_nothing_chamfer
 from toolstudio.evaluate.steps import EvaluationStep, Log, OrderedMap, Step, Steps, ToolRecord
-from toolstudio.execute import (
-    EXECUTION_SCHEMA_VERSION,
-    Perturbation,
-    TaskExecution,
-    execute_task,
-)
+from toolstudio.execute import Perturbation, TaskExecution, execute_task
 from toolstudio.layout import Layout, Task
 from toolstudio.model import ToolNet
 from toolstudio.optimize.reach import check_task

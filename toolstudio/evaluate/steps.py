@@ -19,18 +19,13 @@ from typing import Any
 import numpy as np
 
 from toolstudio.config import RigConfig
+from toolstudio.describe import EXECUTION_FILE
 from toolstudio.evaluate.config import EvaluateConfig
 from toolstudio.evaluate.oracle import OracleConfig, run_oracle
 from toolstudio.evaluate.random_search import run_random_search
 from toolstudio.evaluate.sim_objective import SearchResult
-from toolstudio.execute import (
-    EXECUTION_FILE,
-    execute_task,
-    execution_record,
-    task_record,
-    wire_info,
-    write_execution,
-)
+from toolstudio.execute import execute_task
+from toolstudio.execution_record import execution_record, task_record, wire_info, write_execution
 from toolstudio.layout import Layout, Task, slug
 from toolstudio.model import ToolNet
 from toolstudio.optimize.variants import variant_of

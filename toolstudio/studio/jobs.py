@@ -16,14 +16,9 @@ from typing import Any, cast
 
 import numpy as np
 
-from toolstudio.execute import (
-    EXECUTION_FILE,
-    Perturbation,
-    execution_record,
-    task_record,
-    wire_info,
-    write_execution,
-)
+from toolstudio.describe import EXECUTION_FILE
+from toolstudio.execute import Perturbation
+from toolstudio.execution_record import execution_record, task_record, wire_info, write_execution
 from toolstudio.layout import Layout
 from toolstudio.rig.base import Rig
 from toolstudio.run import RunOutcome
