@@ -15,13 +15,13 @@ from fabricate_fixtures import KNOWN, LARGE, RULES
 from lxml import etree
 
 from toolstudio.fabricate import BendPlan, FabricationError
+from toolstudio.fabricate.svg import text_width
 from toolstudio.fabricate.template_pdf import write_template_pdf
 from toolstudio.fabricate.template_svg import (
     OVERLAP,
     PAPERS,
     SCALE_BAR_MM,
     template_pages,
-    text_width,
     write_template_pages,
 )
 
