@@ -57,9 +57,9 @@ def snapshot(roots: list[str]) -> dict[str, str]:
 
 def main() -> None:
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    from toolstudio.record import recorder
+    from toolstudio.record import sink
 
-    recorder.SINK_TIMEOUT_S = 3.0  # a hung Rerun sink costs the test 3 s, not 10
+    sink.SINK_TIMEOUT_S = 3.0  # a hung Rerun sink costs the test 3 s, not 10
     with open(sys.argv[1]) as f:
         plan = json.load(f)
     for step in plan:

@@ -3,6 +3,7 @@
 | module | what it holds |
 |---|---|
 | `recorder.py` | `RunRecorder` (an iteration callback writing one `.rrd`), its verdicts and lifetime |
+| `sink.py` | Rerun's sink calls with a time limit (a full disk never hangs a run), `release_streams` |
 | `static.py` | what a recording logs once: task images, the table in metres, the settings |
 | `drawing.py` | pure numpy helpers (tiles, grid columns, tool pixels on the table, reach outline) |
 | `paths.py` | `default_recording_path` (`<time>-<layout>.rrd`, never overwritten) |
@@ -26,7 +27,7 @@ os.environ.setdefault("RUST_LOG", RUST_LOG_DEFAULT)
 
 _LAZY = {
     "RunRecorder": "toolstudio.record.recorder",
-    "release_streams": "toolstudio.record.recorder",
+    "release_streams": "toolstudio.record.sink",
     "RecordingError": "toolstudio.record.drawing",
     "WebViewer": "toolstudio.record.web",
     "serve_web": "toolstudio.record.web",

@@ -1,23 +1,12 @@
 """`RunRecorder`: an `IterationCallback` writing one optimisation run as a Rerun `.rrd`.
 
-Attach one to an optimisation and `recordings/<time>-<layout>.rrd` holds, on the timeline
-`iteration`: the best tool so far, the top-k distinct candidates of the batch (the studio's rule,
-`optimize.shown.distinct_best`), the best candidate's predicted task images, the losses of ALL
-candidates (one `Scalars` row of B values per iteration, never one entity per candidate: that
-costs ≈200 ms per iteration at B = 1000) and their best/median/worst on a log scale, the best
-loss, the best candidate's θ and the arm + tool drawn at θ_start / θ_end on the table (metres),
-and text events (start, warnings, cancel, finish). The rig, the layout and the task images are
-static (`toolstudio.record.static`). The blueprint of `toolstudio.record.blueprint` is embedded
-as the default, so a stock viewer opens the right views.
-
-Logging runs on the optimizer's thread: only O(k) images and O(B) floats per iteration, ≈0.7 %
-of an iteration at B = 1000 (`benchmarks/recording.py`), and Rerun serialises at the call, so
-a background thread would only add a copy of every array. `close()` frees the stream's native
-threads (Rerun keeps a stream until its orphans are swept), so the studio recording run after
-run keeps a flat thread count and RSS (`benchmarks/recording_rss.py`). A recording that cannot
-be written (a full disk) never stops or hangs the run: sink setup, flush and close have a time
-limit (`SINK_TIMEOUT_S`), the partial `.rrd` is removed and `lost` says why in one line. A run
-that ends early is logged as cancelled; `RERUN=off` writes nothing (docs/recording.md).
+A run is read back as it went: on the timeline `iteration` the best tool so far, the distinct
+top-k of the batch (the studio's rule), the losses of all candidates as one row (never one
+entity per candidate: that costs ≈200 ms per iteration at B = 1000) and the arm at θ_start /
+θ_end, with the static scene (`record.static`) and the default blueprint embedded. Logging stays
+on the optimiser's thread (≈0.7 % of an iteration; Rerun serialises at the call, so a thread
+would only copy every array), and a recording that cannot be written never stops or hangs the
+run (`record.sink`). What each entity holds and what it costs: docs/recording.md.
 
 Example::
 
@@ -29,14 +18,10 @@ Example::
 from __future__ import annotations
 
 import functools
-import queue
-import re
-import tempfile
 import threading
 import uuid
 import warnings
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -46,12 +31,13 @@ import rerun as rr
 import rerun_bindings
 from numpy.typing import ArrayLike, NDArray
 
-from toolstudio.atomic import DISK_FULL_ERRNOS, is_disk_full, no_space
+from toolstudio.atomic import no_space
 from toolstudio.geometry import interpolate, joint_positions, tool_frame
 from toolstudio.layout import Layout, slug
 from toolstudio.optimize.shown import TOP_K, distinct_best, loss_order
 from toolstudio.optimize.state import IterationState
 from toolstudio.record import blueprint as bp
+from toolstudio.record import sink
 from toolstudio.record.compact import compact_recording
 from toolstudio.record.drawing import (
     LABEL_ROWS,
@@ -85,94 +71,10 @@ _ENDINGS: dict[str, tuple[str, str]] = {
 _Z_ARM = 0.004  # the arm and the tool are drawn just above the table (z = 0) and the objects
 _TIP_PATH_STEPS = 24
 _LOG_FLOOR = 1e-12  # log10 of a loss of 0 is drawn at -12, not -inf
-# Rerun's sink setup, flush and close take milliseconds; a file sink whose writer thread died (a
-# full disk) may never answer, so each waits at most this long before the recording is dropped.
-SINK_TIMEOUT_S = 10.0
-_PROBE_BYTES = 1 << 20  # a failed sink that cannot write 1 MiB beside the file: a full disk
-# Streams whose sink stopped answering: never dropped (dropping one flushes, i.e. waits for ever).
-_ABANDONED: list[Any] = []
 
 
 class RecordingLostWarning(UserWarning):
     """The recording could not be written; the run went on without it."""
-
-
-@dataclass
-class _Job:
-    call: Callable[[], Any]
-    done: threading.Event = field(default_factory=threading.Event)
-    error: BaseException | None = None
-
-
-class _SinkThread:
-    """One daemon thread that runs Rerun's sink calls for the whole process, so a call can be
-    given up on without a new thread per call (and the thread count stays flat)."""
-
-    def __init__(self) -> None:
-        self.jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
-        threading.Thread(target=self._serve, name="rerun-sink", daemon=True).start()
-
-    def _serve(self) -> None:
-        while True:
-            job = self.jobs.get()
-            try:
-                job.call()
-            except BaseException as exc:
-                job.error = exc
-            finally:
-                job.done.set()
-                del job  # holds the stream: its last reference must be the recorder's
-
-
-_sink_thread: _SinkThread | None = None
-_sink_lock = threading.Lock()
-
-
-def _bounded(call: Callable[[], Any], timeout: float | None = None) -> BaseException | None:
-    """Run a Rerun call that may block for ever on the sink thread: the error it raised, a
-    TimeoutError when it did not return in time (default `SINK_TIMEOUT_S`; that thread is then
-    left to its call and the next one gets a new thread), None when it worked."""
-    global _sink_thread
-    with _sink_lock:
-        worker = _sink_thread = _sink_thread or _SinkThread()
-    job = _Job(call)
-    worker.jobs.put(job)
-    limit = SINK_TIMEOUT_S if timeout is None else timeout
-    if not job.done.wait(limit):
-        with _sink_lock:
-            if _sink_thread is worker:
-                _sink_thread = None
-        return TimeoutError(f"Rerun's file sink did not answer within {limit:.0f} s")
-    return job.error
-
-
-def _close_stream(rec: rr.RecordingStream) -> None:
-    """Flush, write the footer and close the sinks (run through `_bounded`)."""
-    rec.flush(timeout_sec=SINK_TIMEOUT_S)
-    rec.disconnect()
-
-
-def _disk_full(path: Path, error: BaseException) -> bool:
-    """Whether Rerun's failure to write `path` was a full disk: its own message says so
-    ("(os error 28)"), or 1 MiB does not fit beside the file either."""
-    match = re.search(r"os error (\d+)", str(error))
-    if match:
-        return int(match.group(1)) in DISK_FULL_ERRNOS
-    try:
-        with tempfile.TemporaryFile(dir=path.parent) as f:
-            f.write(bytes(_PROBE_BYTES))
-            f.flush()
-    except OSError as exc:
-        return is_disk_full(exc)
-    return False
-
-
-def release_streams() -> None:
-    """Have Rerun flush and free every recording stream nothing references any more.
-
-    Without it each closed stream keeps its batcher and sink threads until the process ends.
-    """
-    rerun_bindings.flush_and_cleanup_orphaned_recordings()
 
 
 class RunRecorder:
@@ -266,9 +168,9 @@ class RunRecorder:
                 rerun_bindings.set_sinks(
                     sinks, default_blueprint=storage, recording=rec.to_native()
                 )
-            rec.flush(timeout_sec=SINK_TIMEOUT_S)  # raises once the file-writer thread died
+            rec.flush(timeout_sec=sink.SINK_TIMEOUT_S)  # raises once the file-writer thread died
 
-        error = _bounded(connect)
+        error = sink.bounded(connect)
         if error is not None:
             self._lose(error)
             return
@@ -517,24 +419,24 @@ class RunRecorder:
         if rec is None:
             return
         if self.enabled:
-            error = _bounded(functools.partial(_close_stream, rec))
+            error = sink.bounded(functools.partial(sink.close_stream, rec))
             if error is not None:
                 self._rec = rec
                 self._lose(error)
                 return
         del rec  # the last reference: the stream becomes an orphan Rerun can free
-        _bounded(release_streams)
+        sink.bounded(sink.release_streams)
 
     def _lose(self, error: BaseException) -> None:
         """The file sink failed: drop the stream without waiting on it, remove the partial
         file (it would read as the run's recording) and say so once."""
         rec, self._rec = self._rec, None
         if rec is not None:
-            _ABANDONED.append(rec)
+            sink.ABANDONED.append(rec)
             rr.unregister_shutdown()  # Rerun's exit flush would wait on that sink for ever
         if self.lost is not None:
             return
-        if _disk_full(self.path, error):
+        if sink.disk_full(self.path, error):
             why = no_space(self.path, "--rrd")
         else:
             why = f"Rerun could not write the recording {self.path} ({error})"
