@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 
 from toolstudio import __version__
-from toolstudio.cli import COMMANDS, apply_config, build_parser, main, progress_log
+from toolstudio.cli import COMMANDS, apply_config, build_parser, main
+from toolstudio.console import progress_log
 from toolstudio.data.collect import CollectConfig
 from toolstudio.data.session import collect_dataset
 

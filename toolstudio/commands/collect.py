@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio.atomic import is_disk_full, write_text
-from toolstudio.cli import UserError, check_writable, number, one_line_warnings, write_error
+from toolstudio.cli import UserError, check_writable, number, write_error
+from toolstudio.console import one_line_warnings
 from toolstudio.limits import SEED, TOOLS
 from toolstudio.scale.ray_pool import (
     PoolError,

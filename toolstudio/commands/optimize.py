@@ -38,12 +38,12 @@ from toolstudio.cli import (
     UserError,
     add_config_argument,
     number,
-    progress,
     settings_text,
     world_option,
     write_error,
     writing,
 )
+from toolstudio.console import progress
 from toolstudio.limits import BATCH, CONFIRM, ITERATIONS, ROUNDS, SEED, VERIFY
 from toolstudio.optimize.variants import (
     DEFAULT_VARIANT,

@@ -45,7 +45,8 @@ from pathlib import Path
 from typing import Any
 
 from toolstudio.atomic import write_text
-from toolstudio.cli import WORLD_HELP, UserError, progress, read_toml
+from toolstudio.cli import WORLD_HELP, UserError, read_toml
+from toolstudio.console import progress
 
 
 @dataclass(frozen=True)

@@ -36,10 +36,10 @@ from toolstudio.cli import (
     check_writable,
     finite,
     number,
-    one_line_warnings,
     write_error,
     write_settings,
 )
+from toolstudio.console import one_line_warnings
 from toolstudio.inputs import check_input_file
 from toolstudio.limits import SEED
 
