@@ -17,6 +17,7 @@ from toolnet_fixtures import TWO
 import toolstudio.optimize.frozen as frozen
 from toolstudio.layout import Layout
 from toolstudio.optimize.ensemble import Ensemble
+from toolstudio.optimize.evaluation import evaluate
 from toolstudio.optimize.frozen import FrozenToolNet, freeze
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.optimizer import Problem
@@ -118,11 +119,9 @@ def test_worker_threads_and_chunks_change_nothing(untrained_toolnet, small_chunk
     g = torch.Generator().manual_seed(2)
     t = (torch.rand(10, 64, 64, generator=g) > 0.95).float()
     u = torch.rand(10, 2, 4, generator=g) - 0.5
-    one = frozen.evaluate(obj.net, obj.z_s, obj.target_blur, u, t=t, grad_t=True, workers=1)
-    many = frozen.evaluate(obj.net, obj.z_s, obj.target_blur, u, t=t, grad_t=True, workers=2)
-    whole = frozen.evaluate(
-        obj.net, obj.z_s, obj.target_blur, u, t=t, grad_t=True, chunk=64, workers=1
-    )
+    one = evaluate(obj.net, obj.z_s, obj.target_blur, u, t=t, grad_t=True, workers=1)
+    many = evaluate(obj.net, obj.z_s, obj.target_blur, u, t=t, grad_t=True, workers=2)
+    whole = evaluate(obj.net, obj.z_s, obj.target_blur, u, t=t, grad_t=True, chunk=64, workers=1)
     for other in (many, whole):
         assert_same(
             (other.task_losses, other.predictions, other.grad_t),

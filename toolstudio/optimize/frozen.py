@@ -1,31 +1,21 @@
 """Tool-Net frozen for the optimisation phase: BatchNorm folded in, input gradients by hand.
 
-Why: the optimiser evaluates f and dL/d(t, u) for a whole batch of candidates at every iteration
-with the weights fixed, and on a CPU the generic path (autograd over `nn.Conv2d` → BatchNorm →
-ReLU, oneDNN for every convolution) spent most of its time in things that function does not need:
+The optimiser needs f and dL/d(t, u) for a whole batch at every iteration with the weights
+fixed, and on a CPU the generic autograd path spent most of its time on what that does not need:
+eval-mode BatchNorm folds into the preceding convolution (the same function up to rounding), a
+stride-2 convolution's input gradient is the transposed convolution with the same weights (no
+weight gradients, no graph), and the transposed convolutions into few channels run on PyTorch's
+im2col kernel, where oneDNN is slow. What each costs: docs/optimizer.md ("What the time goes to").
 
-- eval-mode BatchNorm is an affine map per channel, so it folds into the preceding convolution's
-  weights and bias (the same function up to float rounding; the checkpoint is untouched, the
-  folded weights are new tensors made when the optimisation starts);
-- no weight gradients are needed, and the input gradient of a stride-2 convolution is the
-  transposed convolution with the same weights (and vice versa), so the backward pass is ten plain
-  forward convolutions, each on the kernel that is fastest for its shape;
-- oneDNN is slow for the transposed convolutions that end in few channels (16 → 8 → 4 → 1, the
-  decoder's large layers and the encoder's input gradient): PyTorch's own im2col kernel
-  (`_slow_conv2d_backward`, which computes exactly a transposed convolution) takes up to half
-  the time (measured: 4 → 1 channels at 32 → 64 px, 16 vs 30 ms for 1000 rows on one core);
-- the activations of a batch of 1000 do not fit in cache, so rows go through in chunks
-  (`CHUNK`); candidates never interact (eval mode), so chunking changes nothing but speed.
-
-`FrozenToolNet` looks like the model to `Objective` (`encode_s`, `encode_t`, `decode`) and is
-differentiable through `torch.autograd` (one autograd node per encoder / decoder call), so every
-caller that takes gradients of L keeps working. An `Ensemble` is frozen member by member.
+`FrozenToolNet` looks like the model to `Objective` and stays differentiable through autograd
+(one node per encoder or decoder call); an `Ensemble` is frozen member by member. A batch runs
+through it chunk by chunk in `optimize.evaluation`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, cast
 
@@ -33,9 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from toolstudio.optimize import compiled
 from toolstudio.optimize.hotpath import allocator_kept
-from toolstudio.optimize.rows import checked_slices, default_workers, for_rows
+from toolstudio.optimize.rows import checked_slices
 
 if TYPE_CHECKING:
     from toolstudio.model import ToolNet
@@ -344,201 +333,3 @@ def freeze(model: nn.Module) -> FrozenToolNet | nn.Module:
         return FrozenToolNet(model)
     except Unfreezable:
         return model
-
-
-@dataclass
-class Evaluation:
-    """L per candidate and task, the predictions, and dL/dt, dL/du of Σ L (None if not asked).
-
-    `new_t`: the tools after `tool_update` (Algorithm 2), when one was given; grad_t is then
-    consumed chunk by chunk and not kept.
-    """
-
-    task_losses: torch.Tensor  # (B, T)
-    predictions: torch.Tensor  # (B, T, H, W)
-    grad_t: torch.Tensor | None  # (B, H, W)
-    grad_u: torch.Tensor | None  # (B, T, 2n)
-    new_t: torch.Tensor | None = None  # (B, H, W)
-
-
-ToolUpdate = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-def evaluate(
-    net: FrozenToolNet,
-    z_s: torch.Tensor,
-    target: torch.Tensor,
-    u: torch.Tensor,
-    t: torch.Tensor | None = None,
-    z_t: torch.Tensor | None = None,
-    grad_t: bool = False,
-    grad_u: bool = False,
-    tool_update: ToolUpdate | None = None,
-    chunk: int | None = None,
-    workers: int | None = None,
-) -> Evaluation:
-    """f, L = MSE(f, target) and the input gradients of Σ L for a batch, chunk by chunk.
-
-    z_s (T, latent) the encoded task images, target (T, H, W) the blurred targets, u (B, T, 2n);
-    the tools as images t (B, H, W) or, when fixed, as z_t (1 or B, latent). Every candidate's
-    forward, loss and backward run while its activations are still in cache, which the
-    autograd path (`encode_t` → `decode` → loss → backward over the whole batch) cannot do.
-    `tool_update(t_rows, grad_t_rows)` → new t rows (per candidate, e.g. Algorithm 2) runs on
-    each chunk as soon as its gradient is known (needs grad_t).
-    """
-    b, n_tasks, n_u = u.shape
-    hw = target.shape[-2:]
-    if grad_t and t is None:
-        raise ValueError("grad_t needs the tool images t")
-    if tool_update is not None and not grad_t:
-        raise ValueError("tool_update needs grad_t")
-    dev = u.device
-    losses = torch.empty(b, n_tasks, device=dev)
-    preds = torch.empty(b, n_tasks, *hw, device=dev)
-    g_t = torch.empty(b, *hw, device=dev) if grad_t and tool_update is None else None
-    new_t = (
-        torch.empty(b, *hw, dtype=t.dtype, device=dev) if tool_update and t is not None else None
-    )
-    g_u = torch.empty(b, n_tasks, n_u, device=dev) if grad_u else None
-    step = max(1, (chunk or CHUNK) // n_tasks)
-    n_m = len(net.members)
-    backward = grad_t or grad_u
-
-    use_compiled = _compiled_wanted(net, dev)
-    if use_compiled:
-        workers = 1  # Dynamo compiles on the calling thread; its kernels use intra-op threads
-
-    def rows(sl: slice) -> None:
-        c = sl.stop - sl.start
-        uu = u[sl].reshape(c * n_tasks, n_u).float()
-        tt = None if t is None else t[sl].float()
-        if use_compiled:
-            tools = tt if tt is not None else _rows_of(cast(torch.Tensor, z_t), sl, c)
-            out = _compiled_rows(net, tools, uu, z_s, target, min(step, b), tt is not None)
-            if out is not None:
-                losses[sl], preds[sl] = out[0].view(c, n_tasks), out[1].view(c, n_tasks, *hw)
-                if g_u is not None:
-                    g_u[sl] = out[2].view(c, n_tasks, n_u)
-                if grad_t and t is not None:
-                    _store_grad_t(out[3], sl, t, g_t, new_t, tool_update)
-                return
-        pred = None
-        saved = []
-        z_start = 0
-        for m in net.members:
-            lat = m.latent
-            acts_t: list | None = [] if grad_t else None
-            if tt is not None:
-                zt = m.encode_t.forward(tt.unsqueeze(1), acts_t)
-            else:
-                assert z_t is not None
-                zt = z_t[:, z_start : z_start + lat]
-                zt = zt.expand(c, lat) if zt.shape[0] == 1 else zt[sl]
-            zs = z_s[:, z_start : z_start + lat]
-            z = torch.cat(
-                [
-                    zs.unsqueeze(0).expand(c, n_tasks, lat).reshape(c * n_tasks, lat),
-                    zt.unsqueeze(1).expand(c, n_tasks, lat).reshape(c * n_tasks, lat),
-                    uu,
-                ],
-                dim=1,
-            )
-            acts_d: list | None = [] if backward else None
-            if n_m == 1:  # straight into the result
-                pred = m.decode.forward(z, acts_d, out=preds[sl].view(c * n_tasks, 1, *hw))
-            else:  # each member's p is kept for its backward: sum into a copy
-                p = m.decode.forward(z, acts_d)
-                pred = p.clone() if pred is None else pred.add_(p)
-            saved.append((acts_t, acts_d))
-            z_start += lat
-        assert pred is not None
-        if n_m > 1:
-            preds[sl] = pred.div_(n_m).view(c, n_tasks, *hw)
-        diff = preds[sl] - target
-        losses[sl] = diff.square().mean(dim=(-2, -1))
-        if not backward:
-            return
-        # dΣL/dpred = 2·(pred − target)/(H·W), shared by the members of an ensemble (mean)
-        g_pred = diff.mul_(2.0 / (hw[0] * hw[1] * n_m)).view(c * n_tasks, 1, *hw)
-        gt_sum = None
-        gu_sum = None
-        for m, (acts_t, acts_d) in zip(net.members, saved, strict=True):
-            lat = m.latent
-            g_z = m.decode.backward(g_pred, cast(list, acts_d))  # kept: backward was asked
-            if grad_u:
-                gu = g_z[:, 2 * lat :]
-                gu_sum = gu if gu_sum is None else gu_sum + gu
-            if grad_t:
-                g_zt = g_z[:, lat : 2 * lat].reshape(c, n_tasks, lat).sum(dim=1)
-                gt = m.encode_t.backward(g_zt, cast(list, acts_t))
-                gt_sum = gt if gt_sum is None else gt_sum.add_(gt)
-        if g_u is not None and gu_sum is not None:
-            g_u[sl] = gu_sum.view(c, n_tasks, n_u)
-        if gt_sum is not None and t is not None:
-            _store_grad_t(gt_sum.view(c, *hw), sl, t, g_t, new_t, tool_update)
-
-    for_rows(rows, b, step, default_workers(dev) if workers is None else workers)
-    return Evaluation(losses, preds, g_t, g_u, new_t)
-
-
-def _store_grad_t(
-    gt_img: torch.Tensor,
-    sl: slice,
-    t: torch.Tensor,
-    g_t: torch.Tensor | None,
-    new_t: torch.Tensor | None,
-    tool_update: ToolUpdate | None,
-) -> None:
-    """A chunk's dΣL/dt kept (g_t) or turned into its new tools at once (Algorithm 2)."""
-    if g_t is not None:
-        g_t[sl] = gt_img
-    if new_t is not None and tool_update is not None:
-        new_t[sl] = tool_update(t[sl], gt_img)
-
-
-def _rows_of(z_t: torch.Tensor, sl: slice, c: int) -> torch.Tensor:
-    return z_t.expand(c, -1) if z_t.shape[0] == 1 else z_t[sl]
-
-
-def _compiled_wanted(net: FrozenToolNet, dev: torch.device) -> bool:
-    """The compiled step is asked for and can run (else eager, the reason recorded)."""
-    if not compiled.wanted():
-        compiled.mark("eager")
-        return False
-    if len(net.members) != 1:
-        compiled.mark("eager")  # an ensemble's members run eagerly (not compiled yet)
-        return False
-    reason = compiled.unavailable(dev)
-    if reason is not None:
-        compiled.fall_back(reason)
-        return False
-    return True
-
-
-def _compiled_rows(
-    net: FrozenToolNet,
-    tools: torch.Tensor,
-    u: torch.Tensor,
-    z_s: torch.Tensor,
-    target: torch.Tensor,
-    size: int,
-    with_tools: bool,
-) -> tuple[torch.Tensor, ...] | None:
-    """One chunk through the compiled step, padded to `size` candidates (one graph); None when
-    compiling failed (then eager for the rest of the process)."""
-    c, n_tasks = tools.shape[0], target.shape[0]
-    if c < size:  # the last chunk: pad with copies of its first row, cut after
-        tools = torch.cat([tools, tools[:1].expand(size - c, *tools.shape[1:])])
-        u = torch.cat([u, u[:n_tasks].repeat(size - c, 1)])
-    zs = z_s.repeat(size, 1)
-    member = net.members[0]
-    key = (size, n_tasks, with_tools, id(member))
-    try:
-        step = compiled.compiled_step(key, lambda: compiled.pure_step(member, with_tools))
-        out = step(tools.contiguous(), u.contiguous(), zs, target)
-    except Exception as e:  # any compile failure means: run eagerly
-        compiled.fall_back(f"compile failed: {type(e).__name__}: {str(e)[:160]}")
-        return None
-    compiled.mark("compiled")
-    rows = c * n_tasks
-    return (out[0][:rows], out[1][:rows], out[2][:rows], *([out[3][:c]] if with_tools else []))

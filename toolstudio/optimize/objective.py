@@ -27,7 +27,8 @@ from toolstudio.config import RigConfig
 from toolstudio.imaging import blur
 from toolstudio.layout import Task
 from toolstudio.model import ToolNet
-from toolstudio.optimize.frozen import Evaluation, FrozenToolNet, ToolUpdate, evaluate, freeze
+from toolstudio.optimize.evaluation import Evaluation, ToolUpdate, evaluate
+from toolstudio.optimize.frozen import FrozenToolNet, freeze
 from toolstudio.rig.sim import render_object_image
 
 

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from toolstudio.config import RigConfig
 from toolstudio.model import ToolNet
 from toolstudio.noise import add_noise_to_tool
-from toolstudio.optimize.frozen import Evaluation
+from toolstudio.optimize.evaluation import Evaluation
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.pixels import optimize_tool
 from toolstudio.optimize.problem import (
