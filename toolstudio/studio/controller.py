@@ -2,33 +2,17 @@
 
 The viser app's callbacks call these methods, `toolstudio script` calls them from a TOML file, a
 notebook calls them directly, and the tests call them with no browser at all. The controller owns
-the state (settings, the last run and execution) and combines three parts: the layout editor
-(`editor.LayoutEditor`, pure), the rig worker (`rigworker.RigWorker`, the one thread that touches
-the rig) and the optimisation worker. Views subscribe to be told *what* changed and read the new
-values through properties, so any number of browser tabs show the same state and closing one
-loses nothing.
+the state and combines the layout editor (`editor.LayoutEditor`, pure), the rig worker
+(`rigworker.RigWorker`, the one thread that touches the rig), the run actions
+(`running.RunActions`) and the tool on the arm (`tooling.ToolActions`). Views subscribe to be
+told *what* changed and read the new values through properties, so any number of browser tabs
+show the same state and closing one loses nothing.
 
 Threading: state changes happen under one lock held only for moments, never while the rig
 works; every action on the rig is queued to the rig worker, so a browser callback returns at
 once even while a real rig waits for a person. Observers are called outside the lock, from the
-thread that made the change; a failing observer is logged and never breaks an action.
-
-Decisions:
-- The studio opens with the built-in layout `DEFAULT_LAYOUT` (a lateral push most tools can do)
-  unless a layout is given, and with a straight 15 cm wire on the arm.
-- START and TARGET are clamped into the workspace, saying so; a START on the resting arm is
-  refused with a message and the old pose is kept. Out-of-reach targets and a START on the
-  mounted wire at rest are accepted but flagged (the designed tool replaces that wire).
-- The last run's answer stays shown after an edit, but marked stale (`stale_answer`) until the
-  layout and settings are those it was optimised for again.
-- Layout edits are allowed while an optimisation runs (it works on a snapshot) but refused while
-  the arm is executing; Execute always runs the *run's* tasks, i.e. what was optimised. An edit or
-  a new run clears the last execution's results: they described other poses or another answer.
-- Tool mode keeps u fixed to the last run's trajectory of a task with the same name, or to a full
-  sweep of joint 1 towards the target when there is none (`default_trajectory`).
-- After Execute the fabricated wire stays on the arm: it becomes the "current" tool.
-- Every run writes `recordings/runs/<time>-<layout>/` (result.json, PNGs, fabrication/,
-  execution.json) and `recordings/<time>-<layout>.rrd` (the Rerun recording).
+thread that made the change; a failing observer is logged and never breaks an action. What the
+studio decides for its user (clamping, stale answers, edits while running): docs/studio.md.
 """
 
 from __future__ import annotations
@@ -45,15 +29,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from toolstudio.collision import clearance
 from toolstudio.config import DEFAULT_RIG, RigConfig
-from toolstudio.layout import Layout, LayoutError, Task, confine
+from toolstudio.layout import Layout, LayoutError, Task
 from toolstudio.optimize.reach import Reach
 from toolstudio.rig.base import Rig
 from toolstudio.studio.editor import DEFAULT_LAYOUT, LayoutEditor
 from toolstudio.studio.inputs import (
-    default_trajectory,
-    load_tool_file,
     make_rig,
     open_world,
     world_line,
@@ -61,7 +42,8 @@ from toolstudio.studio.inputs import (
 from toolstudio.studio.rigworker import RigWorker
 from toolstudio.studio.running import TOP_K, RunActions
 from toolstudio.studio.state import ExecutionReport, Progress, RunSummary, Settings, StudioError
-from toolstudio.wire import Wire, WireError, random_wire, rasterize
+from toolstudio.studio.tooling import ToolActions
+from toolstudio.wire import Wire, rasterize
 from toolstudio.world import World
 
 log = logging.getLogger(__name__)
@@ -75,7 +57,7 @@ Observer = Callable[[str], None]
 TOPICS = ("layout", "settings", "scene", "run", "progress", "execution", "message")
 
 
-class StudioController(RunActions):
+class StudioController(RunActions, ToolActions):
     """All studio actions as plain methods; see the module docstring for the rules it follows.
 
     Example (a notebook, or any script)::
@@ -128,20 +110,7 @@ class StudioController(RunActions):
         self._models: dict[str, Any] = {}  # variant → its model (`load_model`)
         self._model_names: dict[str, str] = {}
 
-        self._lock = threading.RLock()
-        self._observers: list[Observer] = []
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="studio-optimize")
-        self._job: Future | None = None
-        self._cancel = threading.Event()
-        self._closed = False
-
-        self._settings = Settings()
-        self._status = "idle"  # idle | optimizing | executing
-        self._progress = Progress()
-        self._last_run: RunSummary | None = None
-        self._last_execution: ExecutionReport | None = None
-        self._messages: deque[tuple[str, str]] = deque(maxlen=50)
-
+        self._start_state()
         live = self.config if self.world is None else self.world.rig
         self._rig = RigWorker(make_rig(backend, live, **(rig_options or {})))
         self._wire: Wire | None = None
@@ -149,6 +118,21 @@ class StudioController(RunActions):
         if layout is not None:
             self.load_layout(layout, notify=False)
         self.set_tool(DEFAULT_WIRE, notify=False)
+
+    def _start_state(self) -> None:
+        """The lock, the observers, the optimisation worker and the state they guard."""
+        self._lock = threading.RLock()
+        self._observers: list[Observer] = []
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="studio-optimize")
+        self._job: Future | None = None
+        self._cancel = threading.Event()
+        self._closed = False
+        self._settings = Settings()
+        self._status = "idle"  # idle | optimizing | executing
+        self._progress = Progress()
+        self._last_run: RunSummary | None = None
+        self._last_execution: ExecutionReport | None = None
+        self._messages: deque[tuple[str, str]] = deque(maxlen=50)
 
     # == observers =================================================================================
     def subscribe(self, observer: Observer) -> Callable[[], None]:
@@ -342,23 +326,6 @@ class StudioController(RunActions):
             return ""
         return f"{key.upper()} {' and '.join(moved)} (the object stays inside the workspace)"
 
-    def start_on_wire(self) -> dict[str, str]:
-        """Task name → why, for STARTs the wire mounted now overlaps with the arm at rest.
-
-        Accepted (a designed tool replaces the wire), but the object cannot stand there while
-        this wire is on: the rig places it with the arm at rest.
-        """
-        wire = self._wire
-        if wire is None:
-            return {}
-        zero = np.zeros(self.config.arm.n_joints)
-        return {
-            t.name: f"START {list(t.start)} overlaps the wire mounted on the arm at rest; "
-            "drag it clear of the wire (or mount another tool)"
-            for t in self.layout.tasks
-            if clearance(self.config, wire, zero, t.start) < 0
-        }
-
     def stale_answer(self) -> str | None:
         """Why the last run's answer is not the answer for what is set now (None: it is)."""
         run = self._last_run
@@ -397,7 +364,7 @@ class StudioController(RunActions):
         with self._lock:
             return self.editor.unreachable()
 
-    # == settings and the current tool ==============================================================
+    # == settings ===================================================================================
     def set_settings(self, **changes: Any) -> Settings:
         """Change settings by name (mode, variant, batch, iterations, seed, fixed_tool, ...).
 
@@ -411,72 +378,6 @@ class StudioController(RunActions):
         finally:
             self._notify("settings")
         return settings
-
-    def set_tool(self, wire: Wire | None, *, notify: bool = True) -> None:
-        """Put a wire on the arm (the simulator builds it; on a real rig a person does).
-
-        The wire is the current tool at once; the rig mounts it on its worker, in order.
-        """
-        if wire is not None:
-            try:
-                wire.check_fits(self.config)
-            except WireError as exc:
-                raise StudioError(f"this wire cannot be mounted: {exc}") from exc
-        with self._lock:
-            self._refuse_while_executing()
-            self._wire = wire
-        self._rig.do(lambda r: r.attach_tool(wire), "mounting the tool")
-        self._reset_scene()
-        if notify:
-            self._notify("scene")
-
-    def load_tool(self, path: str | Path) -> Wire:
-        """Mount a wire from a wire .json (e.g. a run's fabrication/wire.json)."""
-        tool = load_tool_file(path, self.config)
-        if not isinstance(tool, Wire):
-            raise StudioError(
-                f"{path} is a tool image; only a wire .json can be mounted on the arm"
-            )
-        self.set_tool(tool)
-        return tool
-
-    def random_tool(self, seed: int | None = None) -> Wire:
-        """Mount a random tool from the collection's families (seeded: reproducible)."""
-        seed = self._settings.seed if seed is None else seed
-        wire = random_wire(np.random.default_rng(seed), self.config)
-        self.set_tool(wire)
-        return wire
-
-    def _fixed_tool(self) -> Wire | NDArray[np.uint8]:
-        s = self._settings
-        if s.fixed_tool == "file":
-            if not s.tool_file:
-                raise StudioError(
-                    "fixed tool 'file' needs a tool file (a wire .json or a tool .png)"
-                )
-            try:  # the setting may come from a browser: only the studio's own folders
-                path = confine(s.tool_file, [self.layouts_dir, self.recordings_dir], "tool file")
-            except LayoutError as exc:
-                raise StudioError(str(exc)) from exc
-            return load_tool_file(path, self.config)
-        if s.fixed_tool == "random":
-            return random_wire(np.random.default_rng(s.seed), self.config)
-        if self._wire is None:
-            raise StudioError("no tool is on the arm; choose fixed tool 'random' or 'file'")
-        return self._wire
-
-    def _fixed_trajectory(self, layout: Layout) -> NDArray[np.float64]:
-        previous: dict[str, list[float]] = {}
-        if self._last_run is not None:
-            previous = {
-                t.name: t.theta_start + t.theta_end
-                for t in self._last_run.result.tasks
-                if t.theta_start  # a refused run has no trajectory
-            }
-        return np.array(
-            [previous.get(t.name, default_trajectory(self.config, t)) for t in layout.tasks],
-            dtype=float,
-        )
 
     # == the scene on the rig ======================================================================
     def _reset_scene(self) -> None:
