@@ -215,31 +215,20 @@ def run_layout(
             layout, problem, config, out, screen, name, recorder, on_warning, force, files
         )
     run = _Run.start(layout, settings, config, problem, screen.reach, out, model, name)
-    run.watch = Watch(on_event, layout, problem, config, settings, run.reach, run.name)
-    if on_event is not None:  # the check's trials, counted (they are recorded for it)
-        on_execution = _both(on_execution, run.watch.execution)
-    on_execution = run.learn(on_execution)
-    run.rec = recorder(problem.images) if recorder is not None else None
-    run.warn_unreachable(on_warning)
-    try:
-        sol = run.optimize(
-            _iteration_callback(run.rec, run.watch, on_iteration, should_stop),
-            tool=tool,
-            trajectory=trajectory,
-            init_tools=init_tools,
-            on_execution=on_execution,
-            log=log,
-            should_stop=should_stop,
-            progress=run.watch.loop,
-        )
-        fab, result = run.judge_and_write(sol, fabricate, force, files)
-    except KeyboardInterrupt:
-        run.recording_ends(None)
-        raise
-    except BaseException as exc:
-        run.recording_ends(exc)
-        raise
-    return run.outcome(sol, result, fab)
+    watch, on_execution = run.listen(recorder, on_event, on_execution, on_warning)
+    return run.run(
+        _iteration_callback(run.rec, watch, on_iteration, should_stop),
+        fabricate,
+        force,
+        files,
+        tool=tool,
+        trajectory=trajectory,
+        init_tools=init_tools,
+        on_execution=on_execution,
+        log=log,
+        should_stop=should_stop,
+        progress=watch.loop,
+    )
 
 
 def _iteration_callback(
@@ -295,6 +284,45 @@ class _Run:
             name = name or model_name(settings.model, settings.variant)
         name = name or "given model"
         return cls(layout, settings, config, problem, reach, out, model, name, given=model)
+
+    def listen(
+        self,
+        recorder: RecorderFactory | None,
+        on_event: EventCallback | None,
+        on_execution: ExecutionCallback | None,
+        on_warning: Warn | None,
+    ) -> tuple[Watch, ExecutionCallback | None]:
+        """The run's watch, recorder and experience file hooked up (unreachable tasks said);
+        returns the watch and what hears each execution."""
+        watch = self.watch = Watch(
+            on_event, self.layout, self.problem, self.config, self.settings, self.reach, self.name
+        )
+        if on_event is not None:  # the check's trials, counted (they are recorded for it)
+            on_execution = _both(on_execution, watch.execution)
+        on_execution = self.learn(on_execution)
+        self.rec = recorder(self.problem.images) if recorder is not None else None
+        self.warn_unreachable(on_warning)
+        return watch, on_execution
+
+    def run(
+        self,
+        callback: Callable[[IterationState], bool],
+        fabricate: bool,
+        force: bool,
+        files: Mapping[str, str] | None,
+        **given: Any,
+    ) -> RunOutcome:
+        """Optimise, judge and write; the recording of a run that raised says how it ended."""
+        try:
+            sol = self.optimize(callback, **given)
+            fab, result = self.judge_and_write(sol, fabricate, force, files)
+        except KeyboardInterrupt:
+            self.recording_ends(None)
+            raise
+        except BaseException as exc:
+            self.recording_ends(exc)
+            raise
+        return self.outcome(sol, result, fab)
 
     def learn(self, on_execution: ExecutionCallback | None) -> ExecutionCallback | None:
         """With an experience file (a foreign one refused): the model fine-tuned on its earlier
