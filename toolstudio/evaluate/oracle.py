@@ -26,7 +26,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import cma
 import numpy as np
@@ -137,60 +136,81 @@ def run_oracle(
         perturbation or Perturbation(),
         on_call=on_call,
     )
-    n_tasks = len(tasks)
-    out_of_frame = OUT_OF_FRAME * float(obj.do_nothing.sum())
-    history: list[float] = []
-    best: dict[str, Any] = {"value": np.inf, "x": None}
-
-    def score(x: NDArray) -> float:
-        chain, u = decode(x, rig, n_tasks)
-        if not fits(chain, rig):
-            obj.screened += 1
-            return out_of_frame
-        before = obj.calls
-        value = obj(chain.wire(rig), u)
-        if value < best["value"]:
-            best["value"], best["x"] = value, np.array(x, dtype=float)
-        history.extend(
-            [min(best["value"], history[-1] if history else np.inf)] * (obj.calls - before)
-        )
-        return value
-
-    x0 = initial_guess(rng, rig, tuple(tasks))
-    initial = score(x0)
+    score = _Scorer(obj, rig, len(tasks))
+    initial = score(initial_guess(rng, rig, tuple(tasks)))
     try:
-        # 1. seeding: random points of the box, each with a contact-aware u (the plateau where
-        #    the tool misses the object is flat, and CMA cannot climb out of it on its own)
-        n_seed = max(1, round(config.seed_fraction * config.budget))
-        for _ in range(20 * n_seed):
-            if obj.calls >= n_seed:
-                break
-            x = random_point(rng, rig, tuple(tasks))
-            if x is not None:
-                score(x)
-        # 2. CMA-ES from the best point so far, restarted from it when it stagnates
-        candidates = 0
-        while obj.left > 0 and candidates < 20 * config.budget:
-            es = cma.CMAEvolutionStrategy(best["x"], config.sigma0, _cma_options(config, rng))
-            stale, last = 0, best["value"]
-            while not es.stop() and stale < config.patience:
-                xs = es.ask()
-                values = [score(x) for x in xs]
-                candidates += len(xs)
-                es.tell(xs, values)
-                stale = 0 if best["value"] < last - 1e-9 else stale + 1
-                last = min(last, best["value"])
+        _seed(score, rng, rig, tuple(tasks), config)
+        _cma_restarts(score, rng, config)
     except BudgetExhausted:
         pass
-    chain, u = decode(best["x"], rig, n_tasks)
+    assert score.x is not None  # the initial guess is inside the frame
+    chain, u = decode(score.x, rig, len(tasks))
     return SearchResult(
         method="oracle",
         wire=chain.wire(rig, "oracle"),
         u=u,
-        best=float(best["value"]),
+        best=float(score.value),
         initial=float(initial),
         calls=obj.calls,
         screened=obj.screened,
         wall_s=time.perf_counter() - t0,
-        history=history,
+        history=score.history,
     )
+
+
+class _Scorer:
+    """The oracle's objective over x: a wire out of the frame costs a constant and no simulator
+    call; the best point so far and the best value after every call are kept."""
+
+    def __init__(self, obj: SimObjective, rig: RigConfig, n_tasks: int) -> None:
+        self.obj, self.rig, self.n_tasks = obj, rig, n_tasks
+        self.out_of_frame = OUT_OF_FRAME * float(obj.do_nothing.sum())
+        self.history: list[float] = []
+        self.value = np.inf
+        self.x: NDArray | None = None
+
+    def __call__(self, x: NDArray) -> float:
+        chain, u = decode(x, self.rig, self.n_tasks)
+        if not fits(chain, self.rig):
+            self.obj.screened += 1
+            return self.out_of_frame
+        before = self.obj.calls
+        value = self.obj(chain.wire(self.rig), u)
+        if value < self.value:
+            self.value, self.x = value, np.array(x, dtype=float)
+        best = min(self.value, self.history[-1] if self.history else np.inf)
+        self.history.extend([best] * (self.obj.calls - before))
+        return value
+
+
+def _seed(
+    score: _Scorer,
+    rng: np.random.Generator,
+    rig: RigConfig,
+    tasks: tuple[Task, ...],
+    config: OracleConfig,
+) -> None:
+    """Random points of the box, each with a contact-aware u: the plateau where the tool misses
+    the object is flat, and CMA cannot climb out of it on its own."""
+    n_seed = max(1, round(config.seed_fraction * config.budget))
+    for _ in range(20 * n_seed):
+        if score.obj.calls >= n_seed:
+            break
+        x = random_point(rng, rig, tasks)
+        if x is not None:
+            score(x)
+
+
+def _cma_restarts(score: _Scorer, rng: np.random.Generator, config: OracleConfig) -> None:
+    """CMA-ES from the best point so far, restarted from it when it stagnates."""
+    candidates = 0
+    while score.obj.left > 0 and candidates < 20 * config.budget:
+        es = cma.CMAEvolutionStrategy(score.x, config.sigma0, _cma_options(config, rng))
+        stale, last = 0, score.value
+        while not es.stop() and stale < config.patience:
+            xs = es.ask()
+            values = [score(x) for x in xs]
+            candidates += len(xs)
+            es.tell(xs, values)
+            stale = 0 if score.value < last - 1e-9 else stale + 1
+            last = min(last, score.value)
