@@ -58,6 +58,7 @@ from toolstudio.optimize.variants import (
 _NOT_SETTINGS = ("force", "quiet")
 
 
+# long: a flat list of the command's flags, one add_argument each, read top to bottom as --help
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_argument(p)
     p.add_argument("layout", nargs="?", help="layout TOML (see layouts/) (required)")

@@ -47,6 +47,7 @@ if TYPE_CHECKING:  # imported where used, so --help stays instant
     from toolstudio.training import TrainConfig, TrainResult
 
 
+# long: a flat list of the command's flags, one add_argument each, read top to bottom as --help
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Every flag of `toolstudio train`, one statement each: long, but a flat list to scan."""
     add_config_argument(parser)

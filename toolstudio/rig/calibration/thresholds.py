@@ -101,53 +101,15 @@ def estimate_thresholds(
     `base`'s wire thresholds are kept and a note says so.
     """
     hsv = to_hsv(frame_rgb)
-    blobs = red_blobs(frame_rgb)
-    if not blobs:
-        raise CalibrationError(
-            "no red object in the frame: place the red object (or the red markers) on the sheet "
-            "in view of the camera"
-        )
-    red = np.any([m for _, m in blobs], axis=0)
-    core = _erode(red, 2)
-    if core.sum() < 10:
-        core = red
-    h, s, v = (hsv[..., k][core] for k in range(3))
-    bands = _red_bands(h)
-    # Half the core's lowest saturation / value: the anti-aliased rim (mixed with the black
-    # sheet) keeps its hue and saturation but loses value, and must still count as object.
-    s_low = int(np.clip(0.6 * np.percentile(s, 1), 50, 160))
-    v_low = int(np.clip(0.5 * np.percentile(v, 1), 25, 120))
-    notes: list[str] = []
-
+    core, red, red_thresholds = _object_thresholds(frame_rgb, hsv)
     region = np.ones(red.shape, bool) if wire_region is None else np.asarray(wire_region, bool)
     if region.shape != red.shape:
         raise CalibrationError(f"wire_region has shape {region.shape}, the frame {red.shape}")
-    candidates = region & ~_dilate(red, 3)
-    vals = hsv[..., 2][candidates]
-    wire_max_s, wire_min_v = base.wire_max_saturation, base.wire_min_value
-    wire_core = np.zeros(red.shape, bool)
-    if vals.size >= 20:
-        otsu, _ = cv2.threshold(vals.reshape(1, -1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-        bright = candidates & (hsv[..., 2] > otsu) & (hsv[..., 1] < 110)
-        dark_v = vals[vals <= otsu]
-        bright_v = hsv[..., 2][bright]
-        if bright.sum() >= 10 and np.median(bright_v) - np.median(dark_v) >= 40:
-            wire_core = _erode(bright, 1) if _erode(bright, 1).sum() >= 10 else bright
-            wire_min_v = int(np.clip(max(otsu, np.percentile(dark_v, 99.5) + 10), 20, 250))
-            wire_max_s = int(np.clip(np.percentile(hsv[..., 1][wire_core], 99) + 25, 40, 140))
-        else:
-            notes.append("no bright unsaturated wire in view: wire thresholds kept")
-    else:
-        notes.append("no wire region to look at: wire thresholds kept")
-
+    wire_core, wire_max_s, wire_min_v, notes = _wire_thresholds(
+        hsv, region & ~_dilate(red, 3), base
+    )
     thresholds = dataclasses.replace(
-        base,
-        red_low_1=(bands["h1"][0], s_low, v_low),
-        red_high_1=(bands["h1"][1], 255, 255),
-        red_low_2=(bands["h2"][0], s_low, v_low),
-        red_high_2=(bands["h2"][1], 255, 255),
-        wire_max_saturation=wire_max_s,
-        wire_min_value=wire_min_v,
+        base, **red_thresholds, wire_max_saturation=wire_max_s, wire_min_value=wire_min_v
     )
     obj_mask = thresholds.object_mask(hsv) > 0
     wire_mask = thresholds.wire_mask(hsv) > 0
@@ -170,6 +132,66 @@ def estimate_thresholds(
         cross,
         tuple(notes),
     )
+
+
+def _object_thresholds(
+    frame_rgb: NDArray[np.uint8], hsv: NDArray[np.uint8]
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_], dict[str, tuple[int, int, int]]]:
+    """The red object's core, its whole mask, and its two hue bands' thresholds."""
+    blobs = red_blobs(frame_rgb)
+    if not blobs:
+        raise CalibrationError(
+            "no red object in the frame: place the red object (or the red markers) on the sheet "
+            "in view of the camera"
+        )
+    red = np.any([m for _, m in blobs], axis=0)
+    core = _erode(red, 2)
+    if core.sum() < 10:
+        core = red
+    h, s, v = (hsv[..., k][core] for k in range(3))
+    bands = _red_bands(h)
+    # Half the core's lowest saturation / value: the anti-aliased rim (mixed with the black
+    # sheet) keeps its hue and saturation but loses value, and must still count as object.
+    s_low = int(np.clip(0.6 * np.percentile(s, 1), 50, 160))
+    v_low = int(np.clip(0.5 * np.percentile(v, 1), 25, 120))
+    return (
+        core,
+        red,
+        {
+            "red_low_1": (bands["h1"][0], s_low, v_low),
+            "red_high_1": (bands["h1"][1], 255, 255),
+            "red_low_2": (bands["h2"][0], s_low, v_low),
+            "red_high_2": (bands["h2"][1], 255, 255),
+        },
+    )
+
+
+def _wire_thresholds(
+    hsv: NDArray[np.uint8], candidates: NDArray[np.bool_], base: ColorThresholds
+) -> tuple[NDArray[np.bool_], int, int, list[str]]:
+    """The wire's core among `candidates` and its highest saturation and lowest value (the Otsu
+    split between the dark sheet and the bright wire); `base`'s, with a note, when none shows."""
+    vals = hsv[..., 2][candidates]
+    wire_max_s, wire_min_v = base.wire_max_saturation, base.wire_min_value
+    wire_core = np.zeros(candidates.shape, bool)
+    if vals.size < 20:
+        return (
+            wire_core,
+            wire_max_s,
+            wire_min_v,
+            ["no wire region to look at: wire thresholds kept"],
+        )
+    otsu, _ = cv2.threshold(vals.reshape(1, -1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    bright = candidates & (hsv[..., 2] > otsu) & (hsv[..., 1] < 110)
+    dark_v = vals[vals <= otsu]
+    bright_v = hsv[..., 2][bright]
+    if not (bright.sum() >= 10 and np.median(bright_v) - np.median(dark_v) >= 40):
+        note = "no bright unsaturated wire in view: wire thresholds kept"
+        return wire_core, wire_max_s, wire_min_v, [note]
+    wire_core = _erode(bright, 1) if _erode(bright, 1).sum() >= 10 else bright
+    wire_min_v = int(np.clip(max(otsu, np.percentile(dark_v, 99.5) + 10), 20, 250))
+    wire_max_s = int(np.clip(np.percentile(hsv[..., 1][wire_core], 99) + 25, 40, 140))
+    return wire_core, wire_max_s, wire_min_v, []
 
 
 def region_mask(

@@ -81,6 +81,7 @@ class Bus:
             ids = list(self.servos)
         return [self.servos[i] for i in ids if i in self.servos]
 
+    # long: the Protocol 2.0 instruction dispatch, one branch per instruction as the spec lists them
     def handle(self, packet: Packet) -> bytes:
         entry: dict[str, Any] = {
             "ts": self.ts,
