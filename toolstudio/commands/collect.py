@@ -103,14 +103,39 @@ def _parse_shard(text: str | None) -> tuple[int, int] | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from toolstudio.config import ConfigError, RigConfig
-    from toolstudio.data.collect import CollectConfig
-
     if args.preview_only:
         dataset, png = args.preview_only
         check_writable(png, "--preview-only PNG")
         _preview(dataset, png)
         return 0
+    rig, cfg, workers, on_ray = _checked(args)
+    if on_ray is not None:
+        return _collect_on_ray(args, rig, cfg, workers, on_ray)
+    from toolstudio.rig.real import OperatorAbort, RealRigError
+
+    physical = _physical_rig(args, rig) if args.backend != "sim" else None
+    try:
+        return _collect(args, rig, cfg, workers, physical)
+    except RealRigError as exc:
+        raise UserError(str(exc)) from exc
+    except OperatorAbort as exc:
+        print(
+            f"toolstudio collect: {exc}; {args.out} keeps every move written so far; "
+            "continue with --resume",
+            file=sys.stderr,
+        )
+        return 130
+    finally:
+        if physical is not None:
+            physical.close()
+
+
+def _checked(args: argparse.Namespace) -> tuple[Any, Any, int, Any]:
+    """The rig, the collection config, the worker count and the Ray settings, every flag
+    checked (one `UserError` line) before any rig starts."""
+    from toolstudio.config import ConfigError, RigConfig
+    from toolstudio.data.collect import CollectConfig
+
     check_writable(args.out, "--out")
     if args.preview is not None:
         check_writable(args.preview, "--preview")
@@ -143,43 +168,28 @@ def run(args: argparse.Namespace) -> int:
         cfg = CollectConfig(**{k: v for k, v in overrides.items() if v is not None})
     except ValueError as exc:
         raise UserError(str(exc)) from exc
-    if on_ray is not None:
-        return _collect_on_ray(args, rig, cfg, workers, on_ray)
-    from toolstudio.rig.real import OperatorAbort, RealRigError
+    return rig, cfg, workers, on_ray
 
-    physical = None
-    if args.backend != "sim":
-        from toolstudio.fabricate import write_wire_template
-        from toolstudio.rig.backends import make_rig
 
-        if args.out.exists() and not (args.resume or args.force):  # before asking any person
-            raise UserError(
-                f"{args.out} exists; pass --resume to continue it or --force to replace it"
-            )
-        try:
-            physical = make_rig(
-                args.backend,
-                rig,
-                real_config=args.rig_config,
-                seed=args.seed,
-                tool_template=write_wire_template,
-            )
-        except RealRigError as exc:
-            raise UserError(str(exc)) from exc
+def _physical_rig(args: argparse.Namespace, rig: Any) -> Any:
+    """The real or twin rig, opened once nothing can refuse the run any more (a person may be
+    asked to stand by)."""
+    from toolstudio.fabricate import write_wire_template
+    from toolstudio.rig.backends import make_rig
+    from toolstudio.rig.real import RealRigError
+
+    if args.out.exists() and not (args.resume or args.force):  # before asking any person
+        raise UserError(f"{args.out} exists; pass --resume to continue it or --force to replace it")
     try:
-        return _collect(args, rig, cfg, workers, physical)
+        return make_rig(
+            args.backend,
+            rig,
+            real_config=args.rig_config,
+            seed=args.seed,
+            tool_template=write_wire_template,
+        )
     except RealRigError as exc:
         raise UserError(str(exc)) from exc
-    except OperatorAbort as exc:
-        print(
-            f"toolstudio collect: {exc}; {args.out} keeps every move written so far; "
-            "continue with --resume",
-            file=sys.stderr,
-        )
-        return 130
-    finally:
-        if physical is not None:
-            physical.close()
 
 
 def _collect(args: argparse.Namespace, rig, cfg, workers: int, physical) -> int:
@@ -260,18 +270,7 @@ def _collect_on_ray(args: argparse.Namespace, rig, cfg, n: int, on_ray: RaySetti
     from toolstudio.data.session import CollectSummary, dataset_stats, summary_path
 
     t0 = time.perf_counter()
-    out, folder = args.out, parts_dir(args.out)
-    if args.force:
-        shutil.rmtree(folder, ignore_errors=True)
-    elif out.exists() and not args.resume:
-        raise UserError(f"{out} exists; pass --resume to continue it or --force to replace it")
-    elif out.exists() and not folder.exists():
-        raise UserError(f"{out} is merged already: continue it without --ray (--resume)")
-    elif folder.exists() and not args.resume:
-        raise UserError(
-            f"{folder} holds the parts of an unfinished --ray run: pass --resume to continue "
-            "them or --force to start again"
-        )
+    out, folder = args.out, _parts_folder(args)
     parts: list[str | Path] = [folder / f"part-{i}-of-{n}.tsd" for i in range(n)]
     job = functools.partial(
         _collect_part,
@@ -282,9 +281,8 @@ def _collect_on_ray(args: argparse.Namespace, rig, cfg, n: int, on_ray: RaySetti
         resume=args.resume,
         force=args.force,
     )
-    log = None if not args.no_progress else (lambda _line: None)
     try:
-        with on_ray.pool(log) as pool:
+        with on_ray.pool(None if not args.no_progress else (lambda _line: None)) as pool:
             runs = pool.map(
                 job,
                 [(str(p), (i, n)) for i, p in enumerate(parts)],
@@ -306,10 +304,7 @@ def _collect_on_ray(args: argparse.Namespace, rig, cfg, n: int, on_ray: RaySetti
     except DatasetError as exc:
         raise UserError(str(exc)) from exc
     shutil.rmtree(folder)
-    this_run = {
-        k: sum(r["this_run"][k] for r in runs)
-        for k in ("tools", "moves_tried", "kept_moves", "samples")
-    }
+    keys = ("tools", "moves_tried", "kept_moves", "samples")
     summary = CollectSummary(
         path=str(out),
         wall_s=round(time.perf_counter() - t0, 4),
@@ -317,7 +312,7 @@ def _collect_on_ray(args: argparse.Namespace, rig, cfg, n: int, on_ray: RaySetti
         seed=args.seed,
         resumed=any(r["resumed"] for r in runs),
         content_hash=content,
-        this_run=this_run,
+        this_run={k: sum(r["this_run"][k] for r in runs) for k in keys},
         **stats,
     )
     write_text(summary_path(out), json.dumps(summary.to_json(), indent=2) + "\n")
@@ -327,6 +322,24 @@ def _collect_on_ray(args: argparse.Namespace, rig, cfg, n: int, on_ray: RaySetti
     if args.preview:
         _preview(out, args.preview)
     return 0
+
+
+def _parts_folder(args: argparse.Namespace) -> Path:
+    """The folder of a --ray run's parts, emptied by --force; an --out that exists is continued
+    only with --resume and only while its parts are there (a merged one goes on without Ray)."""
+    out, folder = args.out, parts_dir(args.out)
+    if args.force:
+        shutil.rmtree(folder, ignore_errors=True)
+    elif out.exists() and not args.resume:
+        raise UserError(f"{out} exists; pass --resume to continue it or --force to replace it")
+    elif out.exists() and not folder.exists():
+        raise UserError(f"{out} is merged already: continue it without --ray (--resume)")
+    elif folder.exists() and not args.resume:
+        raise UserError(
+            f"{folder} holds the parts of an unfinished --ray run: pass --resume to continue "
+            "them or --force to start again"
+        )
+    return folder
 
 
 def _preview(dataset: Path, png: Path) -> None:

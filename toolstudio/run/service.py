@@ -160,6 +160,7 @@ def _holding_out(run: Callable[_P, RunOutcome]) -> Callable[_P, RunOutcome]:
 
 
 @_holding_out
+# long: the one entry point of every face; its keywords and their docs are most of it (body ~20)
 def run_layout(
     layout: Layout,
     settings: RunSettings | None = None,
@@ -185,32 +186,26 @@ def run_layout(
 ) -> RunOutcome:
     """Optimise `layout` with `settings` and write the result to `out` (None: write nothing).
 
-    model: a loaded Tool-Net (its `name` for result.json), or None for `settings.model`, else
-        the variant's shipped model. recorder: makes the run's Rerun recorder from the task
-        images. should_stop / on_iteration (returning True) cancel: the answer is the best so
-        far, marked cancelled. on_warning hears each unreachable task before optimising.
-        on_event hears the run's `progress.Phase`s (checking, fine-tuning, confirming) and, in
-        a closed loop, each round's best checked answer made and confirmed (`AnswerSoFar`);
-        a cancel after one keeps that answer, confirmed (`progress.Watch`).
-        fabricate: also fabricate the answer into `out/fabrication`. force: replace an
-        existing result in `out`. tool / trajectory / init_tools: as `optimize.optimize`.
-        files: name → text of more files for `out` (the CLI's settings.toml), written with the
-        rest of the directory so they can never belong to another run.
-        screen: the layout's reach screen where the caller has it (`screen_reach`), else made
-        here. A task out of reach refuses the layout at once (`_refuse`), unless
-        `refuse_out_of_reach` is False (the evaluation, which scores every method on it).
+    model: a loaded Tool-Net (its `name` for result.json), else `settings.model` or the
+        variant's shipped model. recorder: makes the run's Rerun recorder from the task images.
+        should_stop / on_iteration (returning True) cancel: the answer is the best so far,
+        marked cancelled. on_warning hears each unreachable task before optimising; on_event
+        the run's `progress.Phase`s and a closed loop's answers so far, confirmed (a cancel
+        after one keeps it: `progress.Watch`). fabricate: also fabricate the answer into
+        `out/fabrication`. force: replace an existing result in `out`. tool / trajectory /
+        init_tools: as `optimize.optimize`. files: name → text of more files written with the
+        directory, so they never belong to another run (the CLI's settings.toml).
+        screen: the layout's reach screen where the caller has it (`screen_reach`). A task out
+        of reach refuses the layout at once (`_refuse`) unless `refuse_out_of_reach` is False
+        (the evaluation, which scores every method on it).
     """
     settings = settings or RunSettings()
     if out is not None:
         check_output_dir(out, force)
     screen = screen or screen_reach(layout)
-    device = (model_device(model) if model is not None else None) or resolve_device(settings.device)
-    config = settings.optimize_config(device)
-    problem = Problem.from_layout(layout)
+    config, problem = _config_and_problem(layout, settings, model)
     if screen.refused and refuse_out_of_reach:
-        name = name or (
-            "given model" if model is not None else model_name(settings.model, settings.variant)
-        )
+        name = name or _model_label(model, settings)
         return _refuse(
             layout, problem, config, out, screen, name, recorder, on_warning, force, files
         )
@@ -229,6 +224,20 @@ def run_layout(
         should_stop=should_stop,
         progress=watch.loop,
     )
+
+
+def _config_and_problem(
+    layout: Layout, settings: RunSettings, model: Any
+) -> tuple[OptimizeConfig, Problem]:
+    """The optimiser's config on the given model's device (else the settings'), and the
+    layout's problem."""
+    device = (model_device(model) if model is not None else None) or resolve_device(settings.device)
+    return settings.optimize_config(device), Problem.from_layout(layout)
+
+
+def _model_label(model: Any, settings: RunSettings) -> str:
+    """The model's name for result.json when the caller gave none."""
+    return "given model" if model is not None else model_name(settings.model, settings.variant)
 
 
 def _iteration_callback(
