@@ -188,35 +188,7 @@ def open_twin_rig(
     emulator = EmulatorProcess(folder, servos=(1, 2), time_scale=time_scale, name=name)
     try:
         emulator.start()
-        arm = DynamixelConfig(
-            port=emulator.port,
-            baud_rate=emulator.baud,
-            frame_rate=frame_rate,
-            reply_timeout_ms=300.0,  # two shared cores: the emulator may wait for the CPU
-            comm_retries=2,
-            watchdog_ms=1000.0,  # frames render the world in the callback: slower than a camera
-        )
-        twin = DigitalTwin(config, arm, emulator.status_path, seed)
-        calibration_path = twin.calibration().save(folder / "calibration.json")
-        opts = dataclasses.replace(
-            options or RealRigConfig(),
-            arm=arm,
-            arm_config=None,
-            calibration=str(calibration_path),
-            camera_serial=None,
-            playback_file=None,
-            tool_dir=str(folder / "tools") if options is None else options.tool_dir,
-        )
-        calibration = Calibration.load(calibration_path)  # as the real backend reads it
-        camera = SoftwareCamera(
-            calibration.camera_from_world,
-            calibration.thresholds,
-            width=config.camera.width,
-            height=config.camera.height,
-            source=twin.render,
-            serial="toolstudio-twin",
-        )
-        rig = open_real_rig(config, opts, operator or TwinOperator(twin), camera)
+        twin, rig = _rig_on(emulator, config, folder, frame_rate, seed, operator, options)
     except BaseException:
         emulator.stop()
         if own:
@@ -230,3 +202,45 @@ def open_twin_rig(
         rig.add_closer(lambda: shutil.rmtree(folder, ignore_errors=True))
     rig.add_closer(emulator.stop)  # closers run last-added first: the emulator, then the folder
     return rig
+
+
+def _rig_on(
+    emulator: EmulatorProcess,
+    config: RigConfig,
+    folder: Path,
+    frame_rate: float,
+    seed: int | None,
+    operator: Operator | None,
+    options: RealRigConfig | None,
+) -> tuple[DigitalTwin, RealRig]:
+    """The twin and the real backend on a started emulator, calibrated and seen by a software
+    camera, as the real backend reads a real rig's files."""
+    arm = DynamixelConfig(
+        port=emulator.port,
+        baud_rate=emulator.baud,
+        frame_rate=frame_rate,
+        reply_timeout_ms=300.0,  # two shared cores: the emulator may wait for the CPU
+        comm_retries=2,
+        watchdog_ms=1000.0,  # frames render the world in the callback: slower than a camera
+    )
+    twin = DigitalTwin(config, arm, emulator.status_path, seed)
+    calibration_path = twin.calibration().save(folder / "calibration.json")
+    opts = dataclasses.replace(
+        options or RealRigConfig(),
+        arm=arm,
+        arm_config=None,
+        calibration=str(calibration_path),
+        camera_serial=None,
+        playback_file=None,
+        tool_dir=str(folder / "tools") if options is None else options.tool_dir,
+    )
+    calibration = Calibration.load(calibration_path)  # as the real backend reads it
+    camera = SoftwareCamera(
+        calibration.camera_from_world,
+        calibration.thresholds,
+        width=config.camera.width,
+        height=config.camera.height,
+        source=twin.render,
+        serial="toolstudio-twin",
+    )
+    return twin, open_real_rig(config, opts, operator or TwinOperator(twin), camera)

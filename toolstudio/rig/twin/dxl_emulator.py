@@ -104,16 +104,8 @@ def _write_status(path: Path, bus: Bus, extra: dict[str, Any]) -> None:
 
 
 def serve(args: argparse.Namespace) -> int:
-    bus = build_bus(args)
-    master, slave = pty.openpty()
-    tty.setraw(master)
-    tty.setraw(slave)  # the slave stays open here too, so a client closing it never hangs us up
-    port = os.ttyname(slave)
-    expected_speed = getattr(termios, f"B{args.baud}", None)
-    log_file = open(args.log, "a", buffering=1) if args.log else None  # noqa: SIM115
-    status_path = Path(args.status) if args.status else None
-    start = time.monotonic()
-    parent = os.getppid()
+    """Answer the bus on a new pty until SIGTERM/SIGINT, the port closing or the parent leaving."""
+    session = _Session(args)
     running = True
 
     def stop(*_: object) -> None:
@@ -122,73 +114,111 @@ def serve(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    info = {"port": port, "pid": os.getpid(), "baud": args.baud, "time_scale": args.time_scale}
-    parser = PacketParser()
-    last_status, last_parent_check, dirty = -1.0, start, True
+    print(json.dumps(session.info), flush=True)
+    while running and session.step():
+        pass
+    session.close()
+    return 0
 
-    def flush_log(now: float) -> None:
-        for entry in bus.log:
-            entry.setdefault("t", round(now - start, 6))
-            if log_file:
-                log_file.write(json.dumps(entry) + "\n")
-        bus.log.clear()
 
-    print(json.dumps(info), flush=True)
-    while running:
+class _Session:
+    """One emulator run: the bus, its pty, the log and status files, and the loop's clocks."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.bus = build_bus(args)
+        self.master, self.slave = pty.openpty()
+        tty.setraw(self.master)
+        tty.setraw(
+            self.slave
+        )  # the slave stays open here too: a client closing it never hangs us up
+        self.expected_speed = getattr(termios, f"B{args.baud}", None)
+        self.log_file = open(args.log, "a", buffering=1) if args.log else None  # noqa: SIM115
+        self.status_path = Path(args.status) if args.status else None
+        self.start = time.monotonic()
+        self.parent = os.getppid()
+        port = os.ttyname(self.slave)
+        self.info = {
+            "port": port,
+            "pid": os.getpid(),
+            "baud": args.baud,
+            "time_scale": args.time_scale,
+        }
+        self.parser = PacketParser()
+        self.last_status, self.last_parent_check, self.dirty = -1.0, self.start, True
+
+    def step(self) -> bool:
+        """Wait for bytes (briefly while a servo moves), advance servo time, answer every packet,
+        write the status when it changed; False once the port or the parent is gone."""
+        bus = self.bus
         timeout = 0.002 if bus.any_moving() else 0.05
         try:
-            ready, _, _ = select.select([master], [], [], timeout)
+            ready, _, _ = select.select([self.master], [], [], timeout)
         except InterruptedError:
-            continue
+            return True
         now = time.monotonic()
-        bus.advance((now - start) * args.time_scale)
+        bus.advance((now - self.start) * self.args.time_scale)
         torque_before = [s.get("torque_enable") for s in bus.servos.values()]
         if ready:
             try:
-                data = os.read(master, 4096)
+                data = os.read(self.master, 4096)
             except OSError:
-                break
-            for packet in parser.feed(data):
-                speed = termios.tcgetattr(master)[4]
-                if expected_speed is not None and speed != expected_speed:
-                    name = INSTRUCTION_NAMES.get(packet.instruction, hex(packet.instruction))
-                    bus.log.append(
-                        {
-                            "event": "baud_mismatch",
-                            "ts": bus.ts,
-                            "inst": name,
-                            "expected": args.baud,
-                        }
-                    )
-                    continue
-                reply = bus.handle(packet)
-                # logged before the reply: a test reading the log after a call sees the call
-                flush_log(now)
-                if status_path and packet.instruction in (INST_WRITE, INST_SYNC_WRITE, INST_REBOOT):
-                    # before the next packet is read: the reply to any later call implies this state
-                    _write_status(status_path, bus, {**info, "t": now - start})
-                    last_status = now
-                if reply:
-                    os.write(master, reply)
-            dirty = True
-        dirty = dirty or bus.any_moving() or bool(bus.log)
-        flush_log(now)
+                return False
+            for packet in self.parser.feed(data):
+                self._answer(packet, now)
+            self.dirty = True
+        self.dirty = self.dirty or bus.any_moving() or bool(bus.log)
+        self.flush_log(now)
         torque_changed = torque_before != [s.get("torque_enable") for s in bus.servos.values()]
-        if status_path and (torque_changed or (dirty and now - last_status >= 0.01)):
-            _write_status(status_path, bus, {**info, "t": now - start})
-            last_status, dirty = now, False
-        if now - last_parent_check > 0.5:
-            last_parent_check = now
-            if os.getppid() != parent:
-                break  # the test or twin that started us is gone: do not linger
-    if status_path:
-        _write_status(status_path, bus, {**info, "t": time.monotonic() - start, "stopped": True})
-    flush_log(time.monotonic())
-    if log_file:
-        log_file.close()
-    os.close(master)
-    os.close(slave)
-    return 0
+        if self.status_path and (torque_changed or (self.dirty and now - self.last_status >= 0.01)):
+            self._write_status(now)
+            self.last_status, self.dirty = now, False
+        if now - self.last_parent_check > 0.5:
+            self.last_parent_check = now
+            if os.getppid() != self.parent:
+                return False  # the test or twin that started us is gone: do not linger
+        return True
+
+    def _answer(self, packet: Any, now: float) -> None:
+        """One packet: dropped at the wrong baud rate, else handled, logged, then answered."""
+        bus = self.bus
+        speed = termios.tcgetattr(self.master)[4]
+        if self.expected_speed is not None and speed != self.expected_speed:
+            name = INSTRUCTION_NAMES.get(packet.instruction, hex(packet.instruction))
+            bus.log.append(
+                {"event": "baud_mismatch", "ts": bus.ts, "inst": name, "expected": self.args.baud}
+            )
+            return
+        reply = bus.handle(packet)
+        # logged before the reply: a test reading the log after a call sees the call
+        self.flush_log(now)
+        if self.status_path and packet.instruction in (INST_WRITE, INST_SYNC_WRITE, INST_REBOOT):
+            # before the next packet is read: the reply to any later call implies this state
+            self._write_status(now)
+            self.last_status = now
+        if reply:
+            os.write(self.master, reply)
+
+    def flush_log(self, now: float) -> None:
+        for entry in self.bus.log:
+            entry.setdefault("t", round(now - self.start, 6))
+            if self.log_file:
+                self.log_file.write(json.dumps(entry) + "\n")
+        self.bus.log.clear()
+
+    def _write_status(self, now: float, **more: Any) -> None:
+        assert self.status_path is not None
+        _write_status(self.status_path, self.bus, {**self.info, "t": now - self.start, **more})
+
+    def close(self) -> None:
+        """The last status (stopped), the rest of the log, and the pty closed."""
+        if self.status_path:
+            self._write_status(time.monotonic(), stopped=True)
+        self.flush_log(time.monotonic())
+        if self.log_file:
+            self.log_file.close()
+        os.close(self.master)
+        os.close(self.slave)
 
 
 def build_parser() -> argparse.ArgumentParser:
