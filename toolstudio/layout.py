@@ -71,23 +71,14 @@ class Layout:
     def from_dict(
         cls, data: dict[str, Any], rig: RigConfig | None = None, where: str = "layout"
     ) -> Layout:
+        """A layout from its TOML table; every problem is one `LayoutError` naming the fix."""
         unknown = sorted(set(data) - _LAYOUT_KEYS)
         if unknown:
             raise LayoutError(
                 f"{where}: unknown key(s) {', '.join(unknown)}; a layout has "
                 f"{', '.join(sorted(_LAYOUT_KEYS))}"
             )
-        version = data.get("schema_version", SCHEMA_VERSION)
-        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
-            raise LayoutError(
-                f"{where}: schema_version must be a whole number (this toolstudio reads "
-                f"{SCHEMA_VERSION}), got {echo(version)}; write schema_version = {SCHEMA_VERSION}"
-            )
-        if version > SCHEMA_VERSION:
-            raise LayoutError(
-                f"{where}: schema_version {version!r} is newer than this toolstudio reads "
-                f"({SCHEMA_VERSION}); upgrade toolstudio"
-            )
+        _check_version(data.get("schema_version", SCHEMA_VERSION), where)
         if "rig" in data:
             try:
                 rig = RigConfig.from_dict(data["rig"])
@@ -106,31 +97,7 @@ class Layout:
                 f"{where}: {len(raw_tasks)} tasks, more than a layout may hold ({TASKS.high}: "
                 f"{TASKS.why}); split it into several layouts"
             )
-        tasks = []
-        for i, t in enumerate(raw_tasks):
-            tw = f"{where}: task {i + 1}"
-            unknown = sorted(set(t) - _TASK_KEYS)
-            if unknown:
-                raise LayoutError(
-                    f"{tw}: unknown key(s) {', '.join(unknown)}; a task has name, start, target"
-                )
-            for key in ("start", "target"):
-                if key not in t:
-                    raise LayoutError(f"{tw}: missing '{key} = [x, y]' (object centre in metres)")
-                if not (isinstance(t[key], list) and len(t[key]) == 2) or not all(
-                    isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                    for v in t[key]
-                ):
-                    raise LayoutError(
-                        f"{tw}: '{key}' must be [x, y], two numbers in metres, got {echo(t[key])}"
-                    )
-            tasks.append(
-                Task(
-                    str(t.get("name", chr(ord("a") + i))),
-                    (float(t["start"][0]), float(t["start"][1])),
-                    (float(t["target"][0]), float(t["target"][1])),
-                )
-            )
+        tasks = [_task_from_dict(t, i, f"{where}: task {i + 1}") for i, t in enumerate(raw_tasks)]
         layout = cls(
             str(data.get("name", Path(where).stem)),
             tuple(tasks),
@@ -179,6 +146,44 @@ class Layout:
             for t in self.tasks
         ]
         return tomli_w.dumps(data)
+
+
+def _check_version(version: Any, where: str) -> None:
+    """A schema_version this toolstudio reads: a whole number, not newer than its own."""
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise LayoutError(
+            f"{where}: schema_version must be a whole number (this toolstudio reads "
+            f"{SCHEMA_VERSION}), got {echo(version)}; write schema_version = {SCHEMA_VERSION}"
+        )
+    if version > SCHEMA_VERSION:
+        raise LayoutError(
+            f"{where}: schema_version {version!r} is newer than this toolstudio reads "
+            f"({SCHEMA_VERSION}); upgrade toolstudio"
+        )
+
+
+def _task_from_dict(t: dict[str, Any], i: int, tw: str) -> Task:
+    """Task i of a layout's [[task]] tables (named a, b, ... when it has no name)."""
+    unknown = sorted(set(t) - _TASK_KEYS)
+    if unknown:
+        raise LayoutError(
+            f"{tw}: unknown key(s) {', '.join(unknown)}; a task has name, start, target"
+        )
+    for key in ("start", "target"):
+        if key not in t:
+            raise LayoutError(f"{tw}: missing '{key} = [x, y]' (object centre in metres)")
+        if not (isinstance(t[key], list) and len(t[key]) == 2) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in t[key]
+        ):
+            raise LayoutError(
+                f"{tw}: '{key}' must be [x, y], two numbers in metres, got {echo(t[key])}"
+            )
+    return Task(
+        str(t.get("name", chr(ord("a") + i))),
+        (float(t["start"][0]), float(t["start"][1])),
+        (float(t["target"][0]), float(t["target"][1])),
+    )
 
 
 def confine(path: str | Path, roots: Sequence[str | Path], what: str) -> Path:
