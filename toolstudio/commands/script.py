@@ -184,11 +184,34 @@ def load_script(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    studio, steps = load_script(args.file)
+    confine_outputs(args, steps)
+    controller = _controller(args, studio)
+    app = None
+    results: list[dict[str, Any]] = []
+    try:
+        if args.serve:
+            from toolstudio.studio.app import StudioApp
+
+            app = StudioApp(controller, port=args.port)
+            print(f"toolstudio script: watch at {app.url}", flush=True)
+        _run_steps(controller, steps, args.quiet, results)
+    finally:
+        if args.summary is not None:
+            args.summary.parent.mkdir(parents=True, exist_ok=True)
+            summary = {"schema_version": SUMMARY_SCHEMA_VERSION, "steps": results}
+            write_text(args.summary, json.dumps(summary, indent=2))
+        if app is not None:
+            app.stop()
+        controller.close()
+    return _verdict(results, args.allow_failure)
+
+
+def _controller(args: argparse.Namespace, studio: dict[str, Any]) -> Any:
+    """The studio the script drives, from its [studio] table and the flags (flags win)."""
     from toolstudio.studio.controller import StudioController
     from toolstudio.studio.state import StudioError
 
-    studio, steps = load_script(args.file)
-    confine_outputs(args, steps)
     model = args.model or (Path(studio["model"]) if "model" in studio else None)
     if model is not None and not Path(model).is_file():
         raise UserError(
@@ -196,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
         )
     try:
         backend = args.backend or studio.get("backend", "sim")
-        controller = StudioController(
+        return StudioController(
             backend=backend,
             rig_options={"real_config": args.rig_config} if backend == "real" else None,
             model=model,
@@ -208,51 +231,47 @@ def run(args: argparse.Namespace) -> int:
         )
     except StudioError as exc:
         raise UserError(str(exc)) from exc
-    app = None
-    results: list[dict[str, Any]] = []
-    try:
-        if args.serve:
-            from toolstudio.studio.app import StudioApp
 
-            app = StudioApp(controller, port=args.port)
-            print(f"toolstudio script: watch at {app.url}", flush=True)
-        for i, step in enumerate(steps, 1):
-            t0 = time.perf_counter()
-            try:
-                out = run_step(controller, step, args.quiet)
-            except StudioError as exc:
-                raise UserError(f"step {i} ({step['action']}): {exc}") from exc
-            out = {
-                "step": i,
-                "action": step["action"],
-                "seconds": round(time.perf_counter() - t0, 3),
-                **out,
-            }
-            results.append(out)
-            print(json.dumps(out), flush=True)
-    finally:
-        if args.summary is not None:
-            args.summary.parent.mkdir(parents=True, exist_ok=True)
-            summary = {"schema_version": SUMMARY_SCHEMA_VERSION, "steps": results}
-            write_text(args.summary, json.dumps(summary, indent=2))
-        if app is not None:
-            app.stop()
-        controller.close()
+
+def _run_steps(
+    controller: Any, steps: list[dict[str, Any]], quiet: bool, results: list[dict[str, Any]]
+) -> None:
+    """Every step in order, each one JSON line as it ends (kept in `results` for the summary,
+    which is written even when a step fails)."""
+    from toolstudio.studio.state import StudioError
+
+    for i, step in enumerate(steps, 1):
+        t0 = time.perf_counter()
+        try:
+            out = run_step(controller, step, quiet)
+        except StudioError as exc:
+            raise UserError(f"step {i} ({step['action']}): {exc}") from exc
+        out = {
+            "step": i,
+            "action": step["action"],
+            "seconds": round(time.perf_counter() - t0, 3),
+            **out,
+        }
+        results.append(out)
+        print(json.dumps(out), flush=True)
+
+
+def _verdict(results: list[dict[str, Any]], allow_failure: bool) -> int:
+    """The exit code of the worst run's verdict, said in its own words as the CLI's (0 when
+    the script ran nothing, or only cancelled runs)."""
     runs = [r for r in results if "verdict" in r and r["verdict"] != "cancelled"]
     if not runs:
         return 0
     from toolstudio.run.verdict import exit_code, worst_verdict
 
     verdict = worst_verdict([r["verdict"] for r in runs])
-    worst = next(
-        r for r in reversed(runs) if r["verdict"] == verdict
-    )  # its own words, as the CLI's
+    worst = next(r for r in reversed(runs) if r["verdict"] == verdict)
     print(
         f"verdict: {worst['verdict_text']}"
         if len(runs) == 1
         else f"verdict: {verdict} (worst of {len(runs)} runs: {worst['verdict_text']})"
     )
-    return exit_code(verdict, args.allow_failure)
+    return exit_code(verdict, allow_failure)
 
 
 def _world(args: argparse.Namespace, studio: dict[str, Any]) -> str | None:
