@@ -235,26 +235,10 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_locked(args: argparse.Namespace, layout, world) -> int:
     """The run, once --out is this process's (`cli.writing`)."""
-    from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
-    from toolstudio.results import ResultError, check_output_dir
     from toolstudio.run import exit_code, run_layout, screen_reach, verdict_line
 
-    rig = layout.rig
-    try:
-        check_output_dir(args.out, args.force)
-        settings = settings_of(args, device=_device(args.device), world=world)
-        trajectory = (
-            parse_trajectory(args.trajectory, len(layout.tasks), rig.arm.n_joints)
-            if args.trajectory
-            else None
-        )
-    except (OptimizeError, ResultError) as exc:
-        raise UserError(str(exc)) from exc
-    tool = load_tool(args.tool, rig) if args.tool else None
-    init_tools = init_tools_from(args.data)
-    if init_tools is not None and settings.optimize_config("cpu").strategy.wires:
-        print("note: --data only seeds the paper variant's initial tools; ignored", file=sys.stderr)
-    model, model_name = load_model_for(args.model, rig, settings.device, args.variant)
+    settings, trajectory, tool, init_tools = _inputs(args, layout, world)
+    model, model_name = load_model_for(args.model, layout.rig, settings.device, args.variant)
     rrd = _recording_path(args)
     recorder = None if rrd is None else _recorder_factory(args, rrd, layout, settings, model_name)
     screen = screen_reach(layout)  # a task out of reach: refused at once, nothing optimised
@@ -300,6 +284,30 @@ def _run_locked(args: argparse.Namespace, layout, world) -> int:
     (_report_refusal if outcome.refused else _report)(outcome, args)
     print(verdict_line(outcome.result))
     return exit_code(outcome.verdict, args.allow_failure)
+
+
+def _inputs(args: argparse.Namespace, layout, world) -> tuple:
+    """The run's settings, given trajectory, fixed tool and initial tools, each checked (one
+    `UserError` line) before any model loads."""
+    from toolstudio.optimize.optimizer import OptimizeError, parse_trajectory
+    from toolstudio.results import ResultError, check_output_dir
+
+    rig = layout.rig
+    try:
+        check_output_dir(args.out, args.force)
+        settings = settings_of(args, device=_device(args.device), world=world)
+        trajectory = (
+            parse_trajectory(args.trajectory, len(layout.tasks), rig.arm.n_joints)
+            if args.trajectory
+            else None
+        )
+    except (OptimizeError, ResultError) as exc:
+        raise UserError(str(exc)) from exc
+    tool = load_tool(args.tool, rig) if args.tool else None
+    init_tools = init_tools_from(args.data)
+    if init_tools is not None and settings.optimize_config("cpu").strategy.wires:
+        print("note: --data only seeds the paper variant's initial tools; ignored", file=sys.stderr)
+    return settings, trajectory, tool, init_tools
 
 
 def settings_of(args: argparse.Namespace, **given: object):

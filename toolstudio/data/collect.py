@@ -341,6 +341,7 @@ def collect_tool(
     yield ToolEnd(job.tool, "complete" if done else "capped", attempt, kc, ku, total)
 
 
+# long: the paper's steps (c)-(h) of one attempt in order, read against the paper's list
 def _attempt(
     rig: Rig,
     wire: Wire,

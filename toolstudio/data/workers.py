@@ -177,6 +177,37 @@ def run_parallel(
         yield from run_inline(jobs, factory, seed, cfg)
         return
     workers = min(workers, len(jobs))
+    procs, job_q, result_q = _start_workers(jobs, factory, seed, cfg, workers)
+    try:
+        running = workers
+        while running:
+            try:
+                msg = result_q.get(timeout=0.5)
+            except queue.Empty:
+                _check_alive(procs)
+                continue
+            if isinstance(msg, tuple):
+                if msg[0] == "error":
+                    raise WorkerError(f"a collection worker failed:\n{msg[1]}")
+                running -= 1
+                continue
+            yield msg
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
+        job_q.close()
+        result_q.close()
+        job_q.cancel_join_thread()
+        result_q.cancel_join_thread()
+
+
+def _start_workers(
+    jobs: list[ToolJob], factory: RigFactory, seed: int, cfg: CollectConfig, workers: int
+) -> tuple[list, mp.Queue, mp.Queue]:
+    """`workers` started processes, every job queued for them and one stop sign each."""
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # joins OpenCV's pool, so a plain CLI run is single-threaded here
     ctx = _context()
@@ -202,35 +233,15 @@ def run_parallel(
         job_q.put(job)
     for _ in range(workers):
         job_q.put(None)
-    try:
-        running = workers
-        while running:
-            try:
-                msg = result_q.get(timeout=0.5)
-            except queue.Empty:
-                dead = [p for p in procs if p.exitcode not in (None, 0)]
-                if dead:
-                    raise WorkerError(
-                        f"collection worker {dead[0].name} died (exit code {dead[0].exitcode})"
-                    ) from None
-                if all(p.exitcode is not None for p in procs):  # gone without saying "done"
-                    raise WorkerError(
-                        "every collection worker exited before finishing its tools"
-                    ) from None
-                continue
-            if isinstance(msg, tuple):
-                if msg[0] == "error":
-                    raise WorkerError(f"a collection worker failed:\n{msg[1]}")
-                running -= 1
-                continue
-            yield msg
-    finally:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-        for p in procs:
-            p.join(timeout=5)
-        job_q.close()
-        result_q.close()
-        job_q.cancel_join_thread()
-        result_q.cancel_join_thread()
+    return procs, job_q, result_q
+
+
+def _check_alive(procs: list) -> None:
+    """A `WorkerError` when a worker died, or all exited without saying "done"."""
+    dead = [p for p in procs if p.exitcode not in (None, 0)]
+    if dead:
+        raise WorkerError(
+            f"collection worker {dead[0].name} died (exit code {dead[0].exitcode})"
+        ) from None
+    if all(p.exitcode is not None for p in procs):  # gone without saying "done"
+        raise WorkerError("every collection worker exited before finishing its tools") from None

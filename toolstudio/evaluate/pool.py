@@ -69,6 +69,17 @@ def ordered_map(
                 on_done(item, result)
             yield result
         return
+    yield from _in_processes(fn, items, workers, on_done, lookahead)
+
+
+def _in_processes(
+    fn: Callable[[T], R],
+    items: Iterable[T],
+    workers: int,
+    on_done: Callable[[T, R], None] | None,
+    lookahead: int,
+) -> Generator[R, None, None]:
+    """`ordered_map` on `workers` spawned processes; closing it stops them (see there)."""
     source = iter(items)
     pending: deque[tuple[T, Future[R]]] = deque()  # in item order, done or not
     pool = ProcessPoolExecutor(
