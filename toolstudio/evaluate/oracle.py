@@ -4,21 +4,13 @@ Why an oracle: Tool-Net's claim is that a learned model finds a good tool withou
 the rig. The fair question is how close it gets to a search that *does* try them, and at what cost.
 CMA-ES (the `cma` package) is the standard black-box optimiser for a dozen continuous parameters.
 
-Parameterisation (`PIECES` = 3 straight pieces, all in [-1, 1] for CMA's box bounds):
-heading of the first piece (±`HEADING_RANGE`), two signed bends (± the rig's max_bend_angle),
-three piece lengths (min_straight … max_length/3, so the wire is never longer than max_length),
-then θ_start, θ_end per task inside the joint limits. Three pieces cover straight blades, L's,
-J and square hooks and S shapes — the families the data were drawn from. Every decoded wire goes
-through `optimize.chain.repair` (the rig's bending rules), so what the oracle finds is bendable by
-construction and is executed as it is (like the random tools, unlike the paper's pixel tools).
-
-The search: the initial guess (a straight 16.5 cm wire with a contact-aware random trajectory) is
-scored first, so the answer is never worse than it and `SearchResult.initial` says how much the
-search improved; then `seed_fraction` of the budget goes to random points of the box (each with a
-contact-aware trajectory), because wherever the tool misses the object the objective is flat and
-CMA-ES alone stalls there (measured: stuck at the do-nothing score on push-lateral); then CMA-ES
-runs from the best point, restarted from the best whenever `patience` generations bring nothing. The budget counts simulator calls (one per task per candidate); candidates that
-leave the tool frame or start on the object cost none (scored as worse than not moving).
+The wire is `PIECES` = 3 straight pieces (a heading, two signed bends, three lengths, all in
+[-1, 1] for CMA's box bounds; `decode`), which covers the families the data were drawn from, and
+every decoded wire goes through the rig's bending rules, so what the oracle finds is bendable by
+construction. The initial guess is scored first, so the answer is never worse than it; random
+points seed the search because wherever the tool misses the object the objective is flat and
+CMA-ES alone stalls there; CMA-ES then restarts from the best point when it stagnates. The budget
+counts simulator calls; a candidate out of the tool frame costs none. docs/evaluation.md.
 """
 
 from __future__ import annotations

@@ -1,34 +1,17 @@
 """The paper's evaluation protocol ("Evaluation of Optimization Phase"), in the simulator.
 
-For each task of a layout:
-1. optimise tool and trajectory together (`optimize`, mode "both", for each asked variant);
-2. fabricate the wire (the paper's "man-made tool": `run.fabricate_solution`, from memory);
-3. re-optimise only the trajectory for the fabricated wire (mode "trajectory");
-4. execute `trials` times with the perturbations of `execute` and measure d_chamfer(final,
-   target): mean and variance.
-Random tools (a)–(d) get steps 3–4 only; the oracle and random search (simulator in the loop)
-and do-nothing are scored by the same executions. Every method is executed on the same seeds
-(common random numbers: trial k of every method starts from the same perturbed pose and friction),
-so differences between methods are not differences in luck.
+Per task: optimise tool and trajectory, fabricate the wire, re-optimise the trajectory for the
+fabricated wire, and execute it `trials` times; random tools, the oracle, random search and
+do-nothing are scored by the same executions. Every method is executed on the same seeds (common
+random numbers), so a difference between methods is not a difference in luck, and every artefact
+an entry's numbers come from is saved beside it, so `evaluate.json` can be recomputed by
+re-executing them (`reexecute_entry`). The protocol, multi-task cross tables and the decisions
+(a tool that cannot be fabricated, a task out of reach): docs/evaluation.md.
 
 Here is the order of the protocol (`Evaluation.run`); its settings are `evaluate.config`, each
 step standing alone is `evaluate.steps`, the document it writes `evaluate.document`, and the
 methods it compares (baselines, the oracle, random search) and the report are modules of their
 own.
-
-Multi-task layouts (several `[[task]]`) follow the paper's "Tool Shape Optimization for Multiple
-Tasks": a tool is optimised for each task alone and one for all tasks together; each is
-fabricated and executed on every task (trajectory re-optimised per task) → a cross table. The
-task's `optimized` entry is then the tool optimised for all tasks (the layout's shared tool).
-
-Decisions:
-- A tool that cannot be fabricated (the paper variant's pixels may not touch the mount) is no
-  tool: its entry is scored as not moving the object, with `fabrication_error` saying why.
-- A task that `reach.check_task` flags is still run (the user sees the best anything can do) but
-  is `scored: false` and the report says it is beyond any tool's reach instead of scoring it.
-- Every artefact an entry's numbers come from is saved beside it (`tasks/<task>/<method>/`: the
-  executed `wire.json`, `execution.json` with θ_start, θ_end, seed, perturbation and each trial),
-  so `evaluate.json` can be recomputed by re-executing them (`reexecute_entry`).
 """
 
 from __future__ import annotations

@@ -6,23 +6,12 @@ so they render the task images once, screen reach once (`check_reach`, the one d
 the same verdict and write the same files. What differs between them is only what they pass in:
 where the files go, a recorder, a cancel flag, a progress callback.
 
-Order of work, and why:
-1. the output directory is locked (`outlock.hold`: one writer at a time, whatever a killed
-   writer left recovered) and checked before anything runs (an existing result needs `force`);
-2. the task images are rendered once (`Problem.from_layout`) and handed to the recorder too;
-3. reach is screened (`screen_reach`); a layout with a task out of reach is refused there and
-   then, before any model is loaded: result.json says out_of_reach, each reason and the nearest
-   reachable target, with no tool (`optimize.result.refused_result`), in well under a second
-   instead of the minutes of optimising a tool that cannot exist. Otherwise an experience file
-   is opened (a foreign one refused) and the model fine-tuned on it;
-4. optimise; a cancel (the studio's button, Ctrl-C in the CLI) returns the best answer so far;
-   with an experience file, the run's executions are appended to it, cancelled or not;
-5. make the answer into the wire a person bends (from memory, not from its files) and confirm
-   it on fresh trials (`run.confirm`): that decides the verdict; fabricate it, when asked. In a
-   closed loop each round's best checked answer is made and confirmed as soon as it is checked
-   and told (`run.progress`: the anytime answer); the end reuses it, and Cancel keeps it;
-6. write the directory whole (`results.write_directory`, result.json last), then tell the
-   recorder the warnings, the verdict and how the run ended.
+Its order is what makes a run's files trustworthy: the output is locked and checked before any
+work; a task out of reach is refused before any model loads (in well under a second, instead of
+minutes spent on a tool that cannot exist); the answer is made into the wire a person bends and
+confirmed on fresh trials, which decides the verdict (a closed loop's anytime answer included,
+and Cancel keeps it); the directory is written whole, result.json last. Step by step, with the
+modules each step calls: docs/developing.md ("Follow a run").
 """
 
 from __future__ import annotations

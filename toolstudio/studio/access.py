@@ -1,27 +1,17 @@
 """Who may drive the studio: only its own pages, opened through the address it prints.
 
-Binding to 127.0.0.1 is not enough: any web page the user opens runs in the same browser, and a
-browser lets a page open a websocket to any address, e.g. a page from another local port saving
-layouts or pressing Execute. Two checks, on every websocket, before any message is handled:
-
-- **Origin**: a browser names the page that opens a websocket; only pages served by the studio
-  itself (its host and port, with 127.0.0.1 / localhost / [::1] as one for a local studio) and
-  origins given with `--allow-origin` are accepted. A client that is no browser sends no Origin.
-- **Token**: a per-launch secret in the address the studio prints (as Jupyter does). viser's page
-  connects to the websocket named by its `websocket` URL parameter, so the printed address
-  carries the token there: `http://HOST:PORT/?websocket=ws://HOST:PORT/?token=…`. A forged client
-  without it is refused, whatever Origin it claims.
+Binding to 127.0.0.1 is not enough: any web page the user opens may open a websocket to any
+address, e.g. a page from another local port saving layouts or pressing Execute. So every
+websocket is checked before any message is handled: its Origin must be a page the studio served
+(or one given with `--allow-origin`), and it must carry the per-launch token of the printed
+address (as Jupyter does), whatever Origin it claims (docs/studio.md).
 
 viser 1.1 has no public hook into its websocket handshake, so `guard` places the check first
 among the websocket server's connection callbacks (they run before any message is read) and
-drops messages of a connection that was not accepted (a client may send some before it is
-closed). These are viser's private attributes, which is why viser is pinned exactly.
-
-The page itself is served to anyone (it is viser's static client), but a page opened without
-the token could only show "Connecting..." forever while its websocket is refused. So
-`serve_help_page` answers a plain GET of the page whose address lacks this launch's token with a
-short page that says what to open instead (the address printed in the terminal, the token left
-out), and the guard logs the first refusal of each kind and then only counts (a refused viser
+drops messages of a connection that was not accepted. These are viser's private attributes,
+which is why viser is pinned exactly. A page opened without the token would only show
+"Connecting..." forever, so `serve_help_page` answers it with a short page saying what to open
+instead; the guard logs the first refusal of each kind and then only counts (a refused viser
 page retries about 12 times a second).
 """
 

@@ -1,40 +1,15 @@
 """While an arm is held, every signal that would end the process stops the move and the torque.
 
-Python turns only SIGINT into an exception (KeyboardInterrupt); every other signal whose default
-action ends the process (SIGTERM from `kill` or a service stop, SIGHUP from a closed terminal,
-SIGQUIT from Ctrl-\\, SIGUSR1, SIGALRM, ...) ends it without any cleanup, which would leave the
-servos powered and let a move in progress run on to its goal. While an arm is held, `hold`
-installs one handler for the stop signals (in the main thread only, once however many arms):
-
-- every move in progress, in any thread, stops at its next frame with the torque off (the moving
-  thread raises `StopSignal`);
-- then the previous handler runs: Python's own for SIGINT (KeyboardInterrupt, so Ctrl-C behaves
-  as it always did), or an application's handler, which is chained, not replaced. Where the
-  previous disposition was the default, `StopSignal` is raised in the main thread: it unwinds like
-  Ctrl-C (context managers and finalizers turn the torque off and close the port) and the process
-  exits with 128 + N (143 for SIGTERM, 131 for SIGQUIT, without a core file), the code a shell
-  reports for the signal. From then on new moves are refused and further stop signals are
-  ignored: the process is on its way out with the first signal's code, and a second signal must
-  not cut the torque-off or the watchdog's disarming short (SIGKILL still ends it at once, and
-  the servos' Bus Watchdog covers that);
-- a signal that was ignored (SIG_IGN, e.g. SIGHUP under nohup, or SIGPIPE and SIGXFSZ, which
-  Python ignores) stays ignored.
-
-Which signals (`STOP_SIGNALS`): SIGINT, SIGTERM and SIGHUP are requests to stop, whoever handles
-them. Every other signal whose default action terminates the process is caught only while it is
-at that default (`FATAL_BY_DEFAULT`): one the application handles (a profiler's SIGPROF, an
-alarm) means what the application says. Left out, for the servos' Bus Watchdog to cover: SIGKILL
-and SIGSTOP (they cannot be caught), the stop signals SIGTSTP, SIGTTIN and SIGTTOU (the process
-is paused, not ended: the watchdog stops the move, and it fails with `WatchdogError` when the
-process resumes), and the faults SIGSEGV, SIGBUS, SIGILL, SIGFPE, SIGSYS, SIGTRAP and SIGABRT: a
-Python handler runs only between bytecodes, so for a real fault it never runs (the faulting
-instruction repeats, or abort() ends the process regardless), and faulthandler and debuggers own
-them. Signals whose default is to be ignored (SIGCHLD, SIGURG, SIGWINCH, SIGCONT) end nothing.
-
-When the last arm is released in the main thread, the previous handlers come back (unless another
-handler replaced ours meanwhile: that one stays; or a stop signal is ending the process: they
-stay ignored to its end). Handlers can only be installed from the main thread: an application
-that opens the arm in another thread calls `install()` from its main thread first.
+Python turns only SIGINT into an exception; any other signal whose default ends the process
+(SIGTERM from `kill`, SIGHUP from a closed terminal, ...) would end it with no clean-up, the
+servos powered and a move running on to its goal. While an arm is held, `hold` installs one
+handler (main thread only, once however many arms): every move in progress, in any thread, stops
+at its next frame with the torque off, then the previous handler runs (chained, not replaced), or
+with the default disposition `StopSignal` unwinds the main thread and the process exits 128 + N.
+Further signals are then ignored so the clean-up is not cut short. Which signals (`STOP_SIGNALS`,
+`FATAL_BY_DEFAULT`), which are left to the servos' Bus Watchdog and why: docs/reliability.md
+("Signals") and docs/hardware.md. An application that opens the arm outside its main
+thread calls `install()` from the main thread first.
 """
 
 from __future__ import annotations

@@ -1,34 +1,17 @@
 """The real rig: a Dynamixel arm, a calibrated camera, and the person who attaches and places.
 
 `RealRig` is a `Rig` like the simulator, so collection, execution and the studio run on it
-unchanged. Where the paper had a person in the loop, the rig asks one through an `Operator`:
+unchanged. Where the paper had a person in the loop, the rig asks one through an `Operator` and
+then checks with the camera what the person did: the tool attached against the wire's raster
+(the paper's "same tool" criterion), the table cleared, the object standing where it was asked
+for. A spot the arm or tool covers is refused as "overlap" without asking anyone, and a stall
+or a lost object is the simulator's "pinched" or "ejected", so callers treat both rigs alike.
+The tool image a dataset stores is always the camera's, so an accepted imperfect wire is
+recorded as it really is. What each step asks and checks: docs/real-rig.md.
 
-- `attach_tool(wire)`: moves the arm to θ = 0 (the paper's step (a); the table is cleared
-  first), writes the wire (and, when it can be bent, a 1:1 template) to `tool_dir` as the next
-  free `tool-NNN`, asks for it to be attached, then checks what the camera sees at θ = 0 against the wire's
-  raster with the paper's "same tool" criterion (d_chamfer < 150 px); a mismatch is reported
-  and the person may reshape the wire or accept it as it is. The tool image t that a dataset
-  stores is always the camera's, so an accepted imperfect wire is recorded as it really is.
-- `remove_object()`: only asks when the camera still sees the object, then checks it is gone.
-- `place_object(xy)`: a spot the arm or the tool covers is refused at once ("overlap", as the
-  simulator reports it) without asking anyone; otherwise the person is asked to put the object
-  there and press Enter (`placement = "confirm"`), or the rig waits until the camera sees it
-  there (`"detect"`). Either way the object must then be seen within `place_tolerance`, or the
-  person is asked to move it (or to accept where it stands); the overlap check is repeated at
-  the position actually seen.
-- `object_position()`: estimated from the camera (the largest red blob of the whole frame,
-  mapped to the table through the calibration), so positions outside the task image are known
-  too and collection can discard moves whose object left the view.
-
-Events, as the simulator reports them: a stall of the arm during a move (the driver stops it and
-raises `StallError`) is the rig's "pinched" (the object jammed against the arm or tool), and an
-object that was on the table but is no longer seen after a move is "ejected". The move itself
-ends where the driver stopped the arm; callers discard such moves by their events.
-
-Decisions: the camera is read afresh by each call (`task_image`, `object_position`), since a live
-camera returns its latest frame anyway; a person who answers "q" stops the run with
-`OperatorAbort` (commands treat it like Ctrl-C: everything written so far is kept). Paths in a
-real-rig config file are relative to the current directory, like every command-line path.
+The camera is read afresh by each call, since a live camera returns its latest frame anyway; a
+person who answers "q" stops the run with `OperatorAbort` (commands treat it like Ctrl-C). Paths
+in a real-rig config file are relative to the current directory, like every command-line path.
 """
 
 from __future__ import annotations

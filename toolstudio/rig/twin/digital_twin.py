@@ -9,20 +9,10 @@ camera's frames are rendered by a `SimRig` whose arm follows the emulator's serv
         rs.software_device ──SDK──▶ RealRig.task_image / object_position
 
 so a move the driver commands sweeps the twin's arm through the object and the camera code sees
-the object pushed. The twin is also the person in the loop (`TwinOperator`): it attaches the
-wire asked for and places the object exactly where asked, in the simulated world.
-
-Where the twin's arm pose comes from (`pose`):
-- "driver" (default): the driver's latest sync read of the servos (`DynamixelArm.last_state`),
-  i.e. the emulator's encoder ticks at the very instant the driver records a frame, so every
-  recorded frame shows the arm where the driver says it is;
-- "status": the emulator's status file (`read_status`), independent of the driver but written
-  only every 10 ms of wall time, so frames may lag a fast (time-scaled) move slightly.
-
-Between two poses the world sweeps the arm at constant joint velocity with the simulator's
-tunnelling-safe sub-steps and lets the object settle (quasi-static, as the simulator's moves).
-What the twin does not model: the object resisting the servos (no stalls), camera exposure,
-lens distortion and a calibration error (its calibration is the simulator's exact homography).
+the object pushed. The twin is also the person in the loop (`TwinOperator`). Where its arm pose
+comes from (`pose`), its speed and its files: docs/real-rig.md. What it does not model: the
+object resisting the servos (no stalls), camera exposure, lens distortion and a calibration
+error (its calibration is the simulator's exact homography).
 """
 
 from __future__ import annotations

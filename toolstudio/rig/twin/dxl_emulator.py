@@ -5,33 +5,11 @@ pty, prints one JSON line ``{"port": "/dev/pts/N", ...}`` and then answers the r
 on that port like a chain of servos would. A subprocess, not a thread: the SDK busy-polls the
 port and an in-process emulator fighting it for the GIL misses the SDK's ≈34 ms reply timeout.
 
-What it checks is meaning, not bytes: every servo has the XM430 control table of
-`toolstudio.rig.xm430`, EEPROM writes with torque on are refused (access error), goal positions
-outside the Min/Max Position Limit are refused (data limit error) and not applied, the present
-position moves towards the goal at the profile velocity (and profile acceleration, when non-zero)
-and the Moving flag is 1 while it does. The Bus Watchdog (address 98, firmware >= 38) is
-modelled: armed (1..127 × 20 ms) with the torque on, a servo that receives no instruction packet
-for that long (wall time: it times the controller) stops where it is at that instant and holds,
-reads -1 there, and refuses goal writes with a range error until 0 is written. Options make it
-misbehave the ways a real bus does:
-
-- ``--obstacle ID=TICK``: the horn hits something at that tick; the servo stops there with a high
-  Present Current and Moving = 0 (its velocity is zero), as a blocked servo does.
-- ``--overload-after S``: a servo blocked for S seconds (servo time) latches the overload bit of
-  Hardware Error Status and turns its torque off, as the XM430's shutdown does.
-- ``--baud B``: the servos' baud rate. The emulator reads the termios speed the SDK set on the
-  port and drops packets sent at another speed (a real servo sees garbage and stays silent).
-- ``--set ID:register=value``: any initial register value (a wrong model number, tighter position
-  limits, another operating mode, a latched hardware error, a start position).
-- ``--time-scale K``: servo time runs K times faster than the wall clock (profile velocities are
-  K times faster), so a 90° move at the paper's speed takes well under a second in a test.
-  Logged times ``ts`` are servo seconds; ``t`` is wall seconds since the start.
-
-Outputs for the tests and the twin: ``--log`` (JSON lines, one per instruction received, with the
-decoded register values written, plus events such as ``arrived``/``blocked``/``watchdog``/``baud_mismatch``),
-and ``--status`` (a JSON file replaced atomically a hundred times a second while something changes:
-present/goal position, torque, moving, current per servo). `read_status` reads it;
-`EmulatorProcess` starts, inspects and stops the subprocess.
+What it checks is meaning, not bytes (the XM430 control table of `toolstudio.rig.xm430`, EEPROM
+and limit refusals, profile motion, the Bus Watchdog), and its options make it misbehave the ways
+a real bus does (an obstacle, an overload, another baud rate, any register). The options and
+the ``--log`` and ``--status`` files it writes: docs/hardware.md ("Testing without servos").
+`read_status` reads the status; `EmulatorProcess` starts, inspects and stops the subprocess.
 """
 
 from __future__ import annotations
