@@ -1,23 +1,18 @@
 """The `.tsd` dataset file: a magic, then CRC-framed records appended one kept move at a time.
 
 Why this shape: collection appends; a crash, SIGKILL or Ctrl-C must lose at most what was in
-flight, and training must read a 10× paper-sized file without loading it. So the file is a log:
+flight, and training must read a 10× paper-sized file without loading it. So the file is a log
+of records (a header, then tools, kept moves and tool ends; payloads in `records.py`), each
+framed by its length and CRCs. The length has its own CRC so that a flipped bit in a length
+field is reported as corruption instead of looking like a truncated tail (which would silently
+drop everything after it). A truncated tail (an incomplete last record, a last record whose body
+CRC fails, or zero bytes, what a power loss can leave) is dropped with a warning and cut off by
+`--resume`; anything else that does not check out is corruption and the file is refused. Each
+record is flushed when written; `fsync` runs at most every `fsync_interval` seconds and on
+close, so a power loss loses at most that much. The layout byte by byte: docs/dataset.md.
 
     MAGIC (8 bytes) | FORMAT_VERSION (u32 LE) | record | record | ...
     record = length (u32) | crc32(length) (u32) | body (kind: 1 byte + payload) | crc32(body) (u32)
-
-The first record is the header (kind ``H``, JSON: rig, seed, collection parameters, code
-version). The others are tools (``T``), kept moves (``M``) and tool ends (``E``); every payload
-is a small sorted-key JSON meta block followed by raw little-endian arrays (see `records.py`).
-
-The length has its own CRC so that a flipped bit in a length field is reported as corruption
-instead of looking like a truncated tail (which would silently drop everything after it). What
-counts as a *truncated tail*, dropped with a warning (and cut off by `--resume`): an incomplete
-last record, a last record whose body CRC fails, or a tail of zero bytes (what a power loss can
-leave). Anything else that does not check out is corruption and the file is refused.
-
-Each record is flushed when written (a killed process loses nothing written); `fsync` runs at
-most every `fsync_interval` seconds and on close, so a power loss loses at most that much.
 """
 
 from __future__ import annotations

@@ -3,26 +3,13 @@
 Why: a handful of hand-made layouts is what the optimiser was developed on, so its results there
 say little about tasks it has not seen. A suite draws start → target pushes at random (seeded),
 keeps the ones the geometric reach check admits, and classifies each by brute force in the
-simulator:
-
-- `p_tool`: the fraction of `random_wires` random tools (the collection's families) for which
-  any of `trajectories` contact-aware random moves succeeds (executed d_chamfer < 100 px);
-- achievable: the simulator-in-the-loop CMA-ES oracle (`oracle.py`) finds a wire and move that
-  succeed on at least `achievable` of 5 perturbed trials.
-
-A **shape** task is achievable but random tools almost never do it (`p_tool` ≤ `shape_p_tool`):
-a designed hook or S is needed. A **push** task is one that many random tools can do (`p_tool`
-≥ `push_p_tool`). Tasks no search achieves are dropped (they test nothing about the optimiser).
-
-A **hard** task is the class where design is really needed: drawn from everything the reach check
-admits (the sides, the near field and the far edge too, in any direction, not only the central
-band the shape and push tasks come from), random tools almost never do it, the 400-call oracle
-does *not* achieve it, and the oracle at a large budget (`hard_budget`, best of `hard_seeds`
-seeds) does. So it is possible, but only a long search in the world finds it: the class where a
-learned model has to earn its keep in few executions. Hard tasks are drawn from their own random
-stream, so adding them leaves a seed's shape and push tasks as they were. Building them is slow
-(up to `hard_seeds` × `hard_budget` simulator calls per candidate): a benchmark, never a test.
-The targets are judged on these classes (`benchmarks/task_suite.py`).
+simulator: `p_tool`, how often random family tools with contact-aware moves succeed, and whether
+the simulator-in-the-loop oracle achieves it. **Shape** tasks are achievable but random tools
+almost never do them; **push** tasks many random tools do; **hard** tasks only a long oracle
+search finds (drawn from everywhere the reach check admits, on their own random stream): the
+class where a learned model has to earn its keep in few executions. Tasks no search achieves are
+dropped. Building hard tasks is slow: a benchmark, never a test (`benchmarks/task_suite.py`).
+The classes, thresholds and results: docs/evaluation.md ("Unseen tasks").
 """
 
 from __future__ import annotations

@@ -6,25 +6,11 @@ were gone at the end of the run. Kept here, a later run starts from the model fi
 them and `toolstudio train --experience` folds them into a new model, so the studio gets better
 as someone works with it.
 
-What it holds: the executed *moves* (tool image, θ and s at every frame, the object's position,
-the rig's events, the task it was executed for), not the samples derived from them, so a later
-change of C_seq or of the blur derives the samples anew (`Experience`). Images are bit-packed;
-the whole is one `np.savez_compressed` archive (no pickles) with a JSON header naming the
-schema, its version and the rig the moves came from:
-
-    header   uint8   JSON: schema, version, rig, rig_fingerprint, tool_size, image_size,
-                     runs [{layout, moves, date, ...}], moves [{task, events, run}]
-    tools    uint8   (K, ⌈H_t·W_t/8⌉) distinct tool images, packed
-    tool     int32   (M,) each move's row of `tools`
-    start    int64   (M + 1,) each move's first frame in `thetas` / `frames` / `positions`
-    thetas   float64 (F, n) joint angles per frame [rad]
-    frames   uint8   (F, ⌈H·W/8⌉) task images per frame, packed
-    positions float64 (F, 2) the object per frame [m] (NaN where the rig did not know it)
-
-Every append rewrites the file through a temporary file and a rename, so a crash leaves the old
-file or the new one, never half of either. A file from another rig (other links, crop or image
-size: `RigConfig.fingerprint`), of another schema or version, or one that does not read back, is
-refused with one line naming it and what to do.
+It holds the executed *moves*, not the samples derived from them, so a later change of C_seq or
+of the blur derives the samples anew (`Experience`); one `np.savez_compressed` archive (no
+pickles), rewritten through a temporary file and a rename, so a crash leaves the old file or the
+new one. A file of another rig, schema or version, or one that does not read back, is refused
+with one line naming it and what to do. Its arrays: docs/optimizer.md ("experience file").
 """
 
 from __future__ import annotations

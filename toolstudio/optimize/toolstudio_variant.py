@@ -2,29 +2,15 @@
 
 Why not the paper's pixel updates: on this rig they fragment the tool into scattered pixels the
 model was trained (with 30 + 30 pixel noise) to ignore, and the optimised tools lose to random
-ones once executed. Each idea below answers one failure; their
-executed effect is measured in `benchmarks/optimize_executed.py` (figures in docs/optimizer.md).
-
-- **Candidates are wires** (`chain.py`): straight pieces and bends within the rig's rules, changed
-  by mutation (an evolutionary search: elites, mutated children, fresh immigrants). The model
-  only ever sees rasters of real wires, so it cannot be fooled by pixel patterns no wire makes,
-  and the answer needs no tracing to become a wire.
-- **Model-guided trajectories**: every wire carries `starts` trajectories per task, each refined
-  by eq. (traj-opt) steps through Tool-Net (the paper's trajectory update, unchanged).
-- **Contact-aware, feasible starts** (`geometry_checks.py`): initial trajectories are drawn among moves
-  whose θ_start clears the object and whose sweep touches it; any candidate whose start overlaps
-  the object, or whose move never touches an object that must move, pays `penalty` on L.
-- **Objects do not vanish** (`keep_object`, `Objective.lost_object`): a prediction that loses
-  the object's mass (flung out of view) pays for it, in the trajectory gradient and the score;
-  without it, moves collapsed to full sweeps at the joint limits on radial tasks.
-- **A final check** (`check.py`): the `verify` best distinct candidates are executed in the
-  simulator (`VERIFY_TRIALS` trials with the usual start / friction perturbations, on seeds an
-  evaluation does not use), the `FINALISTS` closest get `FINALIST_TRIALS` more, and the finalist
-  one that passes on most tasks, then ends closest, is the answer. Every trial is counted
-  (`stats.executions`) — on a real rig these are real trials, and each one is a data point for
-  closing the loop. `verify = 0` trusts the model alone.
-
-Multi-task: one wire per candidate, each task picks its best start; the wire's score is the sum.
+ones once executed. So the candidates are wires within the rig's rules, changed by mutation
+(`chain.py`): the model only ever sees rasters of real wires and the answer needs no tracing.
+Every wire carries model-refined trajectories per task from contact-aware, feasible starts
+(`geometry_checks.py`); a prediction that loses the object pays for it (`keep_object`); and a
+final check executes the best distinct candidates in the simulator (`check.py`), every trial
+counted, since on a real rig each is a real push and a data point for the closed loop. Each idea
+answers one failure; what each does to executed success (`benchmarks/optimize_executed.py`):
+docs/optimizer.md. Multi-task: one wire per candidate, each task picks its best start; the wire's
+score is the sum.
 """
 
 from __future__ import annotations

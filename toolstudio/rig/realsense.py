@@ -1,27 +1,17 @@
 """The Intel RealSense D435 colour stream as a `Camera`, live or played back from a recording.
 
 Frames arrive on a background thread so `read()` never waits for the USB stream (the arm driver
-calls it at every frame of a move). Two ways of handing frames over:
+calls it at every frame of a move). A live camera keeps only the latest frame (a slow consumer
+sees the present, never a backlog); a recording played back not in real time hands over every
+frame in order, so a replay is deterministic (docs/camera.md).
 
-* a live camera (and a recording played in real time) keeps only the *latest* frame: a slow
-  consumer sees the present, never a backlog;
-* a recording played back *not* in real time (the default for playback) hands over *every*
-  recorded frame in order: the playback waits for the consumer, so a replay is deterministic —
-  each `read()` is the next recorded frame, and after the last one the last frame again.
-
-Facts the code relies on (pyrealsense2 2.59): recordings are ROS2
-`.db3` files. A live camera streams through `rs.pipeline`. A recording is played on the sensor
-API instead (`context.load_device`, `set_real_time` *before* `sensor.start(callback)`): the
-pipeline starts every playback in real time and only takes `set_real_time(False)` once `start()`
-has returned, so a process starved of CPU in that window lost the first frames. On the sensor
-API the playback calls the frame callback synchronously, so back-pressure in the callback holds
-the playback, and its status turns `stopped` only after the last frame's callback returned.
-The wheel links the system's libusb; where there is none we preload the copy shipped by the
-`libusb-package` wheel.
-
-Decisions: `serial` is ignored for playback (a recording is one camera); auto-exposure settling
-(dropping the first frames while exposure converges) applies to live cameras only, since a
-recording already holds settled frames.
+Why a recording is played on the sensor API (`context.load_device`, `set_real_time` *before*
+`sensor.start(callback)`) and not through `rs.pipeline` as a live camera is (pyrealsense2 2.59):
+the pipeline starts every playback in real time and only takes `set_real_time(False)` once
+`start()` has returned, so a process starved of CPU in that window lost the first frames. On the
+sensor API the playback calls the frame callback synchronously, so back-pressure in the callback
+holds the playback, and its status turns `stopped` only after the last frame's callback returned.
+The wheel links the system's libusb; where there is none we preload the `libusb-package` copy.
 """
 
 from __future__ import annotations
