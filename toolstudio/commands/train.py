@@ -36,10 +36,10 @@ from toolstudio.cli import (
     check_writable,
     finite,
     number,
-    one_line_warnings,
     write_error,
     write_settings,
 )
+from toolstudio.console import one_line_warnings
 from toolstudio.inputs import check_input_file
 from toolstudio.limits import SEED
 
@@ -47,6 +47,7 @@ if TYPE_CHECKING:  # imported where used, so --help stays instant
     from toolstudio.training import TrainConfig, TrainResult
 
 
+# long: a flat list of the command's flags, one add_argument each, read top to bottom as --help
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Every flag of `toolstudio train`, one statement each: long, but a flat list to scan."""
     add_config_argument(parser)

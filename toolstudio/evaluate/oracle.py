@@ -4,21 +4,13 @@ Why an oracle: Tool-Net's claim is that a learned model finds a good tool withou
 the rig. The fair question is how close it gets to a search that *does* try them, and at what cost.
 CMA-ES (the `cma` package) is the standard black-box optimiser for a dozen continuous parameters.
 
-Parameterisation (`PIECES` = 3 straight pieces, all in [-1, 1] for CMA's box bounds):
-heading of the first piece (±`HEADING_RANGE`), two signed bends (± the rig's max_bend_angle),
-three piece lengths (min_straight … max_length/3, so the wire is never longer than max_length),
-then θ_start, θ_end per task inside the joint limits. Three pieces cover straight blades, L's,
-J and square hooks and S shapes — the families the data were drawn from. Every decoded wire goes
-through `optimize.chain.repair` (the rig's bending rules), so what the oracle finds is bendable by
-construction and is executed as it is (like the random tools, unlike the paper's pixel tools).
-
-The search: the initial guess (a straight 16.5 cm wire with a contact-aware random trajectory) is
-scored first, so the answer is never worse than it and `SearchResult.initial` says how much the
-search improved; then `seed_fraction` of the budget goes to random points of the box (each with a
-contact-aware trajectory), because wherever the tool misses the object the objective is flat and
-CMA-ES alone stalls there (measured: stuck at the do-nothing score on push-lateral); then CMA-ES
-runs from the best point, restarted from the best whenever `patience` generations bring nothing. The budget counts simulator calls (one per task per candidate); candidates that
-leave the tool frame or start on the object cost none (scored as worse than not moving).
+The wire is `PIECES` = 3 straight pieces (a heading, two signed bends, three lengths, all in
+[-1, 1] for CMA's box bounds; `decode`), which covers the families the data were drawn from, and
+every decoded wire goes through the rig's bending rules, so what the oracle finds is bendable by
+construction. The initial guess is scored first, so the answer is never worse than it; random
+points seed the search because wherever the tool misses the object the objective is flat and
+CMA-ES alone stalls there; CMA-ES then restarts from the best point when it stagnates. The budget
+counts simulator calls; a candidate out of the tool frame costs none. docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -26,7 +18,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import cma
 import numpy as np
@@ -137,60 +128,81 @@ def run_oracle(
         perturbation or Perturbation(),
         on_call=on_call,
     )
-    n_tasks = len(tasks)
-    out_of_frame = OUT_OF_FRAME * float(obj.do_nothing.sum())
-    history: list[float] = []
-    best: dict[str, Any] = {"value": np.inf, "x": None}
-
-    def score(x: NDArray) -> float:
-        chain, u = decode(x, rig, n_tasks)
-        if not fits(chain, rig):
-            obj.screened += 1
-            return out_of_frame
-        before = obj.calls
-        value = obj(chain.wire(rig), u)
-        if value < best["value"]:
-            best["value"], best["x"] = value, np.array(x, dtype=float)
-        history.extend(
-            [min(best["value"], history[-1] if history else np.inf)] * (obj.calls - before)
-        )
-        return value
-
-    x0 = initial_guess(rng, rig, tuple(tasks))
-    initial = score(x0)
+    score = _Scorer(obj, rig, len(tasks))
+    initial = score(initial_guess(rng, rig, tuple(tasks)))
     try:
-        # 1. seeding: random points of the box, each with a contact-aware u (the plateau where
-        #    the tool misses the object is flat, and CMA cannot climb out of it on its own)
-        n_seed = max(1, round(config.seed_fraction * config.budget))
-        for _ in range(20 * n_seed):
-            if obj.calls >= n_seed:
-                break
-            x = random_point(rng, rig, tuple(tasks))
-            if x is not None:
-                score(x)
-        # 2. CMA-ES from the best point so far, restarted from it when it stagnates
-        candidates = 0
-        while obj.left > 0 and candidates < 20 * config.budget:
-            es = cma.CMAEvolutionStrategy(best["x"], config.sigma0, _cma_options(config, rng))
-            stale, last = 0, best["value"]
-            while not es.stop() and stale < config.patience:
-                xs = es.ask()
-                values = [score(x) for x in xs]
-                candidates += len(xs)
-                es.tell(xs, values)
-                stale = 0 if best["value"] < last - 1e-9 else stale + 1
-                last = min(last, best["value"])
+        _seed(score, rng, rig, tuple(tasks), config)
+        _cma_restarts(score, rng, config)
     except BudgetExhausted:
         pass
-    chain, u = decode(best["x"], rig, n_tasks)
+    assert score.x is not None  # the initial guess is inside the frame
+    chain, u = decode(score.x, rig, len(tasks))
     return SearchResult(
         method="oracle",
         wire=chain.wire(rig, "oracle"),
         u=u,
-        best=float(best["value"]),
+        best=float(score.value),
         initial=float(initial),
         calls=obj.calls,
         screened=obj.screened,
         wall_s=time.perf_counter() - t0,
-        history=history,
+        history=score.history,
     )
+
+
+class _Scorer:
+    """The oracle's objective over x: a wire out of the frame costs a constant and no simulator
+    call; the best point so far and the best value after every call are kept."""
+
+    def __init__(self, obj: SimObjective, rig: RigConfig, n_tasks: int) -> None:
+        self.obj, self.rig, self.n_tasks = obj, rig, n_tasks
+        self.out_of_frame = OUT_OF_FRAME * float(obj.do_nothing.sum())
+        self.history: list[float] = []
+        self.value = np.inf
+        self.x: NDArray | None = None
+
+    def __call__(self, x: NDArray) -> float:
+        chain, u = decode(x, self.rig, self.n_tasks)
+        if not fits(chain, self.rig):
+            self.obj.screened += 1
+            return self.out_of_frame
+        before = self.obj.calls
+        value = self.obj(chain.wire(self.rig), u)
+        if value < self.value:
+            self.value, self.x = value, np.array(x, dtype=float)
+        best = min(self.value, self.history[-1] if self.history else np.inf)
+        self.history.extend([best] * (self.obj.calls - before))
+        return value
+
+
+def _seed(
+    score: _Scorer,
+    rng: np.random.Generator,
+    rig: RigConfig,
+    tasks: tuple[Task, ...],
+    config: OracleConfig,
+) -> None:
+    """Random points of the box, each with a contact-aware u: the plateau where the tool misses
+    the object is flat, and CMA cannot climb out of it on its own."""
+    n_seed = max(1, round(config.seed_fraction * config.budget))
+    for _ in range(20 * n_seed):
+        if score.obj.calls >= n_seed:
+            break
+        x = random_point(rng, rig, tasks)
+        if x is not None:
+            score(x)
+
+
+def _cma_restarts(score: _Scorer, rng: np.random.Generator, config: OracleConfig) -> None:
+    """CMA-ES from the best point so far, restarted from it when it stagnates."""
+    candidates = 0
+    while score.obj.left > 0 and candidates < 20 * config.budget:
+        es = cma.CMAEvolutionStrategy(score.x, config.sigma0, _cma_options(config, rng))
+        stale, last = 0, score.value
+        while not es.stop() and stale < config.patience:
+            xs = es.ask()
+            values = [score(x) for x in xs]
+            candidates += len(xs)
+            es.tell(xs, values)
+            stale = 0 if score.value < last - 1e-9 else stale + 1
+            last = min(last, score.value)

@@ -6,23 +6,12 @@ so they render the task images once, screen reach once (`check_reach`, the one d
 the same verdict and write the same files. What differs between them is only what they pass in:
 where the files go, a recorder, a cancel flag, a progress callback.
 
-Order of work, and why:
-1. the output directory is locked (`outlock.hold`: one writer at a time, whatever a killed
-   writer left recovered) and checked before anything runs (an existing result needs `force`);
-2. the task images are rendered once (`Problem.from_layout`) and handed to the recorder too;
-3. reach is screened (`screen_reach`); a layout with a task out of reach is refused there and
-   then, before any model is loaded: result.json says out_of_reach, each reason and the nearest
-   reachable target, with no tool (`optimize.result.refused_result`), in well under a second
-   instead of the minutes of optimising a tool that cannot exist. Otherwise an experience file
-   is opened (a foreign one refused) and the model fine-tuned on it;
-4. optimise; a cancel (the studio's button, Ctrl-C in the CLI) returns the best answer so far;
-   with an experience file, the run's executions are appended to it, cancelled or not;
-5. make the answer into the wire a person bends (from memory, not from its files) and confirm
-   it on fresh trials (`run.confirm`): that decides the verdict; fabricate it, when asked. In a
-   closed loop each round's best checked answer is made and confirmed as soon as it is checked
-   and told (`run.progress`: the anytime answer); the end reuses it, and Cancel keeps it;
-6. write the directory whole (`results.write_directory`, result.json last), then tell the
-   recorder the warnings, the verdict and how the run ended.
+Its order is what makes a run's files trustworthy: the output is locked and checked before any
+work; a task out of reach is refused before any model loads (in well under a second, instead of
+minutes spent on a tool that cannot exist); the answer is made into the wire a person bends and
+confirmed on fresh trials, which decides the verdict (a closed loop's anytime answer included,
+and Cancel keeps it); the directory is written whole, result.json last. Step by step, with the
+modules each step calls: docs/developing.md ("Follow a run").
 """
 
 from __future__ import annotations
@@ -160,6 +149,7 @@ def _holding_out(run: Callable[_P, RunOutcome]) -> Callable[_P, RunOutcome]:
 
 
 @_holding_out
+# long: the one entry point of every face; its keywords and their docs are most of it (body ~20)
 def run_layout(
     layout: Layout,
     settings: RunSettings | None = None,
@@ -185,61 +175,58 @@ def run_layout(
 ) -> RunOutcome:
     """Optimise `layout` with `settings` and write the result to `out` (None: write nothing).
 
-    model: a loaded Tool-Net (its `name` for result.json), or None for `settings.model`, else
-        the variant's shipped model. recorder: makes the run's Rerun recorder from the task
-        images. should_stop / on_iteration (returning True) cancel: the answer is the best so
-        far, marked cancelled. on_warning hears each unreachable task before optimising.
-        on_event hears the run's `progress.Phase`s (checking, fine-tuning, confirming) and, in
-        a closed loop, each round's best checked answer made and confirmed (`AnswerSoFar`);
-        a cancel after one keeps that answer, confirmed (`progress.Watch`).
-        fabricate: also fabricate the answer into `out/fabrication`. force: replace an
-        existing result in `out`. tool / trajectory / init_tools: as `optimize.optimize`.
-        files: name → text of more files for `out` (the CLI's settings.toml), written with the
-        rest of the directory so they can never belong to another run.
-        screen: the layout's reach screen where the caller has it (`screen_reach`), else made
-        here. A task out of reach refuses the layout at once (`_refuse`), unless
-        `refuse_out_of_reach` is False (the evaluation, which scores every method on it).
+    model: a loaded Tool-Net (its `name` for result.json), else `settings.model` or the
+        variant's shipped model. recorder: makes the run's Rerun recorder from the task images.
+        should_stop / on_iteration (returning True) cancel: the answer is the best so far,
+        marked cancelled. on_warning hears each unreachable task before optimising; on_event
+        the run's `progress.Phase`s and a closed loop's answers so far, confirmed (a cancel
+        after one keeps it: `progress.Watch`). fabricate: also fabricate the answer into
+        `out/fabrication`. force: replace an existing result in `out`. tool / trajectory /
+        init_tools: as `optimize.optimize`. files: name → text of more files written with the
+        directory, so they never belong to another run (the CLI's settings.toml).
+        screen: the layout's reach screen where the caller has it (`screen_reach`). A task out
+        of reach refuses the layout at once (`_refuse`) unless `refuse_out_of_reach` is False
+        (the evaluation, which scores every method on it).
     """
     settings = settings or RunSettings()
     if out is not None:
         check_output_dir(out, force)
     screen = screen or screen_reach(layout)
-    device = (model_device(model) if model is not None else None) or resolve_device(settings.device)
-    config = settings.optimize_config(device)
-    problem = Problem.from_layout(layout)
+    config, problem = _config_and_problem(layout, settings, model)
     if screen.refused and refuse_out_of_reach:
-        name = name or (
-            "given model" if model is not None else model_name(settings.model, settings.variant)
-        )
+        name = name or _model_label(model, settings)
         return _refuse(
             layout, problem, config, out, screen, name, recorder, on_warning, force, files
         )
     run = _Run.start(layout, settings, config, problem, screen.reach, out, model, name)
-    run.watch = Watch(on_event, layout, problem, config, settings, run.reach, run.name)
-    if on_event is not None:  # the check's trials, counted (they are recorded for it)
-        on_execution = _both(on_execution, run.watch.execution)
-    on_execution = run.learn(on_execution)
-    run.rec = recorder(problem.images) if recorder is not None else None
-    run.warn_unreachable(on_warning)
-    try:
-        sol = run.optimize(
-            _iteration_callback(run.rec, run.watch, on_iteration, should_stop),
-            tool=tool,
-            trajectory=trajectory,
-            init_tools=init_tools,
-            on_execution=on_execution,
-            log=log,
-            should_stop=should_stop,
-            progress=run.watch.loop,
-        )
-        fab, result = run.judge_and_write(sol, fabricate, force, files)
-    except KeyboardInterrupt:
-        run.recording_ends(None)
-        raise
-    except BaseException as exc:
-        run.recording_ends(exc)
-        raise
-    return run.outcome(sol, result, fab)
+    watch, on_execution = run.listen(recorder, on_event, on_execution, on_warning)
+    return run.run(
+        _iteration_callback(run.rec, watch, on_iteration, should_stop),
+        fabricate,
+        force,
+        files,
+        tool=tool,
+        trajectory=trajectory,
+        init_tools=init_tools,
+        on_execution=on_execution,
+        log=log,
+        should_stop=should_stop,
+        progress=watch.loop,
+    )
+
+
+def _config_and_problem(
+    layout: Layout, settings: RunSettings, model: Any
+) -> tuple[OptimizeConfig, Problem]:
+    """The optimiser's config on the given model's device (else the settings'), and the
+    layout's problem."""
+    device = (model_device(model) if model is not None else None) or resolve_device(settings.device)
+    return settings.optimize_config(device), Problem.from_layout(layout)
+
+
+def _model_label(model: Any, settings: RunSettings) -> str:
+    """The model's name for result.json when the caller gave none."""
+    return "given model" if model is not None else model_name(settings.model, settings.variant)
 
 
 def _iteration_callback(
@@ -295,6 +282,45 @@ class _Run:
             name = name or model_name(settings.model, settings.variant)
         name = name or "given model"
         return cls(layout, settings, config, problem, reach, out, model, name, given=model)
+
+    def listen(
+        self,
+        recorder: RecorderFactory | None,
+        on_event: EventCallback | None,
+        on_execution: ExecutionCallback | None,
+        on_warning: Warn | None,
+    ) -> tuple[Watch, ExecutionCallback | None]:
+        """The run's watch, recorder and experience file hooked up (unreachable tasks said);
+        returns the watch and what hears each execution."""
+        watch = self.watch = Watch(
+            on_event, self.layout, self.problem, self.config, self.settings, self.reach, self.name
+        )
+        if on_event is not None:  # the check's trials, counted (they are recorded for it)
+            on_execution = _both(on_execution, watch.execution)
+        on_execution = self.learn(on_execution)
+        self.rec = recorder(self.problem.images) if recorder is not None else None
+        self.warn_unreachable(on_warning)
+        return watch, on_execution
+
+    def run(
+        self,
+        callback: Callable[[IterationState], bool],
+        fabricate: bool,
+        force: bool,
+        files: Mapping[str, str] | None,
+        **given: Any,
+    ) -> RunOutcome:
+        """Optimise, judge and write; the recording of a run that raised says how it ended."""
+        try:
+            sol = self.optimize(callback, **given)
+            fab, result = self.judge_and_write(sol, fabricate, force, files)
+        except KeyboardInterrupt:
+            self.recording_ends(None)
+            raise
+        except BaseException as exc:
+            self.recording_ends(exc)
+            raise
+        return self.outcome(sol, result, fab)
 
     def learn(self, on_execution: ExecutionCallback | None) -> ExecutionCallback | None:
         """With an experience file (a foreign one refused): the model fine-tuned on its earlier
