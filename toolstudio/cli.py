@@ -25,7 +25,6 @@ from typing import TYPE_CHECKING, Any
 
 from toolstudio import __version__
 from toolstudio.atomic import is_disk_full, no_space, write_text
-from toolstudio.console import progress_log as progress_log  # commands/evaluate.py imports it here
 from toolstudio.describe import record_command
 from toolstudio.inputs import echo
 from toolstudio.limits import Bound

@@ -32,11 +32,11 @@ from toolstudio.cli import (
     add_config_argument,
     check_writable,
     number,
-    progress_log,
     world_option,
     write_settings,
     writing,
 )
+from toolstudio.console import progress_log
 from toolstudio.limits import BATCH, ITERATIONS, ROUNDS, SEED, TRIALS, VERIFY
 from toolstudio.optimize.variants import (
     DEFAULT_VARIANT,
