@@ -2,6 +2,7 @@
 
     python benchmarks/hot_path.py [--repeats 3] [--batch 1000] [--iters 50] [--ts-batch 24]
                                   [--model PATH] [--threads 2] [--skip-toolstudio]
+                                  [--device cpu|cuda]
 
 Each repeat runs, back to back so they share the machine's load:
 - `paper`: `optimize` of the paper variant, mode both, B candidates × ITERS iterations
@@ -16,7 +17,10 @@ Reported: the median wall and CPU seconds of the repeats, the 1-minute load befo
 each, GFLOP (counted from the layer shapes: 2 per multiply-add, forward and input gradients)
 and GFLOP/s against the two cores' FMA peak (2 × 256-bit FMA per cycle per core at the
 `cpu MHz` of /proc/cpuinfo) and against a measured SGEMM. Which step ran (`compiled.status()`)
-and whether glibc kept freed memory are recorded. The speed is never asserted in a test.
+and whether glibc kept freed memory are recorded, with which convolution kernels ran
+(`kernels.status()`: "small_conv", or "pytorch (why)"). `--device cuda` runs both on the GPU
+(refused in one line where torch sees none; the FMA peak is then the CPU's, not the GPU's). The
+speed is never asserted in a test.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.layout import Layout
 from toolstudio.model import ToolNet, ToolNetConfig
 from toolstudio.noise import add_noise_to_tool
-from toolstudio.optimize import compiled, hotpath
+from toolstudio.optimize import compiled, hotpath, kernels
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize, random_tool_images
 from toolstudio.optimize.pixels import optimize_tool
 from toolstudio.optimize.trajectory import limits, random_trajectories, trajectory_step
@@ -109,26 +113,31 @@ def _cpu_s() -> float:
 def timed(fn: Callable[[], object]) -> dict[str, float]:
     load0, c0, t0 = os.getloadavg()[0], _cpu_s(), time.perf_counter()
     fn()
+    if torch.cuda.is_initialized():
+        torch.cuda.synchronize()
     wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
     return {"wall_s": wall, "cpu_s": cpu, "load": round((load0 + os.getloadavg()[0]) / 2, 2)}
 
 
 def paper_eager(
-    model: ToolNet, problem: Problem, pool: np.ndarray, b: int, iters: int, seed: int = 0
+    model: ToolNet,
+    problem: Problem,
+    pool: np.ndarray,
+    b: int,
+    iters: int,
+    seed: int = 0,
+    device: str = "cpu",
 ) -> float:
     """The paper variant as a plain autograd loop on the module: the baseline (its first tools
     drawn from `pool` with Algorithm 1's noise, as `optimize(init_tools=pool)` draws them)."""
     rng = np.random.default_rng(seed)
     base = pool[rng.integers(len(pool), size=b)]
-    t = torch.as_tensor(
-        add_noise_to_tool(base, rng, paper.C_add_noise, paper.C_del_noise), dtype=torch.float32
-    )
-    u = torch.as_tensor(random_trajectories(rng, DEFAULT_RIG, (b,)), dtype=torch.float32)
-    s = torch.as_tensor(problem.images.s_current, dtype=torch.float32)[:1, None].expand(
-        b, -1, -1, -1
-    )
-    target = torch.as_tensor(problem.images.target_blur, dtype=torch.float32)[:1]
-    lo, hi = limits(DEFAULT_RIG)
+    f32 = {"dtype": torch.float32, "device": device}
+    t = torch.as_tensor(add_noise_to_tool(base, rng, paper.C_add_noise, paper.C_del_noise), **f32)
+    u = torch.as_tensor(random_trajectories(rng, DEFAULT_RIG, (b,)), **f32)
+    s = torch.as_tensor(problem.images.s_current, **f32)[:1, None].expand(b, -1, -1, -1)
+    target = torch.as_tensor(problem.images.target_blur, **f32)[:1]
+    lo, hi = limits(DEFAULT_RIG, device)
     model.eval().requires_grad_(False)
     best = float("inf")
     for it in range(iters + 1):
@@ -145,21 +154,22 @@ def paper_eager(
 
 
 def toolstudio_eager(
-    model: ToolNet, problem: Problem, pool: np.ndarray, wires: int, iters: int
+    model: ToolNet, problem: Problem, pool: np.ndarray, wires: int, iters: int, device: str = "cpu"
 ) -> None:
     """The toolstudio variant's model arithmetic as a plain loop (no search, no simulator; the
     wires' images drawn from `pool`, made before the timing)."""
     rng = np.random.default_rng(0)
     rows = wires * STARTS
-    s = torch.as_tensor(problem.images.s_current, dtype=torch.float32)[:1, None]
-    target = torch.as_tensor(problem.images.target_blur, dtype=torch.float32)[:1]
-    lo, hi = limits(DEFAULT_RIG)
+    f32 = {"dtype": torch.float32, "device": device}
+    s = torch.as_tensor(problem.images.s_current, **f32)[:1, None]
+    target = torch.as_tensor(problem.images.target_blur, **f32)[:1]
+    lo, hi = limits(DEFAULT_RIG, device)
     model.eval().requires_grad_(False)
     with torch.no_grad():
         z_s = model.encode_s(s).expand(rows, -1)
     for it in range(iters + 1):
-        t = torch.as_tensor(pool[rng.integers(len(pool), size=wires)], dtype=torch.float32)
-        u = torch.as_tensor(random_trajectories(rng, DEFAULT_RIG, (rows,)), dtype=torch.float32)
+        t = torch.as_tensor(pool[rng.integers(len(pool), size=wires)], **f32)
+        u = torch.as_tensor(random_trajectories(rng, DEFAULT_RIG, (rows,)), **f32)
         with torch.no_grad():
             z_t = model.encode_t(t.unsqueeze(1)).repeat_interleave(STARTS, dim=0)
         for _ in range(TRAJ_STEPS if it > 0 else 0):
@@ -192,7 +202,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--model")
     ap.add_argument("--skip-toolstudio", action="store_true")
+    ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     args = ap.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print(
+            "hot_path: --device cuda, but torch sees no CUDA GPU here; use --device cpu",
+            file=sys.stderr,
+        )
+        return 2
+    dev = args.device
     torch.set_num_threads(args.threads)
     if args.model:
         from toolstudio.checkpoint import load_model
@@ -201,19 +219,23 @@ def main(argv: list[str] | None = None) -> int:
     else:
         torch.manual_seed(0)
         model = ToolNet().eval()  # the weights do not change the cost
+    model = model.to(dev)
     problem = Problem.from_layout(Layout.from_dict(LAYOUT))
     pool = random_tool_images(np.random.default_rng(0), DEFAULT_RIG, 64)
     b, iters, w = args.batch, args.iters, args.ts_batch
-    cfg_p = OptimizeConfig(mode="both", variant="paper", batch=b, iters=iters, threads=args.threads)
-    cfg_t = OptimizeConfig(mode="both", batch=w, iters=iters, verify=0, rounds=1)
+    cfg_p = OptimizeConfig(
+        mode="both", variant="paper", batch=b, iters=iters, threads=args.threads, device=dev
+    )
+    cfg_t = OptimizeConfig(mode="both", batch=w, iters=iters, verify=0, rounds=1, device=dev)
     cases: dict[str, Callable[[], object]] = {
         "paper": lambda: optimize(model, problem, cfg_p, init_tools=pool),
-        "paper_eager": lambda: paper_eager(model, problem, pool, b, iters),
+        "paper_eager": lambda: paper_eager(model, problem, pool, b, iters, device=dev),
     }
     if not args.skip_toolstudio:
         cases["toolstudio"] = lambda: optimize(model, problem, cfg_t)
-        cases["toolstudio_eager"] = lambda: toolstudio_eager(model, problem, pool, w, iters)
-    optimize(model, problem, OptimizeConfig(mode="both", variant="paper", batch=8, iters=1))
+        cases["toolstudio_eager"] = lambda: toolstudio_eager(model, problem, pool, w, iters, dev)
+    warm = OptimizeConfig(mode="both", variant="paper", batch=8, iters=1, device=dev)
+    optimize(model, problem, warm)
     times: dict[str, list[dict[str, float]]] = {k: [] for k in cases}
     for _ in range(args.repeats):
         for name, fn in cases.items():
@@ -233,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
             results[name]["speedup_vs_eager"] = round(base / results[name]["median_wall_s"], 2)  # type: ignore[operator]
     out = {
         "benchmark": "hot_path",
+        "device": torch.cuda.get_device_name() if dev == "cuda" else "cpu",
         "batch": b,
         "iters": iters,
         "toolstudio_wires": w,
@@ -247,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
             "sgemm_gflops": round(sgemm_gflops(), 1),
         },
         "step": compiled.status(),
+        "kernels": kernels.status() if dev == "cpu" else "cuda (PyTorch's)",
         "allocator_kept": hotpath.allocator_kept(),
         "results": results,
         "goal": {"paper_wall_s": 4.0},

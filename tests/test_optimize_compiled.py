@@ -19,7 +19,7 @@ import torch
 from toolnet_fixtures import TWO
 
 from toolstudio.layout import Layout
-from toolstudio.optimize import compiled
+from toolstudio.optimize import compiled, kernels
 from toolstudio.optimize.objective import Objective
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
 
@@ -33,8 +33,13 @@ def two() -> Problem:
 
 @pytest.fixture(autouse=True)
 def eager_after() -> Iterator[None]:
+    """The compiled step is compared with PyTorch's eager kernels (the hand-written ones round
+    differently, and this untrained net's near-equal losses pick their best by rounding:
+    tests/test_optimize_kernels.py compares those on the trained net)."""
+    kernels.use_kernels(False)
     yield
     compiled.use_compiled(None)
+    kernels.use_kernels(None)
 
 
 def _evaluate(model, problem: Problem) -> tuple[torch.Tensor, ...]:

@@ -14,7 +14,7 @@ from typing import cast
 
 import torch
 
-from toolstudio.optimize import compiled, frozen
+from toolstudio.optimize import compiled, frozen, kernels
 from toolstudio.optimize.frozen import FrozenToolNet
 from toolstudio.optimize.rows import default_workers, for_rows
 
@@ -34,7 +34,7 @@ class Evaluation:
     new_t: torch.Tensor | None = None  # (B, H, W)
 
 
-ToolUpdate = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+ToolUpdate = Callable[..., torch.Tensor]  # (t_rows, grad_t_rows, out=rows to fill) → new rows
 
 
 @dataclass
@@ -129,10 +129,24 @@ def _rows(batch: _Batch, sl: slice) -> None:
     if batch.use_compiled and _compiled_chunk(batch, sl, uu, tt):
         return
     saved = _forward(batch, sl, uu, tt)
-    diff = batch.preds[sl] - batch.target
-    batch.losses[sl] = diff.square().mean(dim=(-2, -1))
-    if batch.backward:
-        _backward(batch, sl, diff, saved)
+    g_pred = _loss(batch, sl)
+    if g_pred is not None:
+        _backward(batch, sl, g_pred, saved)
+
+
+def _loss(batch: _Batch, sl: slice) -> torch.Tensor | None:
+    """L of the chunk into `batch.losses`; dΣL/dpred = 2·(pred − target)/(H·W) (an ensemble's
+    mean shares it among the members) when the backward is asked, else None. One pass in the
+    hand-written kernel where it runs (kernels.py), else PyTorch's."""
+    hw = batch.target.shape[-2:]
+    scale = 2.0 / (hw[0] * hw[1] * len(batch.net.members))
+    pred, losses = batch.preds[sl], batch.losses[sl]
+    g = kernels.mse_rows(pred, batch.target, losses, scale, batch.backward)
+    if g is None:
+        diff = pred - batch.target
+        batch.losses[sl] = diff.square().mean(dim=(-2, -1))
+        g = diff.mul_(scale)
+    return g if batch.backward else None
 
 
 def _compiled_chunk(batch: _Batch, sl: slice, uu: torch.Tensor, tt: torch.Tensor | None) -> bool:
@@ -198,15 +212,14 @@ def _forward(
 
 
 def _backward(
-    batch: _Batch, sl: slice, diff: torch.Tensor, saved: list[tuple[list | None, list | None]]
+    batch: _Batch, sl: slice, g: torch.Tensor, saved: list[tuple[list | None, list | None]]
 ) -> None:
-    """dΣL/du and dΣL/dt of the chunk, by hand through every member (`_forward`'s activations)."""
+    """dΣL/du and dΣL/dt of the chunk, by hand through every member (`_forward`'s activations)
+    from g = dΣL/dpred (`_loss`)."""
     n_tasks, n_u = batch.u.shape[1:]
     hw = batch.target.shape[-2:]
     c = sl.stop - sl.start
-    n_m = len(batch.net.members)
-    # dΣL/dpred = 2·(pred − target)/(H·W), shared by the members of an ensemble (mean)
-    g_pred = diff.mul_(2.0 / (hw[0] * hw[1] * n_m)).view(c * n_tasks, 1, *hw)
+    g_pred = g.view(c * n_tasks, 1, *hw)
     gt_sum = None
     gu_sum = None
     for m, (acts_t, acts_d) in zip(batch.net.members, saved, strict=True):
@@ -237,7 +250,7 @@ def _store_grad_t(
     if g_t is not None:
         g_t[sl] = gt_img
     if new_t is not None and tool_update is not None:
-        new_t[sl] = tool_update(t[sl], gt_img)
+        tool_update(t[sl], gt_img, out=new_t[sl])  # written in place: no copy of the chunk
 
 
 def _rows_of(z_t: torch.Tensor, sl: slice, c: int) -> torch.Tensor:

@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from toolstudio.optimize import kernels
 from toolstudio.optimize.hotpath import allocator_kept
 from toolstudio.optimize.rows import checked_slices
 
@@ -101,16 +102,38 @@ def _deconv(y: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.T
     return out
 
 
-def _forward_conv(layer: _Layer, x: torch.Tensor) -> torch.Tensor:
+def _forward_conv(
+    layer: _Layer, x: torch.Tensor, act: int, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The layer and its activation (kernels.RELU / SIGMOID), into `out` when given: the
+    hand-written kernel where it takes the shape (kernels.py), else PyTorch's."""
     if layer.transposed:
-        return _deconv(x, layer.weight, layer.bias)
-    return _conv(x, layer.weight, layer.bias)
+        fast = kernels.deconv(x, layer.weight, layer.bias, act, out=out)
+    else:
+        fast = kernels.conv(x, layer.weight, layer.bias, act) if out is None else None
+    if fast is not None:
+        return fast
+    y = (
+        _deconv(x, layer.weight, layer.bias)
+        if layer.transposed
+        else _conv(x, layer.weight, layer.bias)
+    )
+    if act == kernels.SIGMOID:
+        return torch.sigmoid(y, out=out) if out is not None else torch.sigmoid_(y)
+    y = torch.relu_(y) if act == kernels.RELU else y
+    return out.copy_(y) if out is not None else y
 
 
-def _input_grad(layer: _Layer, g: torch.Tensor) -> torch.Tensor:
-    if layer.transposed:
-        return _conv(g, layer.weight, None)
-    return _deconv(g, layer.weight, None)
+def _input_grad(layer: _Layer, g: torch.Tensor, out: torch.Tensor, gate: int) -> torch.Tensor:
+    """dL/d(layer input) from dL/d(layer output after its activation): `out` is that output,
+    `gate` the activation (kernels.RELU or kernels.SIGMOID), whose derivative the kernel fuses."""
+    grad = kernels.conv if layer.transposed else kernels.deconv
+    fast = grad(g, layer.weight, None, gate=gate, m=out)
+    if fast is not None:
+        return fast
+    sigmoid = gate == kernels.SIGMOID
+    g = torch.ops.aten.sigmoid_backward(g, out) if sigmoid else _relu_grad(g, out)
+    return _conv(g, layer.weight, None) if layer.transposed else _deconv(g, layer.weight, None)
 
 
 def _relu_grad(g: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -139,7 +162,7 @@ class _FrozenEncoder:
 
     def forward(self, x: torch.Tensor, keep: list | None = None) -> torch.Tensor:
         for layer in self.layers:
-            x = torch.relu_(_forward_conv(layer, x))
+            x = _forward_conv(layer, x, kernels.RELU)
             if keep is not None:
                 keep.append(x)
         z = torch.relu_(torch.addmm(self.fc_b, x.flatten(1), self.fc_w.t()))
@@ -151,7 +174,7 @@ class _FrozenEncoder:
         g = _relu_grad(g, acts[-1]) @ self.fc_w
         g = g.view(acts[-2].shape)
         for i in range(len(self.layers) - 1, -1, -1):
-            g = _input_grad(self.layers[i], _relu_grad(g, acts[i]))
+            g = _input_grad(self.layers[i], g, acts[i], kernels.RELU)
         return g
 
 
@@ -193,13 +216,10 @@ class _FrozenDecoder:
         x = h.view(-1, self.c0, self.side, self.side)
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x = _forward_conv(layer, x)
             if i < last:
-                x = torch.relu_(x)
-            elif out is not None:
-                x = torch.sigmoid(x, out=out)
+                x = _forward_conv(layer, x, kernels.RELU)
             else:
-                x = torch.sigmoid_(x)
+                x = _forward_conv(layer, x, kernels.SIGMOID, out)
             if keep is not None:
                 keep.append(x)
         return x
@@ -208,9 +228,8 @@ class _FrozenDecoder:
         n_fc = len(self.fc)
         last = len(self.layers) - 1
         for i in range(last, -1, -1):
-            out = acts[n_fc + i]
-            g = torch.ops.aten.sigmoid_backward(g, out) if i == last else _relu_grad(g, out)
-            g = _input_grad(self.layers[i], g)
+            gate = kernels.SIGMOID if i == last else kernels.RELU
+            g = _input_grad(self.layers[i], g, acts[n_fc + i], gate)
         g = g.reshape(g.shape[0], -1)
         for j in range(n_fc - 1, -1, -1):
             g = _relu_grad(g, acts[j]) @ self.fc[j][0]

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from toolstudio import paper
+from toolstudio.optimize import kernels
 from toolstudio.optimize.rows import default_workers, for_rows
 
 ROWS = 64  # candidates per pass: a pass's temporaries (a few images each) stay in cache
@@ -77,21 +78,33 @@ def optimize_tool(
     c_scale: float = paper.C_scale,
     c_grad: float = paper.C_grad,
     workers: int | None = None,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """OptimizeTool for a batch: t (B, H, W) or (B, 1, H, W) binary, g its gradient → new t'.
 
-    Returns a new tensor (same shape and dtype as t); `t` itself is not modified. Candidates go
+    Returns a new tensor (same shape and dtype as t), or `out` (contiguous, t's shape and dtype:
+    the optimiser's rows of its next tools, no copy) filled in; `t` itself is not modified. Candidates go
     through in chunks of `ROWS`, on `workers` threads (None: the optimiser's thread budget).
     """
     shape = t.shape
     b = shape[0]
-    out = torch.empty((b, math.prod(shape[1:])), dtype=t.dtype, device=t.device)
+    flat = (b, math.prod(shape[1:]))
+    result: torch.Tensor | None = out
+    if out is None:
+        out = torch.empty(flat, dtype=t.dtype, device=t.device)
+    elif out.shape != shape or out.dtype != t.dtype or not out.is_contiguous():
+        raise ValueError(f"out must be a contiguous {tuple(shape)} {t.dtype} tensor")
+    out = out.view(flat)
     image = shape[1:]
     t_rows, g_rows = t.reshape(b, out.shape[1]), g.reshape(b, out.shape[1])
 
     def rows(sl: slice) -> None:
         n = sl.stop - sl.start
         tt = t_rows[sl].view(n, *image)
+        if len(image) == 2 and kernels.optimize_tool(
+            tt, g_rows[sl].view(n, *image), out[sl].view(n, *image), c_add, c_del, c_scale, c_grad
+        ):
+            return  # the same selection in one pass (kernels.py), ties to the first pixel
         score = calc_score(tt, g_rows[sl].view(n, *image), c_scale, c_grad).reshape(n, -1)
         part = out[sl]
         torch.gt(tt.reshape(n, -1), 0.5, out=part)  # the binary t (written as t.dtype)
@@ -103,4 +116,4 @@ def optimize_tool(
             part.scatter_(1, back, 0.0)
 
     for_rows(rows, b, ROWS, default_workers(t.device) if workers is None else workers)
-    return out.view(shape)
+    return out.view(shape) if result is None else result

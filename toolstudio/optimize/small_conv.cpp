@@ -1,0 +1,357 @@
+// The Tool-Net's few-channel 3×3 stride-2 convolutions and their transposes (padding 1, output
+// padding 1), NCHW float32, AVX2 + FMA. Built and loaded by toolstudio/optimize/kernels.py.
+//
+// Why by hand: with 1–16 channels at 64 → 8 px every PyTorch CPU kernel runs at 1–5 % of the FMA
+// peak (im2col + a GEMM with 1–16 rows, or oneDNN's blocked layouts with their reorders). Here a
+// stride-2 convolution reads its input split by pixel parity (four quarter-size planes, one zero
+// row and column in front), so every one of the 9 taps is a contiguous vector load; a transposed
+// convolution computes the four output parity classes (1, 2, 2 and 4 taps) side by side and
+// interleaves them in registers while storing. Each output channel block × pixel vector tile keeps
+// its accumulators in registers over all input channels. The gate fuses the elementwise step in
+// front of the layer in the backward pass: x·[m > 0] (ReLU) or x·m·(1 − m) (Sigmoid).
+
+#include <immintrin.h>
+#include <stdlib.h>
+#include <string.h>
+
+namespace {
+
+enum Gate { kNone = 0, kRelu = 1, kSigmoid = 2 };
+
+// dst[i] = src[i] · gate'(m[i]): branch-free, so that the compiler vectorises it.
+void gate_row(const float* src, const float* m, int gate, float* dst, int n) {
+  if (gate == kRelu) {
+    for (int i = 0; i < n; ++i) dst[i] = m[i] > 0.f ? src[i] : 0.f;
+  } else if (gate == kSigmoid) {
+    for (int i = 0; i < n; ++i) dst[i] = src[i] * m[i] * (1.f - m[i]);
+  } else {
+    for (int i = 0; i < n; ++i) dst[i] = src[i];
+  }
+}
+
+enum Act { kLinear = 0, kReluAct = 1, kSigmoidAct = 2 };
+
+// exp(x) for x in [-88, 88] (Cephes' expf: 2^n · a degree-7 polynomial in r, |r| ≤ ln 2 / 2).
+inline __m256 exp_ps(__m256 x) {
+  x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-88.f)), _mm256_set1_ps(88.f));
+  const __m256 n = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)),
+                                   _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), x);
+  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
+  __m256 q = _mm256_set1_ps(1.9875691500e-4f);
+  q = _mm256_fmadd_ps(q, r, _mm256_set1_ps(1.3981999507e-3f));
+  q = _mm256_fmadd_ps(q, r, _mm256_set1_ps(8.3334519073e-3f));
+  q = _mm256_fmadd_ps(q, r, _mm256_set1_ps(4.1665795894e-2f));
+  q = _mm256_fmadd_ps(q, r, _mm256_set1_ps(1.6666665459e-1f));
+  q = _mm256_fmadd_ps(q, r, _mm256_set1_ps(5.0000001201e-1f));
+  q = _mm256_fmadd_ps(q, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.f)));
+  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(q, _mm256_castsi256_ps(e));
+}
+
+inline __m256 activate(__m256 v, int act) {
+  if (act == kReluAct) return _mm256_max_ps(v, _mm256_setzero_ps());
+  if (act == kSigmoidAct) {
+    const __m256 one = _mm256_set1_ps(1.f);
+    return _mm256_div_ps(one, _mm256_add_ps(one, exp_ps(_mm256_sub_ps(_mm256_setzero_ps(), v))));
+  }
+  return v;
+}
+
+float* scratch(long n) {
+  void* p = aligned_alloc(32, ((n * sizeof(float) + 31) / 32) * 32);
+  if (p) memset(p, 0, n * sizeof(float));
+  return static_cast<float*>(p);
+}
+
+// ---- convolution: x (Cin, H, W) → out (Cout, H/2, W/2), w (Cout, Cin, 3, 3) ----------------
+
+struct ConvPlan {
+  int cin, cout, oh, ow, rs;  // rs: a parity plane's row stride (ow + 1, a zero column in front)
+  long plane;                 // (oh + 1) · rs
+};
+
+// The four parity planes of every input channel: plane (py, px)[oy + 1][ox + 1] = x[2oy+py][2ox+px].
+void split(const ConvPlan& p, const float* x, const float* m, int gate, float* s) {
+  const int w = 2 * p.ow;
+  float row[w];
+  for (int c = 0; c < p.cin; ++c) {
+    for (int y = 0; y < 2 * p.oh; ++y) {
+      const long at = ((long)c * 2 * p.oh + y) * w;
+      gate_row(x + at, m ? m + at : nullptr, gate, row, w);
+      float* e = s + ((long)c * 4 + (y & 1) * 2) * p.plane + (y / 2 + 1) * p.rs + 1;
+      float* o = e + p.plane;
+      for (int ox = 0; ox < p.ow; ++ox) {
+        e[ox] = row[2 * ox];
+        o[ox] = row[2 * ox + 1];
+      }
+    }
+  }
+}
+
+// Tap (ky, kx) reads plane (py, px) at offset (dy, dx): row 2oy − 1 + ky is odd for ky ≠ 1.
+inline int tap_plane(int k) { return k == 1 ? 0 : 1; }
+inline int tap_shift(int k) { return k == 0 ? -1 : 0; }
+
+template <int MR, int NR>
+void conv_tile(const ConvPlan& p, const float* s, const float* w, const float* b, float* out,
+               int co, int v0, int act) {
+  __m256 acc[MR][NR];
+  for (int r = 0; r < MR; ++r) {
+    const __m256 bias = _mm256_set1_ps(b ? b[co + r] : 0.f);
+    for (int j = 0; j < NR; ++j) acc[r][j] = bias;
+  }
+  long at[NR];  // each pixel vector's (oy + 1, ox + 1) in a plane
+  for (int j = 0; j < NR; ++j) {
+    const int px = (v0 + j) * 8;
+    at[j] = (long)(px / p.ow + 1) * p.rs + px % p.ow + 1;
+  }
+  for (int c = 0; c < p.cin; ++c) {
+    const float* wc = w + ((long)co * p.cin + c) * 9;
+    for (int ky = 0; ky < 3; ++ky) {
+      for (int kx = 0; kx < 3; ++kx) {
+        const float* pl = s + ((long)c * 4 + tap_plane(ky) * 2 + tap_plane(kx)) * p.plane +
+                          tap_shift(ky) * p.rs + tap_shift(kx);
+        __m256 v[NR];
+        for (int j = 0; j < NR; ++j) v[j] = _mm256_loadu_ps(pl + at[j]);
+        for (int r = 0; r < MR; ++r) {
+          const __m256 wv = _mm256_broadcast_ss(wc + (long)r * p.cin * 9 + ky * 3 + kx);
+          for (int j = 0; j < NR; ++j) acc[r][j] = _mm256_fmadd_ps(wv, v[j], acc[r][j]);
+        }
+      }
+    }
+  }
+  const long hw = (long)p.oh * p.ow;
+  for (int r = 0; r < MR; ++r)
+    for (int j = 0; j < NR; ++j)
+      _mm256_storeu_ps(out + (co + r) * hw + (v0 + j) * 8, activate(acc[r][j], act));
+}
+
+template <int MR>
+void conv_rows(const ConvPlan& p, const float* s, const float* w, const float* b, float* out,
+               int co, int act) {
+  const int nv = p.oh * p.ow / 8;
+  int v = 0;
+  for (; v + 3 <= nv; v += 3) conv_tile<MR, 3>(p, s, w, b, out, co, v, act);
+  for (; v < nv; ++v) conv_tile<MR, 1>(p, s, w, b, out, co, v, act);
+}
+
+void conv_image(const ConvPlan& p, const float* x, const float* m, int gate, const float* w,
+                const float* b, float* out, float* s, int act) {
+  split(p, x, m, gate, s);
+  int co = 0;
+  for (; co + 4 <= p.cout; co += 4) conv_rows<4>(p, s, w, b, out, co, act);
+  for (; co < p.cout; ++co) conv_rows<1>(p, s, w, b, out, co, act);
+}
+
+// ---- transposed convolution: y (Cin, H, W) → out (Cout, 2H, 2W), w (Cin, Cout, 3, 3) ---------
+
+struct DeconvPlan {
+  int cin, cout, h, w, rs;  // rs = w + 1: a zero column (and a zero row) after the input
+  long plane;               // (h + 1) · rs
+};
+
+void pad(const DeconvPlan& p, const float* y, const float* m, int gate, float* s) {
+  for (int c = 0; c < p.cin; ++c) {
+    for (int iy = 0; iy < p.h; ++iy) {
+      const long row = ((long)c * p.h + iy) * p.w;
+      gate_row(y + row, m ? m + row : nullptr, gate, s + c * p.plane + (long)iy * p.rs, p.w);
+    }
+  }
+}
+
+// out[2m + a][2n + b] for the 16 columns 2n0 … 2n0 + 15: the even and odd classes interleaved.
+inline void store_pair(float* dst, __m256 even, __m256 odd) {
+  const __m256 lo = _mm256_unpacklo_ps(even, odd), hi = _mm256_unpackhi_ps(even, odd);
+  _mm256_storeu_ps(dst, _mm256_permute2f128_ps(lo, hi, 0x20));
+  _mm256_storeu_ps(dst + 8, _mm256_permute2f128_ps(lo, hi, 0x31));
+}
+
+template <int NR>
+void deconv_tile(const DeconvPlan& p, const float* s, const float* w, const float* b, float* out,
+                 int co, int v0, int act) {
+  // classes: 0 (even row, even column) 1 tap, 1 (even, odd) 2, 2 (odd, even) 2, 3 (odd, odd) 4
+  __m256 acc[4][NR];
+  const __m256 bias = _mm256_set1_ps(b ? b[co] : 0.f);
+  for (int k = 0; k < 4; ++k)
+    for (int j = 0; j < NR; ++j) acc[k][j] = bias;
+  long at[NR];
+  for (int j = 0; j < NR; ++j) {
+    const int px = (v0 + j) * 8;
+    at[j] = (long)(px / p.w) * p.rs + px % p.w;
+  }
+  for (int c = 0; c < p.cin; ++c) {
+    const float* wc = w + ((long)c * p.cout + co) * 9;
+    const __m256 w00 = _mm256_broadcast_ss(wc + 0), w01 = _mm256_broadcast_ss(wc + 1),
+                 w02 = _mm256_broadcast_ss(wc + 2), w10 = _mm256_broadcast_ss(wc + 3),
+                 w11 = _mm256_broadcast_ss(wc + 4), w12 = _mm256_broadcast_ss(wc + 5),
+                 w20 = _mm256_broadcast_ss(wc + 6), w21 = _mm256_broadcast_ss(wc + 7),
+                 w22 = _mm256_broadcast_ss(wc + 8);
+    const float* pl = s + c * p.plane;
+    for (int j = 0; j < NR; ++j) {
+      const float* q = pl + at[j];
+      const __m256 a = _mm256_loadu_ps(q), bb = _mm256_loadu_ps(q + 1);
+      const __m256 cc = _mm256_loadu_ps(q + p.rs), d = _mm256_loadu_ps(q + p.rs + 1);
+      acc[0][j] = _mm256_fmadd_ps(w11, a, acc[0][j]);
+      acc[1][j] = _mm256_fmadd_ps(w10, bb, _mm256_fmadd_ps(w12, a, acc[1][j]));
+      acc[2][j] = _mm256_fmadd_ps(w01, cc, _mm256_fmadd_ps(w21, a, acc[2][j]));
+      acc[3][j] = _mm256_fmadd_ps(
+          w00, d,
+          _mm256_fmadd_ps(w02, cc, _mm256_fmadd_ps(w20, bb, _mm256_fmadd_ps(w22, a, acc[3][j]))));
+    }
+  }
+  const long ow = 2L * p.w, hw = 4L * p.h * p.w;
+  for (int j = 0; j < NR; ++j) {
+    const int px = (v0 + j) * 8, m = px / p.w, n0 = px % p.w;
+    float* dst = out + co * hw + (2L * m) * ow + 2L * n0;
+    store_pair(dst, activate(acc[0][j], act), activate(acc[1][j], act));
+    store_pair(dst + ow, activate(acc[2][j], act), activate(acc[3][j], act));
+  }
+}
+
+void deconv_image(const DeconvPlan& p, const float* y, const float* m, int gate, const float* w,
+                  const float* b, float* out, float* s, int act) {
+  pad(p, y, m, gate, s);
+  const int nv = p.h * p.w / 8;
+  for (int co = 0; co < p.cout; ++co) {
+    int v = 0;
+    for (; v + 2 <= nv; v += 2) deconv_tile<2>(p, s, w, b, out, co, v, act);
+    for (; v < nv; ++v) deconv_tile<1>(p, s, w, b, out, co, v, act);
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// n images, one after the other (the caller's worker threads run chunks side by side). 0 on
+// success, 1 when the scratch could not be allocated. H, W even and W / 2 a multiple of 8.
+int ts_conv_s2(const float* x, const float* m, int gate, const float* w, const float* b,
+               float* out, int n, int cin, int cout, int h, int wd, int act) {
+  const ConvPlan p{cin, cout, h / 2, wd / 2, wd / 2 + 1, (long)(h / 2 + 1) * (wd / 2 + 1)};
+  const long in_sz = (long)cin * h * wd, out_sz = (long)cout * p.oh * p.ow;
+  float* s = scratch(4L * cin * p.plane);
+  if (!s) return 1;
+  for (int i = 0; i < n; ++i)
+    conv_image(p, x + i * in_sz, m ? m + i * in_sz : nullptr, gate, w, b, out + i * out_sz, s,
+               act);
+  free(s);
+  return 0;
+}
+
+// As ts_conv_s2; W a multiple of 8.
+int ts_deconv_s2(const float* y, const float* m, int gate, const float* w, const float* b,
+                 float* out, int n, int cin, int cout, int h, int wd, int act) {
+  const DeconvPlan p{cin, cout, h, wd, wd + 1, (long)(h + 1) * (wd + 1)};
+  const long in_sz = (long)cin * h * wd, out_sz = 4L * cout * h * wd;
+  float* s = scratch((long)cin * p.plane + 8);
+  if (!s) return 1;
+  for (int i = 0; i < n; ++i)
+    deconv_image(p, y + i * in_sz, m ? m + i * in_sz : nullptr, gate, w, b, out + i * out_sz, s,
+                 act);
+  free(s);
+  return 0;
+}
+
+// Per row i of p (n rows of hw): loss[i] = mean((p − t)²) with t the row i mod n_tasks of
+// `target`; g (when not null) = scale · (p − t), dΣL/dp for scale = 2 / hw.
+void ts_mse_rows(const float* p, const float* target, float* loss, float* g, int n, int n_tasks,
+                 int hw, float scale) {
+  for (int i = 0; i < n; ++i) {
+    const float* pi = p + (long)i * hw;
+    const float* ti = target + (long)(i % n_tasks) * hw;
+    float* gi = g ? g + (long)i * hw : nullptr;
+    double sum = 0.;
+    for (int k = 0; k < hw; ++k) {
+      const float d = pi[k] - ti[k];
+      sum += d * d;
+      if (gi) gi[k] = scale * d;
+    }
+    loss[i] = (float)(sum / hw);
+  }
+}
+
+}  // extern "C"
+
+namespace {
+
+// CalcScore of one row (pixels.py), branch-free: pr the row of the zero-bordered white mask.
+void score_row(const float* pr, int pw, const float* g, int w, float c_scale, float c_grad,
+               float* score, float* white_out) {
+  const __m256 zero = _mm256_setzero_ps(), vs = _mm256_set1_ps(c_scale),
+               vg = _mm256_set1_ps(c_grad);
+  int x = 0;
+  for (; x + 8 <= w; x += 8) {
+    const __m256 white = _mm256_loadu_ps(pr + x), gk = _mm256_loadu_ps(g + x);
+    const __m256 adj = _mm256_add_ps(
+        _mm256_add_ps(_mm256_loadu_ps(pr + x - pw), _mm256_loadu_ps(pr + x + pw)),
+        _mm256_add_ps(_mm256_loadu_ps(pr + x - 1), _mm256_loadu_ps(pr + x + 1)));
+    const __m256 is_white = _mm256_cmp_ps(white, zero, _CMP_GT_OQ);
+    const __m256 grow = _mm256_andnot_ps(
+        is_white, _mm256_and_ps(_mm256_cmp_ps(gk, zero, _CMP_LT_OQ),
+                                _mm256_cmp_ps(adj, zero, _CMP_GT_OQ)));
+    const __m256 lose = _mm256_and_ps(is_white, _mm256_cmp_ps(gk, zero, _CMP_GT_OQ));
+    __m256 sc = _mm256_mul_ps(vg, gk);
+    sc = _mm256_blendv_ps(sc, _mm256_fmadd_ps(vs, adj, gk), lose);
+    sc = _mm256_blendv_ps(sc, gk, grow);
+    _mm256_storeu_ps(score + x, sc);
+    _mm256_storeu_ps(white_out + x, white);
+  }
+  for (; x < w; ++x) {
+    const float white = pr[x], gk = g[x];
+    const float adj = pr[x - pw] + pr[x + pw] + pr[x - 1] + pr[x + 1];
+    float sc = c_grad * gk;
+    if (gk > 0.f && white > 0.f) sc = gk + c_scale * adj;
+    if (gk < 0.f && adj > 0.f && white == 0.f) sc = gk;
+    score[x] = sc;
+    white_out[x] = white;
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// Algorithm 2 (pixels.py) on n binary h × w tools t with gradients g: out = t with the c_add
+// lowest CalcScore pixels set white, then the c_del highest set black (ties: the first index).
+void ts_optimize_tool(const float* t, const float* g, float* out, int n, int h, int w, int c_add,
+                      int c_del, float c_scale, float c_grad) {
+  const int hw = h * w, pw = w + 2;
+  float* score = static_cast<float*>(malloc(sizeof(float) * hw));
+  float* pad = static_cast<float*>(calloc((size_t)(h + 2) * pw, sizeof(float)));  // white, 0 border
+  int* lo = static_cast<int*>(malloc(sizeof(int) * (c_add + 1)));
+  int* hi = static_cast<int*>(malloc(sizeof(int) * (c_del + 1)));
+  for (int i = 0; i < n; ++i) {
+    const float* ti = t + (long)i * hw;
+    const float* gi = g + (long)i * hw;
+    float* oi = out + (long)i * hw;
+    for (int y = 0; y < h; ++y) {
+      float* pr = pad + (y + 1) * pw + 1;
+      for (int x = 0; x < w; ++x) pr[x] = ti[y * w + x] > 0.5f ? 1.f : 0.f;
+    }
+    for (int y = 0; y < h; ++y) score_row(pad + (y + 1) * pw + 1, pw, gi + y * w, w, c_scale, c_grad,
+                                          score + y * w, oi + y * w);
+    int nl = 0, nh = 0;  // lo: ascending scores, hi: descending (insertion into k best)
+    for (int k = 0; k < hw; ++k) {
+      const float sc = score[k];
+      if (c_add > 0 && (nl < c_add || sc < score[lo[nl - 1]])) {
+        int j = nl < c_add ? nl++ : nl - 1;
+        while (j > 0 && score[lo[j - 1]] > sc) { lo[j] = lo[j - 1]; --j; }
+        lo[j] = k;
+      }
+      if (c_del > 0 && (nh < c_del || sc > score[hi[nh - 1]])) {
+        int j = nh < c_del ? nh++ : nh - 1;
+        while (j > 0 && score[hi[j - 1]] < sc) { hi[j] = hi[j - 1]; --j; }
+        hi[j] = k;
+      }
+    }
+    for (int j = 0; j < nl; ++j) oi[lo[j]] = 1.f;
+    for (int j = 0; j < nh; ++j) oi[hi[j]] = 0.f;
+  }
+  free(score);
+  free(pad);
+  free(lo);
+  free(hi);
+}
+
+}  // extern "C"
