@@ -15,10 +15,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from toolstudio.config import RigConfig
-from toolstudio.execute import Perturbation
+from toolstudio.execute import Perturbation, Stream
 from toolstudio.imaging import SUCCESS_CHAMFER
 from toolstudio.optimize.problem import Problem
 from toolstudio.optimize.state import ExecutionCallback
+from toolstudio.optimize.trial_pool import TrialJob, TrialPool, run_jobs
 from toolstudio.results import CHECK_SUCCESS_RATE, TaskCheck
 from toolstudio.wire import Wire
 
@@ -82,6 +83,7 @@ class CheckRun:
         perturbation: Perturbation | None = None,
         world_rig: RigConfig | None = None,
         engine: str = "pymunk",
+        pool: TrialPool | None = None,
     ):
         from toolstudio.rig.backends import simulator
 
@@ -91,11 +93,42 @@ class CheckRun:
         self.seed = seed
         self.on_execution = on_execution
         self.rig = simulator(self.world_rig, engine)
+        self.engine = engine
+        # the trials spread over worker processes; only where no one hears the moves (an early
+        # check: nothing learns from it), since a move's frames stay in the worker
+        self.pool = pool if on_execution is None else None
         self.executed = 0
+
+    def trials_of(self, recs: list[Any], trials: int, first: int = 0) -> list[TaskTrials]:
+        """`trials` of each record (as `trials`), over the pool where there is one."""
+        if self.pool is None:
+            return [self.trials(rec, trials, first) for rec in recs]
+        n = recs[0].u.shape[-1] // 2 if recs else 0
+        jobs = [
+            TrialJob(
+                self.world_rig,
+                cast(Wire, rec.member.wire),
+                rec.u[k, :n],
+                rec.u[k, n:],
+                task,
+                trials,
+                self.seed,
+                self.perturbation,
+                Stream.CHECK,
+                first,
+                self.engine,
+            )
+            for rec in recs
+            for k, task in enumerate(self.problem.tasks)
+        ]
+        flat = run_jobs(jobs, self.pool)
+        self.executed += trials * len(jobs)
+        per = self.problem.n_tasks
+        return [TaskTrials(tuple(flat[i * per : (i + 1) * per])) for i in range(len(recs))]
 
     def trials(self, rec: Any, trials: int, first: int = 0) -> TaskTrials:
         """`trials` perturbed trials per task of a record (its wire and u), numbered from `first`."""
-        from toolstudio.execute import Stream, execute_task
+        from toolstudio.execute import execute_task
 
         on_move: Callable[[Any], None] | None = None
         if self.on_execution is not None:

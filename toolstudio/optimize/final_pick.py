@@ -14,6 +14,7 @@ import numpy as np
 from toolstudio.optimize.check import CheckRun
 from toolstudio.optimize.problem import OptimizeConfig, Problem
 from toolstudio.optimize.state import Checked, ExecutionCallback
+from toolstudio.optimize.trial_pool import TrialPool
 
 if TYPE_CHECKING:
     from toolstudio.optimize.toolstudio_variant import Record
@@ -30,6 +31,7 @@ def final_pick(
     cfg: OptimizeConfig,
     on_execution: ExecutionCallback | None = None,
     pinned: Record | None = None,
+    pool: TrialPool | None = None,
 ):
     """The lowest score, or among the `verify` lowest the one that executes best in the sim.
 
@@ -45,7 +47,8 @@ def final_pick(
     trials as an evaluation does costs `FINALISTS` × `FINALIST_TRIALS` executions per task and
     keeps the closed loop from stopping on a lucky draw.
 
-    Returns (record, executions, the record's check per task or None, every checked candidate
+    `pool`: where no one hears the executions, the trials spread over its workers (the same
+    trials, the same pick). Returns (record, executions, the record's check per task or None, every checked candidate
     with its summed executed d_chamfer).
     """
     ranked = sorted(archive.values(), key=lambda r: r.score)
@@ -56,14 +59,17 @@ def final_pick(
     else:
         ranked = [pinned, *_diverse([r for r in ranked if r is not pinned], cfg.verify - 1)]
     run = CheckRun(
-        problem, cfg.seed + 7919, on_execution, cfg.perturbation, cfg.world_rig, cfg.world_engine
-    )
-    trials = [run.trials(rec, VERIFY_TRIALS) for rec in ranked]
+        problem, cfg.seed + 7919, on_execution, cfg.perturbation, cfg.world_rig, cfg.world_engine,
+        pool,
+    )  # fmt: skip
+    trials = run.trials_of(ranked, VERIFY_TRIALS)
     # Finalists by their mean over 2 trials: one trial's pass or miss decides little (the rule's
     # 4 of 5 needs the finalists' 5), while the mean says which candidates are near a solution.
     order = sorted(range(len(ranked)), key=lambda i: trials[i].total)
-    for i in order[:FINALISTS]:
-        trials[i] = trials[i].extend(run.trials(ranked[i], FINALIST_TRIALS, first=VERIFY_TRIALS))
+    finalists = order[:FINALISTS]
+    more = run.trials_of([ranked[i] for i in finalists], FINALIST_TRIALS, first=VERIFY_TRIALS)
+    for i, extra in zip(finalists, more, strict=True):
+        trials[i] = trials[i].extend(extra)
     best = min(order[:FINALISTS], key=lambda i: trials[i].rank())
     checked = [
         Checked(rec.member.chain, rec.u.copy(), t.total)

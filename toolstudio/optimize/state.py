@@ -41,6 +41,9 @@ class IterationState:
     best: Best
     task_names: tuple[str, ...] = ()
     round: int = 0  # closed loop: which optimise + check round (iterations number on across)
+    # toolstudio variant: each wire's best record so far (the optimiser's own dict, copy it to
+    # keep it): what an early check picks from (`toolstudio_variant.provisional`)
+    archive: Any = None
 
 
 @dataclass

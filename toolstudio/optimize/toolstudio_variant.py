@@ -287,7 +287,8 @@ class _Search:
                     )
                 found.history["best"].append(best.loss)
                 found.history["mean"].append(float(per_wire.scores.mean()))
-                if callback is not None and callback(self._state(it, population, per_wire, best)):
+                state = self._state(it, population, per_wire, best, found)
+                if callback is not None and callback(state):
                     found.cancelled = True
                     break
                 if it == self.cfg.iters:
@@ -377,7 +378,7 @@ class _Search:
         return per_wire
 
     def _state(
-        self, it: int, population: list[Member], per_wire: _PerWire, best: Best
+        self, it: int, population: list[Member], per_wire: _PerWire, best: Best, found: _Found
     ) -> IterationState:
         return IterationState(
             iteration=it,
@@ -388,11 +389,25 @@ class _Search:
             predictions=per_wire.pred,
             best=best,
             task_names=self.problem.images.names,
+            archive=found.archive,
         )
 
 
+def provisional(
+    problem: Problem, cfg: OptimizeConfig, archive: dict[int, Record], pool: Any = None
+) -> Solution:
+    """The answer the round would give were it to end now: the final pick (its check, on the
+    same trials as the round's own, spread over `pool`) among `archive` (an iteration's
+    `IterationState.archive`, copied). Nothing hears its executions: no one learns from them."""
+    return _solution(problem, cfg, _Found(dict(archive)), None, pool)
+
+
 def _solution(
-    problem: Problem, cfg: OptimizeConfig, found: _Found, on_execution: ExecutionCallback | None
+    problem: Problem,
+    cfg: OptimizeConfig,
+    found: _Found,
+    on_execution: ExecutionCallback | None,
+    pool: Any = None,
 ) -> Solution:
     """The final pick among what was found, with the run's figures."""
     archive, stats = found.archive, found.stats
@@ -400,7 +415,7 @@ def _solution(
     # person resets), and Cancel means stop now. Its answer is the model's best, marked cancelled.
     pick_cfg = dataclasses.replace(cfg, verify=0) if found.cancelled else cfg
     answer, executed, verified, checked = final_pick(
-        problem, archive, pick_cfg, on_execution, pinned=archive.get(GIVEN)
+        problem, archive, pick_cfg, on_execution, pinned=archive.get(GIVEN), pool=pool
     )
     stats["executions"] = executed
     if verified is not None:

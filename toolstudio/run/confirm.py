@@ -22,11 +22,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from toolstudio.execute import Perturbation, Stream, execute_task
 from toolstudio.layout import Layout
 from toolstudio.optimize.optimizer import Problem, Solution
 from toolstudio.optimize.reach import Reach
+from toolstudio.optimize.trial_pool import TrialJob, TrialPool, run_jobs
 from toolstudio.results import CONFIRM_SUCCESS_RATE, INTERVAL_Z, Confirmation, ConfirmationRun
 from toolstudio.rig.backends import simulator
 from toolstudio.wire import Wire
@@ -113,11 +115,13 @@ def confirm(
     perturbation: Perturbation | None = None,
     world: World | None = None,
     on_trial: Callable[[int, int], None] | None = None,
+    pool: TrialPool | None = None,
 ) -> ConfirmationRun:
     """The made wire on `trials` fresh trials per task (none for a cancelled answer or a task
     out of reach: their verdict is already known, and the trials would cost time for nothing), in
     `world` where given (with its trial model), else on the layout's rig. `on_trial(done,
-    total)` hears each trial (over all tasks) as it ends."""
+    total)` hears each trial (over all tasks) as it ends. `pool`: the trials spread over its
+    worker processes (the same chamfers: `optimize.trial_pool`)."""
     perturbation = world.perturbation if world is not None else perturbation or Perturbation()
     rig_config = problem.rig if world is None else world.rig
     settings = {
@@ -135,6 +139,12 @@ def confirm(
     skip = not all(r.reachable for r in reach.values())
     if skip or problem_text is not None or fab.wire is None:
         return ConfirmationRun(None, fab.sha256, settings, problem_text)
+    if pool is not None:
+        chamfers = _pooled(
+            sol, problem, fab.wire, trials, seed, perturbation, world, pool, on_trial
+        )
+        out = [Confirmation(tuple(float(c) for c in ch)) for ch in chamfers]
+        return ConfirmationRun(tuple(out), fab.sha256, settings)
     rig = simulator(rig_config, World.engine_of(world))
     out = []
     total = trials * len(problem.tasks)
@@ -158,6 +168,37 @@ def confirm(
         )
         out.append(Confirmation(tuple(float(c) for c in ex.chamfers)))
     return ConfirmationRun(tuple(out), fab.sha256, settings)
+
+
+def _pooled(
+    sol: Solution,
+    problem: Problem,
+    wire: Wire,
+    trials: int,
+    seed: int,
+    perturbation: Perturbation,
+    world: World | None,
+    pool: TrialPool,
+    on_trial: Callable[[int, int], None] | None,
+) -> list[NDArray[np.float64]]:
+    """Each task's confirmation chamfers, its trials spread over the pool's workers."""
+    rig_config = problem.rig if world is None else world.rig
+    engine = World.engine_of(world)
+    jobs = [
+        TrialJob(
+            rig_config,
+            wire,
+            *sol.theta(k),
+            task,
+            trials,
+            seed,
+            perturbation,
+            Stream.CONFIRM,
+            engine=engine,
+        )
+        for k, task in enumerate(problem.tasks)
+    ]
+    return run_jobs(jobs, pool, on_trial)
 
 
 def _trial_done(on_trial: Callable[[int, int], None], before: int, total: int, n: int) -> None:

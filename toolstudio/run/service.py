@@ -31,6 +31,7 @@ from toolstudio.optimize.optimizer import OptimizeConfig, Problem, Solution, opt
 from toolstudio.optimize.reach import Reach, ReachScreen, screen_layout
 from toolstudio.optimize.result import refused_result, save_refusal
 from toolstudio.optimize.state import ExecutionCallback, IterationState
+from toolstudio.optimize.trial_pool import TrialPool
 from toolstudio.outlock import hold
 from toolstudio.results import SUCCESS, OptimizeResult, check_output_dir
 from toolstudio.run.confirm import Fabrication
@@ -172,6 +173,7 @@ def run_layout(
     files: Mapping[str, str] | None = None,
     screen: ReachScreen | None = None,
     refuse_out_of_reach: bool = True,
+    pool: TrialPool | None = None,
 ) -> RunOutcome:
     """Optimise `layout` with `settings` and write the result to `out` (None: write nothing).
 
@@ -186,7 +188,9 @@ def run_layout(
         directory, so they never belong to another run (the CLI's settings.toml).
         screen: the layout's reach screen where the caller has it (`screen_reach`). A task out
         of reach refuses the layout at once (`_refuse`) unless `refuse_out_of_reach` is False
-        (the evaluation, which scores every method on it).
+        (the evaluation, which scores every method on it). pool: worker processes for the
+        simulator trials of the confirmations and of round 1's early answer (the studio's; the
+        same trials as without).
     """
     settings = settings or RunSettings()
     if out is not None:
@@ -198,7 +202,7 @@ def run_layout(
         return _refuse(
             layout, problem, config, out, screen, name, recorder, on_warning, force, files
         )
-    run = _Run.start(layout, settings, config, problem, screen.reach, out, model, name)
+    run = _Run.start(layout, settings, config, problem, screen.reach, out, model, name, pool)
     watch, on_execution = run.listen(recorder, on_event, on_execution, on_warning)
     return run.run(
         _iteration_callback(run.rec, watch, on_iteration, should_stop),
@@ -263,6 +267,7 @@ class _Run:
     kept: RunExperience | None = None
     rec: Any = None
     watch: Watch | None = None
+    pool: TrialPool | None = None
 
     @classmethod
     def start(
@@ -275,13 +280,16 @@ class _Run:
         out: str | Path | None,
         model: Any,
         name: str | None,
+        pool: TrialPool | None = None,
     ) -> _Run:
         """The run with its model: the given one, else `settings.model` or the shipped one."""
         if model is None:
             model = load_run_model(settings.model, layout.rig, config.device, settings.variant)
             name = name or model_name(settings.model, settings.variant)
         name = name or "given model"
-        return cls(layout, settings, config, problem, reach, out, model, name, given=model)
+        return cls(
+            layout, settings, config, problem, reach, out, model, name, given=model, pool=pool
+        )
 
     def listen(
         self,
@@ -293,8 +301,9 @@ class _Run:
         """The run's watch, recorder and experience file hooked up (unreachable tasks said);
         returns the watch and what hears each execution."""
         watch = self.watch = Watch(
-            on_event, self.layout, self.problem, self.config, self.settings, self.reach, self.name
-        )
+            on_event, self.layout, self.problem, self.config, self.settings, self.reach, self.name,
+            self.pool,
+        )  # fmt: skip
         if on_event is not None:  # the check's trials, counted (they are recorded for it)
             on_execution = _both(on_execution, watch.execution)
         on_execution = self.learn(on_execution)
@@ -313,13 +322,16 @@ class _Run:
         """Optimise, judge and write; the recording of a run that raised says how it ended."""
         try:
             sol = self.optimize(callback, **given)
-            fab, result = self.judge_and_write(sol, fabricate, force, files)
+            sol, fab, result = self.judge_and_write(sol, fabricate, force, files)
         except KeyboardInterrupt:
             self.recording_ends(None)
             raise
         except BaseException as exc:
             self.recording_ends(exc)
             raise
+        finally:
+            if self.watch is not None:
+                self.watch.finish(wait=False)  # no early answer goes on after the run
         return self.outcome(sol, result, fab)
 
     def learn(self, on_execution: ExecutionCallback | None) -> ExecutionCallback | None:
@@ -356,13 +368,15 @@ class _Run:
 
     def judge_and_write(
         self, sol: Solution, fabricate: bool, force: bool, files: Mapping[str, str] | None
-    ) -> tuple[Fabrication | None, OptimizeResult]:
-        """The wire a person bends, made once: it is what the confirmation executes (which
-        decides the verdict), what Execute mounts and (when asked) what is fabricated into the
-        directory; then the directory written whole."""
+    ) -> tuple[Solution, Fabrication | None, OptimizeResult]:
+        """The run's answer (`Watch.answer_for`) and the wire a person bends, made once: it is
+        what the confirmation executes (which decides the verdict), what Execute mounts and
+        (when asked) what is fabricated into the directory; then the directory written whole."""
         layout, watch = self.layout, self.watch
         assert watch is not None  # set by run_layout before optimising
-        watch.kept(sol)  # cancelled after a round's answer was confirmed: that answer, whole
+        # cancelled after an answer was confirmed: that answer, whole; an early answer that
+        # checked strictly better than the round's own pick: that one
+        sol = watch.answer_for(sol)
         made, confirmation = watch.confirmed(sol)
         fab, also = None, None
         if fabricate:
@@ -378,7 +392,7 @@ class _Run:
             self.out, self.problem, layout, self.config, sol, self.name,
             force=force, also=also, confirmation=confirmation,
         )  # fmt: skip
-        return fab, result
+        return sol, fab, result
 
     def recording_ends(self, exc: BaseException | None) -> None:
         """The recording of a run that raised: interrupted (None) or failed with `exc`."""

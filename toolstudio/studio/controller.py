@@ -32,6 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 from toolstudio.config import DEFAULT_RIG, RigConfig
 from toolstudio.layout import Layout, LayoutError, Task
 from toolstudio.optimize.reach import Reach
+from toolstudio.optimize.trial_pool import TRIAL_WORKERS, TrialPool
 from toolstudio.rig.base import Rig
 from toolstudio.studio.editor import DEFAULT_LAYOUT, LayoutEditor
 from toolstudio.studio.inputs import (
@@ -83,6 +84,7 @@ class StudioController(RunActions, ToolActions):
         rerun_web: Any = None,
         rig_options: dict[str, Any] | None = None,
         world: World | str | Path | None = None,
+        trial_workers: int = TRIAL_WORKERS,
     ) -> None:
         """
         rig: the rig configuration (default: the project's default rig).
@@ -97,6 +99,9 @@ class StudioController(RunActions, ToolActions):
         world: a world the model never saw (`toolstudio.world`: a World, a shipped name or a
             world file), on the simulator only: the rig the scene shows and Execute runs on is
             the world's, and each run's check, closed loop and confirmation happen there.
+        trial_workers: processes that run the confirmation trials and round 1's early answer
+            (`optimize.trial_pool`), spawned with the first run and closed with the studio;
+            0: those trials run in this process.
         """
         self.config = rig or DEFAULT_RIG
         self.backend = backend
@@ -109,6 +114,7 @@ class StudioController(RunActions, ToolActions):
         self._model_spec = model
         self._models: dict[str, Any] = {}  # variant → its model (`load_model`)
         self._model_names: dict[str, str] = {}
+        self._pool = TrialPool(trial_workers) if trial_workers > 0 else None
 
         self._start_state()
         live = self.config if self.world is None else self.world.rig
@@ -414,6 +420,8 @@ class StudioController(RunActions, ToolActions):
             self._closed = True
             self._cancel.set()
         self._executor.shutdown(wait=True)
+        if self._pool is not None:
+            self._pool.close()
         self._rig.close()
 
     def __enter__(self) -> StudioController:

@@ -26,6 +26,7 @@ from toolstudio.layout import Layout, LayoutError, confine
 from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.shown import TOP_K, distinct_best
 from toolstudio.optimize.state import IterationState
+from toolstudio.optimize.trial_pool import TrialPool
 from toolstudio.optimize.variants import variant_of
 from toolstudio.rig.base import Rig
 from toolstudio.run import AnswerSoFar, RunEvent, run_layout
@@ -55,6 +56,7 @@ class RunActions:
     _model_spec: Any
     _models: dict[str, Any]
     _model_names: dict[str, str]
+    _pool: TrialPool | None
     runs_dir: Path
     recordings_dir: Path
     record: bool
@@ -201,6 +203,7 @@ class RunActions:
             fabricate=True,
             force=True,  # `new_run_directory` reserved it, empty
             screen=screen,
+            pool=self._pool,
         )
         fab = outcome.fabrication
         if fab is not None and fab.summary:
@@ -262,9 +265,14 @@ class RunActions:
         A given model serves every variant; without one each variant gets its own shipped model
         (`toolstudio.run.models`), as `toolstudio optimize` does. Called by the first optimisation
         (on the worker, so the panel stays responsive) or earlier by whoever wants a bad
-        checkpoint reported at start-up.
+        checkpoint reported at start-up. The trial workers (`optimize.trial_pool`) are spawned
+        here too, once, so they have loaded the simulator by the first run's early answer (a
+        first press that spawned them waited 4.9 s more for it, measured at load 6).
         """
         from toolstudio.run.models import ModelError, load_run_model, model_name
+
+        if self._pool is not None and not self._pool.closed:
+            self._pool.start()
 
         variant = variant or self._settings.variant
         if variant in self._models:

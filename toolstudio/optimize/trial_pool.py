@@ -1,0 +1,235 @@
+"""Simulator trials in a few worker processes, started once and reused (the studio's pool).
+
+Why processes: the optimiser keeps one core busy with its iterations while a check or a
+confirmation runs beside it, and pymunk's stepping holds the GIL, so a thread would slow both.
+Why the results are the same as one after another in one process: trial k of a task draws its
+perturbation from (seed, stream, k) alone (`execute.execute_task`), and a simulated rig carries
+nothing from one trial to the next (each stages the scene afresh: `execute.run_trial`); so a
+task's trials split into ranges (`first_trial` on) give the very chamfers of one call
+(`tests/test_trial_pool.py`). The workers are fresh processes, not forks: the studio's process
+holds threads (viser, PyTorch) that a fork would copy mid-lock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import queue
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from toolstudio.config import RigConfig
+from toolstudio.execute import Perturbation, Stream, execute_task
+from toolstudio.layout import Task
+from toolstudio.wire import Wire
+
+TRIAL_WORKERS = 2  # the machine the studio is measured on has two cores
+
+
+@dataclass(frozen=True)
+class TrialJob:
+    """Trials `first` .. `first + trials - 1` of one wire and move on one task."""
+
+    rig: RigConfig
+    wire: Wire
+    theta_start: NDArray[np.float64]
+    theta_end: NDArray[np.float64]
+    task: Task
+    trials: int
+    seed: int
+    perturbation: Perturbation
+    stream: Stream
+    first: int = 0
+    engine: str = "pymunk"
+
+    def split(self, parts: int) -> list[TrialJob]:
+        """The same trials in up to `parts` consecutive ranges (the first ones one longer)."""
+        parts = max(1, min(parts, self.trials))
+        size, extra = divmod(self.trials, parts)
+        out, first = [], self.first
+        for i in range(parts):
+            n = size + (i < extra)
+            out.append(replace(self, trials=n, first=first))
+            first += n
+        return out
+
+
+_rigs: dict[bytes, Any] = {}  # a worker's simulated rigs, one per (rig, engine)
+
+
+def run_job(job: TrialJob, rig: Any = None) -> NDArray[np.float64]:
+    """The job's d_chamfer per trial [px], on `rig` or the worker's own simulator."""
+    if rig is None:
+        from toolstudio.rig.backends import simulator
+
+        key = pickle.dumps((job.rig, job.engine))
+        rig = _rigs.get(key)
+        if rig is None:
+            rig = _rigs[key] = simulator(job.rig, job.engine)
+    ex = execute_task(
+        job.rig, job.wire, job.theta_start, job.theta_end, job.task, trials=job.trials,
+        seed=job.seed, perturbation=job.perturbation, rig=rig, first_trial=job.first,
+        stream=job.stream,
+    )  # fmt: skip
+    return np.asarray(ex.chamfers, dtype=float)
+
+
+class TrialPool:
+    """`workers` Python processes that run `TrialJob`s, one job at a time each; spawned by
+    `start` (or the first job) and ended by `close` (the studio's own `close`).
+
+    Plain subprocesses (`python -m toolstudio.optimize.trial_pool`), not `multiprocessing`:
+    its spawned workers re-run the caller's main module, so a script that builds a studio at
+    its top level without `if __name__ == "__main__"` would start a studio in every worker.
+    """
+
+    def __init__(self, workers: int = TRIAL_WORKERS) -> None:
+        self.workers = max(1, int(workers))
+        self._jobs: queue.SimpleQueue[tuple[TrialJob, Future] | None] = queue.SimpleQueue()
+        self._procs: list[subprocess.Popen] = []
+        self._feeders: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self.closed = False
+
+    def start(self) -> None:
+        """Spawn the workers now, once (they import the simulator while other work goes on)."""
+        with self._lock:
+            if self.closed:
+                raise RuntimeError("the trial pool is closed")
+            if self._procs:
+                return
+            env = os.environ | {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+            for i in range(self.workers):
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", __name__], stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE, env=env,
+                )  # fmt: skip
+                feeder = threading.Thread(
+                    target=self._feed, args=(proc,), name=f"trial-pool-{i}", daemon=True
+                )
+                feeder.start()
+                self._procs.append(proc)
+                self._feeders.append(feeder)
+
+    def _feed(self, proc: subprocess.Popen) -> None:
+        """Hand jobs to one worker, one at a time, and its answers to their futures."""
+        assert proc.stdin is not None and proc.stdout is not None
+        while (item := self._jobs.get()) is not None:
+            job, fut = item
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                pickle.dump(job, proc.stdin)
+                proc.stdin.flush()
+                ok, value = pickle.load(proc.stdout)
+            except (OSError, EOFError, pickle.PickleError) as exc:
+                fut.set_exception(RuntimeError(f"a trial worker stopped: {exc}"))
+                continue
+            if ok:
+                fut.set_result(value)
+            else:
+                fut.set_exception(value)
+
+    def submit(self, job: TrialJob) -> Future:
+        self.start()
+        fut: Future = Future()
+        self._jobs.put((job, fut))
+        return fut
+
+    def running(self) -> int:
+        """How many worker processes are alive (none before `start` and after `close`)."""
+        return sum(p.poll() is None for p in self._procs)
+
+    def close(self) -> None:
+        """No more jobs: the queued ones cancelled, each worker told to end and waited for."""
+        with self._lock:
+            self.closed = True
+            procs = self._procs
+        while True:  # jobs no worker took yet
+            try:
+                item = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            if item is not None:
+                item[1].cancel()
+        for _ in procs:
+            self._jobs.put(None)
+        for feeder in self._feeders:
+            feeder.join()
+        for proc in procs:
+            assert proc.stdin is not None
+            with contextlib.suppress(OSError):
+                proc.stdin.close()  # the worker's end of input: it exits
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def run_jobs(
+    jobs: Sequence[TrialJob],
+    pool: TrialPool | None,
+    on_job: Callable[[int, int], None] | None = None,
+    rig: Any = None,
+) -> list[NDArray[np.float64]]:
+    """Each job's chamfers, in the order given: spread over `pool`'s workers (each job split
+    in as many ranges), else one after another here. `on_job(done, total)` hears the trials
+    done so far, as each range ends. `rig`: the simulator to run them on here (no pool)."""
+    total, done = sum(j.trials for j in jobs), 0
+    if pool is None:
+        out = []
+        for job in jobs:
+            out.append(run_job(job, rig))
+            done += job.trials
+            if on_job is not None:
+                on_job(done, total)
+        return out
+    parts = [[pool.submit(p) for p in job.split(pool.workers)] for job in jobs]
+    results = []
+    for job_parts in parts:
+        pieces = []
+        for fut in job_parts:
+            pieces.append(fut.result())
+            done += len(pieces[-1])
+            if on_job is not None:
+                on_job(done, total)
+        results.append(np.concatenate(pieces))
+    return results
+
+
+def _serve() -> None:
+    """A worker: jobs from stdin, (ok, chamfers or the exception) to stdout, until stdin ends;
+    anything else the job prints goes to stderr, not into the answers. What a trial imports
+    on first use is loaded first, before any job waits for it (the hand-bent wire's bend
+    rules bring trimesh: 1.4 s, more under load)."""
+    import toolstudio.fabricate.rules
+    import toolstudio.rig.sim  # noqa: F401
+
+    answers = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    jobs = sys.stdin.buffer
+    while True:
+        try:
+            job = pickle.load(jobs)
+        except EOFError:
+            return
+        try:
+            reply: tuple[bool, Any] = (True, run_job(job))
+        except Exception as exc:  # the caller's future raises it
+            reply = (False, exc)
+        pickle.dump(reply, answers)
+        answers.flush()
+
+
+if __name__ == "__main__":
+    _serve()
