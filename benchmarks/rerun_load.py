@@ -17,6 +17,8 @@ What is timed, from opening the page:
   viewer itself: `window._handle.viewer_state()` is the encoded `GetStateResponse` of Rerun's
   Viewer Control API (the recordings, their timelines' ranges, what is still loading), decoded
   with the protobuf descriptors the pinned rerun-notebook ships;
+- `browser_cpu_s`: the CPU seconds (user + system, /proc) the browser's processes have used by
+  then: the viewer's work, which other jobs on a shared machine stretch less than wall time;
 - `frame_s`: then three round trips of `viewer_control(get_state)`, which answers after the
   viewer's next frame, drawn at the last iteration (the time panel follows the data): the
   median is what one frame of this recording costs on this browser.
@@ -126,11 +128,34 @@ def byte_counter(page: Any, data_port: int) -> Iterator[list[tuple[float, int]]]
     yield got
 
 
+def browser_cpu_s() -> float:
+    """CPU seconds (user + system) the browsers this process started have used so far: the
+    viewer's work itself, which a loaded machine stretches in wall time but not in CPU time."""
+    tick = os.sysconf("SC_CLK_TCK")
+    parents: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        pid = int(stat.parent.name)
+        parents[pid] = int(fields[1])
+        cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
+    mine, total = os.getpid(), 0.0
+    for pid, seconds in cpu.items():
+        p = pid
+        while p > 1 and p != mine:
+            p = parents.get(p, 1)
+        total += seconds if p == mine and pid != mine else 0.0
+    return total
+
+
 def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, float | None]:
     """Poll the viewer's state until it holds iteration `last` with nothing left loading."""
     decode = state_decoder()
     marks: dict[str, float | None] = dict.fromkeys(
-        ["app_started_s", "to_first_iteration_s", "to_all_iterations_s"]
+        ["app_started_s", "to_first_iteration_s", "to_all_iterations_s", "browser_cpu_s"]
     )
     while time.monotonic() - t0 < limit_s:
         raw = page.evaluate(STATE_JS)
@@ -143,6 +168,7 @@ def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, float |
                 marks["to_first_iteration_s"] = marks["to_first_iteration_s"] or now
             if end == last and not state.get("loading"):
                 marks["to_all_iterations_s"] = now
+                marks["browser_cpu_s"] = round(browser_cpu_s(), 2)
                 return marks
         page.wait_for_timeout(250)
     return marks

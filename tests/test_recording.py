@@ -162,43 +162,49 @@ def test_one_row_per_iteration_for_the_best_tool_and_the_losses(recorded):
         np.testing.assert_array_equal(img, state.best.tool)
     np.testing.assert_array_equal(tools[-1], sol.tool)
 
-    best = table(path, blueprint.LOSS_BEST)
-    assert best.column("iteration").to_pylist() == iterations
-    best_l = [row[0] for row in best.column(f"{blueprint.LOSS_BEST}:Scalars:scalars").to_pylist()]
+    loss = table(path, blueprint.LOSS)
+    assert loss.column("iteration").to_pylist() == iterations
+    best_l = [r[0] for r in loss.column(f"{blueprint.LOSS}:{blueprint.LOSS_BEST}").to_pylist()]
     np.testing.assert_allclose(best_l, [s.best.loss for s in states], rtol=1e-6)
     assert best_l[-1] == pytest.approx(sol.loss, rel=1e-6)
     assert all(b <= a + 1e-12 for a, b in itertools.pairwise(best_l))
+    # drawn: log10 of the best so far, the batch's best, median and worst
+    drawn = loss.column(f"{blueprint.LOSS}:Scalars:scalars").to_pylist()
+    for state, row in zip(states, drawn, strict=True):
+        expected = [state.best.loss, *np.quantile(state.losses, [0.0, 0.5, 1.0])]
+        np.testing.assert_allclose(row, np.log10(expected), rtol=1e-6)
 
 
 def test_losses_of_all_candidates_are_one_row_of_b_values(recorded):
     path, _, states, _ = recorded
-    entity = blueprint.LOSS_CANDIDATES
-    t = table(path, entity)
+    t = table(path, blueprint.LOSS)
     assert t.column("iteration").to_pylist() == list(range(ITERS + 1))
-    rows = t.column(f"{entity}:Scalars:scalars").to_pylist()
+    rows = t.column(f"{blueprint.LOSS}:{blueprint.LOSS_CANDIDATES}").to_pylist()
     assert all(len(r) == B for r in rows)
     np.testing.assert_allclose(rows, [s.losses for s in states], rtol=1e-6)
     # ... and not one entity per candidate
     entities = {str(c.entity_path) for c in RrdReader(path).stream().to_chunks()}
-    assert not [e for e in entities if e.startswith(entity + "/")]
+    assert not [e for e in entities if e.startswith(blueprint.LOSS + "/")]
 
 
 def test_top_k_candidates_are_the_batch_best_distinct_ones(recorded):
-    """The studio's rule (`optimize.shown.distinct_best`), each tile labelled with its rank in
-    the batch and its loss."""
+    """One image per iteration: the best so far, then the studio's rule
+    (`optimize.shown.distinct_best`), each tile labelled with its rank in the batch and its loss."""
     path, _, states, _ = recorded
-    its, mosaics = images_of(path, f"{blueprint.CANDIDATES}/tools", "SegmentationImage")
+    its, mosaics = images_of(path, blueprint.TOOLS, "Image")
     assert its == list(range(ITERS + 1))
-    labels = table(path, f"{blueprint.CANDIDATES}/ranks")
-    rows = labels.column(f"{blueprint.CANDIDATES}/ranks:Boxes2D:labels").to_pylist()
+    rows = table(path, blueprint.TOOLS).column(f"{blueprint.TOOLS}:Boxes2D:labels").to_pylist()
     for state, mosaic, row in zip(states, mosaics, rows, strict=True):
         shown = distinct_best(state.tools, state.losses, 4)
-        cols = grid_columns(len(shown))
+        cols = grid_columns(len(shown) + 1)
         rank = np.argsort(loss_order(state.losses))
-        for n, idx in enumerate(shown):
-            np.testing.assert_array_equal(tile(mosaic, n, cols, row_gap=14), state.tools[idx])
-        assert row == [f"#{rank[i] + 1} {state.losses[i]:.3g}" for i in shown]
-    assert rows[0][0].startswith("#1 ")
+        tiles = [state.best.tool] + [state.tools[i] for i in shown]
+        for n, tool in enumerate(tiles):
+            np.testing.assert_array_equal(tile(mosaic, n, cols, row_gap=14), (tool > 0) * 255)
+        assert row == [f"best {state.best.loss:.3g}"] + [
+            f"#{rank[i] + 1} {state.losses[i]:.3g}" for i in shown
+        ]
+    assert rows[0][1].startswith("#1 ")
     assert [grid_columns(k) for k in (1, 4, 8, 16)] == [1, 4, 4, 6]
 
 
@@ -213,36 +219,65 @@ def test_top_k_skips_near_copies_of_a_better_candidate(tmp_path, problem):
     path = tmp_path / "near.rrd"
     with recorder_for(problem, path, top_k=2) as rec:
         rec(IterationState(0, 1, tools, u, losses, pred, best, ("a", "b")))
-    _, (mosaic,) = images_of(path, f"{blueprint.CANDIDATES}/tools", "SegmentationImage")
-    for n, tool in enumerate((BENT, OTHER)):
-        np.testing.assert_array_equal(tile(mosaic, n, grid_columns(2), row_gap=14), tool)
-    labels = table(path, f"{blueprint.CANDIDATES}/ranks")
-    assert labels.column(f"{blueprint.CANDIDATES}/ranks:Boxes2D:labels").to_pylist() == [
-        ["#1 0.1", "#3 0.3"]
+    _, (mosaic,) = images_of(path, blueprint.TOOLS, "Image")
+    for n, tool in enumerate((BENT, BENT, OTHER)):  # the best so far, then the top 2
+        np.testing.assert_array_equal(tile(mosaic, n, grid_columns(3), row_gap=14), tool * 255)
+    labels = table(path, blueprint.TOOLS)
+    assert labels.column(f"{blueprint.TOOLS}:Boxes2D:labels").to_pylist() == [
+        ["best 0.1", "#1 0.1", "#3 0.3"]
+    ]
+
+
+def test_the_rounds_of_a_closed_loop_are_drawn_as_rounds(tmp_path, problem):
+    """Iterations number on across rounds; at each round's first iteration the loss lines
+    change colour (the viewer breaks a line there) and an event says where the round starts."""
+    tools = np.stack([BENT, OTHER])
+    u = np.zeros((2, len(LAYOUT.tasks), 4))
+    pred = np.zeros((2, len(LAYOUT.tasks), 64, 64), np.float32)
+    path = tmp_path / "rounds.rrd"
+    with recorder_for(problem, path, top_k=1) as rec:
+        for it, r in ((0, 0), (1, 0), (2, 1), (3, 1), (4, 2)):
+            best = Best(0.5 / (it % 2 + 1), it, 0, BENT, u[0], pred[0])
+            rec(IterationState(it, 4, tools, u, np.array([0.5, 0.9]), pred, best, ("a", "b"), r))
+    loss = table(path, blueprint.LOSS)
+    colours = loss.column(f"{blueprint.LOSS}:SeriesLines:colors").to_pylist()
+    assert [i for i, c in enumerate(colours) if c is not None] == [0, 2, 4]
+    assert colours[0] != colours[2] and colours[0] == colours[4]
+    assert loss.column(f"{blueprint.LOSS}:{blueprint.LOSS_ROUND}").to_pylist() == [
+        [0],
+        [0],
+        [1],
+        [1],
+        [2],
+    ]
+    assert [e for e in events(path) if e.startswith("round")] == [
+        "round 2: starts at iteration 2",
+        "round 3: starts at iteration 4",
     ]
 
 
 def test_task_images_predictions_and_the_arm_on_the_table(recorded, problem):
     path, _, states, _ = recorded
-    target = static_column(path, blueprint.TARGET_IMAGES, "SegmentationImage:buffer")
-    fmt = static_column(path, blueprint.TARGET_IMAGES, "SegmentationImage:format")
-    mosaic = decode_images(target, fmt)[0]
-    for k in range(2):
-        np.testing.assert_array_equal(tile(mosaic, k, 2), problem.images.s_target[k])
-
-    its, preds = images_of(path, blueprint.BEST_PREDICTION, "Image")
+    # one image per iteration, a row per task: s_current | the best's prediction | s_target
+    its, mosaics = images_of(path, blueprint.TASKS, "Image")
     assert its == list(range(ITERS + 1))
-    expected = (np.clip(states[-1].best.prediction[1], 0, 1) * 255).astype(np.uint8)
-    np.testing.assert_array_equal(tile(preds[-1], 1, 2), expected)
+    images = problem.images
+    for k in range(2):
+        predicted = (np.clip(states[-1].best.prediction[k], 0, 1) * 255).astype(np.uint8)
+        for n, img in enumerate(
+            ((images.s_current[k] > 0) * 255, predicted, (images.s_target[k] > 0) * 255)
+        ):
+            np.testing.assert_array_equal(tile(mosaics[-1], 3 * k + n, 3, row_gap=14), img)
 
     theta = table(path, blueprint.BEST_THETA)
     last = theta.column(f"{blueprint.BEST_THETA}:Scalars:scalars").to_pylist()[-1]
     np.testing.assert_allclose(last, np.degrees(states[-1].best.u).reshape(-1), rtol=1e-5)
 
-    entity = f"{blueprint.TABLE}/best/arm_start"
+    entity = blueprint.TABLE_BEST
     strips = table(path, entity).column(f"{entity}:LineStrips3D:strips").to_pylist()[-1]
     u = states[-1].best.u
-    for k, strip in enumerate(strips):  # one strip per task: base, elbow, tip at θ_start
+    assert len(strips) == 3 * len(u)  # per task: the arm at θ_start, at θ_end, the tip's path
+    for k, strip in enumerate(strips[: len(u)]):  # base, elbow, tip at θ_start
         np.testing.assert_allclose(
             np.asarray(strip)[:, :2], joint_positions(LAYOUT.rig, u[k, :2]), atol=1e-6
         )
@@ -272,16 +307,36 @@ def test_the_default_blueprint_is_the_committed_layout(recorded):
         for v in embedded["entities"].values()
         if "ViewBlueprint:space_origin" in v
     ]
-    assert {blueprint.TABLE, blueprint.BEST_TOOL, blueprint.EVENTS} <= set(origins)
+    assert set(origins) == {
+        blueprint.TABLE,
+        blueprint.LOSS,
+        blueprint.TOOLS,
+        blueprint.TASKS,
+        blueprint.EVENTS,
+    }
 
 
 def test_the_file_holds_few_large_chunks_for_the_web_viewer(recorded):
     """Compacted at close: one chunk per entity, not one per entity and iteration (the web
-    viewer ingests ≈10 ms of messages per frame, so ≈770 one-row chunks took minutes)."""
-    chunks = list(RrdReader(recorded[0]).stream().to_chunks())
+    viewer ingests ≈10 ms of messages per frame, so ≈770 one-row chunks took minutes), and few
+    entities and layout parts: 73 messages (37 data, 36 layout) before, ≤ 45 now."""
+    reader = RrdReader(recorded[0])
+    chunks = list(reader.stream().to_chunks())
     best_tool = [c for c in chunks if str(c.entity_path) == blueprint.BEST_TOOL]
     assert len(best_tool) == 1 and best_tool[0].num_rows == ITERS + 1
-    assert len(chunks) < 3 * len({str(c.entity_path) for c in chunks})
+    layout = list(reader.stream(store=reader.blueprints()[0]).to_chunks())
+    assert len(layout) <= 20, [str(c.entity_path) for c in layout]
+    assert len(chunks) + len(layout) <= 45, sorted(str(c.entity_path) for c in chunks)
+    temporal = {str(c.entity_path) for c in chunks if not c.is_static}
+    assert temporal <= {
+        blueprint.LOSS,
+        blueprint.TOOLS,
+        blueprint.TASKS,
+        blueprint.TABLE_BEST,
+        blueprint.BEST_TOOL,
+        blueprint.BEST_THETA,
+        blueprint.EVENTS,
+    }
 
 
 def test_rerun_cli_verifies_the_files(recorded):
@@ -313,7 +368,7 @@ def test_two_runs_write_two_recordings(tmp_path, model, problem):
         assert not p.stat().st_mode & 0o111  # data, not a program
     for p, rid in zip(paths, ids, strict=True):
         assert [e.recording_id for e in RrdReader(p).recordings()] == [rid]
-        assert table(p, blueprint.LOSS_BEST).num_rows == 2
+        assert table(p, blueprint.LOSS).num_rows == 2
 
 
 def test_a_cancelled_run_says_so(tmp_path, model, problem):
@@ -322,10 +377,9 @@ def test_a_cancelled_run_says_so(tmp_path, model, problem):
     assert sol.cancelled and states[-1].iteration == 2
     assert table(rec.path, blueprint.BEST_TOOL).num_rows == 3
     assert events(rec.path)[-1].startswith("cancel: stopped at iteration 2 of 5")
-    target = static_column(rec.path, blueprint.TARGET_IMAGES, "SegmentationImage:buffer")
-    fmt = static_column(rec.path, blueprint.TARGET_IMAGES, "SegmentationImage:format")
-    mosaic = decode_images(target, fmt)[0]
-    np.testing.assert_array_equal(tile(mosaic, 1, 2), problem.images.s_target[1])
+    _, mosaics = images_of(rec.path, blueprint.TASKS, "Image")  # task b's s_target, rendered
+    expected = (problem.images.s_target[1] > 0) * 255
+    np.testing.assert_array_equal(tile(mosaics[-1], 5, 3, row_gap=14), expected)
 
 
 def test_a_run_known_complete_is_finished_not_cancelled(tmp_path, model, problem):

@@ -30,24 +30,25 @@ import rerun_bindings
 APPLICATION_ID = "toolstudio"
 DEFAULT_PATH = Path("layouts/optimization.rbl")
 
-# Entity paths written by `RunRecorder` (kept here because the views are built on them).
-TABLE = "/table"
+# Entity paths written by `RunRecorder` (kept here because the views are built on them). Few
+# drawn entities on purpose: Rerun's web viewer draws every view each frame while it loads, so a
+# layout of many views and entities takes many slow frames on software WebGL (docs/recording.md).
+TABLE = "/table"  # static: the workspace, the reach, the objects (one entity)
+TABLE_BEST = f"{TABLE}/best"  # the best's arm and tool at θ_start / θ_end, the tip paths
 EVENTS = "/events"
 CONFIG = "/config"
-BEST_TOOL = "/optim/best/tool"
-BEST_PREDICTION = "/optim/best/prediction"
-BEST_THETA = "/optim/best/theta"
-CANDIDATES = "/optim/candidates"
-CURRENT_IMAGES = "/optim/tasks/current"
-TARGET_IMAGES = "/optim/tasks/target"
+TOOLS = "/optim/tools"  # one mosaic per iteration: the best so far, then the batch's top-k
+TASKS = "/optim/tasks"  # one mosaic per iteration: s_current | predicted | s_target per task
+BEST_TOOL = "/optim/best/tool"  # data for readers (tile 0 of TOOLS), not drawn
+BEST_THETA = "/optim/best/theta"  # data for readers (the arm on the table draws it), not drawn
+# log10 L of the best so far, and of the batch's best, median and worst candidate, one entity:
+# readable at any batch size (the viewer has no log axis, and a batch's L spans decades once
+# penalties are added); every candidate's L and the best's L rows ride along as data.
 LOSS = "/optim/loss"
-LOSS_BEST = f"{LOSS}/best"
-LOSS_BATCH_MIN = f"{LOSS}/batch_min"
-LOSS_CANDIDATES = f"{LOSS}/candidates"  # every candidate's L: data for readers, not drawn
-# log10 L of the batch's best, median and worst candidate: one readable plot at any batch size
-# (the viewer has no log axis, and a batch's L spans decades once penalties are added).
-LOSS_BAND = f"{LOSS}/band"
-LOSS_BAND_SERIES = ("best of the batch", "median", "worst")
+LOSS_SERIES = ("best so far", "best of the batch", "median", "worst")
+LOSS_CANDIDATES = "candidates"  # LOSS's AnyValues: L of all B candidates (not drawn)
+LOSS_BEST = "best"  # LOSS's AnyValues: the best so far's L
+LOSS_ROUND = "round"  # LOSS's AnyValues: the closed loop's round (0 when there is one)
 
 _ID_NAMESPACE = uuid.UUID("6f1c7d0e-5b0a-4e57-9f43-2d1f0b6a8c11")
 
@@ -69,44 +70,24 @@ def _table_view() -> rrb.Spatial3DView:
 
 
 def optimization_blueprint() -> rrb.Blueprint:
-    """Table and losses on the left; tools, task images, events and settings on the right."""
+    """Table and losses on the left; the tools, the task images and the events on the right.
+
+    Five views in three containers (19 blueprint entities, 36 before): each view and container
+    is one more message the web viewer takes, and each view is drawn on every loading frame.
+    """
     left = rrb.Vertical(
         _table_view(),
-        rrb.Horizontal(
-            rrb.TimeSeriesView(
-                name="Loss L: best so far and batch minimum",
-                origin=LOSS,
-                contents=[LOSS_BEST, LOSS_BATCH_MIN],
-            ),
-            rrb.TimeSeriesView(
-                name="log10 L of the batch: best, median, worst",
-                origin=LOSS,
-                contents=[LOSS_BAND],
-            ),
+        rrb.TimeSeriesView(
+            name="log10 L: best so far; the batch's best, median, worst", origin=LOSS
         ),
         row_shares=[3, 2],
         name="table and loss",
     )
     right = rrb.Vertical(
-        rrb.Horizontal(
-            rrb.Spatial2DView(name="Best tool t", origin=BEST_TOOL),
-            rrb.Spatial2DView(name="Top-k candidates of this iteration", origin=CANDIDATES),
-            column_shares=[1, 2],
-            name="tools",
-        ),
-        rrb.Horizontal(
-            rrb.Spatial2DView(name="s_current", origin=CURRENT_IMAGES),
-            rrb.Spatial2DView(name="s_target", origin=TARGET_IMAGES),
-            rrb.Spatial2DView(name="Predicted s (best)", origin=BEST_PREDICTION),
-            name="task images",
-        ),
-        rrb.Tabs(
-            rrb.TextLogView(name="Events", origin=EVENTS),
-            rrb.TimeSeriesView(name="θ of the best [deg]", origin=BEST_THETA),
-            rrb.TextDocumentView(name="Run settings", origin=CONFIG),
-            name="events and settings",
-        ),
-        row_shares=[2, 2, 2],
+        rrb.Spatial2DView(name="Tools: best so far, then this iteration's top-k", origin=TOOLS),
+        rrb.Spatial2DView(name="Tasks: s_current | predicted (best) | s_target", origin=TASKS),
+        rrb.TextLogView(name="Events", origin=EVENTS),
+        row_shares=[2, 2, 1],
         name="tools and tasks",
     )
     bp = rrb.Blueprint(

@@ -52,9 +52,10 @@ from toolstudio.record.drawing import (
 from toolstudio.record.paths import DEFAULT_DIRECTORY, default_recording_path
 from toolstudio.record.static import (
     GHOST_ALPHA,
+    LOSS_COLOURS,
+    log_annotations,
     log_settings,
     log_table,
-    log_task_images,
     tile_boxes,
 )
 from toolstudio.record.web import WebViewer
@@ -71,6 +72,7 @@ _ENDINGS: dict[str, tuple[str, str]] = {
 _Z_ARM = 0.004  # the arm and the tool are drawn just above the table (z = 0) and the objects
 _TIP_PATH_STEPS = 24
 _LOG_FLOOR = 1e-12  # log10 of a loss of 0 is drawn at -12, not -inf
+_BORDER_GREY = 70  # between the tiles of the tools' and the tasks' images
 
 
 class RecordingLostWarning(UserWarning):
@@ -123,7 +125,7 @@ class RunRecorder:
         self._finished = False
         self._iteration = 0
         self._last: IterationState | None = None
-        self._batch: int | None = None
+        self._round: int | None = None
         self.iterations_logged = 0
         self.on_lost = on_lost
         self.lost: str | None = None  # why the recording could not be written
@@ -175,7 +177,8 @@ class RunRecorder:
             self._lose(error)
             return
         rec.send_recording_name(f"{self.layout.name} ({self.path.stem})")
-        log_task_images(rec, self.task_names, current, target)
+        self._current, self._target = current, target
+        log_annotations(rec)
         log_table(rec, self.layout)
         log_settings(rec, self.layout, self.meta, self.path)
         with self._lock:
@@ -235,89 +238,125 @@ class RunRecorder:
             self.iterations_logged += 1
 
     def _log_iteration(self, rec: rr.RecordingStream, state: IterationState) -> None:
-        losses = np.asarray(state.losses, dtype=np.float64).reshape(-1)
-        b = len(losses)
-        if self._batch != b:
-            # One faint grey series per candidate; styled once (or again if the batch changes).
-            self._batch = b
-            rec.log(
-                bp.LOSS_CANDIDATES,
-                rr.SeriesLines(
-                    colors=np.tile(np.array([[150, 150, 150, 90]], np.uint8), (b, 1)),
-                    widths=np.full(b, 0.5, np.float32),
-                ),
-                static=True,
-            )
         rec.set_time("iteration", sequence=self._iteration)
-        rec.log(bp.LOSS_CANDIDATES, rr.Scalars(losses))
-        finite = np.isfinite(losses)
-        batch_min = float(losses[finite].min()) if finite.any() else float("nan")
-        rec.log(bp.LOSS_BATCH_MIN, rr.Scalars(batch_min))
-        if finite.any():
-            band = np.quantile(losses[finite], [0.0, 0.5, 1.0])
-            rec.log(bp.LOSS_BAND, rr.Scalars(np.log10(np.maximum(band, _LOG_FLOOR))))
+        self._log_round(rec, int(state.round))
+        losses = np.asarray(state.losses, dtype=np.float64).reshape(-1)
         best = state.best
-        rec.log(bp.LOSS_BEST, rr.Scalars(float(best.loss)))
-
-        # Best so far: tool, predicted task images, θ, and the arm + tool on the table.
+        self._log_losses(rec, losses, float(best.loss))
         rec.log(bp.BEST_TOOL, rr.SegmentationImage(binary(best.tool)))
-        pred = np.asarray(best.prediction, dtype=np.float32)
-        pred = pred.reshape(-1, *pred.shape[-2:])
-        grey = (np.clip(pred, 0.0, 1.0) * 255).astype(np.uint8)
-        mosaic, _ = tile_images(grey, fill=70, row_gap=LABEL_ROWS)
-        rec.log(bp.BEST_PREDICTION, rr.Image(mosaic, color_model="L"))
         u = np.asarray(best.u, dtype=np.float64).reshape(len(self.task_names), -1)
         rec.log(bp.BEST_THETA, rr.Scalars(np.degrees(u).reshape(-1)))
         self._log_table(rec, best.tool, u)
+        self._log_tools(rec, state, losses)
+        self._log_tasks(rec, np.asarray(best.prediction, dtype=np.float32))
 
-        # The top-k distinct candidates of this iteration's batch (the studio's rule), best
-        # first, each labelled with its rank in the batch and its loss: short enough to fit
-        # under a 64-pixel tile (the candidate's batch index is not shown).
+    def _log_round(self, rec: rr.RecordingStream, r: int) -> None:
+        """A closed loop's rounds drawn as rounds: the loss lines change colour (which breaks
+        them) at each round's first iteration, and an event says where it starts."""
+        if r == self._round:
+            return
+        if self._round is not None:
+            rec.log(bp.EVENTS, rr.TextLog(f"round {r + 1}: starts at iteration {self._iteration}"))
+        self._round = r
+        rec.log(bp.LOSS, rr.SeriesLines.from_fields(colors=LOSS_COLOURS[r % len(LOSS_COLOURS)]))
+
+    def _log_losses(
+        self, rec: rr.RecordingStream, losses: NDArray[np.float64], best: float
+    ) -> None:
+        """log10 L of the best so far and of the batch's best, median and worst (drawn), with
+        every candidate's L, the best's L and the round as data, in one entity."""
+        finite = losses[np.isfinite(losses)]
+        band = np.quantile(finite, [0.0, 0.5, 1.0]) if len(finite) else np.full(3, np.nan)
+        drawn = np.log10(np.maximum(np.concatenate([[best], band]), _LOG_FLOOR))
+        values: dict[str, Any] = {
+            bp.LOSS_CANDIDATES: losses,
+            bp.LOSS_BEST: best,
+            bp.LOSS_ROUND: self._round or 0,
+        }
+        rec.log(bp.LOSS, rr.Scalars(drawn), rr.AnyValues(**values))
+
+    def _log_tools(
+        self, rec: rr.RecordingStream, state: IterationState, losses: NDArray[np.float64]
+    ) -> None:
+        """The best so far, then the top-k distinct candidates of this iteration's batch (the
+        studio's rule), as one image: each tile labelled with its rank in the batch and its
+        loss, short enough to fit under a 64-pixel tile (the batch index is not shown)."""
         shown = distinct_best(state.tools, losses, self.top_k)
         rank = np.argsort(loss_order(losses))
-        tools = binary(np.asarray(state.tools)[shown])
-        mosaic, origins = tile_images(tools, cols=grid_columns(len(shown)), row_gap=LABEL_ROWS)
-        rec.log(f"{bp.CANDIDATES}/tools", rr.SegmentationImage(mosaic))
-        labels = [f"#{rank[i] + 1} {losses[i]:.3g}" for i in shown]
-        rec.log(f"{bp.CANDIDATES}/ranks", tile_boxes(origins, tools.shape[1:], labels))
+        tools = np.concatenate(
+            [binary(state.best.tool)[None], binary(np.asarray(state.tools)[shown])]
+        )
+        mosaic, origins = tile_images(
+            tools * np.uint8(255),
+            cols=grid_columns(len(tools)),
+            fill=_BORDER_GREY,
+            row_gap=LABEL_ROWS,
+        )
+        labels = [f"best {state.best.loss:.3g}"] + [
+            f"#{rank[i] + 1} {losses[i]:.3g}" for i in shown
+        ]
+        rec.log(
+            bp.TOOLS,
+            rr.Image(mosaic, color_model="L"),
+            tile_boxes(origins, tools.shape[1:], labels),
+        )
+
+    def _log_tasks(self, rec: rr.RecordingStream, prediction: NDArray[np.float32]) -> None:
+        """Per task one row: s_current, the best's predicted image, s_target (one image)."""
+        pred = (np.clip(prediction.reshape(-1, *prediction.shape[-2:]), 0.0, 1.0) * 255).astype(
+            np.uint8
+        )
+        rows = [
+            img
+            for k in range(len(self.task_names))
+            for img in (self._current[k] * np.uint8(255), pred[k], self._target[k] * np.uint8(255))
+        ]
+        mosaic, origins = tile_images(np.stack(rows), cols=3, fill=_BORDER_GREY, row_gap=LABEL_ROWS)
+        labels = [
+            f"{n} {w}" for n in self.task_names for w in ("s_current", "predicted", "s_target")
+        ]
+        rec.log(
+            bp.TASKS, rr.Image(mosaic, color_model="L"), tile_boxes(origins, rows[0].shape, labels)
+        )
 
     def _log_table(self, rec: rr.RecordingStream, tool: ArrayLike, u: NDArray[np.float64]) -> None:
+        """The best's arm and tool at θ_start (opaque) and θ_end (translucent), and the tool
+        tip's path between them: one entity, strips and points."""
         rig = self.rig
         n = rig.arm.n_joints
         colours = task_colours(len(self.task_names))
         pixel = tool_frame(rig).pixel_size[0]
+        strips, strip_colours, labels, points, point_colours = [], [], [], [], []
         for which, sl, alpha in (
             ("start", slice(0, n), 255),
             ("end", slice(n, 2 * n), GHOST_ALPHA),
         ):
-            thetas = u[:, sl]
-            arms = [xyz(joint_positions(rig, th), _Z_ARM) for th in thetas]
-            wires = [tool_points_on_table(rig, tool, th) for th in thetas]
-            rgba = np.concatenate([colours, np.full((len(colours), 1), alpha, np.uint8)], 1)
-            rec.log(
-                f"{bp.TABLE}/best/arm_{which}",
-                rr.LineStrips3D(
-                    arms,
-                    radii=rig.arm.link_radius / 2,
-                    colors=rgba,
-                    labels=[f"{t} θ_{which}" for t in self.task_names],
-                    show_labels=False,
-                ),
-            )
-            counts = [len(w) for w in wires]
-            rec.log(
-                f"{bp.TABLE}/best/tool_{which}",
-                rr.Points3D(
-                    xyz(np.concatenate(wires) if sum(counts) else np.zeros((0, 2)), _Z_ARM),
-                    radii=pixel / 2,
-                    colors=np.repeat(rgba, counts, axis=0),
-                ),
-            )
-        tips = [
-            xyz(joint_positions(rig, interpolate(th[:n], th[n:], _TIP_PATH_STEPS))[:, -1], _Z_ARM)
-            for th in u
-        ]
-        rec.log(f"{bp.TABLE}/best/tip_path", rr.LineStrips3D(tips, radii=0.001, colors=colours))
+            for th, name, rgb in zip(u[:, sl], self.task_names, colours, strict=True):
+                rgba = (*rgb, alpha)
+                strips.append(xyz(joint_positions(rig, th), _Z_ARM))
+                strip_colours.append(rgba)
+                labels.append(f"{name} θ_{which}")
+                wire = tool_points_on_table(rig, tool, th)
+                points.append(xyz(wire, _Z_ARM) if len(wire) else np.zeros((0, 3), np.float32))
+                point_colours += [rgba] * len(wire)
+        radii = [rig.arm.link_radius / 2] * len(strips)
+        for th, name, rgb in zip(u, self.task_names, colours, strict=True):
+            path = joint_positions(rig, interpolate(th[:n], th[n:], _TIP_PATH_STEPS))[:, -1]
+            strips.append(xyz(path, _Z_ARM))
+            strip_colours.append((*rgb, 255))
+            labels.append(f"{name} tip path")
+            radii.append(0.001)
+        rec.log(
+            bp.TABLE_BEST,
+            rr.LineStrips3D(
+                strips, radii=radii, colors=strip_colours, labels=labels, show_labels=False
+            ),
+            rr.Points3D(
+                np.concatenate(points),
+                radii=pixel / 2,
+                colors=np.array(point_colours, np.uint8).reshape(-1, 4),
+            ),
+        )
 
     # -- events ----------------------------------------------------------------------------------
     def event(self, text: str, level: str = "INFO") -> None:

@@ -22,14 +22,18 @@ from toolstudio.record import blueprint as bp
 from toolstudio.record.drawing import (
     BLACK,
     BORDER,
-    LABEL_ROWS,
     WHITE,
     task_colours,
-    tile_images,
     xyz,
 )
 
 GHOST_ALPHA = 120  # the target object and the arm at θ_end are drawn translucent
+# The loss series' colours (best so far, the batch's best, median, worst), one set per round of
+# the closed loop, alternating: a colour that changes breaks the line, so each round is its own.
+LOSS_COLOURS = (
+    [(0, 0, 0), (46, 160, 67), (29, 120, 220), (230, 57, 70)],
+    [(110, 110, 110), (130, 210, 140), (120, 180, 240), (240, 150, 150)],
+)
 
 
 def tile_boxes(origins: NDArray, shape: Sequence[int], labels: Sequence[str]) -> rr.Boxes2D:
@@ -44,12 +48,8 @@ def tile_boxes(origins: NDArray, shape: Sequence[int], labels: Sequence[str]) ->
     )
 
 
-def log_task_images(
-    rec: rr.RecordingStream,
-    names: Sequence[str],
-    current: NDArray[np.uint8],
-    target: NDArray[np.uint8],
-) -> None:
+def log_annotations(rec: rr.RecordingStream) -> None:
+    """The classes of the segmentation images under /optim (the best tool's data)."""
     rec.log(
         "optim",
         rr.AnnotationContext(
@@ -61,64 +61,38 @@ def log_task_images(
         ),
         static=True,
     )
-    for entity, imgs in ((bp.CURRENT_IMAGES, current), (bp.TARGET_IMAGES, target)):
-        mosaic, origins = tile_images(imgs, row_gap=LABEL_ROWS)
-        rec.log(entity, rr.SegmentationImage(mosaic), static=True)
-        rec.log(f"{entity}/names", tile_boxes(origins, imgs.shape[1:], names), static=True)
-    origins = tile_images(np.zeros_like(current), row_gap=LABEL_ROWS)[1]
-    rec.log(
-        f"{bp.BEST_PREDICTION}/names", tile_boxes(origins, current.shape[1:], names), static=True
-    )
 
 
 def log_table(rec: rr.RecordingStream, layout: Layout) -> None:
-    """The table in metres at z = 0 (x right, y forward from the arm base)."""
+    """The table in metres at z = 0 (x right, y forward from the arm base), as one entity: the
+    task image's crop and the reach as strips, the objects, their moves."""
     rig, names = layout.rig, [t.name for t in layout.tasks]
-    rec.log(bp.TABLE, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     frame = task_frame(rig)
     (x0, x1), (y0, y1) = frame.x_range, frame.y_range
-    rec.log(
-        f"{bp.TABLE}/workspace",
-        rr.LineStrips3D(
-            [xyz([(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)])],
-            radii=0.001,
-            colors=[(160, 160, 160)],
-            labels=["task image crop"],
-            show_labels=False,
-        ),
-        static=True,
-    )
     outlines = region_outline(rig)  # the region the studio draws (`optimize.reach`)
-    if outlines:
-        rec.log(
-            f"{bp.TABLE}/reach",
-            rr.LineStrips3D(
-                [xyz(o) for o in outlines],
-                radii=0.0008,
-                colors=[(120, 120, 200)],
-                labels=["where a tool can touch the object"],
-                show_labels=False,
-            ),
-            static=True,
-        )
+    strips = [xyz([(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)])] + [xyz(o) for o in outlines]
     starts = np.array([t.start for t in layout.tasks])
     targets = np.array([t.target for t in layout.tasks])
     colours = task_colours(len(names))
     r, h = rig.object.radius, rig.object.diameter / 2
-    for key, pts, alpha in (("start", starts, 255), ("target", targets, GHOST_ALPHA)):
-        rec.log(
-            f"{bp.TABLE}/objects/{key}",
-            rr.Cylinders3D(
-                lengths=np.full(len(pts), h),
-                radii=np.full(len(pts), r),
-                centers=xyz(pts, h / 2),
-                colors=np.concatenate([colours, np.full((len(pts), 1), alpha, np.uint8)], 1),
-                labels=[f"{n} {key}" for n in names],
-            ),
-            static=True,
-        )
+    alpha = np.array([255] * len(names) + [GHOST_ALPHA] * len(names), np.uint8)[:, None]
     rec.log(
-        f"{bp.TABLE}/objects/move",
+        bp.TABLE,
+        rr.ViewCoordinates.RIGHT_HAND_Z_UP,
+        rr.LineStrips3D(
+            strips,
+            radii=[0.001] + [0.0008] * len(outlines),
+            colors=[(160, 160, 160)] + [(120, 120, 200)] * len(outlines),
+            labels=["task image crop"] + ["where a tool can touch the object"] * len(outlines),
+            show_labels=False,
+        ),
+        rr.Cylinders3D(
+            lengths=np.full(2 * len(names), h),
+            radii=np.full(2 * len(names), r),
+            centers=xyz(np.concatenate([starts, targets]), h / 2),
+            colors=np.concatenate([np.concatenate([colours, colours]), alpha], 1),
+            labels=[f"{n} start" for n in names] + [f"{n} target" for n in names],
+        ),
         rr.Arrows3D(
             origins=xyz(starts, h), vectors=xyz(targets - starts), radii=0.0015, colors=colours
         ),
@@ -165,14 +139,8 @@ def log_settings(
         ),
         static=True,
     )
-    rec.log(bp.LOSS_BEST, rr.SeriesLines(names=["best so far"], widths=2.0), static=True)
-    rec.log(bp.LOSS_BATCH_MIN, rr.SeriesLines(names=["batch minimum"]), static=True)
     rec.log(
-        bp.LOSS_BAND,
-        rr.SeriesLines(
-            names=list(bp.LOSS_BAND_SERIES),
-            colors=[(46, 160, 67), (29, 120, 220), (230, 57, 70)],
-            widths=[2.0, 1.5, 1.0],
-        ),
+        bp.LOSS,
+        rr.SeriesLines(names=list(bp.LOSS_SERIES), widths=[2.5, 1.5, 1.0, 1.0]),
         static=True,
     )
