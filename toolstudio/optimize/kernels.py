@@ -28,6 +28,7 @@ import platform
 import shutil
 import subprocess
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,17 +92,26 @@ def cache_dir() -> Path:
     return Path(base) / "toolstudio" / "kernels"
 
 
+_built = threading.Lock()
+
+
 def _library() -> ctypes.CDLL | None:
-    if not _state.tried:
-        _state.tried = True
-        _state.lib = None
-        reason = _unsupported()
-        if reason is None:
-            try:
-                _state.lib = _load(build())
-            except (OSError, subprocess.SubprocessError, RuntimeError) as e:
-                reason = f"{type(e).__name__}: {str(e)[:200]}"
-        _state.reason = reason or ""
+    """The kernels, built on first use. The optimiser's chunk threads ask at once: one builds
+    while the others wait, since a thread that went on with PyTorch's kernels meanwhile would
+    give its chunks other rounding, and a first run would not reproduce."""
+    if _state.tried:
+        return _state.lib
+    with _built:
+        if not _state.tried:
+            _state.lib = None
+            reason = _unsupported()
+            if reason is None:
+                try:
+                    _state.lib = _load(build())
+                except (OSError, subprocess.SubprocessError, RuntimeError) as e:
+                    reason = f"{type(e).__name__}: {str(e)[:200]}"
+            _state.reason = reason or ""
+            _state.tried = True
     return _state.lib
 
 

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from toolstudio.atomic import write_bytes
 from toolstudio.layout import Layout, LayoutError, confine
+from toolstudio.optimize import kernels
 from toolstudio.optimize.reach import ReachScreen
 from toolstudio.optimize.shown import TOP_K, distinct_best
 from toolstudio.optimize.state import IterationState
@@ -277,6 +278,8 @@ class RunActions:
         variant = variant or self._settings.variant
         if variant in self._models:
             return self._models[variant]
+        if not self._models:  # the hot path's kernels built (or found) before the first press
+            threading.Thread(target=kernels.status, name="kernels", daemon=True).start()
         spec = self._model_spec
         if spec is not None and not isinstance(spec, str | Path):
             model, name = spec, str(getattr(spec, "name", "given model"))
