@@ -11,6 +11,7 @@ import numpy as np
 
 from toolstudio.execute import Perturbation, Stream, execute_task
 from toolstudio.layout import Layout
+from toolstudio.optimize.final_pick import FINALIST_TRIALS, FINALISTS, VERIFY_TRIALS
 from toolstudio.optimize.trial_pool import TrialJob, TrialPool, run_jobs
 from toolstudio.run import AnswerSoFar, RunSettings, run_layout
 from toolstudio.run.progress import EARLY_ITERATION
@@ -66,6 +67,11 @@ def test_the_early_answer_arrives_while_the_round_goes_on(untrained_toolnet) -> 
     assert np.array_equal(outcome.answer.u, plain.answer.u)
     assert _trials(outcome) == _trials(plain)  # pooled confirmation = one process's
     assert outcome.result.sentence == plain.result.sentence
+    # Both checks' trials are counted, whichever answer is kept: the round's and the early one.
+    stats = plain.result.extra["stats"]
+    check = SMALL["verify"] * VERIFY_TRIALS + FINALISTS * FINALIST_TRIALS
+    assert stats["early_answer"]["executions"] == check
+    assert stats["executions"] == 2 * check
 
 
 def test_a_pool_runs_the_trials_one_process_runs(tmp_path) -> None:

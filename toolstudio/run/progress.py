@@ -221,9 +221,15 @@ class Watch:
             made.stats["kept_on_cancel"] = {"round": self.made_round}
             return made
         early = self._early_pick()
-        if early is not None and answer_rank(early) < answer_rank(sol):
-            return _adopted(early, sol)
-        return sol
+        if early is None:
+            return sol
+        spent = int(early.stats["early_answer"]["executions"])
+        out = _adopted(early, sol) if answer_rank(early) < answer_rank(sol) else sol
+        # The early check's trials were run whichever answer is kept: the run's count has them
+        # (on a real rig they are pushes too, and the exam's execution budget counts them).
+        out.stats["executions"] = int(sol.stats.get("executions", 0)) + spent
+        out.stats["early_answer"] = {**early.stats["early_answer"], "kept": out is early}
+        return out
 
 
 def answer_rank(sol: Solution) -> tuple[int, int, float]:
