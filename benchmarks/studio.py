@@ -20,6 +20,10 @@ confirmed (`first_checked_s`: the closed loop's `AnswerSoFar`, or the run's verd
 ends it), with the run's whole time and verdict; medians of `--repeats`, with the load average.
 
     nice python benchmarks/studio.py --anytime [--layouts studio layouts/push-lateral.toml]
+        [--settle S]
+
+`--settle S` waits S seconds between start-up and the first press, as a person opening the tab
+and placing START and TARGET does (the studio warms up meanwhile); 0 presses at once.
 """
 
 from __future__ import annotations
@@ -145,7 +149,7 @@ def _press(c: StudioController) -> dict:
     }
 
 
-def anytime(layout: str, repeats: int) -> dict:
+def anytime(layout: str, repeats: int, settle: float = 0.0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
         c = StudioController(
@@ -157,6 +161,7 @@ def anytime(layout: str, repeats: int) -> dict:
             app = StudioApp(c, port=0)
         try:
             c.load_model()
+            time.sleep(settle)  # the person opening the tab and placing the task
             presses = [_press(c) for _ in range(repeats)]
         finally:
             with contextlib.redirect_stdout(sys.stderr):
@@ -165,6 +170,7 @@ def anytime(layout: str, repeats: int) -> dict:
     keys = ("first_candidates_s", "first_checked_s", "total_s")
     return {
         "layout": layout,
+        "settle_s": settle,
         **{k: round(statistics.median(p[k] for p in presses), 2) for k in keys},
         "runs": [
             {k: round(v, 2) if isinstance(v, float) else v for k, v in p.items()} for p in presses
@@ -179,11 +185,14 @@ def main() -> None:
     p.add_argument("--anytime", action="store_true", help="time to first candidates / answer")
     p.add_argument("--layouts", nargs="+", default=["studio", "layouts/push-lateral.toml"])
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument(
+        "--settle", type=float, default=0.0, help="seconds between start-up and the first press"
+    )
     args = p.parse_args()
     torch.set_num_threads(2)
     if args.anytime:
         load_before = os.getloadavg()
-        results = [anytime(layout, args.repeats) for layout in args.layouts]
+        results = [anytime(layout, args.repeats, args.settle) for layout in args.layouts]
         out_any = {
             "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
             "load_before": [round(x, 2) for x in load_before],

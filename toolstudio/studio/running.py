@@ -10,6 +10,7 @@ export's name when it is not a success.
 from __future__ import annotations
 
 import functools
+import importlib
 import threading
 import time
 from collections.abc import Callable
@@ -278,8 +279,10 @@ class RunActions:
         variant = variant or self._settings.variant
         if variant in self._models:
             return self._models[variant]
-        if not self._models:  # the hot path's kernels built (or found) before the first press
-            threading.Thread(target=kernels.status, name="kernels", daemon=True).start()
+        if not self._models:
+            threading.Thread(
+                target=_warm_up, args=(self.record,), name="warm-up", daemon=True
+            ).start()
         spec = self._model_spec
         if spec is not None and not isinstance(spec, str | Path):
             model, name = spec, str(getattr(spec, "name", "given model"))
@@ -377,3 +380,16 @@ class RunActions:
             with self._lock:
                 self._status = "idle"
             self._notify("run")
+
+
+def _warm_up(record: bool) -> None:
+    """What a first press would otherwise wait for, done while the person places the task:
+    the hot path's kernels built or found, and Rerun's modules imported and its layout made
+    (measured on the first press after start-up: ≈ 1.2 s of its 1.5 s to the first candidates,
+    2-core CPU at load ≈ 3)."""
+    kernels.status()
+    if record:
+        from toolstudio.record import blueprint
+
+        importlib.import_module("toolstudio.record.recorder")
+        blueprint.optimization_blueprint()
