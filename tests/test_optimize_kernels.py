@@ -45,24 +45,30 @@ def _gates(x: torch.Tensor, m: torch.Tensor) -> dict[int, torch.Tensor]:
     return {kernels.NONE: x, kernels.RELU: x * (m > 0), kernels.SIGMOID: x * m * (1 - m)}
 
 
-@pytest.mark.parametrize(("c_in", "c_out", "size"), [(1, 4, 64), (4, 8, 32), (8, 16, 16)])
+LAYERS = [(1, 4, 64), (4, 8, 32), (8, 16, 16), (16, 32, 8), (32, 64, 4)]  # the Tool-Net's
+
+
+@pytest.mark.parametrize(("c_in", "c_out", "size"), LAYERS)
 def test_the_convolution_and_its_transpose_are_pytorchs(built, c_in, c_out, size) -> None:
+    """Every layer shape of the Tool-Net, both kernels (≤ 16 px: channels innermost), 11 images:
+    more than one group of the small kernel and a partial register tile."""
     g = torch.Generator().manual_seed(c_in)
-    x, m = torch.randn(3, c_in, size, size, generator=g), torch.rand(3, c_in, size, size) - 0.3
+    n = 11
+    x, m = torch.randn(n, c_in, size, size, generator=g), torch.rand(n, c_in, size, size) - 0.3
     w, b = torch.randn(c_out, c_in, 3, 3, generator=g), torch.randn(c_out, generator=g)
     for gate, xg in _gates(x, m).items():
         mask = None if gate == kernels.NONE else m
         for act, f in ((kernels.NONE, lambda v: v), (kernels.RELU, torch.relu)):
             _close(kernels.conv(x, w, b, act, gate, mask), f(F.conv2d(xg, w, b, 2, 1)))
     # the transpose from c_out channels at size / 2 to c_in at size (the input gradient)
-    half = (3, c_out, size // 2, size // 2)
+    half = (n, c_out, size // 2, size // 2)
     y, my, bt = torch.randn(*half, generator=g), torch.rand(*half) - 0.3, torch.randn(c_in)
     for gate, yg in _gates(y, my).items():
         mask = None if gate == kernels.NONE else my
         for act, f in ((kernels.NONE, lambda v: v), (kernels.RELU, torch.relu)):
             want = f(F.conv_transpose2d(yg, w, bt, 2, 1, 1))
             _close(kernels.deconv(y, w, bt, act, gate, mask), want)
-    out = torch.empty(3, c_in, size, size)
+    out = torch.empty(n, c_in, size, size)
     kernels.deconv(y, w, None, kernels.SIGMOID, out=out)
     _close(out, torch.sigmoid(F.conv_transpose2d(y, w, None, 2, 1, 1)))
 

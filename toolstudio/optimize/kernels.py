@@ -39,6 +39,8 @@ SOURCE = Path(__file__).with_name("small_conv.cpp")
 FLAGS = ("-O3", "-mavx2", "-mfma", "-std=c++17", "-shared", "-fPIC")
 BUILD_TIMEOUT_S = 120
 NONE, RELU, SIGMOID = 0, 1, 2  # a layer's activation; as a gate, its derivative (small_conv.cpp)
+SMALL_MAX_W = 16  # layers whose input is at most this wide run channels innermost (ts_small_s2)
+_SMALL_MAX_PACK_W = 64  # the widest row that kernel repacks (its row buffer)
 
 
 @dataclass
@@ -145,6 +147,8 @@ def _load(path: Path) -> ctypes.CDLL:
     for fn in (lib.ts_conv_s2, lib.ts_deconv_s2):
         fn.argtypes = [p, p, i, p, p, p, i, i, i, i, i, i]
         fn.restype = i
+    lib.ts_small_s2.argtypes = [p, p, i, p, p, p, i, i, i, i, i, i, i]
+    lib.ts_small_s2.restype = i
     lib.ts_mse_rows.argtypes = [p, p, p, p, i, i, i, f]
     lib.ts_mse_rows.restype = None
     lib.ts_optimize_tool.argtypes = [p, p, p, i, i, i, i, i, f, f]
@@ -179,9 +183,19 @@ def conv(
     """act(conv2d(x·gate'(m), w, b, stride 2, padding 1)), or None when the kernel cannot take it
     (then the caller runs PyTorch's). w (out, in, 3, 3); m the gate's tensor, x's shape."""
     n, c_in, h, wd = x.shape
-    if h % 2 or wd % 16 or w.shape[1:] != (c_in, 3, 3) or not _fits(x, w, b, gate, m):
+    if h % 2 or wd % 2 or w.shape[1:] != (c_in, 3, 3) or not _fits(x, w, b, gate, m):
         return None
-    return _layer("ts_conv_s2", x, m, gate, w, b, (n, w.shape[0], h // 2, wd // 2), act, None)
+    shape = (n, w.shape[0], h // 2, wd // 2)
+    if _small(w.shape[0], wd):
+        return _layer("ts_small_s2", x, m, gate, w, b, shape, act, None, 0)
+    if wd % 16:
+        return None
+    return _layer("ts_conv_s2", x, m, gate, w, b, shape, act, None)
+
+
+def _small(c_out: int, width: int) -> bool:
+    """The channels-innermost kernel takes the layer (16k output channels, a small image)."""
+    return c_out % 16 == 0 and width <= min(SMALL_MAX_W, _SMALL_MAX_PACK_W)
 
 
 def deconv(
@@ -196,10 +210,14 @@ def deconv(
     """act(conv_transpose2d(y·gate'(m), w, b, stride 2, padding 1, output padding 1)), written
     into `out` when given, or None (as `conv`). w (in, out, 3, 3)."""
     n, c_in, h, wd = y.shape
-    if wd % 8 or w.shape[0] != c_in or w.shape[2:] != (3, 3) or not _fits(y, w, b, gate, m):
+    if w.shape[0] != c_in or w.shape[2:] != (3, 3) or not _fits(y, w, b, gate, m):
         return None
     shape = (n, w.shape[1], 2 * h, 2 * wd)
     if out is not None and (out.shape != shape or not _plain(out)):
+        return None
+    if _small(w.shape[1], wd):
+        return _layer("ts_small_s2", y, m, gate, w, b, shape, act, out, 1)
+    if wd % 8:
         return None
     return _layer("ts_deconv_s2", y, m, gate, w, b, shape, act, out)
 
@@ -214,6 +232,7 @@ def _layer(
     shape: tuple[int, ...],
     act: int,
     out: torch.Tensor | None,
+    *extra: int,
 ) -> torch.Tensor | None:
     lib = _library()
     if lib is None:
@@ -221,7 +240,7 @@ def _layer(
     out = x.new_empty(shape) if out is None else out
     n, c_in, h, wd = x.shape
     ptr = _pointers(x, m, w, b, out)
-    if getattr(lib, name)(ptr[0], ptr[1], gate, *ptr[2:], n, c_in, shape[1], h, wd, act):
+    if getattr(lib, name)(ptr[0], ptr[1], gate, *ptr[2:], n, c_in, shape[1], h, wd, act, *extra):
         raise MemoryError(f"{name}: no memory for the scratch")
     return out
 

@@ -220,9 +220,190 @@ void deconv_image(const DeconvPlan& p, const float* y, const float* m, int gate,
   }
 }
 
+// ---- the small layers (≤ 8 × 8 px, 16–64 channels): channels innermost -----------------------
+//
+// With 4 × 4 or 2 × 2 px a pixel row is shorter than a vector, so these vectorise over output
+// channels instead: a group of images is copied into zero-bordered planes (the gate fused),
+// every output pixel of the group is a row of a GEMM whose K runs over its taps × input channels,
+// and a 6-row × 16-channel tile of accumulators stays in registers (the weights repacked once per
+// call to (tap, in, out)). The tile goes to an NHWC scratch, transposed to NCHW per image.
+
+constexpr int kGroup = 8;  // images per repacked group (their planes stay in L1 / L2)
+constexpr int kMR = 6;     // output pixels per register tile
+
+struct SmallPlan {
+  int cin, cout, h, w;  // the layer's input
+  int oh, ow;           // its output
+  int front;            // 1: the zero border in front (convolution), 0: behind (transpose)
+  long plane;           // (h + 1) · (w + 1): one channel's zero-bordered plane
+  long in_img;          // cin · plane floats per repacked image
+};
+
+struct Row {
+  const float* a;  // the row's first tap in the repacked input
+  float* dst;      // its cout outputs in the NHWC scratch
+};
+
+struct TapList {
+  int n;
+  int off[9];  // offsets from Row::a
+  int tap[9];  // ky · 3 + kx: which packed weight block
+};
+
+// Every input channel into its own zero-bordered plane, gated: the tiles broadcast their inputs
+// from these (a channel's stride is one plane), the border makes every tap a valid load.
+void pack_planes(const SmallPlan& p, const float* x, const float* m, int gate, float* s) {
+  const int pw = p.w + 1;
+  for (int c = 0; c < p.cin; ++c) {
+    for (int y = 0; y < p.h; ++y) {
+      const long at = ((long)c * p.h + y) * p.w;
+      gate_row(x + at, m ? m + at : nullptr, gate, s + c * p.plane + (long)(y + p.front) * pw + p.front, p.w);
+    }
+  }
+}
+
+// A register tile: kMR rows × 16 output channels, in named variables (GCC kept an array of
+// accumulators on the stack, a store per FMA). The rows past the last write into `trash`.
+void small_tile(const Row* rows, const TapList& t, const SmallPlan& p, const float* wp, int co,
+                const float* b, int act) {
+  const long plane = p.plane, cout = p.cout, step = (long)p.cin * p.cout;
+  const int cin = p.cin, n_taps = t.n;
+  const __m256 b0 = b ? _mm256_loadu_ps(b + co) : _mm256_setzero_ps();
+  const __m256 b1 = b ? _mm256_loadu_ps(b + co + 8) : _mm256_setzero_ps();
+  __m256 c00 = b0, c01 = b1, c10 = b0, c11 = b1, c20 = b0, c21 = b1;
+  __m256 c30 = b0, c31 = b1, c40 = b0, c41 = b1, c50 = b0, c51 = b1;
+  for (int k = 0; k < n_taps; ++k) {
+    const float* wt = wp + t.tap[k] * step + co;
+    const int off = t.off[k];
+    const float *a0 = rows[0].a + off, *a1 = rows[1].a + off, *a2 = rows[2].a + off;
+    const float *a3 = rows[3].a + off, *a4 = rows[4].a + off, *a5 = rows[5].a + off;
+    for (int c = 0; c < cin; ++c, wt += cout) {
+      const long q = c * plane;
+      const __m256 w0 = _mm256_loadu_ps(wt), w1 = _mm256_loadu_ps(wt + 8);
+      __m256 v = _mm256_broadcast_ss(a0 + q);
+      c00 = _mm256_fmadd_ps(v, w0, c00), c01 = _mm256_fmadd_ps(v, w1, c01);
+      v = _mm256_broadcast_ss(a1 + q);
+      c10 = _mm256_fmadd_ps(v, w0, c10), c11 = _mm256_fmadd_ps(v, w1, c11);
+      v = _mm256_broadcast_ss(a2 + q);
+      c20 = _mm256_fmadd_ps(v, w0, c20), c21 = _mm256_fmadd_ps(v, w1, c21);
+      v = _mm256_broadcast_ss(a3 + q);
+      c30 = _mm256_fmadd_ps(v, w0, c30), c31 = _mm256_fmadd_ps(v, w1, c31);
+      v = _mm256_broadcast_ss(a4 + q);
+      c40 = _mm256_fmadd_ps(v, w0, c40), c41 = _mm256_fmadd_ps(v, w1, c41);
+      v = _mm256_broadcast_ss(a5 + q);
+      c50 = _mm256_fmadd_ps(v, w0, c50), c51 = _mm256_fmadd_ps(v, w1, c51);
+    }
+  }
+  const __m256 acc[kMR][2] = {{c00, c01}, {c10, c11}, {c20, c21},
+                              {c30, c31}, {c40, c41}, {c50, c51}};
+  for (int i = 0; i < kMR; ++i) {
+    _mm256_storeu_ps(rows[i].dst + co, activate(acc[i][0], act));
+    _mm256_storeu_ps(rows[i].dst + co + 8, activate(acc[i][1], act));
+  }
+}
+
+// n rows, padded to whole tiles with copies of the first row that write into `trash`.
+void small_rows(Row* rows, int n, const TapList& t, const SmallPlan& p, const float* wp,
+                const float* b, float* trash, int act) {
+  int padded = n;
+  for (; padded % kMR; ++padded) rows[padded] = Row{rows[0].a, trash};
+  for (int co = 0; co < p.cout; co += 16)
+    for (int r = 0; r < padded; r += kMR) small_tile(rows + r, t, p, wp, co, b, act);
+}
+
+// The four output parity classes of the transpose (docs in deconv_tile): (row, col) offsets of
+// the taps in the input and which weight each uses, per class (a, b) = (0,0), (0,1), (1,0), (1,1).
+TapList deconv_taps(const SmallPlan& p, int cls) {
+  const int c = 1, r = p.w + 1;
+  switch (cls) {
+    case 0: return TapList{1, {0}, {4}};
+    case 1: return TapList{2, {0, c}, {5, 3}};
+    case 2: return TapList{2, {0, r}, {7, 1}};
+    default: return TapList{4, {0, c, r, r + c}, {8, 6, 2, 0}};
+  }
+}
+
+// A group of g images: repacked, every class's rows through the tiles, NHWC → NCHW.
+void small_group(const SmallPlan& p, bool transposed, const float* x, const float* m, int gate,
+                 const float* wp, const float* b, float* out, int g, float* s, float* o, Row* rows,
+                 float* trash, int act) {
+  const long in_sz = (long)p.cin * p.h * p.w, ohw = (long)p.oh * p.ow;
+  for (int i = 0; i < g; ++i)
+    pack_planes(p, x + i * in_sz, m ? m + i * in_sz : nullptr, gate, s + i * p.in_img);
+  const int pw = p.w + 1;
+  if (!transposed) {
+    TapList t{9, {}, {}};
+    for (int k = 0; k < 9; ++k) t.off[k] = (k / 3) * pw + k % 3, t.tap[k] = k;
+    int n = 0;
+    for (int i = 0; i < g; ++i)
+      for (int oy = 0; oy < p.oh; ++oy)
+        for (int ox = 0; ox < p.ow; ++ox)
+          rows[n++] = Row{s + i * p.in_img + (long)2 * oy * pw + 2 * ox,
+                          o + (i * ohw + (long)oy * p.ow + ox) * p.cout};
+    small_rows(rows, n, t, p, wp, b, trash, act);
+  } else {
+    for (int cls = 0; cls < 4; ++cls) {
+      const int ca = cls >> 1, cb = cls & 1;
+      int n = 0;
+      for (int i = 0; i < g; ++i)
+        for (int y = 0; y < p.h; ++y)
+          for (int xx = 0; xx < p.w; ++xx)
+            rows[n++] = Row{s + i * p.in_img + (long)y * pw + xx,
+                            o + (i * ohw + (long)(2 * y + ca) * p.ow + 2 * xx + cb) * p.cout};
+      small_rows(rows, n, deconv_taps(p, cls), p, wp, b, trash, act);
+    }
+  }
+  for (int i = 0; i < g; ++i)
+    for (int c = 0; c < p.cout; ++c) {
+      float* d = out + ((long)i * p.cout + c) * ohw;
+      const float* src = o + i * ohw * p.cout + c;
+      for (long q = 0; q < ohw; ++q) d[q] = src[q * p.cout];
+    }
+}
+
+// The weights as (tap, in, out): w is (cout, cin, 3, 3) for a convolution, (cin, cout, 3, 3) for
+// a transpose.
+void pack_weights(const float* w, int cin, int cout, bool transposed, float* wp) {
+  for (int ci = 0; ci < cin; ++ci)
+    for (int co = 0; co < cout; ++co) {
+      const float* src = w + (transposed ? (long)ci * cout + co : (long)co * cin + ci) * 9;
+      for (int k = 0; k < 9; ++k) wp[((long)k * cin + ci) * cout + co] = src[k];
+    }
+}
+
 }  // namespace
 
 extern "C" {
+
+// A stride-2 3 × 3 convolution (transposed = 0) or its transpose (1) on small images, n of them;
+// cout a multiple of 16, w ≤ 64. 0 on success, 1 when the scratch could not be allocated.
+int ts_small_s2(const float* x, const float* m, int gate, const float* w, const float* b,
+                float* out, int n, int cin, int cout, int h, int wd, int act, int transposed) {
+  const int oh = transposed ? 2 * h : h / 2, ow = transposed ? 2 * wd : wd / 2;
+  const long plane = (long)(h + 1) * (wd + 1);
+  const SmallPlan p{cin, cout, h, wd, oh, ow, transposed ? 0 : 1, plane, plane * cin};
+  const long in_sz = (long)cin * h * wd, out_sz = (long)cout * oh * ow;
+  float* wp = scratch(9L * cin * cout);
+  float* s = scratch(kGroup * p.in_img);
+  float* o = scratch(kGroup * out_sz);
+  Row* rows = static_cast<Row*>(malloc(sizeof(Row) * (kGroup * oh * ow + kMR)));
+  float* trash = scratch(cout);
+  int rc = !(wp && s && o && rows && trash);
+  if (!rc) {
+    pack_weights(w, cin, cout, transposed, wp);
+    for (int i = 0; i < n; i += kGroup) {
+      const int g = n - i < kGroup ? n - i : kGroup;
+      small_group(p, transposed, x + i * in_sz, m ? m + i * in_sz : nullptr, gate, wp, b,
+                  out + i * out_sz, g, s, o, rows, trash, act);
+    }
+  }
+  free(wp);
+  free(s);
+  free(o);
+  free(rows);
+  free(trash);
+  return rc;
+}
 
 // n images, one after the other (the caller's worker threads run chunks side by side). 0 on
 // success, 1 when the scratch could not be allocated. H, W even and W / 2 a multiple of 8.
