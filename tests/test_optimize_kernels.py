@@ -73,6 +73,45 @@ def test_the_convolution_and_its_transpose_are_pytorchs(built, c_in, c_out, size
     _close(out, torch.sigmoid(F.conv_transpose2d(y, w, None, 2, 1, 1)))
 
 
+def _stack_weights(g: torch.Generator) -> list[torch.Tensor]:
+    return [torch.randn(o, i, 3, 3, generator=g) / (3 * i**0.5) for i, o, _ in LAYERS]
+
+
+def test_a_whole_stack_in_one_call_is_pytorchs_layer_by_layer(built) -> None:
+    """The Tool-Net's encoder stack forward (every activation kept) and its input gradient (the
+    transposes, ReLU gates) and the decoder's (transposes, the last a Sigmoid into `out`), on 11
+    images: a partial group."""
+    g = torch.Generator().manual_seed(3)
+    ws, bs = _stack_weights(g), [torch.randn(o, generator=g) for _, o, _ in LAYERS]
+    x = torch.randn(11, 1, 64, 64, generator=g)
+    steps = [kernels.Step(w, b, False, kernels.RELU) for w, b in zip(ws, bs, strict=True)]
+    got, want = kernels.stack(x, steps, keep=True), []
+    for w, b in zip(ws, bs, strict=True):
+        want.append(torch.relu(F.conv2d(want[-1] if want else x, w, b, 2, 1)))
+    for a, b in zip(got, want, strict=True):
+        _close(a, b)
+    back = [
+        kernels.Step(w, None, True, gate=kernels.RELU, m=o) for w, o in zip(ws, want, strict=True)
+    ][::-1]
+    gx = torch.randn(want[-1].shape, generator=g)
+    (grad,) = kernels.stack(gx, back, keep=False)
+    ref = gx
+    for w, o in reversed(list(zip(ws, want, strict=True))):
+        ref = F.conv_transpose2d(ref * (o > 0), w, None, 2, 1, 1)
+    _close(grad, ref)
+    # the decoder: transposes from 64 channels at 2 px to 1 at 64 px, the last one a Sigmoid
+    acts = [kernels.RELU] * 4 + [kernels.SIGMOID]
+    b_up = [torch.randn(i, generator=g) for i, _, _ in LAYERS]
+    up = [kernels.Step(w, b, True, a) for w, b, a in zip(ws[::-1], b_up[::-1], acts, strict=True)]
+    out = torch.empty(11, 1, 64, 64)
+    assert kernels.stack(want[-1], up, keep=False, out=out)[0] is out
+    ref = want[-1]
+    for st in up:
+        ref = F.conv_transpose2d(ref, st.weight, st.bias, 2, 1, 1)
+        ref = torch.sigmoid(ref) if st.act == kernels.SIGMOID else torch.relu(ref)
+    _close(out, ref)
+
+
 def test_the_loss_and_algorithm_2_are_pytorchs(built) -> None:
     g = torch.Generator().manual_seed(0)
     pred, target = torch.rand(6, 2, 64, 64, generator=g), torch.rand(2, 64, 64, generator=g)

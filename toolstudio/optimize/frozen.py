@@ -136,6 +136,48 @@ def _input_grad(layer: _Layer, g: torch.Tensor, out: torch.Tensor, gate: int) ->
     return _conv(g, layer.weight, None) if layer.transposed else _deconv(g, layer.weight, None)
 
 
+def _forward_stack(
+    layers: list[_Layer],
+    x: torch.Tensor,
+    acts: list[int],
+    keep: list | None,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The layers with their activations on x, each output appended to `keep` when given, the
+    last written into `out` when given: one kernel call for the whole stack where the kernels
+    take it (each layer's input still in cache, kernels.stack), else layer by layer."""
+    steps = [
+        kernels.Step(la.weight, la.bias, la.transposed, a)
+        for la, a in zip(layers, acts, strict=True)
+    ]
+    outs = kernels.stack(x, steps, keep is not None, out) if x.device.type == "cpu" else None
+    if outs is None:
+        outs = []
+        for i, (layer, act) in enumerate(zip(layers, acts, strict=True)):
+            x = _forward_conv(layer, x, act, out if i == len(layers) - 1 else None)
+            outs.append(x)
+    if keep is not None:
+        keep.extend(outs)
+    return outs[-1]
+
+
+def _grad_stack(layers: list[_Layer], g: torch.Tensor, outs: list, acts: list[int]) -> torch.Tensor:
+    """dL/d(the stack's input) from dL/d(its output): `outs` the layers' outputs (the gates of
+    their activations `acts`), in one kernel call where it takes them, else layer by layer."""
+    steps = [
+        kernels.Step(la.weight, None, not la.transposed, kernels.NONE, a, o)
+        for la, a, o in zip(
+            reversed(layers), reversed(acts), reversed(outs[: len(layers)]), strict=True
+        )
+    ]
+    got = kernels.stack(g, steps, keep=False) if g.device.type == "cpu" else None
+    if got is not None:
+        return got[-1]
+    for i in range(len(layers) - 1, -1, -1):
+        g = _input_grad(layers[i], g, outs[i], acts[i])
+    return g
+
+
 def _relu_grad(g: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     return torch.ops.aten.threshold_backward(g, out, 0.0)
 
@@ -161,10 +203,8 @@ class _FrozenEncoder:
         self.fc_b = mods[0].bias.detach().float().contiguous()
 
     def forward(self, x: torch.Tensor, keep: list | None = None) -> torch.Tensor:
-        for layer in self.layers:
-            x = _forward_conv(layer, x, kernels.RELU)
-            if keep is not None:
-                keep.append(x)
+        acts = [kernels.RELU] * len(self.layers)
+        x = _forward_stack(self.layers, x, acts, keep)
         z = torch.relu_(torch.addmm(self.fc_b, x.flatten(1), self.fc_w.t()))
         if keep is not None:
             keep.append(z)
@@ -173,9 +213,7 @@ class _FrozenEncoder:
     def backward(self, g: torch.Tensor, acts: list) -> torch.Tensor:
         g = _relu_grad(g, acts[-1]) @ self.fc_w
         g = g.view(acts[-2].shape)
-        for i in range(len(self.layers) - 1, -1, -1):
-            g = _input_grad(self.layers[i], g, acts[i], kernels.RELU)
-        return g
+        return _grad_stack(self.layers, g, acts, [kernels.RELU] * len(self.layers))
 
 
 class _FrozenDecoder:
@@ -214,22 +252,14 @@ class _FrozenDecoder:
             if keep is not None:
                 keep.append(h)
         x = h.view(-1, self.c0, self.side, self.side)
-        last = len(self.layers) - 1
-        for i, layer in enumerate(self.layers):
-            if i < last:
-                x = _forward_conv(layer, x, kernels.RELU)
-            else:
-                x = _forward_conv(layer, x, kernels.SIGMOID, out)
-            if keep is not None:
-                keep.append(x)
-        return x
+        return _forward_stack(self.layers, x, self._acts(), keep, out)
+
+    def _acts(self) -> list[int]:
+        return [kernels.RELU] * (len(self.layers) - 1) + [kernels.SIGMOID]
 
     def backward(self, g: torch.Tensor, acts: list) -> torch.Tensor:
         n_fc = len(self.fc)
-        last = len(self.layers) - 1
-        for i in range(last, -1, -1):
-            gate = kernels.SIGMOID if i == last else kernels.RELU
-            g = _input_grad(self.layers[i], g, acts[n_fc + i], gate)
+        g = _grad_stack(self.layers, g, acts[n_fc:], self._acts())
         g = g.reshape(g.shape[0], -1)
         for j in range(n_fc - 1, -1, -1):
             g = _relu_grad(g, acts[j]) @ self.fc[j][0]

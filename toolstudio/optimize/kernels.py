@@ -28,6 +28,7 @@ import platform
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -149,6 +150,8 @@ def _load(path: Path) -> ctypes.CDLL:
         fn.restype = i
     lib.ts_small_s2.argtypes = [p, p, i, p, p, p, i, i, i, i, i, i, i]
     lib.ts_small_s2.restype = i
+    lib.ts_stack.argtypes = [p, i, i, p]
+    lib.ts_stack.restype = i
     lib.ts_mse_rows.argtypes = [p, p, p, p, i, i, i, f]
     lib.ts_mse_rows.restype = None
     lib.ts_optimize_tool.argtypes = [p, p, p, i, i, i, i, i, f, f]
@@ -172,6 +175,45 @@ def _plain(*ts: torch.Tensor | None) -> bool:
     )
 
 
+def _kind(transposed: bool, w: torch.Tensor, shape: tuple[int, ...]) -> int | None:
+    """Which kernel takes the layer (`_KINDS`), or None. w: (out, in, 3, 3) for a convolution,
+    (in, out, 3, 3) for a transpose; shape: the input's (n, in, h, w)."""
+    _, c_in, h, wd = shape
+    if w.dim() != 4 or w.shape[2:] != (3, 3):
+        return None
+    c_out = w.shape[1] if transposed else w.shape[0]
+    if w.shape[0 if transposed else 1] != c_in:
+        return None
+    if not transposed and (h % 2 or wd % 2):
+        return None
+    if _small(c_out, wd):
+        return _SMALL_DECONV if transposed else _SMALL_CONV
+    if wd % (8 if transposed else 16):
+        return None
+    return _DECONV if transposed else _CONV
+
+
+def _small(c_out: int, width: int) -> bool:
+    """The channels-innermost kernel takes the layer (16k output channels, a small image)."""
+    return c_out % 16 == 0 and width <= min(SMALL_MAX_W, _SMALL_MAX_PACK_W)
+
+
+_CONV, _DECONV, _SMALL_CONV, _SMALL_DECONV = 0, 1, 2, 3  # StackLayer.kind in small_conv.cpp
+_KINDS = {  # the library function of each kind, and its last argument (transposed) if any
+    _CONV: ("ts_conv_s2", ()),
+    _DECONV: ("ts_deconv_s2", ()),
+    _SMALL_CONV: ("ts_small_s2", (0,)),
+    _SMALL_DECONV: ("ts_small_s2", (1,)),
+}
+
+
+def _out_shape(transposed: bool, w: torch.Tensor, shape: tuple[int, ...]) -> tuple[int, ...]:
+    n, _, h, wd = shape
+    if transposed:
+        return (n, w.shape[1], 2 * h, 2 * wd)
+    return (n, w.shape[0], h // 2, wd // 2)
+
+
 def conv(
     x: torch.Tensor,
     w: torch.Tensor,
@@ -182,20 +224,7 @@ def conv(
 ) -> torch.Tensor | None:
     """act(conv2d(x·gate'(m), w, b, stride 2, padding 1)), or None when the kernel cannot take it
     (then the caller runs PyTorch's). w (out, in, 3, 3); m the gate's tensor, x's shape."""
-    n, c_in, h, wd = x.shape
-    if h % 2 or wd % 2 or w.shape[1:] != (c_in, 3, 3) or not _fits(x, w, b, gate, m):
-        return None
-    shape = (n, w.shape[0], h // 2, wd // 2)
-    if _small(w.shape[0], wd):
-        return _layer("ts_small_s2", x, m, gate, w, b, shape, act, None, 0)
-    if wd % 16:
-        return None
-    return _layer("ts_conv_s2", x, m, gate, w, b, shape, act, None)
-
-
-def _small(c_out: int, width: int) -> bool:
-    """The channels-innermost kernel takes the layer (16k output channels, a small image)."""
-    return c_out % 16 == 0 and width <= min(SMALL_MAX_W, _SMALL_MAX_PACK_W)
+    return _one(False, x, w, b, act, gate, m, None)
 
 
 def deconv(
@@ -209,17 +238,98 @@ def deconv(
 ) -> torch.Tensor | None:
     """act(conv_transpose2d(y·gate'(m), w, b, stride 2, padding 1, output padding 1)), written
     into `out` when given, or None (as `conv`). w (in, out, 3, 3)."""
-    n, c_in, h, wd = y.shape
-    if w.shape[0] != c_in or w.shape[2:] != (3, 3) or not _fits(y, w, b, gate, m):
+    return _one(True, y, w, b, act, gate, m, out)
+
+
+def _one(
+    transposed: bool,
+    x: torch.Tensor,
+    w: torch.Tensor,
+    b: torch.Tensor | None,
+    act: int,
+    gate: int,
+    m: torch.Tensor | None,
+    out: torch.Tensor | None,
+) -> torch.Tensor | None:
+    kind = _kind(transposed, w, tuple(x.shape)) if x.dim() == 4 else None
+    if kind is None or not _fits(x, w, b, gate, m):
         return None
-    shape = (n, w.shape[1], 2 * h, 2 * wd)
+    shape = _out_shape(transposed, w, tuple(x.shape))
     if out is not None and (out.shape != shape or not _plain(out)):
         return None
-    if _small(w.shape[1], wd):
-        return _layer("ts_small_s2", y, m, gate, w, b, shape, act, out, 1)
-    if wd % 8:
+    name, extra = _KINDS[kind]
+    return _layer(name, x, m, gate, w, b, shape, act, out, *extra)
+
+
+@dataclass(frozen=True)
+class Step:
+    """One layer of a `stack`: act(layer(x·gate'(m))), the layer a convolution (weight (out, in,
+    3, 3)) or a transpose (weight (in, out, 3, 3))."""
+
+    weight: torch.Tensor
+    bias: torch.Tensor | None
+    transposed: bool
+    act: int = NONE
+    gate: int = NONE
+    m: torch.Tensor | None = None
+
+
+class _StackLayer(ctypes.Structure):
+    _fields_ = [
+        ("kind", ctypes.c_int),
+        ("cin", ctypes.c_int),
+        ("cout", ctypes.c_int),
+        ("h", ctypes.c_int),
+        ("w", ctypes.c_int),
+        ("gate", ctypes.c_int),
+        ("act", ctypes.c_int),
+        ("weight", ctypes.c_void_p),
+        ("bias", ctypes.c_void_p),
+        ("m", ctypes.c_void_p),
+        ("out", ctypes.c_void_p),
+    ]
+
+
+_MAX_STACK = 16  # ts_stack's limit
+
+
+def stack(
+    x: torch.Tensor, steps: Sequence[Step], keep: bool, out: torch.Tensor | None = None
+) -> list[torch.Tensor] | None:
+    """The steps one after the other in one call, a group of images at a time (each layer's
+    input still in cache): every step's output when `keep`, else only the last (the others
+    never leave the kernel's scratch); the last into `out` when given. None when a step does not
+    fit the kernels (the caller then runs layer by layer)."""
+    lib = _library()
+    if lib is None or not steps or len(steps) > _MAX_STACK or x.dim() != 4 or not _plain(x):
         return None
-    return _layer("ts_deconv_s2", y, m, gate, w, b, shape, act, out)
+    specs = (_StackLayer * len(steps))()
+    outs: list[torch.Tensor] = []
+    shape = tuple(x.shape)
+    for k, st in enumerate(steps):
+        kind = _kind(st.transposed, st.weight, shape)
+        if kind is None or not _step_fits(st, shape):
+            return None
+        nxt = _out_shape(st.transposed, st.weight, shape)
+        last = k == len(steps) - 1
+        o = out if last and out is not None else x.new_empty(nxt) if keep or last else None
+        if o is not None:
+            if o.shape != nxt or not _plain(o):
+                return None
+            outs.append(o)
+        _, c_in, h, wd = shape
+        ptr = _pointers(st.weight, st.bias, st.m, o)
+        specs[k] = _StackLayer(kind, c_in, nxt[1], h, wd, st.gate, st.act, *ptr)
+        shape = nxt
+    if lib.ts_stack(x.data_ptr(), x.shape[0], len(steps), specs):
+        raise MemoryError("ts_stack: no memory for the scratch")
+    return outs
+
+
+def _step_fits(st: Step, shape: tuple[int, ...]) -> bool:
+    if st.m is not None and tuple(st.m.shape) != shape:
+        return False
+    return (st.m is None) == (st.gate == NONE) and _plain(st.weight, st.bias, st.m)
 
 
 def _layer(

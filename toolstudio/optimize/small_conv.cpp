@@ -434,16 +434,138 @@ int ts_deconv_s2(const float* y, const float* m, int gate, const float* w, const
   return 0;
 }
 
+}  // extern "C"
+
+namespace {
+
+// ---- a whole stack of layers, a group of images at a time ------------------------------------
+//
+// Layer by layer over the whole chunk, each layer's 2 MB input had left the cache by the time the
+// next layer read it; here a group of kStackGroup images goes through every layer before the next
+// group starts, so what a layer reads was written a moment before (L1 / L2). The activations the
+// backward pass needs are still written out (`out`); the others stay in a group-sized scratch.
+
+constexpr int kStackGroup = 4;
+
+struct StackLayer {
+  int kind;               // 0 ts_conv_s2's kernel, 1 ts_deconv_s2's, 2 / 3 ts_small_s2's (conv / transpose)
+  int cin, cout, h, w;    // the input
+  int gate, act;
+  const float* weight;
+  const float* bias;      // or null
+  const float* m;         // the gate's tensor (the input's shape, n images) or null
+  float* out;             // n images of output, or null: a scratch the next layer reads
+};
+
+struct StackState {  // what one layer needs besides its inputs
+  ConvPlan conv;
+  DeconvPlan deconv;
+  SmallPlan small;
+  long in_sz, out_sz;
+  float *s, *o, *wp, *trash, *group_out;
+  Row* rows;
+};
+
+bool stack_prepare(const StackLayer& l, StackState& st) {
+  st = StackState{};
+  st.in_sz = (long)l.cin * l.h * l.w;
+  const bool up = l.kind == 1 || l.kind == 3;
+  const int oh = up ? 2 * l.h : l.h / 2, ow = up ? 2 * l.w : l.w / 2;
+  st.out_sz = (long)l.cout * oh * ow;
+  if (l.kind == 0) {
+    st.conv = ConvPlan{l.cin, l.cout, oh, ow, ow + 1, (long)(oh + 1) * (ow + 1)};
+    st.s = scratch(4L * l.cin * st.conv.plane);
+  } else if (l.kind == 1) {
+    st.deconv = DeconvPlan{l.cin, l.cout, l.h, l.w, l.w + 1, (long)(l.h + 1) * (l.w + 1)};
+    st.s = scratch((long)l.cin * st.deconv.plane + 8);
+  } else {
+    const long plane = (long)(l.h + 1) * (l.w + 1);
+    st.small = SmallPlan{l.cin, l.cout, l.h, l.w, oh, ow, up ? 0 : 1, plane, plane * l.cin};
+    st.wp = scratch(9L * l.cin * l.cout);
+    st.s = scratch(kGroup * st.small.in_img);
+    st.o = scratch(kGroup * st.out_sz);
+    st.trash = scratch(l.cout);
+    st.rows = static_cast<Row*>(malloc(sizeof(Row) * (kGroup * oh * ow + kMR)));
+    if (st.wp) pack_weights(l.weight, l.cin, l.cout, up, st.wp);
+    if (!(st.wp && st.o && st.trash && st.rows)) return false;
+  }
+  if (!l.out) st.group_out = scratch(kStackGroup * st.out_sz);
+  return st.s && (l.out || st.group_out);
+}
+
+void stack_free(StackState& st) {
+  free(st.s), free(st.o), free(st.wp), free(st.trash), free(st.group_out), free(st.rows);
+}
+
+// Layer l on g images at x (consecutive) into out.
+void stack_layer(const StackLayer& l, StackState& st, const float* x, const float* m, float* out,
+                 int g) {
+  if (l.kind >= 2) {
+    for (int i = 0; i < g; i += kGroup) {
+      const int k = g - i < kGroup ? g - i : kGroup;
+      small_group(st.small, l.kind == 3, x + i * st.in_sz, m ? m + i * st.in_sz : nullptr, l.gate,
+                  st.wp, l.bias, out + i * st.out_sz, k, st.s, st.o, st.rows, st.trash, l.act);
+    }
+    return;
+  }
+  for (int i = 0; i < g; ++i) {
+    const float* mi = m ? m + i * st.in_sz : nullptr;
+    if (l.kind == 0)
+      conv_image(st.conv, x + i * st.in_sz, mi, l.gate, l.weight, l.bias, out + i * st.out_sz,
+                 st.s, l.act);
+    else
+      deconv_image(st.deconv, x + i * st.in_sz, mi, l.gate, l.weight, l.bias,
+                   out + i * st.out_sz, st.s, l.act);
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// The layers one after the other on n images (layer k + 1's input: layer k's output), a group of
+// images at a time. The last layer needs an `out`. 0 on success, 1 when out of memory.
+int ts_stack(const float* x, int n, int n_layers, const StackLayer* layers) {
+  StackState st[16];
+  if (n_layers > 16 || n_layers < 1 || !layers[n_layers - 1].out) return 1;
+  int ok = 1, ready = 0;
+  for (; ready < n_layers && ok; ++ready) ok = stack_prepare(layers[ready], st[ready]);
+  for (int i0 = 0; ok && i0 < n; i0 += kStackGroup) {
+    const int g = n - i0 < kStackGroup ? n - i0 : kStackGroup;
+    const float* in = x + i0 * st[0].in_sz;
+    for (int k = 0; k < n_layers; ++k) {
+      const StackLayer& l = layers[k];
+      float* out = l.out ? l.out + i0 * st[k].out_sz : st[k].group_out;
+      stack_layer(l, st[k], in, l.m ? l.m + i0 * st[k].in_sz : nullptr, out, g);
+      in = out;
+    }
+  }
+  for (int k = 0; k < ready; ++k) stack_free(st[k]);
+  return ok ? 0 : 1;
+}
+
 // Per row i of p (n rows of hw): loss[i] = mean((p − t)²) with t the row i mod n_tasks of
 // `target`; g (when not null) = scale · (p − t), dΣL/dp for scale = 2 / hw.
 void ts_mse_rows(const float* p, const float* target, float* loss, float* g, int n, int n_tasks,
                  int hw, float scale) {
+  const __m256 vs = _mm256_set1_ps(scale);
   for (int i = 0; i < n; ++i) {
     const float* pi = p + (long)i * hw;
     const float* ti = target + (long)(i % n_tasks) * hw;
     float* gi = g ? g + (long)i * hw : nullptr;
-    double sum = 0.;
-    for (int k = 0; k < hw; ++k) {
+    __m256d s0 = _mm256_setzero_pd(), s1 = _mm256_setzero_pd();  // the squares summed in double
+    int k = 0;
+    for (; k + 8 <= hw; k += 8) {
+      const __m256 d = _mm256_sub_ps(_mm256_loadu_ps(pi + k), _mm256_loadu_ps(ti + k));
+      const __m256 dd = _mm256_mul_ps(d, d);
+      s0 = _mm256_add_pd(s0, _mm256_cvtps_pd(_mm256_castps256_ps128(dd)));
+      s1 = _mm256_add_pd(s1, _mm256_cvtps_pd(_mm256_extractf128_ps(dd, 1)));
+      if (gi) _mm256_storeu_ps(gi + k, _mm256_mul_ps(vs, d));
+    }
+    double lanes[4];
+    _mm256_storeu_pd(lanes, _mm256_add_pd(s0, s1));
+    double sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+    for (; k < hw; ++k) {
       const float d = pi[k] - ti[k];
       sum += d * d;
       if (gi) gi[k] = scale * d;
@@ -489,6 +611,49 @@ void score_row(const float* pr, int pw, const float* g, int w, float c_scale, fl
   }
 }
 
+// The c_add lowest scores into lo (ascending) and the c_del highest into hi (descending), ties
+// to the first index: insertion into the k best, 8 pixels at a time tested against the current
+// k-th best (most blocks hold no candidate), those that pass inserted one by one in order.
+struct Best {
+  int* idx;
+  int k, n = 0;
+  bool low;  // true: the lowest scores
+  bool beats(float sc, const float* score) const {
+    return n < k || (low ? sc < score[idx[n - 1]] : sc > score[idx[n - 1]]);
+  }
+  bool filling() const { return n < k; }
+  float bound(const float* score) const {  // once full, a score must beat this to enter
+    if (k == 0) return low ? -__builtin_inff() : __builtin_inff();
+    return score[idx[n - 1]];
+  }
+  void insert(int at, const float* score) {
+    const float sc = score[at];
+    int j = n < k ? n++ : n - 1;
+    while (j > 0 && (low ? score[idx[j - 1]] > sc : score[idx[j - 1]] < sc)) {
+      idx[j] = idx[j - 1];
+      --j;
+    }
+    idx[j] = at;
+  }
+  void offer(int at, const float* score) {
+    if (k > 0 && beats(score[at], score)) insert(at, score);
+  }
+};
+
+void select(const float* score, int hw, int c_add, int c_del, int* lo, int* hi) {
+  Best l{lo, c_add, 0, true}, h{hi, c_del, 0, false};
+  int x = 0;
+  for (; x + 8 <= hw && (l.filling() || h.filling()); ++x) l.offer(x, score), h.offer(x, score);
+  for (; x + 8 <= hw; x += 8) {
+    const __m256 v = _mm256_loadu_ps(score + x);
+    const __m256 pass = _mm256_or_ps(_mm256_cmp_ps(v, _mm256_set1_ps(l.bound(score)), _CMP_LT_OQ),
+                                     _mm256_cmp_ps(v, _mm256_set1_ps(h.bound(score)), _CMP_GT_OQ));
+    if (!_mm256_movemask_ps(pass)) continue;
+    for (int j = x; j < x + 8; ++j) l.offer(j, score), h.offer(j, score);
+  }
+  for (; x < hw; ++x) l.offer(x, score), h.offer(x, score);
+}
+
 }  // namespace
 
 extern "C" {
@@ -512,22 +677,9 @@ void ts_optimize_tool(const float* t, const float* g, float* out, int n, int h, 
     }
     for (int y = 0; y < h; ++y) score_row(pad + (y + 1) * pw + 1, pw, gi + y * w, w, c_scale, c_grad,
                                           score + y * w, oi + y * w);
-    int nl = 0, nh = 0;  // lo: ascending scores, hi: descending (insertion into k best)
-    for (int k = 0; k < hw; ++k) {
-      const float sc = score[k];
-      if (c_add > 0 && (nl < c_add || sc < score[lo[nl - 1]])) {
-        int j = nl < c_add ? nl++ : nl - 1;
-        while (j > 0 && score[lo[j - 1]] > sc) { lo[j] = lo[j - 1]; --j; }
-        lo[j] = k;
-      }
-      if (c_del > 0 && (nh < c_del || sc > score[hi[nh - 1]])) {
-        int j = nh < c_del ? nh++ : nh - 1;
-        while (j > 0 && score[hi[j - 1]] < sc) { hi[j] = hi[j - 1]; --j; }
-        hi[j] = k;
-      }
-    }
-    for (int j = 0; j < nl; ++j) oi[lo[j]] = 1.f;
-    for (int j = 0; j < nh; ++j) oi[hi[j]] = 0.f;
+    select(score, hw, c_add, c_del, lo, hi);
+    for (int j = 0; j < c_add && j < hw; ++j) oi[lo[j]] = 1.f;
+    for (int j = 0; j < c_del && j < hw; ++j) oi[hi[j]] = 0.f;
   }
   free(score);
   free(pad);
