@@ -2,7 +2,7 @@
 
     python benchmarks/hot_path.py [--repeats 3] [--batch 1000] [--iters 50] [--ts-batch 24]
                                   [--model PATH] [--threads 2] [--skip-toolstudio]
-                                  [--device cpu|cuda]
+                                  [--skip-eager] [--device cpu|cuda]
 
 Each repeat runs, back to back so they share the machine's load:
 - `paper`: `optimize` of the paper variant, mode both, B candidates × ITERS iterations
@@ -202,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--model")
     ap.add_argument("--skip-toolstudio", action="store_true")
+    ap.add_argument(
+        "--skip-eager", action="store_true", help="no plain eager loop (its 40-130 s at load 5-7)"
+    )
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     args = ap.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -234,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_toolstudio:
         cases["toolstudio"] = lambda: optimize(model, problem, cfg_t)
         cases["toolstudio_eager"] = lambda: toolstudio_eager(model, problem, pool, w, iters, dev)
+    if args.skip_eager:
+        cases = {k: fn for k, fn in cases.items() if not k.endswith("_eager")}
     warm = OptimizeConfig(mode="both", variant="paper", batch=8, iters=1, device=dev)
     optimize(model, problem, warm)
     times: dict[str, list[dict[str, float]]] = {k: [] for k in cases}
@@ -250,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in results.values():
         r["of_fma_peak"] = round(float(r["gflops"]) / peak, 3) if peak else None  # type: ignore[arg-type]
     for name in ("paper", "toolstudio"):
-        if name in results:
+        if name in results and f"{name}_eager" in results:
             base = results[f"{name}_eager"]["median_wall_s"]
             results[name]["speedup_vs_eager"] = round(base / results[name]["median_wall_s"], 2)  # type: ignore[operator]
     out = {

@@ -1,4 +1,8 @@
-"""Hand-written CPU kernels for the frozen net's few-channel layers (`small_conv.cpp`), built once.
+"""Hand-written CPU kernels for the frozen net's conv layers (`small_conv.cpp`), built once.
+
+Every 3×3 stride-2 convolution and transpose of the Tool-Net: the few-channel ones at 64 → 8 px
+on parity planes, the 16–64-channel ones at ≤ 16 px channels innermost, and a whole encoder or
+decoder stack in one call (`stack`), a few images at a time through every layer.
 
 Why: the 3×3 stride-2 convolutions with 1–16 channels at 64 → 8 px and their transposes were
 ≈ 60 % of the optimiser's time at 1–5 % of the FMA peak in every PyTorch CPU kernel; the

@@ -8,7 +8,9 @@
 // convolution computes the four output parity classes (1, 2, 2 and 4 taps) side by side and
 // interleaves them in registers while storing. Each output channel block × pixel vector tile keeps
 // its accumulators in registers over all input channels. The gate fuses the elementwise step in
-// front of the layer in the backward pass: x·[m > 0] (ReLU) or x·m·(1 − m) (Sigmoid).
+// front of the layer in the backward pass: x·[m > 0] (ReLU) or x·m·(1 − m) (Sigmoid). The deeper
+// 16–64-channel layers at ≤ 16 px run channels innermost (ts_small_s2), and ts_stack runs a whole
+// encoder or decoder a few images at a time.
 
 #include <immintrin.h>
 #include <stdlib.h>
