@@ -45,26 +45,71 @@ def _gates(x: torch.Tensor, m: torch.Tensor) -> dict[int, torch.Tensor]:
     return {kernels.NONE: x, kernels.RELU: x * (m > 0), kernels.SIGMOID: x * m * (1 - m)}
 
 
-@pytest.mark.parametrize(("c_in", "c_out", "size"), [(1, 4, 64), (4, 8, 32), (8, 16, 16)])
+LAYERS = [(1, 4, 64), (4, 8, 32), (8, 16, 16), (16, 32, 8), (32, 64, 4)]  # the Tool-Net's
+
+
+@pytest.mark.parametrize(("c_in", "c_out", "size"), LAYERS)
 def test_the_convolution_and_its_transpose_are_pytorchs(built, c_in, c_out, size) -> None:
+    """Every layer shape of the Tool-Net, both kernels (≤ 16 px: channels innermost), 11 images:
+    more than one group of the small kernel and a partial register tile."""
     g = torch.Generator().manual_seed(c_in)
-    x, m = torch.randn(3, c_in, size, size, generator=g), torch.rand(3, c_in, size, size) - 0.3
+    n = 11
+    x, m = torch.randn(n, c_in, size, size, generator=g), torch.rand(n, c_in, size, size) - 0.3
     w, b = torch.randn(c_out, c_in, 3, 3, generator=g), torch.randn(c_out, generator=g)
     for gate, xg in _gates(x, m).items():
         mask = None if gate == kernels.NONE else m
         for act, f in ((kernels.NONE, lambda v: v), (kernels.RELU, torch.relu)):
             _close(kernels.conv(x, w, b, act, gate, mask), f(F.conv2d(xg, w, b, 2, 1)))
     # the transpose from c_out channels at size / 2 to c_in at size (the input gradient)
-    half = (3, c_out, size // 2, size // 2)
+    half = (n, c_out, size // 2, size // 2)
     y, my, bt = torch.randn(*half, generator=g), torch.rand(*half) - 0.3, torch.randn(c_in)
     for gate, yg in _gates(y, my).items():
         mask = None if gate == kernels.NONE else my
         for act, f in ((kernels.NONE, lambda v: v), (kernels.RELU, torch.relu)):
             want = f(F.conv_transpose2d(yg, w, bt, 2, 1, 1))
             _close(kernels.deconv(y, w, bt, act, gate, mask), want)
-    out = torch.empty(3, c_in, size, size)
+    out = torch.empty(n, c_in, size, size)
     kernels.deconv(y, w, None, kernels.SIGMOID, out=out)
     _close(out, torch.sigmoid(F.conv_transpose2d(y, w, None, 2, 1, 1)))
+
+
+def _stack_weights(g: torch.Generator) -> list[torch.Tensor]:
+    return [torch.randn(o, i, 3, 3, generator=g) / (3 * i**0.5) for i, o, _ in LAYERS]
+
+
+def test_a_whole_stack_in_one_call_is_pytorchs_layer_by_layer(built) -> None:
+    """The Tool-Net's encoder stack forward (every activation kept) and its input gradient (the
+    transposes, ReLU gates) and the decoder's (transposes, the last a Sigmoid into `out`), on 11
+    images: a partial group."""
+    g = torch.Generator().manual_seed(3)
+    ws, bs = _stack_weights(g), [torch.randn(o, generator=g) for _, o, _ in LAYERS]
+    x = torch.randn(11, 1, 64, 64, generator=g)
+    steps = [kernels.Step(w, b, False, kernels.RELU) for w, b in zip(ws, bs, strict=True)]
+    got, want = kernels.stack(x, steps, keep=True), []
+    for w, b in zip(ws, bs, strict=True):
+        want.append(torch.relu(F.conv2d(want[-1] if want else x, w, b, 2, 1)))
+    for a, b in zip(got, want, strict=True):
+        _close(a, b)
+    back = [
+        kernels.Step(w, None, True, gate=kernels.RELU, m=o) for w, o in zip(ws, want, strict=True)
+    ][::-1]
+    gx = torch.randn(want[-1].shape, generator=g)
+    (grad,) = kernels.stack(gx, back, keep=False)
+    ref = gx
+    for w, o in reversed(list(zip(ws, want, strict=True))):
+        ref = F.conv_transpose2d(ref * (o > 0), w, None, 2, 1, 1)
+    _close(grad, ref)
+    # the decoder: transposes from 64 channels at 2 px to 1 at 64 px, the last one a Sigmoid
+    acts = [kernels.RELU] * 4 + [kernels.SIGMOID]
+    b_up = [torch.randn(i, generator=g) for i, _, _ in LAYERS]
+    up = [kernels.Step(w, b, True, a) for w, b, a in zip(ws[::-1], b_up[::-1], acts, strict=True)]
+    out = torch.empty(11, 1, 64, 64)
+    assert kernels.stack(want[-1], up, keep=False, out=out)[0] is out
+    ref = want[-1]
+    for st in up:
+        ref = F.conv_transpose2d(ref, st.weight, st.bias, 2, 1, 1)
+        ref = torch.sigmoid(ref) if st.act == kernels.SIGMOID else torch.relu(ref)
+    _close(out, ref)
 
 
 def test_the_loss_and_algorithm_2_are_pytorchs(built) -> None:

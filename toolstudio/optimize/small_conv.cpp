@@ -8,7 +8,9 @@
 // convolution computes the four output parity classes (1, 2, 2 and 4 taps) side by side and
 // interleaves them in registers while storing. Each output channel block × pixel vector tile keeps
 // its accumulators in registers over all input channels. The gate fuses the elementwise step in
-// front of the layer in the backward pass: x·[m > 0] (ReLU) or x·m·(1 − m) (Sigmoid).
+// front of the layer in the backward pass: x·[m > 0] (ReLU) or x·m·(1 − m) (Sigmoid). The deeper
+// 16–64-channel layers at ≤ 16 px run channels innermost (ts_small_s2), and ts_stack runs a whole
+// encoder or decoder a few images at a time.
 
 #include <immintrin.h>
 #include <stdlib.h>
@@ -220,9 +222,190 @@ void deconv_image(const DeconvPlan& p, const float* y, const float* m, int gate,
   }
 }
 
+// ---- the small layers (≤ 8 × 8 px, 16–64 channels): channels innermost -----------------------
+//
+// With 4 × 4 or 2 × 2 px a pixel row is shorter than a vector, so these vectorise over output
+// channels instead: a group of images is copied into zero-bordered planes (the gate fused),
+// every output pixel of the group is a row of a GEMM whose K runs over its taps × input channels,
+// and a 6-row × 16-channel tile of accumulators stays in registers (the weights repacked once per
+// call to (tap, in, out)). The tile goes to an NHWC scratch, transposed to NCHW per image.
+
+constexpr int kGroup = 8;  // images per repacked group (their planes stay in L1 / L2)
+constexpr int kMR = 6;     // output pixels per register tile
+
+struct SmallPlan {
+  int cin, cout, h, w;  // the layer's input
+  int oh, ow;           // its output
+  int front;            // 1: the zero border in front (convolution), 0: behind (transpose)
+  long plane;           // (h + 1) · (w + 1): one channel's zero-bordered plane
+  long in_img;          // cin · plane floats per repacked image
+};
+
+struct Row {
+  const float* a;  // the row's first tap in the repacked input
+  float* dst;      // its cout outputs in the NHWC scratch
+};
+
+struct TapList {
+  int n;
+  int off[9];  // offsets from Row::a
+  int tap[9];  // ky · 3 + kx: which packed weight block
+};
+
+// Every input channel into its own zero-bordered plane, gated: the tiles broadcast their inputs
+// from these (a channel's stride is one plane), the border makes every tap a valid load.
+void pack_planes(const SmallPlan& p, const float* x, const float* m, int gate, float* s) {
+  const int pw = p.w + 1;
+  for (int c = 0; c < p.cin; ++c) {
+    for (int y = 0; y < p.h; ++y) {
+      const long at = ((long)c * p.h + y) * p.w;
+      gate_row(x + at, m ? m + at : nullptr, gate, s + c * p.plane + (long)(y + p.front) * pw + p.front, p.w);
+    }
+  }
+}
+
+// A register tile: kMR rows × 16 output channels, in named variables (GCC kept an array of
+// accumulators on the stack, a store per FMA). The rows past the last write into `trash`.
+void small_tile(const Row* rows, const TapList& t, const SmallPlan& p, const float* wp, int co,
+                const float* b, int act) {
+  const long plane = p.plane, cout = p.cout, step = (long)p.cin * p.cout;
+  const int cin = p.cin, n_taps = t.n;
+  const __m256 b0 = b ? _mm256_loadu_ps(b + co) : _mm256_setzero_ps();
+  const __m256 b1 = b ? _mm256_loadu_ps(b + co + 8) : _mm256_setzero_ps();
+  __m256 c00 = b0, c01 = b1, c10 = b0, c11 = b1, c20 = b0, c21 = b1;
+  __m256 c30 = b0, c31 = b1, c40 = b0, c41 = b1, c50 = b0, c51 = b1;
+  for (int k = 0; k < n_taps; ++k) {
+    const float* wt = wp + t.tap[k] * step + co;
+    const int off = t.off[k];
+    const float *a0 = rows[0].a + off, *a1 = rows[1].a + off, *a2 = rows[2].a + off;
+    const float *a3 = rows[3].a + off, *a4 = rows[4].a + off, *a5 = rows[5].a + off;
+    for (int c = 0; c < cin; ++c, wt += cout) {
+      const long q = c * plane;
+      const __m256 w0 = _mm256_loadu_ps(wt), w1 = _mm256_loadu_ps(wt + 8);
+      __m256 v = _mm256_broadcast_ss(a0 + q);
+      c00 = _mm256_fmadd_ps(v, w0, c00), c01 = _mm256_fmadd_ps(v, w1, c01);
+      v = _mm256_broadcast_ss(a1 + q);
+      c10 = _mm256_fmadd_ps(v, w0, c10), c11 = _mm256_fmadd_ps(v, w1, c11);
+      v = _mm256_broadcast_ss(a2 + q);
+      c20 = _mm256_fmadd_ps(v, w0, c20), c21 = _mm256_fmadd_ps(v, w1, c21);
+      v = _mm256_broadcast_ss(a3 + q);
+      c30 = _mm256_fmadd_ps(v, w0, c30), c31 = _mm256_fmadd_ps(v, w1, c31);
+      v = _mm256_broadcast_ss(a4 + q);
+      c40 = _mm256_fmadd_ps(v, w0, c40), c41 = _mm256_fmadd_ps(v, w1, c41);
+      v = _mm256_broadcast_ss(a5 + q);
+      c50 = _mm256_fmadd_ps(v, w0, c50), c51 = _mm256_fmadd_ps(v, w1, c51);
+    }
+  }
+  const __m256 acc[kMR][2] = {{c00, c01}, {c10, c11}, {c20, c21},
+                              {c30, c31}, {c40, c41}, {c50, c51}};
+  for (int i = 0; i < kMR; ++i) {
+    _mm256_storeu_ps(rows[i].dst + co, activate(acc[i][0], act));
+    _mm256_storeu_ps(rows[i].dst + co + 8, activate(acc[i][1], act));
+  }
+}
+
+// n rows, padded to whole tiles with copies of the first row that write into `trash`.
+void small_rows(Row* rows, int n, const TapList& t, const SmallPlan& p, const float* wp,
+                const float* b, float* trash, int act) {
+  int padded = n;
+  for (; padded % kMR; ++padded) rows[padded] = Row{rows[0].a, trash};
+  for (int co = 0; co < p.cout; co += 16)
+    for (int r = 0; r < padded; r += kMR) small_tile(rows + r, t, p, wp, co, b, act);
+}
+
+// The four output parity classes of the transpose (docs in deconv_tile): (row, col) offsets of
+// the taps in the input and which weight each uses, per class (a, b) = (0,0), (0,1), (1,0), (1,1).
+TapList deconv_taps(const SmallPlan& p, int cls) {
+  const int c = 1, r = p.w + 1;
+  switch (cls) {
+    case 0: return TapList{1, {0}, {4}};
+    case 1: return TapList{2, {0, c}, {5, 3}};
+    case 2: return TapList{2, {0, r}, {7, 1}};
+    default: return TapList{4, {0, c, r, r + c}, {8, 6, 2, 0}};
+  }
+}
+
+// A group of g images: repacked, every class's rows through the tiles, NHWC → NCHW.
+void small_group(const SmallPlan& p, bool transposed, const float* x, const float* m, int gate,
+                 const float* wp, const float* b, float* out, int g, float* s, float* o, Row* rows,
+                 float* trash, int act) {
+  const long in_sz = (long)p.cin * p.h * p.w, ohw = (long)p.oh * p.ow;
+  for (int i = 0; i < g; ++i)
+    pack_planes(p, x + i * in_sz, m ? m + i * in_sz : nullptr, gate, s + i * p.in_img);
+  const int pw = p.w + 1;
+  if (!transposed) {
+    TapList t{9, {}, {}};
+    for (int k = 0; k < 9; ++k) t.off[k] = (k / 3) * pw + k % 3, t.tap[k] = k;
+    int n = 0;
+    for (int i = 0; i < g; ++i)
+      for (int oy = 0; oy < p.oh; ++oy)
+        for (int ox = 0; ox < p.ow; ++ox)
+          rows[n++] = Row{s + i * p.in_img + (long)2 * oy * pw + 2 * ox,
+                          o + (i * ohw + (long)oy * p.ow + ox) * p.cout};
+    small_rows(rows, n, t, p, wp, b, trash, act);
+  } else {
+    for (int cls = 0; cls < 4; ++cls) {
+      const int ca = cls >> 1, cb = cls & 1;
+      int n = 0;
+      for (int i = 0; i < g; ++i)
+        for (int y = 0; y < p.h; ++y)
+          for (int xx = 0; xx < p.w; ++xx)
+            rows[n++] = Row{s + i * p.in_img + (long)y * pw + xx,
+                            o + (i * ohw + (long)(2 * y + ca) * p.ow + 2 * xx + cb) * p.cout};
+      small_rows(rows, n, deconv_taps(p, cls), p, wp, b, trash, act);
+    }
+  }
+  for (int i = 0; i < g; ++i)
+    for (int c = 0; c < p.cout; ++c) {
+      float* d = out + ((long)i * p.cout + c) * ohw;
+      const float* src = o + i * ohw * p.cout + c;
+      for (long q = 0; q < ohw; ++q) d[q] = src[q * p.cout];
+    }
+}
+
+// The weights as (tap, in, out): w is (cout, cin, 3, 3) for a convolution, (cin, cout, 3, 3) for
+// a transpose.
+void pack_weights(const float* w, int cin, int cout, bool transposed, float* wp) {
+  for (int ci = 0; ci < cin; ++ci)
+    for (int co = 0; co < cout; ++co) {
+      const float* src = w + (transposed ? (long)ci * cout + co : (long)co * cin + ci) * 9;
+      for (int k = 0; k < 9; ++k) wp[((long)k * cin + ci) * cout + co] = src[k];
+    }
+}
+
 }  // namespace
 
 extern "C" {
+
+// A stride-2 3 × 3 convolution (transposed = 0) or its transpose (1) on small images, n of them;
+// cout a multiple of 16, w ≤ 64. 0 on success, 1 when the scratch could not be allocated.
+int ts_small_s2(const float* x, const float* m, int gate, const float* w, const float* b,
+                float* out, int n, int cin, int cout, int h, int wd, int act, int transposed) {
+  const int oh = transposed ? 2 * h : h / 2, ow = transposed ? 2 * wd : wd / 2;
+  const long plane = (long)(h + 1) * (wd + 1);
+  const SmallPlan p{cin, cout, h, wd, oh, ow, transposed ? 0 : 1, plane, plane * cin};
+  const long in_sz = (long)cin * h * wd, out_sz = (long)cout * oh * ow;
+  float* wp = scratch(9L * cin * cout);
+  float* s = scratch(kGroup * p.in_img);
+  float* o = scratch(kGroup * out_sz);
+  Row* rows = static_cast<Row*>(malloc(sizeof(Row) * (kGroup * oh * ow + kMR)));
+  float* trash = scratch(cout);
+  int rc = !(wp && s && o && rows && trash);
+  if (!rc) {
+    pack_weights(w, cin, cout, transposed, wp);
+    for (int i = 0; i < n; i += kGroup) {
+      const int g = n - i < kGroup ? n - i : kGroup;
+      small_group(p, transposed, x + i * in_sz, m ? m + i * in_sz : nullptr, gate, wp, b,
+                  out + i * out_sz, g, s, o, rows, trash, act);
+    }
+  }
+  free(wp);
+  free(s);
+  free(o);
+  free(rows);
+  free(trash);
+  return rc;
+}
 
 // n images, one after the other (the caller's worker threads run chunks side by side). 0 on
 // success, 1 when the scratch could not be allocated. H, W even and W / 2 a multiple of 8.
@@ -253,16 +436,138 @@ int ts_deconv_s2(const float* y, const float* m, int gate, const float* w, const
   return 0;
 }
 
+}  // extern "C"
+
+namespace {
+
+// ---- a whole stack of layers, a group of images at a time ------------------------------------
+//
+// Layer by layer over the whole chunk, each layer's 2 MB input had left the cache by the time the
+// next layer read it; here a group of kStackGroup images goes through every layer before the next
+// group starts, so what a layer reads was written a moment before (L1 / L2). The activations the
+// backward pass needs are still written out (`out`); the others stay in a group-sized scratch.
+
+constexpr int kStackGroup = 4;
+
+struct StackLayer {
+  int kind;               // 0 ts_conv_s2's kernel, 1 ts_deconv_s2's, 2 / 3 ts_small_s2's (conv / transpose)
+  int cin, cout, h, w;    // the input
+  int gate, act;
+  const float* weight;
+  const float* bias;      // or null
+  const float* m;         // the gate's tensor (the input's shape, n images) or null
+  float* out;             // n images of output, or null: a scratch the next layer reads
+};
+
+struct StackState {  // what one layer needs besides its inputs
+  ConvPlan conv;
+  DeconvPlan deconv;
+  SmallPlan small;
+  long in_sz, out_sz;
+  float *s, *o, *wp, *trash, *group_out;
+  Row* rows;
+};
+
+bool stack_prepare(const StackLayer& l, StackState& st) {
+  st = StackState{};
+  st.in_sz = (long)l.cin * l.h * l.w;
+  const bool up = l.kind == 1 || l.kind == 3;
+  const int oh = up ? 2 * l.h : l.h / 2, ow = up ? 2 * l.w : l.w / 2;
+  st.out_sz = (long)l.cout * oh * ow;
+  if (l.kind == 0) {
+    st.conv = ConvPlan{l.cin, l.cout, oh, ow, ow + 1, (long)(oh + 1) * (ow + 1)};
+    st.s = scratch(4L * l.cin * st.conv.plane);
+  } else if (l.kind == 1) {
+    st.deconv = DeconvPlan{l.cin, l.cout, l.h, l.w, l.w + 1, (long)(l.h + 1) * (l.w + 1)};
+    st.s = scratch((long)l.cin * st.deconv.plane + 8);
+  } else {
+    const long plane = (long)(l.h + 1) * (l.w + 1);
+    st.small = SmallPlan{l.cin, l.cout, l.h, l.w, oh, ow, up ? 0 : 1, plane, plane * l.cin};
+    st.wp = scratch(9L * l.cin * l.cout);
+    st.s = scratch(kGroup * st.small.in_img);
+    st.o = scratch(kGroup * st.out_sz);
+    st.trash = scratch(l.cout);
+    st.rows = static_cast<Row*>(malloc(sizeof(Row) * (kGroup * oh * ow + kMR)));
+    if (st.wp) pack_weights(l.weight, l.cin, l.cout, up, st.wp);
+    if (!(st.wp && st.o && st.trash && st.rows)) return false;
+  }
+  if (!l.out) st.group_out = scratch(kStackGroup * st.out_sz);
+  return st.s && (l.out || st.group_out);
+}
+
+void stack_free(StackState& st) {
+  free(st.s), free(st.o), free(st.wp), free(st.trash), free(st.group_out), free(st.rows);
+}
+
+// Layer l on g images at x (consecutive) into out.
+void stack_layer(const StackLayer& l, StackState& st, const float* x, const float* m, float* out,
+                 int g) {
+  if (l.kind >= 2) {
+    for (int i = 0; i < g; i += kGroup) {
+      const int k = g - i < kGroup ? g - i : kGroup;
+      small_group(st.small, l.kind == 3, x + i * st.in_sz, m ? m + i * st.in_sz : nullptr, l.gate,
+                  st.wp, l.bias, out + i * st.out_sz, k, st.s, st.o, st.rows, st.trash, l.act);
+    }
+    return;
+  }
+  for (int i = 0; i < g; ++i) {
+    const float* mi = m ? m + i * st.in_sz : nullptr;
+    if (l.kind == 0)
+      conv_image(st.conv, x + i * st.in_sz, mi, l.gate, l.weight, l.bias, out + i * st.out_sz,
+                 st.s, l.act);
+    else
+      deconv_image(st.deconv, x + i * st.in_sz, mi, l.gate, l.weight, l.bias,
+                   out + i * st.out_sz, st.s, l.act);
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// The layers one after the other on n images (layer k + 1's input: layer k's output), a group of
+// images at a time. The last layer needs an `out`. 0 on success, 1 when out of memory.
+int ts_stack(const float* x, int n, int n_layers, const StackLayer* layers) {
+  StackState st[16];
+  if (n_layers > 16 || n_layers < 1 || !layers[n_layers - 1].out) return 1;
+  int ok = 1, ready = 0;
+  for (; ready < n_layers && ok; ++ready) ok = stack_prepare(layers[ready], st[ready]);
+  for (int i0 = 0; ok && i0 < n; i0 += kStackGroup) {
+    const int g = n - i0 < kStackGroup ? n - i0 : kStackGroup;
+    const float* in = x + i0 * st[0].in_sz;
+    for (int k = 0; k < n_layers; ++k) {
+      const StackLayer& l = layers[k];
+      float* out = l.out ? l.out + i0 * st[k].out_sz : st[k].group_out;
+      stack_layer(l, st[k], in, l.m ? l.m + i0 * st[k].in_sz : nullptr, out, g);
+      in = out;
+    }
+  }
+  for (int k = 0; k < ready; ++k) stack_free(st[k]);
+  return ok ? 0 : 1;
+}
+
 // Per row i of p (n rows of hw): loss[i] = mean((p − t)²) with t the row i mod n_tasks of
 // `target`; g (when not null) = scale · (p − t), dΣL/dp for scale = 2 / hw.
 void ts_mse_rows(const float* p, const float* target, float* loss, float* g, int n, int n_tasks,
                  int hw, float scale) {
+  const __m256 vs = _mm256_set1_ps(scale);
   for (int i = 0; i < n; ++i) {
     const float* pi = p + (long)i * hw;
     const float* ti = target + (long)(i % n_tasks) * hw;
     float* gi = g ? g + (long)i * hw : nullptr;
-    double sum = 0.;
-    for (int k = 0; k < hw; ++k) {
+    __m256d s0 = _mm256_setzero_pd(), s1 = _mm256_setzero_pd();  // the squares summed in double
+    int k = 0;
+    for (; k + 8 <= hw; k += 8) {
+      const __m256 d = _mm256_sub_ps(_mm256_loadu_ps(pi + k), _mm256_loadu_ps(ti + k));
+      const __m256 dd = _mm256_mul_ps(d, d);
+      s0 = _mm256_add_pd(s0, _mm256_cvtps_pd(_mm256_castps256_ps128(dd)));
+      s1 = _mm256_add_pd(s1, _mm256_cvtps_pd(_mm256_extractf128_ps(dd, 1)));
+      if (gi) _mm256_storeu_ps(gi + k, _mm256_mul_ps(vs, d));
+    }
+    double lanes[4];
+    _mm256_storeu_pd(lanes, _mm256_add_pd(s0, s1));
+    double sum = (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]);
+    for (; k < hw; ++k) {
       const float d = pi[k] - ti[k];
       sum += d * d;
       if (gi) gi[k] = scale * d;
@@ -308,6 +613,49 @@ void score_row(const float* pr, int pw, const float* g, int w, float c_scale, fl
   }
 }
 
+// The c_add lowest scores into lo (ascending) and the c_del highest into hi (descending), ties
+// to the first index: insertion into the k best, 8 pixels at a time tested against the current
+// k-th best (most blocks hold no candidate), those that pass inserted one by one in order.
+struct Best {
+  int* idx;
+  int k, n = 0;
+  bool low;  // true: the lowest scores
+  bool beats(float sc, const float* score) const {
+    return n < k || (low ? sc < score[idx[n - 1]] : sc > score[idx[n - 1]]);
+  }
+  bool filling() const { return n < k; }
+  float bound(const float* score) const {  // once full, a score must beat this to enter
+    if (k == 0) return low ? -__builtin_inff() : __builtin_inff();
+    return score[idx[n - 1]];
+  }
+  void insert(int at, const float* score) {
+    const float sc = score[at];
+    int j = n < k ? n++ : n - 1;
+    while (j > 0 && (low ? score[idx[j - 1]] > sc : score[idx[j - 1]] < sc)) {
+      idx[j] = idx[j - 1];
+      --j;
+    }
+    idx[j] = at;
+  }
+  void offer(int at, const float* score) {
+    if (k > 0 && beats(score[at], score)) insert(at, score);
+  }
+};
+
+void select(const float* score, int hw, int c_add, int c_del, int* lo, int* hi) {
+  Best l{lo, c_add, 0, true}, h{hi, c_del, 0, false};
+  int x = 0;
+  for (; x + 8 <= hw && (l.filling() || h.filling()); ++x) l.offer(x, score), h.offer(x, score);
+  for (; x + 8 <= hw; x += 8) {
+    const __m256 v = _mm256_loadu_ps(score + x);
+    const __m256 pass = _mm256_or_ps(_mm256_cmp_ps(v, _mm256_set1_ps(l.bound(score)), _CMP_LT_OQ),
+                                     _mm256_cmp_ps(v, _mm256_set1_ps(h.bound(score)), _CMP_GT_OQ));
+    if (!_mm256_movemask_ps(pass)) continue;
+    for (int j = x; j < x + 8; ++j) l.offer(j, score), h.offer(j, score);
+  }
+  for (; x < hw; ++x) l.offer(x, score), h.offer(x, score);
+}
+
 }  // namespace
 
 extern "C" {
@@ -331,22 +679,9 @@ void ts_optimize_tool(const float* t, const float* g, float* out, int n, int h, 
     }
     for (int y = 0; y < h; ++y) score_row(pad + (y + 1) * pw + 1, pw, gi + y * w, w, c_scale, c_grad,
                                           score + y * w, oi + y * w);
-    int nl = 0, nh = 0;  // lo: ascending scores, hi: descending (insertion into k best)
-    for (int k = 0; k < hw; ++k) {
-      const float sc = score[k];
-      if (c_add > 0 && (nl < c_add || sc < score[lo[nl - 1]])) {
-        int j = nl < c_add ? nl++ : nl - 1;
-        while (j > 0 && score[lo[j - 1]] > sc) { lo[j] = lo[j - 1]; --j; }
-        lo[j] = k;
-      }
-      if (c_del > 0 && (nh < c_del || sc > score[hi[nh - 1]])) {
-        int j = nh < c_del ? nh++ : nh - 1;
-        while (j > 0 && score[hi[j - 1]] < sc) { hi[j] = hi[j - 1]; --j; }
-        hi[j] = k;
-      }
-    }
-    for (int j = 0; j < nl; ++j) oi[lo[j]] = 1.f;
-    for (int j = 0; j < nh; ++j) oi[hi[j]] = 0.f;
+    select(score, hw, c_add, c_del, lo, hi);
+    for (int j = 0; j < c_add && j < hw; ++j) oi[lo[j]] = 1.f;
+    for (int j = 0; j < c_del && j < hw; ++j) oi[hi[j]] = 0.f;
   }
   free(score);
   free(pad);
