@@ -35,6 +35,32 @@ def rerun_binary() -> Path | None:
     return binary if binary.is_file() else None
 
 
+def recording_damage(path: Path, timeout: float = COMPACT_TIMEOUT_S) -> str | None:
+    """Why the closed file at `path` is not a whole recording (`rerun rrd verify`: e.g. no
+    footer, as when a full disk cut its last write), or None: whole, or no binary to ask.
+
+    Why a check after closing: Rerun's file writer can fail on the stream's last bytes after its
+    flush has answered, and the cut file would read as the run's recording (≈ 30 ms for a run's
+    file)."""
+    binary = rerun_binary()
+    if binary is None or not path.is_file():
+        return None
+    try:
+        done = subprocess.run(
+            [str(binary), "rrd", "verify", str(path)],
+            stdin=subprocess.DEVNULL,
+            capture_output=True,
+            timeout=timeout,
+            env={**os.environ, "RUST_LOG": "warn"},
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None  # the check could not run: the file is kept as it is
+    if done.returncode == 0:
+        return None
+    text = (done.stdout + done.stderr).decode(errors="replace").strip().splitlines()
+    return text[0] if text else f"rerun rrd verify exited {done.returncode}"
+
+
 def compact_recording(path: Path, timeout: float = COMPACT_TIMEOUT_S) -> bool:
     """Rewrite `path` in place with compacted chunks (a temporary sibling, then a rename).
     True when it was rewritten; False (the file as it was) otherwise."""

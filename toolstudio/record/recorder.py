@@ -38,7 +38,7 @@ from toolstudio.optimize.shown import TOP_K, distinct_best, loss_order
 from toolstudio.optimize.state import IterationState
 from toolstudio.record import blueprint as bp
 from toolstudio.record import sink
-from toolstudio.record.compact import compact_recording
+from toolstudio.record.compact import compact_recording, recording_damage
 from toolstudio.record.drawing import (
     LABEL_ROWS,
     RecordingError,
@@ -450,7 +450,11 @@ class RunRecorder:
             self._closed = True
             self._release()
             if self.enabled and self.lost is None:
-                compact_recording(self.path)  # few large chunks: the web viewer loads it at once
+                damage = recording_damage(self.path)
+                if damage is not None:
+                    self._lose(OSError(damage))
+                else:
+                    compact_recording(self.path)  # few large chunks: the web viewer loads it fast
             return self.path
 
     def _release(self) -> None:
