@@ -19,11 +19,18 @@ What is timed, from opening the page:
   with the protobuf descriptors the pinned rerun-notebook ships;
 - `browser_cpu_s`: the CPU seconds (user + system, /proc) the browser's processes have used by
   then: the viewer's work, which other jobs on a shared machine stretch less than wall time;
+  `browser_cpu_by_process_s` splits it by Chromium process: `renderer` (the viewer's wasm,
+  its main thread), `gpu-process` (SwiftShader rasterising the frames), `browser`, `utility`,
+  `playwright-driver` (this benchmark's polling);
 - `frame_s`: then three round trips of `viewer_control(get_state)`, which answers after the
   viewer's next frame, drawn at the last iteration (the time panel follows the data): the
   median is what one frame of this recording costs on this browser.
 
+`--window WxH` sets the browser's window (and page) size, 1280x800 unless given: on software
+WebGL a frame's cost grows with its pixels, so the size is part of what is measured.
+
     python benchmarks/rerun_load.py RUN_DIR|FILE.rrd [--limit-s 300] [--only view|serve-web]
+        [--window 1280x800]
 """
 
 from __future__ import annotations
@@ -52,6 +59,7 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--disable-background-networking"]
 TIMELINE = "iteration"
 STATE_JS = "() => window._handle ? Array.from(window._handle.viewer_state()) : null"
+WINDOW = (1280, 800)
 # ViewerControlRequest { get_state (field 3): GetStateRequest {} }, answered after a frame
 FRAME_JS = "async () => (await window._handle.viewer_control(new Uint8Array([26, 0]))).length"
 
@@ -128,9 +136,11 @@ def byte_counter(page: Any, data_port: int) -> Iterator[list[tuple[float, int]]]
     yield got
 
 
-def browser_cpu_s() -> float:
-    """CPU seconds (user + system) the browsers this process started have used so far: the
-    viewer's work itself, which a loaded machine stretches in wall time but not in CPU time."""
+def browser_cpu_s() -> dict[str, float]:
+    """CPU seconds (user + system) the browsers this process started have used so far, by
+    Chromium process type (`--type=` on its command line: `renderer` runs the viewer's wasm,
+    `gpu-process` rasterises its WebGL with SwiftShader, `browser` is the rest) and in total:
+    the viewer's work itself, which a loaded machine stretches in wall time but not in CPU time."""
     tick = os.sysconf("SC_CLK_TCK")
     parents: dict[int, int] = {}
     cpu: dict[int, float] = {}
@@ -142,19 +152,38 @@ def browser_cpu_s() -> float:
         pid = int(stat.parent.name)
         parents[pid] = int(fields[1])
         cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
-    mine, total = os.getpid(), 0.0
+    mine, by_type = os.getpid(), {"total": 0.0}
     for pid, seconds in cpu.items():
         p = pid
         while p > 1 and p != mine:
             p = parents.get(p, 1)
-        total += seconds if p == mine and pid != mine else 0.0
-    return total
+        if p == mine and pid != mine:
+            kind = process_type(pid)
+            by_type[kind] = by_type.get(kind, 0.0) + seconds
+            by_type["total"] += seconds
+    return {k: round(v, 2) for k, v in by_type.items()}
 
 
-def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, float | None]:
+def process_type(pid: int) -> str:
+    """Chromium's `--type=` of a process (`browser` without one), or `playwright-driver` (the
+    node process that carries this benchmark's polling), else `other`. Chromium rewrites its
+    children's command lines (one string, spaces), hence the search."""
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return "other"
+    match = re.search(rb"--type=([\w-]+)", cmdline)
+    if match:
+        return match[1].decode()
+    if b"playwright" in cmdline:
+        return "playwright-driver"
+    return "browser" if b"chrom" in cmdline.split(b"\0")[0] else "other"
+
+
+def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, Any]:
     """Poll the viewer's state until it holds iteration `last` with nothing left loading."""
     decode = state_decoder()
-    marks: dict[str, float | None] = dict.fromkeys(
+    marks: dict[str, Any] = dict.fromkeys(
         ["app_started_s", "to_first_iteration_s", "to_all_iterations_s", "browser_cpu_s"]
     )
     while time.monotonic() - t0 < limit_s:
@@ -168,19 +197,32 @@ def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, float |
                 marks["to_first_iteration_s"] = marks["to_first_iteration_s"] or now
             if end == last and not state.get("loading"):
                 marks["to_all_iterations_s"] = now
-                marks["browser_cpu_s"] = round(browser_cpu_s(), 2)
+                by_type = browser_cpu_s()
+                marks["browser_cpu_s"] = by_type.pop("total")
+                marks["browser_cpu_by_process_s"] = by_type
                 return marks
         page.wait_for_timeout(250)
     return marks
 
 
-def load(url: str, data_port: int, last: int, limit_s: float) -> dict:
+def window_size(text: str) -> tuple[int, int]:
+    """`WxH` (e.g. 800x500) as (width, height); argparse reports anything else as a usage error."""
+    match = re.fullmatch(r"(\d+)[xX](\d+)", text.strip())
+    if not match or min(int(match[1]), int(match[2])) < 100:
+        raise argparse.ArgumentTypeError(f"{text!r}: give WIDTHxHEIGHT in pixels, e.g. 800x500")
+    return int(match[1]), int(match[2])
+
+
+def load(url: str, data_port: int, last: int, limit_s: float, window: tuple[int, int]) -> dict:
     """Open `url` fresh; time the bytes, the viewer's ingest to iteration `last`, a frame."""
     from playwright.sync_api import sync_playwright
 
+    width, height = window
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        browser = pw.chromium.launch(
+            executable_path=CHROMIUM, headless=True, args=[*ARGS, f"--window-size={width},{height}"]
+        )
+        page = browser.new_page(viewport={"width": width, "height": height})
         with byte_counter(page, data_port) as got:
             t0 = time.monotonic()
             page.goto(url, wait_until="commit")
@@ -198,16 +240,16 @@ def load(url: str, data_port: int, last: int, limit_s: float) -> dict:
     return out
 
 
-def via_view(rrd: Path, last: int, limit_s: float) -> dict:
+def via_view(rrd: Path, last: int, limit_s: float, window: tuple[int, int]) -> dict:
     viewer = serve_file_viewer(rrd, port=0)
     try:
         port = int(viewer.file_url.split(":")[2].split("/")[0])
-        return load(viewer.url, port, last, limit_s)
+        return load(viewer.url, port, last, limit_s, window)
     finally:
         viewer.stop()
 
 
-def via_serve_web(rrd: Path, last: int, limit_s: float) -> dict:
+def via_serve_web(rrd: Path, last: int, limit_s: float, window: tuple[int, int]) -> dict:
     grpc, web = free_port(), free_port()
     rerun = Path(sys.executable).with_name("rerun")
     proc = subprocess.Popen(  # a session of its own: the wrapper script starts the viewer binary
@@ -219,7 +261,7 @@ def via_serve_web(rrd: Path, last: int, limit_s: float) -> dict:
     try:
         time.sleep(3.0)  # the CLI binds its two ports
         proxy = quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
-        return load(f"http://127.0.0.1:{web}/?url={proxy}", grpc, last, limit_s)
+        return load(f"http://127.0.0.1:{web}/?url={proxy}", grpc, last, limit_s, window)
     finally:
         os.killpg(proc.pid, signal.SIGTERM)  # the binary too, not only its wrapper
         proc.wait(timeout=10)
@@ -230,6 +272,7 @@ def main() -> None:
     ap.add_argument("run", type=Path)
     ap.add_argument("--limit-s", type=float, default=300.0)
     ap.add_argument("--only", choices=["view", "serve-web"])
+    ap.add_argument("--window", type=window_size, default=WINDOW, metavar="WxH")
     args = ap.parse_args()
     rrd = find_recording(args.run)
     last = last_iteration(rrd)
@@ -239,11 +282,12 @@ def main() -> None:
         "recording": str(rrd),
         "recording_bytes": rrd.stat().st_size,
         "last_iteration": last,
+        "window": "{}x{}".format(*args.window),
     }
     if args.only != "serve-web":
-        out["view"] = via_view(rrd, last, args.limit_s)
+        out["view"] = via_view(rrd, last, args.limit_s, args.window)
     if args.only != "view":
-        out["serve_web"] = via_serve_web(rrd, last, args.limit_s)
+        out["serve_web"] = via_serve_web(rrd, last, args.limit_s, args.window)
     out["load_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out, indent=1))
 
