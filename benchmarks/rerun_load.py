@@ -175,9 +175,10 @@ def process_type(pid: int) -> str:
     match = re.search(rb"--type=([\w-]+)", cmdline)
     if match:
         return match[1].decode()
-    if b"playwright" in cmdline:
-        return "playwright-driver"
-    return "browser" if b"chrom" in cmdline.split(b"\0")[0] else "other"
+    program = cmdline.split(b"\0")[0].split(b" ")[0]  # its user-data dir names playwright too
+    if b"chrom" in program:
+        return "browser"
+    return "playwright-driver" if b"playwright" in cmdline else "other"
 
 
 def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, Any]:
