@@ -164,7 +164,8 @@ def test_one_row_per_iteration_for_the_best_tool_and_the_losses(recorded):
 
     loss = table(path, blueprint.LOSS)
     assert loss.column("iteration").to_pylist() == iterations
-    best_l = [r[0] for r in loss.column(f"{blueprint.LOSS}:{blueprint.LOSS_BEST}").to_pylist()]
+    data = table(path, blueprint.LOSS_DATA)
+    best_l = [r[0] for r in data.column(f"{blueprint.LOSS_DATA}:{blueprint.LOSS_BEST}").to_pylist()]
     np.testing.assert_allclose(best_l, [s.best.loss for s in states], rtol=1e-6)
     assert best_l[-1] == pytest.approx(sol.loss, rel=1e-6)
     assert all(b <= a + 1e-12 for a, b in itertools.pairwise(best_l))
@@ -173,13 +174,16 @@ def test_one_row_per_iteration_for_the_best_tool_and_the_losses(recorded):
     for state, row in zip(states, drawn, strict=True):
         expected = [state.best.loss, *np.quantile(state.losses, [0.0, 0.5, 1.0])]
         np.testing.assert_allclose(row, np.log10(expected), rtol=1e-6)
+    # the loss view draws those four lines and nothing else: no other numbers in its entity
+    drawable = [c for c in loss.column_names if c.startswith(blueprint.LOSS + ":")]
+    assert all(":Scalars:" in c or ":SeriesLines:" in c for c in drawable), drawable
 
 
 def test_losses_of_all_candidates_are_one_row_of_b_values(recorded):
     path, _, states, _ = recorded
-    t = table(path, blueprint.LOSS)
+    t = table(path, blueprint.LOSS_DATA)
     assert t.column("iteration").to_pylist() == list(range(ITERS + 1))
-    rows = t.column(f"{blueprint.LOSS}:{blueprint.LOSS_CANDIDATES}").to_pylist()
+    rows = t.column(f"{blueprint.LOSS_DATA}:{blueprint.LOSS_CANDIDATES}").to_pylist()
     assert all(len(r) == B for r in rows)
     np.testing.assert_allclose(rows, [s.losses for s in states], rtol=1e-6)
     # ... and not one entity per candidate
@@ -243,7 +247,8 @@ def test_the_rounds_of_a_closed_loop_are_drawn_as_rounds(tmp_path, problem):
     colours = loss.column(f"{blueprint.LOSS}:SeriesLines:colors").to_pylist()
     assert [i for i, c in enumerate(colours) if c is not None] == [0, 2, 4]
     assert colours[0] != colours[2] and colours[0] == colours[4]
-    assert loss.column(f"{blueprint.LOSS}:{blueprint.LOSS_ROUND}").to_pylist() == [
+    data = table(path, blueprint.LOSS_DATA)
+    assert data.column(f"{blueprint.LOSS_DATA}:{blueprint.LOSS_ROUND}").to_pylist() == [
         [0],
         [0],
         [1],
@@ -330,6 +335,7 @@ def test_the_file_holds_few_large_chunks_for_the_web_viewer(recorded):
     temporal = {str(c.entity_path) for c in chunks if not c.is_static}
     assert temporal <= {
         blueprint.LOSS,
+        blueprint.LOSS_DATA,
         blueprint.TOOLS,
         blueprint.TASKS,
         blueprint.TABLE_BEST,

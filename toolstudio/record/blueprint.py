@@ -43,12 +43,15 @@ BEST_TOOL = "/optim/best/tool"  # data for readers (tile 0 of TOOLS), not drawn
 BEST_THETA = "/optim/best/theta"  # data for readers (the arm on the table draws it), not drawn
 # log10 L of the best so far, and of the batch's best, median and worst candidate, one entity:
 # readable at any batch size (the viewer has no log axis, and a batch's L spans decades once
-# penalties are added); every candidate's L and the best's L rows ride along as data.
+# penalties are added).
 LOSS = "/optim/loss"
 LOSS_SERIES = ("best so far", "best of the batch", "median", "worst")
-LOSS_CANDIDATES = "candidates"  # LOSS's AnyValues: L of all B candidates (not drawn)
-LOSS_BEST = "best"  # LOSS's AnyValues: the best so far's L
-LOSS_ROUND = "round"  # LOSS's AnyValues: the closed loop's round (0 when there is one)
+# Every candidate's L, the best's L and the round, as data for readers, on an entity of their
+# own: inside LOSS the viewer drew each candidate's L as one more line ("worst[4]", ...).
+LOSS_DATA = "/data/loss"
+LOSS_CANDIDATES = "candidates"  # LOSS_DATA's AnyValues: L of all B candidates
+LOSS_BEST = "best"  # LOSS_DATA's AnyValues: the best so far's L
+LOSS_ROUND = "round"  # LOSS_DATA's AnyValues: the closed loop's round (0 when there is one)
 
 _ID_NAMESPACE = uuid.UUID("6f1c7d0e-5b0a-4e57-9f43-2d1f0b6a8c11")
 

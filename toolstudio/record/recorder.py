@@ -264,7 +264,7 @@ class RunRecorder:
         self, rec: rr.RecordingStream, losses: NDArray[np.float64], best: float
     ) -> None:
         """log10 L of the best so far and of the batch's best, median and worst (drawn), with
-        every candidate's L, the best's L and the round as data, in one entity."""
+        every candidate's L, the best's L and the round as data beside it (`bp.LOSS_DATA`)."""
         finite = losses[np.isfinite(losses)]
         band = np.quantile(finite, [0.0, 0.5, 1.0]) if len(finite) else np.full(3, np.nan)
         drawn = np.log10(np.maximum(np.concatenate([[best], band]), _LOG_FLOOR))
@@ -273,7 +273,8 @@ class RunRecorder:
             bp.LOSS_BEST: best,
             bp.LOSS_ROUND: self._round or 0,
         }
-        rec.log(bp.LOSS, rr.Scalars(drawn), rr.AnyValues(**values))
+        rec.log(bp.LOSS, rr.Scalars(drawn))
+        rec.log(bp.LOSS_DATA, rr.AnyValues(**values))
 
     def _log_tools(
         self, rec: rr.RecordingStream, state: IterationState, losses: NDArray[np.float64]
