@@ -166,6 +166,13 @@ def test_optimize_on_a_full_disk_keeps_the_previous_result(runs) -> None:
     _full_disk_line(_step(runs, "optimize-full"), str(runs["dir"] / "res"))
 
 
+def test_a_process_that_lost_its_recordings_still_exits(runs) -> None:
+    """The driver ends once its steps are done. Before `sink.abandon` kept the dropped streams
+    from ever being finalised, Python's teardown dropped them at exit, their `__del__` flushed
+    into the dead sink and the process never ended (2 of 4 runs, every step done)."""
+    assert not runs["hung"], f"the driver did not exit within {HANG_LIMIT_S} s: {runs['stderr']}"
+
+
 @pytest.mark.parametrize("limit", RRD_LIMITS)
 def test_a_recording_that_cannot_be_written_never_hangs_the_run(runs, limit: int) -> None:
     w = runs["dir"]

@@ -476,7 +476,7 @@ class RunRecorder:
         file (it would read as the run's recording) and say so once."""
         rec, self._rec = self._rec, None
         if rec is not None:
-            sink.ABANDONED.append(rec)
+            sink.abandon(rec)
             rr.unregister_shutdown()  # Rerun's exit flush would wait on that sink for ever
         if self.lost is not None:
             return

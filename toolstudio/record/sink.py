@@ -8,6 +8,7 @@ a full disk from other failures so the recorder can say which in one line.
 
 from __future__ import annotations
 
+import ctypes
 import queue
 import re
 import tempfile
@@ -28,6 +29,17 @@ SINK_TIMEOUT_S = 10.0
 _PROBE_BYTES = 1 << 20  # a failed sink that cannot write 1 MiB beside the file: a full disk
 # Streams whose sink stopped answering: never dropped (dropping one flushes, i.e. waits for ever).
 ABANDONED: list[Any] = []
+
+
+def abandon(rec: Any) -> None:
+    """Keep `rec` alive for the life of the process, its teardown included.
+
+    A list alone is not enough: at exit Python clears module globals, the stream's `__del__`
+    then flushes into the dead sink and the process never ends (seen in 1 of 2 runs of
+    tests/test_full_disk.py's driver, all its steps done). One reference that nothing owns keeps
+    the stream from ever being finalised; the OS reclaims it with the process."""
+    ABANDONED.append(rec)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(rec))
 
 
 @dataclass
