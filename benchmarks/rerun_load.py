@@ -1,16 +1,23 @@
 """How long a run's recording takes to load in Rerun's web viewer, to the last iteration (JSON).
 
-Two ways of serving the same `.rrd` to Debian's chromium (headless, software WebGL), each
-opened fresh:
+The same `.rrd` opened fresh in Debian's chromium (headless, software WebGL), case by case:
 
-- `view`: what `toolstudio view DIR` does without a display: Rerun's web viewer and the file
-  served over HTTP from one process; the viewer fetches the file in one request;
-- `serve-web`: `rerun --serve-web FILE` (the pinned wheel's CLI), opened at the address with
+- `view`: what `toolstudio view DIR` does without a display: Rerun's web viewer page (its
+  `console.debug` silenced, `toolstudio.record.viewer_page`) and the file served over HTTP from
+  one process; the viewer fetches the file in one request. Driven by Playwright, which, like
+  DevTools, has every console message of the page serialised and sent to it;
+- `view_console_debug`: the same with `?console_debug`, the viewer's debug messages kept as
+  Rerun's own page has them (≈18,600 for a 50-iteration run, 3.4 MB of text);
+- `view_no_devtools`, `view_console_debug_no_devtools`: the two pages in a chromium with no
+  client listening to its console (`BareChromium`: one DevTools connection that only navigates
+  and evaluates), the nearest to a person's browser without DevTools open;
+- `serve_web`: `rerun --serve-web FILE` (the pinned wheel's CLI), opened at the address with
   `?url=rerun+http://…/proxy`, where the recording is streamed through its gRPC proxy.
 
 What is timed, from opening the page:
 
-- `to_last_byte_s`: the recording's bytes stop arriving (Chrome's DevTools network events);
+- `to_last_byte_s`: the recording's bytes stop arriving (Chrome's DevTools network events; not
+  in the `_no_devtools` cases, where no domain is enabled);
 - `app_started_s`: the viewer's code has loaded and started (its page sets `window._handle`);
 - `to_first_iteration_s`, `to_all_iterations_s`: the viewer's store holds the first / the last
   iteration of the file's `iteration` timeline and nothing is loading any more. Read from the
@@ -26,10 +33,11 @@ What is timed, from opening the page:
   viewer's next frame, drawn at the last iteration (the time panel follows the data): the
   median is what one frame of this recording costs on this browser.
 
+`--floor` measures each case on the viewer's floor too (`write_floor`), right after the run.
 `--window WxH` sets the browser's window (and page) size, 1280x800 unless given: on software
 WebGL a frame's cost grows with its pixels, so the size is part of what is measured.
 
-    python benchmarks/rerun_load.py RUN_DIR|FILE.rrd [--limit-s 300] [--only view|serve-web]
+    python benchmarks/rerun_load.py RUN_DIR|FILE.rrd [--limit-s 300] [--only CASE ...]
         [--window 1280x800]
 """
 
@@ -46,7 +54,9 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+import urllib.request
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -206,6 +216,19 @@ def follow(page: Any, t0: float, last: int, limit_s: float) -> dict[str, Any]:
     return marks
 
 
+def follow_and_time_a_frame(page: Any, t0: float, last: int, limit_s: float) -> dict[str, Any]:
+    """`follow`, then `frame_s`: the median of three `viewer_control(get_state)` round trips."""
+    out = follow(page, t0, last, limit_s)
+    frames = []
+    if out["to_all_iterations_s"] is not None:
+        for _ in range(3):
+            t1 = time.monotonic()
+            page.evaluate(FRAME_JS)
+            frames.append(time.monotonic() - t1)
+    out["frame_s"] = round(statistics.median(frames), 2) if frames else None
+    return out
+
+
 def window_size(text: str) -> tuple[int, int]:
     """`WxH` (e.g. 800x500) as (width, height); argparse reports anything else as a usage error."""
     match = re.fullmatch(r"(\d+)[xX](\d+)", text.strip())
@@ -227,25 +250,92 @@ def load(url: str, data_port: int, last: int, limit_s: float, window: tuple[int,
         with byte_counter(page, data_port) as got:
             t0 = time.monotonic()
             page.goto(url, wait_until="commit")
-            out: dict[str, Any] = follow(page, t0, last, limit_s)
-            frames = []
-            if out["to_all_iterations_s"] is not None:
-                for _ in range(3):
-                    t1 = time.monotonic()
-                    page.evaluate(FRAME_JS)
-                    frames.append(time.monotonic() - t1)
+            out = follow_and_time_a_frame(page, t0, last, limit_s)
         browser.close()
-    out["frame_s"] = round(statistics.median(frames), 2) if frames else None
     out["bytes_received"] = sum(n for _, n in got)
     out["to_last_byte_s"] = round(got[-1][0] - t0, 2) if got else None
     return out
 
 
-def via_view(rrd: Path, last: int, limit_s: float, window: tuple[int, int]) -> dict:
-    viewer = serve_file_viewer(rrd, port=0)
+class BareChromium:
+    """Debian's chromium with no client listening to its console: one DevTools connection that
+    only navigates and evaluates (no Runtime, Console or Network domain enabled), so the page's
+    console messages are not serialised and sent out as they are to Playwright (or DevTools).
+    The nearest a measurement gets to a person's browser without DevTools open. Quacks like the
+    Playwright page `follow` polls (`evaluate`, `wait_for_timeout`)."""
+
+    def __init__(self, window: tuple[int, int]) -> None:
+        from websockets.sync.client import connect
+
+        self._dir = tempfile.TemporaryDirectory()
+        self._proc = subprocess.Popen(
+            [CHROMIUM, "--headless", *ARGS, "--window-size={},{}".format(*window),
+             "--remote-debugging-port=0", f"--user-data-dir={self._dir.name}", "about:blank"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        port_file, deadline = Path(self._dir.name) / "DevToolsActivePort", time.monotonic() + 60
+        while not port_file.is_file() or not port_file.read_text().strip():
+            if time.monotonic() > deadline:
+                raise RuntimeError("chromium did not open its DevTools port in 60 s")
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=30) as r:
+            pages = [t for t in json.load(r) if t["type"] == "page"]
+        self._ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=None)
+        self._id = 0
+
+    def _call(self, method: str, params: dict[str, Any]) -> dict[str, Any]:
+        self._id += 1
+        self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:  # no domain is enabled: only answers arrive
+            msg = json.loads(self._ws.recv(timeout=600))
+            if msg.get("id") == self._id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return dict(msg["result"])
+
+    def goto(self, url: str) -> None:
+        self._call("Page.navigate", {"url": url})
+
+    def evaluate(self, js: str) -> Any:
+        """`js` a function, as Playwright takes it; its (awaited) value."""
+        params = {"expression": f"({js})()", "returnByValue": True, "awaitPromise": True}
+        return self._call("Runtime.evaluate", params)["result"].get("value")
+
+    def wait_for_timeout(self, ms: float) -> None:
+        time.sleep(ms / 1000)
+
+    def close(self) -> None:
+        self._ws.close()
+        self._proc.terminate()
+        self._proc.wait(timeout=30)
+        self._dir.cleanup()
+
+
+def load_bare(url: str, last: int, limit_s: float, window: tuple[int, int]) -> dict:
+    """`load` in a `BareChromium` (no byte counts: the Network domain stays off)."""
+    browser = BareChromium(window)
     try:
+        t0 = time.monotonic()
+        browser.goto(url)
+        return follow_and_time_a_frame(browser, t0, last, limit_s)
+    finally:
+        browser.close()
+
+
+def via_view(
+    rrd: Path, last: int, limit_s: float, window: tuple[int, int], loud: bool, bare: bool
+) -> dict:
+    """`toolstudio view`'s page; `loud`: with `?console_debug`, the viewer's debug messages
+    kept, as Rerun's own page has them; `bare`: in a `BareChromium`."""
+    viewer = serve_file_viewer(rrd, port=0)
+    url = viewer.url + ("&console_debug" if loud else "")
+    try:
+        if bare:
+            return load_bare(url, last, limit_s, window)
         port = int(viewer.file_url.split(":")[2].split("/")[0])
-        return load(viewer.url, port, last, limit_s, window)
+        return load(url, port, last, limit_s, window)
     finally:
         viewer.stop()
 
@@ -268,11 +358,40 @@ def via_serve_web(rrd: Path, last: int, limit_s: float, window: tuple[int, int])
         proc.wait(timeout=10)
 
 
+def write_floor(path: Path, last: int) -> Path:
+    """The viewer's floor beside a run: one scalar per iteration 0..`last` on the same timeline,
+    no layout, compacted as runs are (two chunks): what loading costs with nearly nothing drawn."""
+    import rerun as rr
+
+    from toolstudio.record.compact import compact_recording
+
+    rec = rr.RecordingStream("toolstudio-floor")
+    rec.save(path)
+    for i in range(last + 1):
+        rec.set_time(TIMELINE, sequence=i)
+        rec.log("/optim/loss", rr.Scalars([1.0 / (i + 1)]))
+    rec.flush()
+    rec.disconnect()
+    compact_recording(path)
+    return path
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("--limit-s", type=float, default=300.0)
-    ap.add_argument("--only", choices=["view", "serve-web"])
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        choices=["view", "view_console_debug", "view_no_devtools",
+                 "view_console_debug_no_devtools", "serve_web"],
+        help="these cases only (default: all)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--floor",
+        action="store_true",
+        help="each case also on the viewer's floor: one scalar per iteration, no layout",
+    )
     ap.add_argument("--window", type=window_size, default=WINDOW, metavar="WxH")
     args = ap.parse_args()
     rrd = find_recording(args.run)
@@ -285,10 +404,26 @@ def main() -> None:
         "last_iteration": last,
         "window": "{}x{}".format(*args.window),
     }
-    if args.only != "serve-web":
-        out["view"] = via_view(rrd, last, args.limit_s, args.window)
-    if args.only != "view":
-        out["serve_web"] = via_serve_web(rrd, last, args.limit_s, args.window)
+
+    def cases(f: Path, last: int) -> dict[str, Callable[[], dict]]:
+        lim, win = args.limit_s, args.window
+        return {
+            "view": lambda: via_view(f, last, lim, win, loud=False, bare=False),
+            "view_console_debug": lambda: via_view(f, last, lim, win, loud=True, bare=False),
+            "view_no_devtools": lambda: via_view(f, last, lim, win, loud=False, bare=True),
+            "view_console_debug_no_devtools": lambda: via_view(
+                f, last, lim, win, loud=True, bare=True
+            ),
+            "serve_web": lambda: via_serve_web(f, last, lim, win),
+        }
+
+    names = args.only or list(cases(rrd, last))
+    with tempfile.TemporaryDirectory() as tmp:
+        floor = write_floor(Path(tmp) / "floor.rrd", last) if args.floor else None
+        for name in names:  # the run, then its floor: back to back, in the same load
+            out[name] = cases(rrd, last)[name]()
+            if floor is not None:
+                out.setdefault("floor", {})[name] = cases(floor, last)[name]()
     out["load_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out, indent=1))
 

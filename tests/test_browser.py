@@ -1,9 +1,11 @@
-"""One end-to-end test in a real browser: Debian's chromium driven by Playwright.
+"""End-to-end tests in a real browser: Debian's chromium driven by Playwright.
 
-The page loads, the arm is in the scene, Optimize names its phase in the page and leads to a
-finished run, Export downloads the
-bend-template zip, a screenshot is left in test-artifacts/ (git-ignored) for a person to look at,
-and after the tab is closed a new one shows the same run. Never a downloaded browser: `.ci/run` installs Debian's `chromium` with apt.
+The studio's page loads, the arm is in the scene, Optimize names its phase in the page and leads
+to a finished run, Export downloads the bend-template zip, a screenshot is left in
+test-artifacts/ (git-ignored) for a person to look at, and after the tab is closed a new one
+shows the same run. Rerun's web viewer page as
+`toolstudio view` serves it: it loads a recording, its debug chatter silenced. Never a
+downloaded browser: `.ci/run` installs Debian's `chromium` with apt.
 """
 
 from __future__ import annotations
@@ -346,3 +348,56 @@ def test_a_tab_that_joins_mid_run_gets_the_whole_loss_history(studio) -> None:
             studio.c.cancel()
             browser.close()
     assert job.result(timeout=120).cancelled
+
+
+def _small_recording(path: Path, recording_id: str) -> None:
+    """A recording of the toolstudio application: three iterations of one scalar."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("toolstudio", recording_id=recording_id)
+    rec.save(path)
+    for i in range(3):
+        rec.set_time("iteration", sequence=i)
+        rec.log("/optim/loss", rr.Scalars([1.0 / (i + 1)]))
+    rec.flush()
+    rec.disconnect()
+
+
+def test_the_rerun_viewer_page_loads_a_run_without_its_debug_chatter(tmp_path) -> None:
+    """`toolstudio view`'s page (Rerun's, through `record.viewer_page`) starts the viewer, which
+    loads the recording, and none of the viewer's console.debug messages reach the console;
+    with `?console_debug` (Rerun's page as it comes) they do: thousands, the control."""
+    from toolstudio.record.viewing import serve_file_viewer
+
+    sync_api = _playwright()
+    rrd = tmp_path / "run.rrd"
+    _small_recording(rrd, "viewer-page-test")
+    viewer = serve_file_viewer(rrd, port=0)
+    counts: dict[str, dict[str, int]] = {}
+    try:
+        with sync_api.sync_playwright() as p:
+            browser = _launch(p)
+            try:
+                for name, url in (("quiet", viewer.url), ("loud", viewer.url + "&console_debug")):
+                    page = browser.new_page(viewport={"width": 800, "height": 500})
+                    seen = counts.setdefault(name, {})
+
+                    def count(m: Any, seen: dict[str, int] = seen) -> None:
+                        seen[m.type] = seen.get(m.type, 0) + 1
+
+                    page.on("console", count)
+                    page.goto(url)
+                    # the viewer's state (a protobuf) names the recording once it holds it
+                    page.wait_for_function(
+                        "() => window._handle && new TextDecoder().decode("
+                        "window._handle.viewer_state()).includes('viewer-page-test')",
+                        timeout=120_000,
+                    )
+                    page.close()
+            finally:
+                browser.close()
+    finally:
+        viewer.stop()
+    assert counts["quiet"].get("debug", 0) == 0
+    assert counts["loud"].get("debug", 0) > 100  # the chatter the page silences
+    assert counts["quiet"].get("info", 0) + counts["quiet"].get("log", 0) > 0  # the rest stays

@@ -10,6 +10,7 @@ from urllib.parse import parse_qs, urlparse
 import pytest
 
 from toolstudio.cli import main
+from toolstudio.record.viewer_page import QUIET_CONSOLE, quieted
 from toolstudio.record.viewing import RecordingNotFound, find_recording, serve_file_viewer
 
 
@@ -51,10 +52,24 @@ def test_the_web_viewer_serves_the_recording_and_nothing_else(tmp_path: Path) ->
             assert r.read() == rrd.read_bytes()
             assert r.headers["Access-Control-Allow-Origin"] == "*"  # the viewer's page reads it
         with urllib.request.urlopen(viewer.url, timeout=30) as r:  # Rerun's web viewer page
-            assert r.status == 200 and b"<html" in r.read(4096).lower()
+            html = r.read()
+            assert r.status == 200 and b"<html" in html[:4096].lower()
+        head = html.index(b"<head>") + len(b"<head>")  # quieted before any script of Rerun's
+        assert html[head:].startswith(QUIET_CONSOLE) and b"re_viewer.js" in html
+        # the page's own files come through the same port (one port to forward)
+        js_url = viewer.url.split("?", 1)[0] + "re_viewer.js"
+        with urllib.request.urlopen(js_url, timeout=30) as r:
+            assert "javascript" in r.headers["Content-Type"] and b"console.debug(" in r.read()
         other = file_url.rsplit("/", 1)[0] + "/result.json"
         with pytest.raises(urllib.error.HTTPError) as err:
             urllib.request.urlopen(other, timeout=30)
         assert err.value.code == 404
     finally:
         viewer.stop()
+
+
+def test_a_viewer_page_without_a_head_is_refused_not_served_loud() -> None:
+    page = b"<html><head><title>Rerun</title></head><body></body></html>"
+    assert quieted(page).startswith(b"<html><head>" + QUIET_CONSOLE + b"<title>")
+    with pytest.raises(ValueError, match="pinned version"):
+        quieted(b"<html><body>another page</body></html>")

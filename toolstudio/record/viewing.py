@@ -2,20 +2,21 @@
 
 The web viewer fetches `?url=http://…/NAME.rrd` in one request and decodes it locally; the same
 file streamed through a gRPC proxy (`rerun --serve-web FILE`) arrives message by message.
-Only that one file is served (any other path is 404), with the CORS header the viewer's page,
-on another port, needs to read it.
+The page and the file share one port (`viewer_page`: Rerun's page with its debug chatter
+silenced); of the run's directory only that one file is served.
 """
 
 from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import quote
 
 from toolstudio.record.drawing import RecordingError
 from toolstudio.record.paths import RUN_RECORDING
+from toolstudio.record.ports import shown_host
+from toolstudio.record.viewer_page import ViewerServer, serve_viewer_page
 
 
 class RecordingNotFound(RecordingError):
@@ -45,55 +46,26 @@ def find_recording(path: Path) -> Path:
 
 @dataclass
 class FileViewer:
-    """Rerun's web viewer (its static page) and one recording, served until `stop`."""
+    """Rerun's web viewer (its page, quieted: `viewer_page`) and one recording, on one port,
+    served until `stop`."""
 
     url: str
     file_url: str
-    _http: ThreadingHTTPServer
+    _server: ViewerServer
     _stopped: threading.Event = field(default_factory=threading.Event)
 
     def wait(self, timeout: float | None = None) -> bool:
         return self._stopped.wait(timeout)
 
     def stop(self) -> None:
-        self._http.shutdown()
-        self._http.server_close()
+        self._server.stop()
         self._stopped.set()
 
 
-def _handler(rrd: Path) -> type[BaseHTTPRequestHandler]:
-    name = "/" + quote(rrd.name)
-
-    class OneFile(BaseHTTPRequestHandler):
-        def do_GET(self) -> None:  # http.server's name
-            if self.path.split("?", 1)[0] != name:
-                self.send_error(404, "only the recording is served here")
-                return
-            data = rrd.read_bytes()
-            self.send_response(200)
-            self.send_header("Content-Type", "application/octet-stream")
-            self.send_header("Content-Length", str(len(data)))
-            self.send_header("Access-Control-Allow-Origin", "*")
-            self.end_headers()
-            self.wfile.write(data)
-
-        def log_message(self, format: str, *args: object) -> None:  # quiet: one line printed
-            pass
-
-    return OneFile
-
-
 def serve_file_viewer(rrd: Path, host: str = "127.0.0.1", port: int = 9090) -> FileViewer:
-    """Serve `rrd` and the web viewer (busy ports move on to free ones); returns at once."""
-    import rerun as rr
-
-    from toolstudio.record.web import free_port, shown_host
-
-    http = ThreadingHTTPServer((host, 0), _handler(rrd))
-    threading.Thread(target=http.serve_forever, name="rrd-file", daemon=True).start()
-    shown = shown_host(host)
-    file_url = f"http://{shown}:{http.server_address[1]}/{quote(rrd.name)}"
-    wport = free_port(host, port)
-    rr.serve_web_viewer(web_port=wport, open_browser=False)
-    url = f"http://{shown}:{wport}/?url={quote(file_url, safe='')}"
-    return FileViewer(url, file_url, http)
+    """Serve `rrd` and the web viewer (a busy port moves on to a free one); returns at once."""
+    name = "/" + quote(rrd.name)
+    server = serve_viewer_page(host, port, files={name: rrd})
+    base = f"http://{shown_host(host)}:{server.port}"
+    file_url = base + name
+    return FileViewer(f"{base}/?url={quote(file_url, safe='')}", file_url, server)
