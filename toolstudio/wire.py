@@ -155,7 +155,32 @@ def rasterize(wire: Wire, rig: RigConfig) -> Image:
     pts = np.round((colrow - 0.5) * (1 << shift)).astype(np.int32)
     mask = np.zeros((frame.size, frame.size), np.uint8)
     cv2.polylines(mask, [pts], False, 255, thickness, cv2.LINE_8, shift)
-    return clean_and_resize(mask, rig.tool.image_size, cam.tool_coverage, cam.morph_kernel)
+    return _clean_around(mask, rig)
+
+
+def _clean_around(mask: NDArray[np.uint8], rig: RigConfig) -> Image:
+    """`clean_and_resize` of the whole mask, done on the drawn wire's neighbourhood only.
+
+    A wire covers about a tenth of its frame. Outside its bounding box, widened by twice the
+    morphology kernel, closing and opening only ever see zeros, and INTER_AREA averages each
+    `supersample`² block on its own, so a block-aligned crop cleaned and resized, pasted into
+    zeros, is the same image (tests/test_geometry_and_wires.py compares the two), for a
+    fraction of the morphology's cost: the optimiser rasterises every new candidate.
+    """
+    cam, size = rig.camera, rig.tool.image_size
+    block = mask.shape[0] // size
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0 or block * size != mask.shape[0]:
+        return clean_and_resize(mask, size, cam.tool_coverage, cam.morph_kernel)
+    pad = 2 * cam.morph_kernel
+    c0, r0 = max(x - pad, 0) // block, max(y - pad, 0) // block
+    c1, r1 = min(-(-(x + w + pad) // block), size), min(-(-(y + h + pad) // block), size)
+    crop = mask[r0 * block : r1 * block, c0 * block : c1 * block]
+    out = np.zeros((size, size), np.uint8)
+    out[r0:r1, c0:c1] = clean_and_resize(
+        crop, (c1 - c0, r1 - r0), cam.tool_coverage, cam.morph_kernel
+    )
+    return out
 
 
 # --- random tool families -----------------------------------------------------------------------

@@ -124,18 +124,34 @@ class BendPlan:
     # -- geometry --------------------------------------------------------------------------------
     @property
     def segments(self) -> NDArray[np.float64]:
-        return np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        return self._cached(
+            "segments", lambda: np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        )
+
+    def _cached(self, key: str, make: Callable[[], NDArray[np.float64]]) -> NDArray[np.float64]:
+        """A derived array computed once per plan (read-only): the optimiser asks a plan for
+        its angles, tangents and bent shape several times per candidate wire."""
+        cache = self.__dict__.setdefault("_derived", {})
+        if key not in cache:
+            value = make()
+            value.flags.writeable = False
+            cache[key] = value
+        return cache[key]
 
     @property
     def angles(self) -> NDArray[np.float64]:
         """Signed bend angle at each interior corner [rad]."""
-        if len(self.points) < 3:
-            return np.zeros(0)
-        return _turns(self.points)
+        return self._cached("angles", self._angles)
+
+    def _angles(self) -> NDArray[np.float64]:
+        return np.zeros(0) if len(self.points) < 3 else _turns(self.points)
 
     @property
     def tangents(self) -> NDArray[np.float64]:
         """Tangent length of each bend's arc; 0 for the two ends (n_points,)."""
+        return self._cached("tangents", self._tangents)
+
+    def _tangents(self) -> NDArray[np.float64]:
         t = np.zeros(len(self.points))
         t[1:-1] = self.rules.centre_radius * np.tan(np.abs(self.angles) / 2)
         return t
@@ -143,6 +159,9 @@ class BendPlan:
     @property
     def straights(self) -> NDArray[np.float64]:
         """Length of straight wire of each piece once the arcs are bent."""
+        return self._cached("straights", self._straights)
+
+    def _straights(self) -> NDArray[np.float64]:
         t = self.tangents
         return self.segments - t[:-1] - t[1:]
 
@@ -176,21 +195,13 @@ class BendPlan:
 
     def fillet(self) -> Points:
         """The bent wire: straights joined by arcs of the centreline radius (the real shape)."""
+        return self._bent().copy()
+
+    def _bent(self) -> Points:
         r, step = self.rules.centre_radius, self.rules.arc_step
-        pts, angles, t = self.points, self.angles, self.tangents
-        out = [pts[0]]
-        for i in range(1, len(pts) - 1):
-            u1 = (pts[i] - pts[i - 1]) / max(np.linalg.norm(pts[i] - pts[i - 1]), 1e-12)
-            a = float(angles[i - 1])
-            t1 = pts[i] - t[i] * u1
-            normal = np.array([-u1[1], u1[0]]) * math.copysign(1.0, a)
-            centre = t1 + r * normal
-            start = math.atan2(*(t1 - centre)[::-1])
-            n = max(1, math.ceil(abs(a) / step))
-            phi = start + np.linspace(0.0, a, n + 1)
-            out.extend(centre + r * np.stack([np.cos(phi), np.sin(phi)], axis=1))
-        out.append(pts[-1])
-        return _dedupe(np.asarray(out))
+        return self._cached(
+            "fillet", lambda: _fillet(self.points, self.angles, self.tangents, r, step)
+        )
 
     def wire(self, family: str = "fabricated") -> Wire:
         """The bent wire as the simulator executes it, carrying its corners (so fabrication
@@ -252,7 +263,7 @@ class BendPlan:
                     f"> {rules.max_length * 1000:.0f} mm",
                 )
             )
-        wire = self.fillet()
+        wire = self._bent()
         # Corners too: with overlapping arcs (negative straights) the fillet alone can look fine.
         if not (_inside(wire, rules) and _inside(self.points, rules)):
             out.append(Violation("outside", len(self.points) - 1, "leaves the tool frame"))
@@ -277,6 +288,33 @@ class Violation:
     kind: str
     index: int  # corner (bends) or piece (straights) it concerns
     message: str
+
+
+def _fillet(pts: Points, angles: NDArray, t: NDArray, r: float, step: float) -> Points:
+    """`BendPlan.fillet`: each arc from its tangent point t1 on the incoming piece around the
+    centre, `ceil(|α| / step)` chords. In Python floats, a bend at a time (a wire has a few
+    bends: numpy's per-call cost would dominate), with the same IEEE operations in the same
+    order as the numpy loop it replaced, `np.linspace` spelled out (tests/test_fabricate.py
+    compares the two bit for bit): the bent wire decides rasters and clearances downstream."""
+    xs, ys = pts[:, 0].tolist(), pts[:, 1].tolist()
+    out = [(xs[0], ys[0])]
+    for i in range(1, len(xs) - 1):
+        dx, dy = xs[i] - xs[i - 1], ys[i] - ys[i - 1]
+        norm = max(math.sqrt(dx * dx + dy * dy), 1e-12)
+        ux, uy = dx / norm, dy / norm
+        a, ti = float(angles[i - 1]), float(t[i])
+        t1x, t1y = xs[i] - ti * ux, ys[i] - ti * uy
+        sign = math.copysign(1.0, a)
+        cx, cy = t1x + r * (-uy * sign), t1y + r * (ux * sign)
+        start = math.atan2(t1y - cy, t1x - cx)
+        n = max(1, math.ceil(abs(a) / step))
+        lin_step = a / n
+        for k in range(n + 1):  # start + np.linspace(0.0, a, n + 1)
+            lin = a if k == n else (k / n * a if lin_step == 0 else k * lin_step) + 0.0
+            phi = start + lin
+            out.append((cx + r * math.cos(phi), cy + r * math.sin(phi)))
+    out.append((xs[-1], ys[-1]))
+    return _dedupe(np.array(out))
 
 
 def _dedupe(points: Points, eps: float = 1e-9) -> Points:

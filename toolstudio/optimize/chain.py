@@ -51,7 +51,18 @@ class Chain:
         return np.round(np.array(pts, dtype=np.float64), 6).astype(np.float64)
 
     def plan(self, rig: RigConfig) -> BendPlan:
-        return BendPlan(self.points(), BendRules.from_rig(rig))
+        """The bend plan for `rig`, made once per chain and rig: `fits` judges it, then the
+        member made of the chain bends, rasterises and checks the same plan (one fillet)."""
+        cached = self.__dict__.get("_plan")
+        if cached is not None and cached[0] is rig:
+            return cached[1]
+        plan = BendPlan(self.points(), BendRules.from_rig(rig))
+        object.__setattr__(self, "_plan", (rig, plan))  # a cache, outside eq / hash
+        return plan
+
+    def __getstate__(self) -> dict:
+        """Pickled without the cached plan (a worker rebuilds it for its own rig)."""
+        return {k: v for k, v in self.__dict__.items() if k != "_plan"}
 
     def wire(self, rig: RigConfig, family: str = "chain") -> Wire:
         """The bent wire (arcs at the bends) that executes, rasterises and is fabricated."""

@@ -9,10 +9,12 @@ answer is judged with them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
-from toolstudio.collision import clearance_poses
+from toolstudio.collision import clearance_groups, clearance_poses
 from toolstudio.config import RigConfig
 from toolstudio.geometry import tool_frame
 from toolstudio.wire import Wire
@@ -36,19 +38,29 @@ class ToolShape:
     def clearance(self, thetas: NDArray, xy: NDArray) -> NDArray[np.float64]:
         """(N,) gap [m] between the object at xy and arm + tool at each pose (N, n)."""
         thetas = np.atleast_2d(thetas)
-        gap = clearance_poses(self.rig, self.wire, thetas, xy)
-        if self._pixels is not None and len(self._pixels):
-            from toolstudio.geometry import joint_positions
+        return self.with_pixels(thetas, xy, clearance_poses(self.rig, self.wire, thetas, xy))
 
-            tip = joint_positions(self.rig, thetas)[:, -1]
-            phi = thetas.sum(axis=1)
-            c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
-            q = self._pixels
-            wx = tip[:, :1] + c * q[None, :, 0] - s * q[None, :, 1]
-            wy = tip[:, 1:] + s * q[None, :, 0] + c * q[None, :, 1]
-            d = np.hypot(wx - xy[0], wy - xy[1]).min(axis=1) - self._half - self.rig.object.radius
-            gap = np.minimum(gap, d)
-        return gap
+    def with_pixels(self, thetas: NDArray, xy: NDArray, gap: NDArray) -> NDArray[np.float64]:
+        """`gap` (N,) of arm + wire at poses θ (N, n), lowered by a tool image's pixels."""
+        if self._pixels is None or not len(self._pixels):
+            return gap
+        from toolstudio.geometry import joint_positions
+
+        tip = joint_positions(self.rig, thetas)[:, -1]
+        phi = thetas.sum(axis=1)
+        c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        q = self._pixels
+        wx = tip[:, :1] + c * q[None, :, 0] - s * q[None, :, 1]
+        wy = tip[:, 1:] + s * q[None, :, 0] + c * q[None, :, 1]
+        d = np.hypot(wx - xy[0], wy - xy[1]).min(axis=1) - self._half - self.rig.object.radius
+        return np.minimum(gap, d)
+
+
+def sweep(u: NDArray, n_poses: int = SWEEP_POSES) -> NDArray[np.float64]:
+    """The poses (..., P, n) along trajectories u (..., 2n), from θ_start to θ_end."""
+    n = u.shape[-1] // 2
+    s = np.linspace(0.0, 1.0, n_poses)[:, None]
+    return u[..., None, :n] + s * (u[..., None, n:] - u[..., None, :n])
 
 
 def start_and_contact(
@@ -60,11 +72,34 @@ def start_and_contact(
     (the object is considered where it starts: a necessary condition for moving it at all).
     """
     u = np.atleast_2d(u)
-    n = u.shape[1] // 2
-    s = np.linspace(0.0, 1.0, n_poses)[None, :, None]
-    poses = u[:, None, :n] + s * (u[:, None, n:] - u[:, None, :n])  # (N, P, n)
-    gap = shape.clearance(poses.reshape(-1, n), np.asarray(xy, dtype=float)).reshape(len(u), -1)
-    return gap[:, 0], gap[:, 1:].min(axis=1)
+    gap0, gap_move = sweep_groups([shape], u[None], np.asarray(xy, dtype=float)[None], n_poses)
+    return gap0[0], gap_move[0]
+
+
+def sweep_groups(
+    shapes: Sequence[ToolShape],
+    u: NDArray,
+    xy: NDArray,
+    n_poses: int = SWEEP_POSES,
+    floors: tuple[NDArray, NDArray] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`start_and_contact` of G (tool, object) groups in one pass: u (G, N, 2n), xy (G, 2) →
+    (G, N) each. The toolstudio variant screens every wire and task of an iteration at once.
+    `floors` (G,) for the start pose and for the move: the gaps are then exact only where that
+    decides their side of the floor (`clearance_groups`)."""
+    g, m, n = u.shape[0], u.shape[1], u.shape[2] // 2
+    poses = sweep(u, n_poses).reshape(g, m * n_poses, n)
+    wires = [sh.wire for sh in shapes]
+    floor: NDArray | None = None
+    if floors is not None:
+        floor = np.empty((g, m, n_poses))
+        floor[..., 0], floor[..., 1:] = floors[0][:, None], floors[1][:, None, None]
+        floor = floor.reshape(g, m * n_poses)
+    gap = clearance_groups(shapes[0].rig, wires, poses, xy, floor)
+    for k, sh in enumerate(shapes):
+        gap[k] = sh.with_pixels(poses[k], xy[k], gap[k])
+    gap = gap.reshape(g, m, n_poses)
+    return gap[..., 0], gap[..., 1:].min(axis=-1)
 
 
 def penalties(
@@ -76,7 +111,27 @@ def penalties(
     penalty: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
     """Penalty per trajectory (N,), and which start poses are infeasible / moves never touch."""
-    gap0, gap_move = start_and_contact(shape, u, start)
+    u = np.atleast_2d(u)
+    start = np.asarray(start, dtype=float)[None]
+    pen, infeasible, no_contact = penalty_groups(
+        [shape], u[None], start, np.array([moves]), margin, penalty
+    )
+    return pen[0], infeasible[0], no_contact[0]
+
+
+def penalty_groups(
+    shapes: Sequence[ToolShape],
+    u: NDArray,
+    start: NDArray,
+    moves: NDArray[np.bool_],
+    margin: float,
+    penalty: float,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
+    """`penalties` of G (tool, task) groups: u (G, N, 2n), the objects' starts (G, 2), whether
+    each task moves its object (G,) → (G, N) each."""
+    moves = np.asarray(moves, dtype=bool)
+    floors = np.full(len(moves), float(margin)), np.where(moves, 0.0, -np.inf)
+    gap0, gap_move = sweep_groups(shapes, u, start, floors=floors)
     infeasible = gap0 < margin
-    no_contact = (gap_move > 0) if moves else np.zeros(len(u), dtype=bool)
+    no_contact = (gap_move > 0) & moves[:, None]
     return penalty * (infeasible.astype(float) + no_contact.astype(float)), infeasible, no_contact

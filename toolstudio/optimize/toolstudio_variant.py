@@ -29,7 +29,7 @@ from toolstudio.optimize.chain import Chain, mutate, random_chain
 from toolstudio.optimize.final_pick import FINALIST_TRIALS as FINALIST_TRIALS  # re-exported
 from toolstudio.optimize.final_pick import VERIFY_TRIALS as VERIFY_TRIALS  # re-exported
 from toolstudio.optimize.final_pick import final_pick
-from toolstudio.optimize.geometry_checks import ToolShape, penalties
+from toolstudio.optimize.geometry_checks import ToolShape, penalties, penalty_groups
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.problem import OptimizeConfig, OptimizeError, Problem, Solution
 from toolstudio.optimize.rows import StopRequested, check_stop, stop_between_chunks
@@ -49,6 +49,7 @@ from toolstudio.optimize.trajectory import (
 from toolstudio.wire import Wire, rasterize
 
 INIT_DRAWS = 48  # random trajectories screened per wire and task for the contact-aware start
+PENALTY_CHUNK = 64  # members screened per geometry pass (a stop is heard between passes)
 GIVEN = -1  # archive key of a given trajectory as it came (mode 'trajectory')
 
 
@@ -335,22 +336,34 @@ class _Search:
     def _penalties(
         self, population: list[Member], u_np: NDArray, lost: NDArray
     ) -> tuple[NDArray, int, int]:
-        """The lost-object term plus each start's penalties (infeasible start, no contact)."""
-        starts, cfg = self.starts, self.cfg
-        n_infeasible = n_no_contact = 0
+        """The lost-object term plus each start's penalties (infeasible start, no contact),
+        screened `PENALTY_CHUNK` members (all their tasks) per geometry pass."""
+        starts, cfg, tasks = self.starts, self.cfg, self.problem.tasks
+        n_tasks = len(tasks)
+        xy = np.array([np.asarray(t.start, dtype=float) for t in tasks])
         pen = lost.copy()  # scored like the penalties below, not part of the reported L
+        n_infeasible = n_no_contact = 0
         for i, m in enumerate(population):
-            if i % 64 == 0:
-                check_stop()  # a Python loop over the members: long at a large batch
             m.u = u_np[i * starts : (i + 1) * starts]
-            for k, task in enumerate(self.problem.tasks):
-                pk, inf, noc = penalties(
-                    m.shape, m.u[:, k], np.asarray(task.start), self.moves[k],
-                    cfg.start_margin, cfg.penalty,
-                )  # fmt: skip
-                pen[i * starts : (i + 1) * starts, k] += pk
-                n_infeasible += int(inf.sum())
-                n_no_contact += int(noc.sum())
+        for lo in range(0, len(population), PENALTY_CHUNK):
+            check_stop()  # a long pass at a large batch: a stop is heard between chunks
+            chunk = population[lo : lo + PENALTY_CHUNK]
+            rows = slice(lo * starts, (lo + len(chunk)) * starts)
+            # groups (member, task), each with the member's starts for that task
+            u = u_np[rows].reshape(len(chunk), starts, n_tasks, -1).transpose(0, 2, 1, 3)
+            pk, inf, noc = penalty_groups(
+                [m.shape for m in chunk for _ in tasks],
+                u.reshape(len(chunk) * n_tasks, starts, -1),
+                np.tile(xy, (len(chunk), 1)),
+                np.tile(self.moves, len(chunk)),
+                cfg.start_margin,
+                cfg.penalty,
+            )
+            pen[rows] += (
+                pk.reshape(len(chunk), n_tasks, starts).transpose(0, 2, 1).reshape(-1, n_tasks)
+            )
+            n_infeasible += int(inf.sum())
+            n_no_contact += int(noc.sum())
         return pen, n_infeasible, n_no_contact
 
     def _keep(self, found: _Found, population: list[Member], scored: _Scored, it: int) -> _PerWire:
