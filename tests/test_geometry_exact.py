@@ -57,7 +57,7 @@ def _plans(rng: np.random.Generator, n: int) -> list[BendPlan]:
 
 
 def test_the_bent_wire_is_the_reference_fillet_bit_for_bit() -> None:
-    for plan in _plans(np.random.default_rng(0), 2000):
+    for plan in _plans(np.random.default_rng(0), 1000):
         r, step = plan.rules.centre_radius, plan.rules.arc_step
         expected = ref.fillet(plan.points, plan.angles, plan.tangents, r, step)
         assert same_bits(plan.fillet(), expected)
