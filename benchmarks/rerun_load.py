@@ -267,12 +267,13 @@ class BareChromium:
     def __init__(self, window: tuple[int, int]) -> None:
         from websockets.sync.client import connect
 
-        self._dir = tempfile.TemporaryDirectory()
+        self._dir = tempfile.TemporaryDirectory(ignore_cleanup_errors=True)
         self._proc = subprocess.Popen(
             [CHROMIUM, "--headless", *ARGS, "--window-size={},{}".format(*window),
              "--remote-debugging-port=0", f"--user-data-dir={self._dir.name}", "about:blank"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            start_new_session=True,  # its children too are stopped by `close`
         )  # fmt: skip
         port_file, deadline = Path(self._dir.name) / "DevToolsActivePort", time.monotonic() + 60
         while not port_file.is_file() or not port_file.read_text().strip():
@@ -308,7 +309,7 @@ class BareChromium:
 
     def close(self) -> None:
         self._ws.close()
-        self._proc.terminate()
+        os.killpg(self._proc.pid, signal.SIGTERM)
         self._proc.wait(timeout=30)
         self._dir.cleanup()
 

@@ -34,6 +34,7 @@ from toolstudio.optimize.shown import distinct_best, loss_order
 from toolstudio.optimize.state import Best, IterationState
 from toolstudio.record import RecordingError, RunRecorder, blueprint, serve_web
 from toolstudio.record.drawing import grid_columns, tile_images, tool_points_on_table
+from toolstudio.record.viewer_page import QUIET_CONSOLE
 
 REPO = Path(__file__).resolve().parents[1]
 # The CLI binary of the rerun-sdk wheel (run directly, not via its Python wrapper, so that
@@ -515,7 +516,7 @@ def test_web_viewer_serves_and_receives_the_run(tmp_path, model, problem):
     viewer = serve_web(grpc_port=0, web_port=0)
     assert serve_web() is viewer  # once per process
     html = urllib.request.urlopen(viewer.url.split("?")[0], timeout=10).read()
-    assert b"<html" in html.lower()
+    assert b"<html" in html.lower() and QUIET_CONSOLE in html  # Rerun's page, quieted
 
     with recorder_for(problem, tmp_path / "w.rrd", web=viewer) as rec:
         run(model, problem, rec, iters=2, batch=2)
