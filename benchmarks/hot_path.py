@@ -14,11 +14,13 @@ Each repeat runs, back to back so they share the machine's load:
   generation: encode the wires, 3 trajectory steps through the decoder, one scoring).
 
 Reported: the median wall and CPU seconds of the repeats, the 1-minute load before and after
-each, GFLOP (counted from the layer shapes: 2 per multiply-add, forward and input gradients)
-and GFLOP/s against the two cores' FMA peak (2 × 256-bit FMA per cycle per core at the
+each, GFLOP (counted from the layer shapes: 2 per multiply-add, forward and input gradients),
+GFLOP per CPU second, and GFLOP/s against the two cores' FMA peak (2 × 256-bit FMA per cycle per core at the
 `cpu MHz` of /proc/cpuinfo) and against a measured SGEMM. Which step ran (`compiled.status()`)
 and whether glibc kept freed memory are recorded, with which convolution kernels ran
-(`kernels.status()`: "small_conv", or "pytorch (why)"). `--device cuda` runs both on the GPU
+(`kernels.status()`: "small_conv", or "pytorch (why)"). For `toolstudio` also its
+`model_part` (`ModelPart`): the CPU seconds of its model calls alone, without the search's wire
+geometry, and their GFLOP per CPU second, the figure comparable with the paper variant's. `--device cuda` runs both on the GPU
 (refused in one line where torch sees none; the FMA peak is then the CPU's, not the GPU's). The
 speed is never asserted in a test.
 """
@@ -182,6 +184,52 @@ def toolstudio_eager(
             model.decode(torch.cat([z_s, z_t, u], dim=1))
 
 
+class ModelPart:
+    """The main thread's CPU seconds inside the toolstudio variant's model calls: `_Search.score`
+    (encode, the trajectory steps, the scoring pass) less its start penalties (the search's
+    wire geometry, in Python). Wrapped here only, for the benchmark: the variant runs its
+    model on the calling thread below 512 rows (`OptimizeConfig.cpu_threads`)."""
+
+    def __init__(self) -> None:
+        from toolstudio.optimize import toolstudio_variant as tv
+
+        self.seconds, self._tv = 0.0, tv
+        self._score, self._penalties = tv._Search.score, tv._Search._penalties
+
+    def __enter__(self) -> ModelPart:
+        part, score, penalties = self, self._score, self._penalties
+
+        def timed_score(search, *a, **k):  # type: ignore[no-untyped-def]
+            t0 = time.thread_time()
+            try:
+                return score(search, *a, **k)
+            finally:
+                part.seconds += time.thread_time() - t0
+
+        def timed_penalties(search, *a, **k):  # type: ignore[no-untyped-def]
+            t0 = time.thread_time()
+            try:
+                return penalties(search, *a, **k)
+            finally:
+                part.seconds -= time.thread_time() - t0
+
+        self._tv._Search.score = timed_score  # type: ignore[method-assign]
+        self._tv._Search._penalties = timed_penalties  # type: ignore[method-assign]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._tv._Search.score = self._score  # type: ignore[method-assign]
+        self._tv._Search._penalties = self._penalties  # type: ignore[method-assign]
+
+
+def toolstudio_with_model_part(
+    model: ToolNet, problem: Problem, cfg: OptimizeConfig, parts: list[float]
+) -> None:
+    with ModelPart() as part:
+        optimize(model, problem, cfg)
+    parts.append(part.seconds)
+
+
 def _summary(runs: list[dict[str, float]], gflop: float) -> dict[str, object]:
     wall = statistics.median(r["wall_s"] for r in runs)
     return {
@@ -230,12 +278,13 @@ def main(argv: list[str] | None = None) -> int:
         mode="both", variant="paper", batch=b, iters=iters, threads=args.threads, device=dev
     )
     cfg_t = OptimizeConfig(mode="both", batch=w, iters=iters, verify=0, rounds=1, device=dev)
+    parts: list[float] = []  # the toolstudio runs' model part, CPU s of the main thread
     cases: dict[str, Callable[[], object]] = {
         "paper": lambda: optimize(model, problem, cfg_p, init_tools=pool),
         "paper_eager": lambda: paper_eager(model, problem, pool, b, iters, device=dev),
     }
     if not args.skip_toolstudio:
-        cases["toolstudio"] = lambda: optimize(model, problem, cfg_t)
+        cases["toolstudio"] = lambda: toolstudio_with_model_part(model, problem, cfg_t, parts)
         cases["toolstudio_eager"] = lambda: toolstudio_eager(model, problem, pool, w, iters, dev)
     if args.skip_eager:
         cases = {k: fn for k, fn in cases.items() if not k.endswith("_eager")}
@@ -254,6 +303,17 @@ def main(argv: list[str] | None = None) -> int:
     peak = fma_peak_gflops(args.threads)
     for r in results.values():
         r["of_fma_peak"] = round(float(r["gflops"]) / peak, 3) if peak else None  # type: ignore[arg-type]
+    if parts:
+        model_cpu = statistics.median(parts)
+        results["toolstudio"]["model_part"] = {
+            "median_cpu_s": round(model_cpu, 3),
+            "runs_cpu_s": [round(v, 3) for v in parts],
+            "gflop_per_cpu_s": round(gflop["toolstudio"] / model_cpu, 1),
+        }
+    for name in results:
+        runs = results[name]["runs"]
+        cpu = statistics.median(r["cpu_s"] for r in runs)  # type: ignore[union-attr]
+        results[name]["gflop_per_cpu_s"] = round(gflop[name.split("_")[0]] / cpu, 1)
     for name in ("paper", "toolstudio"):
         if name in results and f"{name}_eager" in results:
             base = results[f"{name}_eager"]["median_wall_s"]
