@@ -37,6 +37,15 @@ class Evaluation:
 ToolUpdate = Callable[..., torch.Tensor]  # (t_rows, grad_t_rows, out=rows to fill) → new rows
 
 
+@dataclass(frozen=True)
+class LostObject:
+    """A term weight · (1 − Σpred / mass)₊² per candidate and task (`Objective.lost_object`)
+    added to the L whose gradients `evaluate` computes; Evaluation.task_losses stay the MSE."""
+
+    weight: float
+    mass: torch.Tensor  # (T,) each blurred target's mass, clamped above 0
+
+
 @dataclass
 class _Batch:
     """What every chunk of one `evaluate` reads (the inputs) and fills in (the outputs)."""
@@ -50,6 +59,7 @@ class _Batch:
     grad_t: bool
     grad_u: bool
     tool_update: ToolUpdate | None
+    lost: LostObject | None
     step: int
     use_compiled: bool
     losses: torch.Tensor
@@ -75,13 +85,15 @@ def evaluate(
     tool_update: ToolUpdate | None = None,
     chunk: int | None = None,
     workers: int | None = None,
+    lost: LostObject | None = None,
 ) -> Evaluation:
     """f, L = MSE(f, target) and the input gradients of Σ L for a batch, chunk by chunk.
 
     z_s (T, latent) the encoded task images, target (T, H, W) the blurred targets, u (B, T, 2n);
     the tools as images t (B, H, W) or, when fixed, as z_t (1 or B, latent).
     `tool_update(t_rows, grad_t_rows)` → new t rows (per candidate, e.g. Algorithm 2) runs on
-    each chunk as soon as its gradient is known (needs grad_t).
+    each chunk as soon as its gradient is known (needs grad_t). `lost`: the gradients are
+    those of Σ (L + its term) (the compiled step does not know the term: eager then).
     """
     b, n_tasks, n_u = u.shape
     hw = target.shape[-2:]
@@ -90,7 +102,7 @@ def evaluate(
     if tool_update is not None and not grad_t:
         raise ValueError("tool_update needs grad_t")
     dev = u.device
-    use_compiled = _compiled_wanted(net, dev)
+    use_compiled = lost is None and _compiled_wanted(net, dev)
     if use_compiled:
         workers = 1  # Dynamo compiles on the calling thread; its kernels use intra-op threads
     batch = _Batch(
@@ -103,6 +115,7 @@ def evaluate(
         grad_t,
         grad_u,
         tool_update,
+        lost,
         step=max(1, (chunk or frozen.CHUNK) // n_tasks),
         use_compiled=use_compiled,
         losses=torch.empty(b, n_tasks, device=dev),
@@ -146,7 +159,21 @@ def _loss(batch: _Batch, sl: slice) -> torch.Tensor | None:
         diff = pred - batch.target
         batch.losses[sl] = diff.square().mean(dim=(-2, -1))
         g = diff.mul_(scale)
+    if batch.backward and batch.lost is not None:
+        _add_lost_object_grad(batch.lost, pred, g, len(batch.net.members))
     return g if batch.backward else None
+
+
+def _add_lost_object_grad(lost: LostObject, pred: torch.Tensor, g: torch.Tensor, n_m: int) -> None:
+    """g += d(weight · (1 − Σpred/mass)₊²)/dpred: one value per (candidate, task), the same at
+    every pixel, −weight·2·(1 − Σpred/mass)₊ / mass, written in autograd's order of operations
+    (the same floats as its backward of `Objective.lost_object`); shared among an ensemble's
+    members like the MSE's."""
+    short = (1 - pred.sum(dim=(-2, -1)) / lost.mass).clamp_min(0)  # (c, T)
+    d = -(lost.weight * (2 * short)) / lost.mass
+    if n_m > 1:
+        d = d / n_m
+    g.add_(d[..., None, None])
 
 
 def _compiled_chunk(batch: _Batch, sl: slice, uu: torch.Tensor, tt: torch.Tensor | None) -> bool:

@@ -27,7 +27,7 @@ from toolstudio.config import RigConfig
 from toolstudio.imaging import blur
 from toolstudio.layout import Task
 from toolstudio.model import ToolNet
-from toolstudio.optimize.evaluation import Evaluation, ToolUpdate, evaluate
+from toolstudio.optimize.evaluation import Evaluation, LostObject, ToolUpdate, evaluate
 from toolstudio.optimize.frozen import FrozenToolNet, freeze
 from toolstudio.rig.sim import render_object_image
 
@@ -86,6 +86,7 @@ class Objective:
         self.net = model if bf16 else cast(FrozenToolNet | ToolNet, freeze(model))
         dev = self.device
         self.target_blur = torch.as_tensor(images.target_blur, dtype=torch.float32, device=dev)
+        self.target_mass = self.target_blur.sum(dim=(-2, -1)).clamp_min(1e-6)  # (T,) > 0
         s = torch.as_tensor(images.s_current, dtype=torch.float32, device=dev).unsqueeze(1)
         with torch.no_grad(), self._autocast():
             self.z_s = self.net.encode_s(s).float()  # (T, latent): fixed for the whole run
@@ -120,12 +121,15 @@ class Objective:
         grad_t: bool = False,
         grad_u: bool = False,
         tool_update: ToolUpdate | None = None,
+        keep_object: float | None = None,
     ) -> Evaluation:
         """L (B, T), f (B, T, H, W) and the gradients of Σ L w.r.t. t and u, in one pass.
 
         The tools as images t (B, H, W) or, when fixed, as z_t (1 or B, latent). The same
         numbers as `predict` → `task_losses` → backward, chunk by chunk on the frozen network.
         `tool_update(t, grad_t)` (per candidate, e.g. Algorithm 2) gives `Evaluation.new_t`.
+        `keep_object`: the gradients are those of Σ (L + keep_object · `lost_object`) (the
+        reported L stays the MSE), on the frozen network without autograd as well.
         """
         if tool_update is not None and not grad_t:
             raise ValueError("tool_update needs grad_t")
@@ -140,6 +144,7 @@ class Objective:
                 grad_t=grad_t,
                 grad_u=grad_u,
                 tool_update=tool_update,
+                lost=None if keep_object is None else LostObject(keep_object, self.target_mass),
             )
         want = grad_t or grad_u
         with torch.set_grad_enabled(want):
@@ -152,11 +157,12 @@ class Objective:
                 zt = z_t.expand(u.shape[0], -1)
             pred = self.predict(zt, uv)
             losses = self.task_losses(pred)
+            total = losses if keep_object is None else losses + keep_object * self.lost_object(pred)
             grads: dict[str, torch.Tensor] = {}
             if want:
                 names = [n for n, w in (("t", grad_t), ("u", grad_u)) if w]
                 inputs = [cast(torch.Tensor, tv) if n == "t" else uv for n in names]
-                grads = dict(zip(names, torch.autograd.grad(losses.sum(), inputs), strict=True))
+                grads = dict(zip(names, torch.autograd.grad(total.sum(), inputs), strict=True))
         g_t = grads.get("t")
         new_t = None
         if tool_update is not None and t is not None and g_t is not None:
@@ -178,8 +184,7 @@ class Objective:
         times worse than not moving). A pushed rigid object keeps its area, so a prediction that
         loses mass is penalised; a prediction with the mass elsewhere is left to the MSE.
         """
-        target = self.target_blur.sum(dim=(-2, -1)).clamp_min(1e-6)
-        return (1 - pred.sum(dim=(-2, -1)) / target).clamp_min(0) ** 2
+        return (1 - pred.sum(dim=(-2, -1)) / self.target_mass).clamp_min(0) ** 2
 
 
 def predicted_chamfer(pred: NDArray, s_current: NDArray, s_target: NDArray) -> float:

@@ -323,13 +323,12 @@ class _Search:
         return _Scored(u_np, pred.cpu().numpy(), task_l, pen, n_infeasible, n_no_contact)
 
     def _refine(self, z_t: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The paper's trajectory update through Tool-Net, with the lost-object term."""
+        """The paper's trajectory update through Tool-Net, with the lost-object term: its
+        gradient by hand on the frozen network, like the paper variant's (`Objective.evaluate`)."""
         obj, cfg = self.obj, self.cfg
         for _ in range(cfg.traj_steps):
-            u.requires_grad_(True)
-            pred = obj.predict(z_t, u)
-            loss = (obj.task_losses(pred) + cfg.keep_object * obj.lost_object(pred)).sum()
-            (g,) = torch.autograd.grad(loss, u)
+            g = obj.evaluate(u, z_t=z_t, grad_u=True, keep_object=cfg.keep_object).grad_u
+            assert g is not None  # asked for
             u = trajectory_step(u.detach(), g, self.u_min, self.u_max, cfg.gamma)
         return u
 
