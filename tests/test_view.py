@@ -10,7 +10,8 @@ from urllib.parse import parse_qs, urlparse
 import pytest
 
 from toolstudio.cli import main
-from toolstudio.record.viewer_page import QUIET_CONSOLE, quieted
+from toolstudio.record.ports import free_port
+from toolstudio.record.viewer_page import QUIET_CONSOLE, RerunPage, quieted
 from toolstudio.record.viewing import RecordingNotFound, find_recording, serve_file_viewer
 
 
@@ -73,3 +74,9 @@ def test_a_viewer_page_without_a_head_is_refused_not_served_loud() -> None:
     assert quieted(page).startswith(b"<html><head>" + QUIET_CONSOLE + b"<title>")
     with pytest.raises(ValueError, match="pinned version"):
         quieted(b"<html><body>another page</body></html>")
+
+
+def test_a_viewer_server_that_does_not_answer_is_said_in_the_page() -> None:
+    page = RerunPage(f"http://127.0.0.1:{free_port('127.0.0.1', 0)}")  # nothing listens there
+    r = page.get("/")
+    assert r.status == 502 and b"did not answer" in r.body

@@ -69,6 +69,12 @@ class RerunPage:
                 body, ctype = r.read(), r.headers.get("Content-Type", "application/octet-stream")
         except urllib.error.HTTPError as exc:
             return _Response(exc.code, "text/plain", b"not found\n")
+        except OSError as exc:  # no answer from Rerun's server (not cached: the next may get one)
+            why = (
+                f"Rerun's web viewer server at {self.base} did not answer ({exc}); "
+                "reload, or restart the command\n"
+            )
+            return _Response(502, "text/plain; charset=utf-8", why.encode())
         if key == "/index.html":
             try:
                 body = quieted(body)
