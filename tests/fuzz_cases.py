@@ -109,13 +109,21 @@ class FileSpec:
         return b"" if self.kind == "empty" else self.good
 
 
+class Content(bytes):
+    """A file's intact content, shown by its size: Hypothesis writes a strategy's arguments
+    into its repr, and a dataset's 344 kB there cost time and a warning in every run."""
+
+    def __repr__(self) -> str:
+        return f"<{len(self)} bytes>"
+
+
 def files(good: bytes, *, special: bool = True) -> st.SearchStrategy[FileSpec]:
     """A file slot: the intact content or one of the ways a file can be unusable."""
     kinds = ["good", "missing", "folder", "empty", "truncated", "huge", "null", "loop"]
     return st.builds(
         FileSpec,
         kind=st.sampled_from(kinds + (list(SPECIAL) if special else [])),
-        good=st.just(good),
+        good=st.just(Content(good)),
         cut=st.floats(0.0, 1.0),
     ) | st.builds(
         FileSpec,
