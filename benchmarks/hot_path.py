@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from toolstudio import paper
+from toolstudio.checkpoint import resolve_device
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.layout import Layout
 from toolstudio.model import ToolNet, ToolNetConfig
@@ -255,11 +256,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     args = ap.parse_args(argv)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        print(
-            "hot_path: --device cuda, but torch sees no CUDA GPU here; use --device cpu",
-            file=sys.stderr,
-        )
+    try:
+        resolve_device(args.device)
+    except ValueError as e:
+        print(f"hot_path: {e}", file=sys.stderr)
         return 2
     dev = args.device
     torch.set_num_threads(args.threads)

@@ -22,7 +22,8 @@ the same net on the same in-RAM samples (a `torch.utils.data.Dataset` drawing Al
 per sample, a shuffling `DataLoader`, default Adam, `loss.item()` every step: what one writes
 first), toolstudio's training loop (`Batches.jobs` → `SplitArrays.batch` → `Stepper`), and the
 closed loop's `fine_tune` between rounds, each in samples/s; target: the loop ≥ 1.3× the plain
-one, fine-tuning no slower per sample than the loop.
+one, fine-tuning no slower per sample than the loop. `--device cuda` runs the three on the GPU
+(refused in one line, exit 2, where torch sees none); the other measurements are the CPU's.
 """
 
 from __future__ import annotations
@@ -31,11 +32,13 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import time
 
 import numpy as np
 import torch
 
+from toolstudio.checkpoint import resolve_device
 from toolstudio.imaging import blur_batch
 from toolstudio.model import ToolNet
 from toolstudio.noise import ToolNoise, add_noise_to_tool
@@ -44,6 +47,13 @@ from toolstudio.training.epochs import train_step
 from toolstudio.training.loop import init_output_bias, make_optimizer, target_mean
 
 CPU = torch.device("cpu")
+
+
+def _synced(dev: torch.device) -> float:
+    """perf_counter once the device's queued work is done (a GPU step returns before it ends)."""
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+    return time.perf_counter()
 
 
 def synthetic(n: int, rng: np.random.Generator) -> SplitArrays:
@@ -205,17 +215,17 @@ class PlainSamples(torch.utils.data.Dataset):
         )
 
 
-def plain_loop(arr: SplitArrays, bs: int, steps: int) -> float:
+def plain_loop(arr: SplitArrays, bs: int, steps: int, dev: torch.device = CPU) -> float:
     """samples/s of the plain eager loop: DataLoader, default Adam, .item() every step."""
     torch.manual_seed(0)
-    model = ToolNet()
+    model = ToolNet().to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     loader = torch.utils.data.DataLoader(PlainSamples(arr), batch_size=bs, shuffle=True)
     batches = iter(loader)
     model.train()
 
     def one() -> None:
-        s, t, u, y = next(batches)
+        s, t, u, y = (x.to(dev) for x in next(batches))
         loss = torch.nn.functional.mse_loss(model(s, t, u), y)
         opt.zero_grad()
         loss.backward()
@@ -223,21 +233,21 @@ def plain_loop(arr: SplitArrays, bs: int, steps: int) -> float:
         loss.item()
 
     one()  # warm-up
-    t0 = time.perf_counter()
+    t0 = _synced(dev)
     for _ in range(steps):
         one()
-    return steps * bs / (time.perf_counter() - t0)
+    return steps * bs / (_synced(dev) - t0)
 
 
-def toolstudio_loop(arr: SplitArrays, bs: int, steps: int) -> float:
+def toolstudio_loop(arr: SplitArrays, bs: int, steps: int, dev: torch.device = CPU) -> float:
     """samples/s of `toolstudio train`'s steps: Batches.jobs (ToolNoise) → batch → Stepper."""
     from toolstudio.training.config import TrainConfig
     from toolstudio.training.epochs import Batches, Learner, Stepper
 
     cfg = TrainConfig(batch_size=bs)
     torch.manual_seed(0)
-    model = ToolNet()
-    stepper = Stepper(model, make_optimizer(model, cfg.lr, CPU), "fp32")
+    model = ToolNet().to(dev)
+    stepper = Stepper(model, make_optimizer(model, cfg.lr, dev), "fp32")
     learner = Learner(
         model, model, stepper.optimizer, np.random.default_rng(0), ToolNoise(arr.tools)
     )
@@ -250,14 +260,14 @@ def toolstudio_loop(arr: SplitArrays, bs: int, steps: int) -> float:
 
     feed = jobs()
     for _ in range(2):  # warm-up (and compilation, where it compiles)
-        stepper.step(arr.batch(*next(feed), CPU))
-    t0 = time.perf_counter()
-    losses = [stepper.step(arr.batch(*next(feed), CPU)) for _ in range(steps)]
+        stepper.step(arr.batch(*next(feed), dev))
+    t0 = _synced(dev)
+    losses = [stepper.step(arr.batch(*next(feed), dev)) for _ in range(steps)]
     float(torch.stack(losses).sum())  # the loop reads its losses once per epoch
-    return steps * bs / (time.perf_counter() - t0)
+    return steps * bs / (_synced(dev) - t0)
 
 
-def fine_tune_rate(arr: SplitArrays, steps: int) -> float:
+def fine_tune_rate(arr: SplitArrays, steps: int, dev: torch.device = CPU) -> float:
     """samples/s of the closed loop's fine-tuning between rounds, on the same samples."""
     from toolstudio.optimize.closed_loop import LoopConfig, fine_tune
 
@@ -267,20 +277,22 @@ def fine_tune_rate(arr: SplitArrays, steps: int) -> float:
 
     cfg = LoopConfig(steps=steps, epochs=1e9)
     torch.manual_seed(0)
-    model = ToolNet()
-    fine_tune(model, Executed(), LoopConfig(steps=2), np.random.default_rng(0), CPU)  # warm-up
-    t0 = time.perf_counter()
-    fine_tune(model, Executed(), cfg, np.random.default_rng(1), CPU)
-    return steps * cfg.batch / (time.perf_counter() - t0)
+    model = ToolNet().to(dev)
+    fine_tune(model, Executed(), LoopConfig(steps=2), np.random.default_rng(0), dev)  # warm-up
+    t0 = _synced(dev)
+    fine_tune(model, Executed(), cfg, np.random.default_rng(1), dev)
+    return steps * cfg.batch / (_synced(dev) - t0)
 
 
-def versus_plain(arr: SplitArrays, bs: int, steps: int, repeats: int) -> dict:
+def versus_plain(
+    arr: SplitArrays, bs: int, steps: int, repeats: int, dev: torch.device = CPU
+) -> dict:
     """The three loops alternating, so that each sees the same load; medians."""
     rates: dict[str, list[float]] = {"plain_eager": [], "toolstudio_loop": [], "fine_tune": []}
     for _ in range(repeats):
-        rates["plain_eager"].append(plain_loop(arr, bs, steps))
-        rates["toolstudio_loop"].append(toolstudio_loop(arr, bs, steps))
-        rates["fine_tune"].append(fine_tune_rate(arr, steps))
+        rates["plain_eager"].append(plain_loop(arr, bs, steps, dev))
+        rates["toolstudio_loop"].append(toolstudio_loop(arr, bs, steps, dev))
+        rates["fine_tune"].append(fine_tune_rate(arr, steps, dev))
     out: dict = {k: round(statistics.median(v)) for k, v in rates.items()}
     out["all"] = {k: [round(x) for x in v] for k, v in rates.items()}
     out["loop_vs_plain"] = round(out["toolstudio_loop"] / out["plain_eager"], 3)
@@ -299,7 +311,13 @@ def main() -> None:
     ap.add_argument("--no-speed", action="store_true", help="only the loss check")
     ap.add_argument("--versus-plain", action="store_true", help="the loops against a plain one")
     ap.add_argument("--repeats", type=int, default=3, help="with --versus-plain")
+    ap.add_argument("--device", default="cpu", help="with --versus-plain: cpu or cuda[:N]")
     args = ap.parse_args()
+    try:
+        dev = resolve_device(args.device)
+    except ValueError as e:
+        print(f"train: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     load_before = os.getloadavg()[0]
@@ -318,12 +336,13 @@ def main() -> None:
         arr = synthetic(4000, rng)
     result = {
         "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}",
+        "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",
         "threads": torch.get_num_threads(),
         "batch": args.batch,
         "load_avg_before": round(load_before, 2),
     }
     if args.versus_plain:
-        result["versus_plain"] = versus_plain(arr, args.batch, args.steps, args.repeats)
+        result["versus_plain"] = versus_plain(arr, args.batch, args.steps, args.repeats, dev)
     elif not args.no_speed:
         result["step_samples_per_s"] = step_variants(arr, args.batch, args.steps, args.compile)
         result["batch_ms"] = batch_costs(arr, args.batch, rng)
