@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import pickle
 
+import cv2
 import geometry_reference as ref
 import numpy as np
 import pytest
@@ -20,13 +21,15 @@ from toolstudio.collision import clearance_groups, clearance_poses
 from toolstudio.config import DEFAULT_RIG
 from toolstudio.fabricate import rules
 from toolstudio.fabricate.rules import BendPlan, BendRules
+from toolstudio.geometry import tool_to_world
+from toolstudio.imaging import clean_and_resize
 from toolstudio.layout import Layout
-from toolstudio.optimize import toolstudio_variant
+from toolstudio.optimize import geometry_checks, toolstudio_variant, wire_geometry
 from toolstudio.optimize.chain import Chain, random_chain
 from toolstudio.optimize.geometry_checks import ToolShape, penalties, start_and_contact
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
 from toolstudio.optimize.trajectory import random_trajectories
-from toolstudio.wire import Wire, random_wire, rasterize
+from toolstudio.wire import Wire, _clean_around, random_wire, rasterize
 
 RIG = DEFAULT_RIG
 RULES = BendRules.from_rig(RIG)
@@ -89,8 +92,81 @@ def test_the_cropped_raster_is_the_whole_masks_raster() -> None:
         wires.append(
             Wire(np.cumsum(rng.normal(size=(k, 2)) * 0.06, axis=0) + rng.uniform(-0.2, 0.3, 2))
         )
+    wires += _border_wires(rng)
     for w in wires:
-        assert same_bits(rasterize(w, RIG), ref.rasterize(w, RIG))
+        expected = ref.rasterize(w, RIG)
+        assert same_bits(rasterize(w, RIG), expected)
+        assert same_bits(wire_geometry.rasterize(w, RIG), expected)
+        assert same_bits(_cropped_raster(w), expected)
+
+
+def _cropped_raster(wire: Wire) -> np.ndarray:
+    """The raster as the optimiser drew it before its window: the whole mask, then the crop
+    around its drawn pixels (`wire._clean_around`)."""
+    cam = RIG.camera
+    frame = ref.tool_frame(RIG).scaled(cam.supersample)
+    thickness = max(1, round(RIG.tool.wire_diameter / frame.pixel_size[0]))
+    pts = np.round((frame.to_pixel(wire.points) - 0.5) * (1 << 4)).astype(np.int32)
+    mask = np.zeros((frame.size, frame.size), np.uint8)
+    cv2.polylines(mask, [pts], False, 255, thickness, cv2.LINE_8, 4)
+    return _clean_around(mask, RIG)
+
+
+def _border_wires(rng: np.random.Generator) -> list[Wire]:
+    """Wires along, across and just beyond each edge of the tool frame, and wholly outside it."""
+    (x0, x1), (y0, y1) = RIG.tool.x_range, RIG.tool.y_range
+    px = (x1 - x0) / (RIG.tool.image_size * RIG.camera.supersample)
+    out = []
+    for off in (-3 * px, -px, -px / 3, 0.0, px / 3, px, 2.5 * px, 6 * px, 0.02):
+        out.append(Wire(np.array([[x0 + off, y0 + 0.01], [x0 + off, y1 - 0.01]])))  # left
+        out.append(Wire(np.array([[x1 - off, y0 + 0.01], [x1 - off, y1 - 0.01]])))  # right
+        out.append(Wire(np.array([[x0 + 0.01, y0 + off], [x1 - 0.01, y0 + off]])))  # bottom
+        out.append(Wire(np.array([[x0 + 0.01, y1 - off], [x1 - 0.01, y1 - off]])))  # top
+    out.append(Wire(np.array([[x0 - 0.05, y0 - 0.05], [x1 + 0.05, y1 + 0.05]])))  # corner to corner
+    out.append(Wire(np.array([[x1 + 0.01, y0], [x1 + 0.04, y1]])))  # wholly outside
+    out.append(Wire(np.array([[x0, y1], [x0 + 1e-4, y1]])))  # a stub at a corner
+    for _ in range(40):  # polylines ending at random points around the frame's edge
+        k = int(rng.integers(2, 6))
+        edge = rng.uniform([x0 - 4 * px, y0 - 4 * px], [x1 + 4 * px, y1 + 4 * px], size=(k, 2))
+        side = rng.integers(0, 4, size=k)
+        edge[side == 0, 0] = x0 + rng.uniform(-4, 4, (side == 0).sum()) * px
+        edge[side == 1, 0] = x1 + rng.uniform(-4, 4, (side == 1).sum()) * px
+        edge[side == 2, 1] = y0 + rng.uniform(-4, 4, (side == 2).sum()) * px
+        edge[side == 3, 1] = y1 + rng.uniform(-4, 4, (side == 3).sum()) * px
+        out.append(Wire(edge))
+    return out
+
+
+def _compiled() -> None:
+    if wire_geometry.status() != "wire_geometry":
+        pytest.skip(f"the compiled wire geometry does not build here: {wire_geometry.status()}")
+
+
+def test_the_compiled_cleaning_is_opencvs_on_any_drawing() -> None:
+    """Closing, opening and the coverage threshold of INTER_AREA: every 4 × 4 pattern of one
+    block, and random 0/255 masks (noise and strokes, one block to the frame's full size)."""
+    _compiled()
+    block, cam = RIG.camera.supersample, RIG.camera
+    patterns = (np.arange(1 << 16)[:, None] >> np.arange(16) & 1).astype(np.uint8) * 255
+    tiles = patterns.reshape(256, 256, block, block).transpose(0, 2, 1, 3)
+    mask = np.ascontiguousarray(tiles.reshape(256 * block, 256 * block))
+    small = cv2.resize(mask, (256, 256), interpolation=cv2.INTER_AREA)
+    keep = wire_geometry.keep_table(block, cam.tool_coverage)
+    counts = (patterns > 0).sum(axis=1).reshape(256, 256)
+    assert same_bits((small >= cam.tool_coverage * 255).astype(np.uint8), keep[counts])
+    rng = np.random.default_rng(7)
+    for n in range(300):
+        h, w = (int(v) for v in rng.integers(1, 65, size=2)) if n % 3 else (64, 64)
+        m = ((rng.random((h * block, w * block)) < rng.uniform(0.05, 0.9)) * 255).astype(np.uint8)
+        if n % 2:  # strokes: what the closing and opening are for
+            m[:] = 0
+            pts = rng.integers(-8, max(h, w) * block + 8, size=(6, 2)).astype(np.int32)
+            cv2.polylines(m, [pts], False, 255, int(rng.integers(1, 5)))
+        args = (w, h), cam.tool_coverage, cam.morph_kernel
+        got = np.full((h + 2, w + 3), 7, np.uint8)  # a window of a larger image
+        wire_geometry._clean(m, *args, got[1:-1, 2:-1])
+        assert same_bits(got[1:-1, 2:-1], clean_and_resize(m, *args))
+        assert (got[0] == 7).all() and (got[-1] == 7).all() and (got[:, :2] == 7).all()
 
 
 def _shapes(rng: np.random.Generator) -> list[ToolShape]:
@@ -110,6 +186,56 @@ def test_clearances_of_many_wires_at_once_are_each_wires_own() -> None:
         expected = ref.clearance_poses(RIG, s.wire, thetas[k], xy[k])
         assert same_bits(together[k], expected)
         assert same_bits(clearance_poses(RIG, s.wire, thetas[k], xy[k]), expected)
+
+
+def _touching(rng: np.random.Generator, shape: ToolShape, u: np.ndarray, margin: float) -> list:
+    """Objects where the wire is at the start pose: on a wire point, and the object's radius +
+    the wire's + `margin` beside it (a start at the margin, to rounding)."""
+    if shape.wire is None:
+        return []
+    n = RIG.arm.n_joints
+    out = []
+    for row in u[rng.choice(len(u), size=3, replace=False)]:
+        pts = tool_to_world(RIG, row[:n], shape.wire.points)
+        k = int(rng.integers(0, len(pts)))
+        side = rng.normal(size=2)
+        side /= np.linalg.norm(side)
+        gap = RIG.object.radius + RIG.tool.wire_diameter / 2 + margin
+        out += [pts[k], pts[k] + side * gap, pts[k] + side * RIG.object.radius * 0.5]
+    return out
+
+
+def test_the_compiled_clearances_are_numpys_bit_for_bit() -> None:
+    """Every gap, with and without floors, of many wires, tool images and no tool, at random
+    starts and at objects on the wire, at the margin from it, and far from it: the compiled loop
+    against numpy's `clearance_groups`, and the penalties against the reference's."""
+    _compiled()
+    rng = np.random.default_rng(8)
+    shapes = [*_shapes(rng), ToolShape(RIG, wire=Wire(np.array([[0.0, 0.0], [0.0, 0.0]])))]
+    margin, tested = 0.003, 0
+    for shape in shapes:
+        u = random_trajectories(rng, RIG, (48,))
+        objects = [rng.uniform([-0.15, 0.25], [0.15, 0.45]) for _ in range(3)]
+        for xy in objects + _touching(rng, shape, u, margin):
+            xy = np.asarray(xy, dtype=float)
+            g0, gm = start_and_contact(shape, u, xy)
+            r0, rm = ref.start_and_contact(shape, u, xy)
+            assert same_bits(g0, r0) and same_bits(gm, rm)
+            for moves in (True, False):
+                floors = np.array([margin]), np.array([0.0 if moves else -np.inf])
+                got = geometry_checks.sweep_groups([shape], u[None], xy[None], floors=floors)
+                poses = geometry_checks.sweep(u[None]).reshape(1, -1, 2)
+                fl = np.empty((48, 16))
+                fl[:, 0], fl[:, 1:] = floors[0][0], floors[1][0]
+                want = clearance_groups(RIG, [shape.wire], poses, xy[None], fl.reshape(1, -1))
+                want = shape.with_pixels(poses[0], xy, want[0]).reshape(48, 16)
+                assert same_bits(got[0][0], want[:, 0])
+                assert same_bits(got[1][0], want[:, 1:].min(axis=1))
+                pen = penalties(shape, u, xy, moves, margin, 2.0)
+                expected = ref.penalties(shape, u, xy, moves, margin, 2.0)
+                assert all(same_bits(a, b) for a, b in zip(pen, expected, strict=True))
+                tested += int(expected[1].sum())
+    assert tested > 50  # infeasible starts were among them
 
 
 def test_penalties_decide_as_the_reference_with_only_the_near_wires_measured() -> None:
@@ -150,6 +276,11 @@ def test_a_small_optimisation_gives_the_reference_answer(untrained_toolnet, monk
         return h.hexdigest(), (sol.tool, sol.u, np.float64(sol.loss), sol.wire.points)
 
     fast = run()
+    with monkeypatch.context() as m:  # numpy's and OpenCV's geometry, not the compiled loops
+        m.setattr(wire_geometry, "_library", lambda: None)
+        plain = run()
+    assert fast[0] == plain[0]
+    assert all(same_bits(a, b) for a, b in zip(fast[1], plain[1], strict=True))
     with monkeypatch.context() as m:
         m.setattr(rules, "_fillet", ref.fillet)
         m.setattr(BendPlan, "_cached", lambda self, key, make: make())

@@ -286,19 +286,28 @@ def crop_footprint(camera_from_crop: NDArray, window: Window, margin: int = 3) -
 
 
 def clean_and_resize(
-    mask: NDArray[np.uint8], size: int | tuple[int, int], coverage: float, kernel: int
+    mask: NDArray[np.uint8],
+    size: int | tuple[int, int],
+    coverage: float,
+    kernel: int,
+    out: NDArray[np.uint8] | None = None,
 ) -> Image:
     """Steps "Closing", "Opening" and "Resize": a supersampled 0/255 mask → size² 0/1 image.
 
     INTER_AREA averages, then a coverage threshold decides: thin wires survive where
     nearest-neighbour resizing would drop them. `size` may be (width, height) for a window.
+    `out` (optional, of the output's shape): written there instead (a window of a larger image,
+    as the wire raster pastes its crop), with the same pixels.
     """
     k = _ellipse(kernel)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
-    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
+    cv2.morphologyEx(mask, cv2.MORPH_OPEN, k, dst=mask)
     dsize = (size, size) if isinstance(size, int) else size
     small = cv2.resize(mask, dsize, interpolation=cv2.INTER_AREA)
-    return (small >= coverage * 255).astype(np.uint8)
+    if out is None:
+        return (small >= coverage * 255).astype(np.uint8)
+    np.greater_equal(small, coverage * 255, out=out, casting="unsafe")
+    return out
 
 
 def segment(

@@ -14,6 +14,7 @@ and angled blades that smooth splines rarely make. `FAMILY_MIX` therefore draws 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -144,18 +145,91 @@ def resample_polyline(points: ArrayLike, spacing: float) -> NDArray[np.float64]:
     return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
 
 
-def rasterize(wire: Wire, rig: RigConfig) -> Image:
-    """The tool image t of a wire: drawn supersampled, then cleaned and resized as a camera crop."""
+SHIFT = 4  # sub-pixel bits of the cv2 drawing's fixed-point points
+
+
+@dataclass(frozen=True)
+class _Raster:
+    """A rig's raster constants, worked out once (the optimiser rasterises every new wire)."""
+
+    size: int  # the supersampled mask's side
+    block: int  # supersampled pixels per tool-image pixel
+    thickness: int  # the wire's stroke [supersampled px]
+    origin: NDArray[np.float64]  # (x_min, y_max): `ImageFrame.to_pixel` as one expression
+    scale: NDArray[np.float64]  # (px, −py)
+    reach: int  # how far the stroke may extend beyond its points, and the morphology's pad
+
+
+_RASTERS: dict[int, tuple[RigConfig, _Raster]] = {}  # by id: hashing a rig costs more than this
+
+
+def _raster(rig: RigConfig) -> _Raster:
+    known = _RASTERS.get(id(rig))
+    if known is None or known[0] is not rig:
+        if len(_RASTERS) >= 16:  # rigs of a test session: keep a few
+            _RASTERS.clear()
+        known = _RASTERS[id(rig)] = rig, _make_raster(rig)
+    return known[1]
+
+
+def _make_raster(rig: RigConfig) -> _Raster:
     cam = rig.camera
     frame = tool_frame(rig).scaled(cam.supersample)
-    px = frame.pixel_size[0]
+    px, py = frame.pixel_size
     thickness = max(1, round(rig.tool.wire_diameter / px))
-    colrow = frame.to_pixel(wire.points)
-    shift = 4  # sub-pixel precision of cv2 drawing
-    pts = np.round((colrow - 0.5) * (1 << shift)).astype(np.int32)
-    mask = np.zeros((frame.size, frame.size), np.uint8)
-    cv2.polylines(mask, [pts], False, 255, thickness, cv2.LINE_8, shift)
-    return _clean_around(mask, rig)
+    origin = np.array([frame.x_range[0], frame.y_range[1]])
+    reach = thickness + 2 + 2 * cam.morph_kernel
+    return _Raster(frame.size, cam.supersample, thickness, origin, np.array([px, -py]), reach)
+
+
+Clean = Callable[[NDArray[np.uint8], tuple[int, int], float, int, NDArray[np.uint8]], object]
+
+
+def rasterize(wire: Wire, rig: RigConfig, clean: Clean = clean_and_resize) -> Image:
+    """The tool image t of a wire: drawn supersampled, then cleaned and resized as a camera crop.
+
+    Drawn straight into the block-aligned window around the wire (`_window`), not into the
+    whole mask: the same pixels (tests/test_geometry_exact.py compares it with the whole
+    mask's raster), at a fraction of the cost, since the optimiser rasterises every new wire.
+    `clean`: `clean_and_resize`, or one that gives its pixels (the optimiser's compiled one)
+    into its `out`.
+    """
+    r = _raster(rig)
+    # (y_max − y)/py as −(y − y_max)/py, and (col, row) − ½ in 1/16 px: `to_pixel`'s bits
+    xy = wire.points - r.origin
+    xy /= r.scale
+    xy -= 0.5
+    xy *= 1 << SHIFT
+    pts = np.rint(xy, out=xy).astype(np.int32)  # np.round's halves to even
+    if r.thickness == 1 or r.block * rig.tool.image_size != r.size:  # the plain way
+        mask = np.zeros((r.size, r.size), np.uint8)
+        cv2.polylines(mask, [pts], False, 255, r.thickness, cv2.LINE_8, SHIFT)
+        return _clean_around(mask, rig)
+    return _window(pts, r, rig, clean)
+
+
+def _window(pts: NDArray[np.int32], r: _Raster, rig: RigConfig, clean: Clean) -> Image:
+    """`_clean_around` of the whole mask's drawing, drawn in its window only.
+
+    A stroke of thickness > 1 is filled polygons and discs, scan line by scan line in integer
+    fixed point: shifted by whole pixels it is the same pixels shifted, and an image's edge
+    only drops what lies beyond it. So a window reaching `reach` past the points' box (the
+    stroke, then twice the morphology kernel), cut to the frame and to whole blocks, holds every
+    pixel the whole mask would, its edges either the frame's or where the mask is only zeros."""
+    cam, size, block = rig.camera, rig.tool.image_size, r.block
+    x, y, w, h = cv2.boundingRect(pts)  # in 1/16 px
+    lo_x, lo_y = (x >> SHIFT) - r.reach, (y >> SHIFT) - r.reach
+    hi_x, hi_y = ((x + w) >> SHIFT) + 1 + r.reach, ((y + h) >> SHIFT) + 1 + r.reach
+    c0, r0 = max(lo_x, 0) // block, max(lo_y, 0) // block
+    c1, r1 = min(-(-hi_x // block), size), min(-(-hi_y // block), size)
+    out = np.zeros((size, size), np.uint8)
+    if c1 <= c0 or r1 <= r0:  # the whole wire lies beyond the frame
+        return out
+    crop = np.zeros(((r1 - r0) * block, (c1 - c0) * block), np.uint8)
+    shift = np.array([c0 * block, r0 * block], np.int32) << SHIFT
+    cv2.polylines(crop, [pts - shift], False, 255, r.thickness, cv2.LINE_8, SHIFT)
+    clean(crop, (c1 - c0, r1 - r0), cam.tool_coverage, cam.morph_kernel, out[r0:r1, c0:c1])
+    return out
 
 
 def _clean_around(mask: NDArray[np.uint8], rig: RigConfig) -> Image:

@@ -9,6 +9,7 @@ answer is judged with them.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 from toolstudio.collision import clearance_groups, clearance_poses
 from toolstudio.config import RigConfig
 from toolstudio.geometry import tool_frame
+from toolstudio.optimize import wire_geometry
 from toolstudio.wire import Wire
 
 SWEEP_POSES = 16  # poses along a move at which contact is checked (≈ 3° apart for a 45° move)
@@ -29,11 +31,21 @@ class ToolShape:
         self.rig = rig
         self.wire = wire
         self._pixels: NDArray[np.float64] | None = None
+        self._reach: float | None = None
         if wire is None and image is not None:
             rows, cols = np.nonzero(np.asarray(image) > 0)
             frame = tool_frame(rig)
             self._pixels = frame.to_metres(np.stack([cols + 0.5, rows + 0.5], axis=1))
             self._half = min(frame.pixel_size) / 2
+
+    @property
+    def reach(self) -> float:
+        """The wire's farthest point from the mount, as `collision._maybe_near` measures it;
+        kept, since a wire is screened every generation it survives."""
+        if self._reach is None:
+            q = self.wire.points if self.wire is not None else np.zeros((1, 2))
+            self._reach = float(np.sqrt((q * q).sum(axis=1)).max())
+        return self._reach
 
     def clearance(self, thetas: NDArray, xy: NDArray) -> NDArray[np.float64]:
         """(N,) gap [m] between the object at xy and arm + tool at each pose (N, n)."""
@@ -59,8 +71,15 @@ class ToolShape:
 def sweep(u: NDArray, n_poses: int = SWEEP_POSES) -> NDArray[np.float64]:
     """The poses (..., P, n) along trajectories u (..., 2n), from θ_start to θ_end."""
     n = u.shape[-1] // 2
-    s = np.linspace(0.0, 1.0, n_poses)[:, None]
+    s = _steps(n_poses)
     return u[..., None, :n] + s * (u[..., None, n:] - u[..., None, :n])
+
+
+@functools.lru_cache(maxsize=8)
+def _steps(n_poses: int) -> NDArray[np.float64]:
+    s = np.linspace(0.0, 1.0, n_poses)[:, None]
+    s.flags.writeable = False
+    return s
 
 
 def start_and_contact(
@@ -89,17 +108,41 @@ def sweep_groups(
     decides their side of the floor (`clearance_groups`)."""
     g, m, n = u.shape[0], u.shape[1], u.shape[2] // 2
     poses = sweep(u, n_poses).reshape(g, m * n_poses, n)
-    wires = [sh.wire for sh in shapes]
     floor: NDArray | None = None
     if floors is not None:
         floor = np.empty((g, m, n_poses))
         floor[..., 0], floor[..., 1:] = floors[0][:, None], floors[1][:, None, None]
         floor = floor.reshape(g, m * n_poses)
-    gap = clearance_groups(shapes[0].rig, wires, poses, xy, floor)
+    gap = _gaps(shapes, poses, xy, floor)
     for k, sh in enumerate(shapes):
         gap[k] = sh.with_pixels(poses[k], xy[k], gap[k])
     gap = gap.reshape(g, m, n_poses)
     return gap[..., 0], gap[..., 1:].min(axis=-1)
+
+
+def _gaps(
+    shapes: Sequence[ToolShape], poses: NDArray, xy: NDArray, floor: NDArray | None
+) -> NDArray[np.float64]:
+    """`clearance_groups` of the shapes' wires (G, N) at poses (G, N, n): the compiled loop
+    where it runs (the same bits), else numpy's."""
+    rig, (g, n_poses) = shapes[0].rig, poses.shape[:2]
+    distinct: dict[int, Wire] = {}  # a member's shape is repeated for each of its tasks
+    reach: list[float] = []
+    for sh in shapes:
+        if sh.wire is not None and id(sh) not in distinct:
+            distinct[id(sh)] = sh.wire
+            reach.append(sh.reach)
+    slot = {key: k for k, key in enumerate(distinct)}
+    table = wire_geometry.clouds([w.points for w in distinct.values()], reach)
+    wire = np.array([-1 if sh.wire is None else slot[id(sh)] for sh in shapes], np.int32)
+    p = np.repeat(np.asarray(xy, dtype=float), n_poses, axis=0)
+    fl = None if floor is None else floor.reshape(-1)
+    out = wire_geometry.clearance_rows(
+        rig, table, np.repeat(wire, n_poses), poses.reshape(g * n_poses, -1), p, fl
+    )
+    if out is None:
+        return clearance_groups(rig, [sh.wire for sh in shapes], poses, xy, floor)
+    return out.reshape(g, n_poses)
 
 
 def penalties(

@@ -122,8 +122,9 @@ def _library() -> ctypes.CDLL | None:
     return _state.lib
 
 
-def build() -> Path:
-    """The library for this source, flags and compiler: from the cache, or compiled into it."""
+def build(source: Path = SOURCE, flags: Sequence[str] = FLAGS) -> Path:
+    """The library for `source`, `flags` and the compiler: from the cache, or compiled into it.
+    Shared by every hand-written library of the package (the conv kernels, `clearance.cpp`)."""
     cxx = compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler (g++ / c++ / $CXX)")
@@ -131,18 +132,18 @@ def build() -> Path:
         [cxx, "--version"], capture_output=True, text=True, timeout=30, check=True
     ).stdout
     key = hashlib.sha256(
-        SOURCE.read_bytes() + "\0".join((*FLAGS, cxx, version)).encode()
+        source.read_bytes() + "\0".join((*flags, cxx, version)).encode()
     ).hexdigest()[:16]
     out_dir = cache_dir()
-    target = out_dir / f"small_conv-{key}.so"
+    target = out_dir / f"{source.stem}-{key}.so"
     if target.exists():
         return target
     out_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=".small_conv-", suffix=".so")
+    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{source.stem}-", suffix=".so")
     os.close(fd)
     try:
         done = subprocess.run(
-            [cxx, *FLAGS, str(SOURCE), "-o", tmp],
+            [cxx, *flags, str(source), "-o", tmp],
             capture_output=True,
             text=True,
             timeout=BUILD_TIMEOUT_S,

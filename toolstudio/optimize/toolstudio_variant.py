@@ -46,7 +46,8 @@ from toolstudio.optimize.trajectory import (
     random_trajectories,
     trajectory_step,
 )
-from toolstudio.wire import Wire, rasterize
+from toolstudio.optimize.wire_geometry import rasterize
+from toolstudio.wire import Wire
 
 INIT_DRAWS = 48  # random trajectories screened per wire and task for the contact-aware start
 PENALTY_CHUNK = 64  # members screened per geometry pass (a stop is heard between passes)
