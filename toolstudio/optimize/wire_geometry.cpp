@@ -75,39 +75,50 @@ double wire_gap(const double* q, int k, double c, double s, double tip_x, double
   return best;
 }
 
-// dst = the max (dilate) or min (erode) of src over the taps (dy, dx), taps outside the image
-// left out: src is copied into a frame of `pad` pixels holding the value that never wins.
+// Images live in frames of `pad` pixels around them, row length w + 2·pad.
+void set_border(unsigned char* f, int h, int w, int pad, unsigned char v) {
+  const int fw = w + 2 * pad;
+  memset(f, v, static_cast<size_t>(pad) * fw);
+  memset(f + static_cast<size_t>(h + pad) * fw, v, static_cast<size_t>(pad) * fw);
+  for (int i = pad; i < h + pad; ++i) {
+    memset(f + i * fw, v, pad);
+    memset(f + i * fw + pad + w, v, pad);
+  }
+}
+
 bool is_cross(const int* taps, int n_taps) {
   static const int kCross[10] = {-1, 0, 0, -1, 0, 0, 0, 1, 1, 0};
   return n_taps == 5 && memcmp(taps, kCross, sizeof kCross) == 0;
 }
 
-void morph(const unsigned char* src, int h, int w, const int* taps, int n_taps, int pad,
-           bool dilate, std::vector<unsigned char>& frame, unsigned char* dst) {
-  const bool cross = pad >= 1 && is_cross(taps, n_taps);
+// dst = the max (dilate) or min (erode) of src over the taps (dy, dx), taps outside the image
+// left out: src's frame is first set to the value that never wins (OpenCV's constant border).
+void morph(unsigned char* src, int h, int w, const int* taps, int n_taps, int pad, bool dilate,
+           unsigned char* dst) {
   const int fw = w + 2 * pad;
-  frame.assign(static_cast<size_t>(h + 2 * pad) * fw, dilate ? 0 : 255);
-  for (int i = 0; i < h; ++i) memcpy(&frame[(i + pad) * fw + pad], src + i * w, w);
-  if (cross) {  // the 3 × 3 ellipse: the five taps in one pass over each row
+  set_border(src, h, w, pad, dilate ? 0 : 255);
+  if (pad >= 1 && is_cross(taps, n_taps)) {  // the 3 × 3 ellipse: five taps in one pass a row
     for (int i = 0; i < h; ++i) {
-      const unsigned char* up = &frame[(i + pad - 1) * fw + pad];
-      const unsigned char* mid = up + fw;
+      const unsigned char* mid = src + (i + pad) * fw + pad;
+      const unsigned char* up = mid - fw;
       const unsigned char* down = mid + fw;
-      unsigned char* out = dst + i * w;
-      for (int j = 0; j < w; ++j) {
-        unsigned char v = mid[j];
-        if (dilate) {
+      unsigned char* out = dst + (i + pad) * fw + pad;
+      if (dilate) {
+        for (int j = 0; j < w; ++j) {
+          unsigned char v = mid[j];
           v = mid[j - 1] > v ? mid[j - 1] : v;
           v = mid[j + 1] > v ? mid[j + 1] : v;
           v = up[j] > v ? up[j] : v;
-          v = down[j] > v ? down[j] : v;
-        } else {
+          out[j] = down[j] > v ? down[j] : v;
+        }
+      } else {
+        for (int j = 0; j < w; ++j) {
+          unsigned char v = mid[j];
           v = mid[j - 1] < v ? mid[j - 1] : v;
           v = mid[j + 1] < v ? mid[j + 1] : v;
           v = up[j] < v ? up[j] : v;
-          v = down[j] < v ? down[j] : v;
+          out[j] = down[j] < v ? down[j] : v;
         }
-        out[j] = v;
       }
     }
     return;
@@ -115,8 +126,8 @@ void morph(const unsigned char* src, int h, int w, const int* taps, int n_taps, 
   for (int t = 0; t < n_taps; ++t) {
     const int dy = taps[2 * t], dx = taps[2 * t + 1];
     for (int i = 0; i < h; ++i) {
-      const unsigned char* in = &frame[(i + pad + dy) * fw + pad + dx];
-      unsigned char* out = dst + i * w;
+      const unsigned char* in = src + (i + pad + dy) * fw + pad + dx;
+      unsigned char* out = dst + (i + pad) * fw + pad;
       if (t == 0) {
         memcpy(out, in, w);
       } else if (dilate) {
@@ -137,16 +148,22 @@ extern "C" {
 // through keep (block² + 1,) into out (h/block, w/block) with row stride `stride`.
 void ts_clean(const unsigned char* mask, int h, int w, const int* taps, int n_taps, int pad,
               int block, const unsigned char* keep, unsigned char* out, int stride) {
-  std::vector<unsigned char> frame, a(static_cast<size_t>(h) * w), b(a.size());
-  morph(mask, h, w, taps, n_taps, pad, true, frame, a.data());   // closing: dilate,
-  morph(a.data(), h, w, taps, n_taps, pad, false, frame, b.data());  // erode;
-  morph(b.data(), h, w, taps, n_taps, pad, false, frame, a.data());  // opening: erode,
-  morph(a.data(), h, w, taps, n_taps, pad, true, frame, b.data());   // dilate
-  std::vector<unsigned char> sum(w);  // set pixels per column of a block row (≤ block ≤ 255)
-  for (int bi = 0; bi < h / block; ++bi) {
-    memset(sum.data(), 0, w);
+  // kept per thread between calls: warm, and no allocation per wire
+  thread_local std::vector<unsigned char> frames, sums;
+  const int fw = w + 2 * pad;
+  const size_t n = static_cast<size_t>(h + 2 * pad) * fw;
+  frames.resize(2 * n);
+  sums.resize(w);
+  unsigned char *a = frames.data(), *b = a + n, *sum = sums.data();  // (no TLS look-ups below)
+  for (int i = 0; i < h; ++i) memcpy(a + (i + pad) * fw + pad, mask + i * w, w);
+  morph(a, h, w, taps, n_taps, pad, true, b);   // closing: dilate,
+  morph(b, h, w, taps, n_taps, pad, false, a);  // erode;
+  morph(a, h, w, taps, n_taps, pad, false, b);  // opening: erode,
+  morph(b, h, w, taps, n_taps, pad, true, a);   // dilate
+  for (int bi = 0; bi < h / block; ++bi) {  // set pixels per column of a block row (≤ 255)
+    memset(sum, 0, w);
     for (int i = 0; i < block; ++i) {
-      const unsigned char* row = &b[(bi * block + i) * w];
+      const unsigned char* row = a + (bi * block + i + pad) * fw + pad;
       for (int j = 0; j < w; ++j) sum[j] += row[j] >> 7;  // 255 → 1
     }
     for (int bj = 0; bj < w / block; ++bj) {
