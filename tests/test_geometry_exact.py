@@ -291,3 +291,21 @@ def test_a_small_optimisation_gives_the_reference_answer(untrained_toolnet, monk
         slow = run()
     assert fast[0] == slow[0]
     assert all(same_bits(a, b) for a, b in zip(fast[1], slow[1], strict=True))
+
+
+def test_without_a_compiler_numpy_screens_with_the_same_answers(tmp_path, monkeypatch) -> None:
+    """No compiler for the library: the status says why, and the screens and rasters are
+    numpy's and OpenCV's, with the compiled ones' bits."""
+    rng = np.random.default_rng(9)
+    shape = ToolShape(RIG, wire=random_chain(rng, RIG).wire(RIG))
+    u, xy = random_trajectories(rng, RIG, (48,)), np.array([0.0, 0.38])
+    compiled = penalties(shape, u, xy, True, 0.003, 1.0), rasterize(shape.wire, RIG)
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setenv("TOOLSTUDIO_KERNEL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(wire_geometry, "_state", wire_geometry._State())
+    assert wire_geometry.status().startswith("numpy (") and "no-such-compiler" in (
+        wire_geometry.status()
+    )
+    plain = penalties(shape, u, xy, True, 0.003, 1.0), wire_geometry.rasterize(shape.wire, RIG)
+    assert all(same_bits(a, b) for a, b in zip(compiled[0], plain[0], strict=True))
+    assert same_bits(compiled[1], plain[1])
