@@ -9,11 +9,15 @@ equality, and one small optimisation is run both ways.
 from __future__ import annotations
 
 import hashlib
+import math
 import pickle
+from collections.abc import Callable
+from typing import Any
 
 import geometry_reference as ref
 import numpy as np
 import pytest
+from shapely.geometry import LineString
 from toolnet_fixtures import TWO
 
 from toolstudio.collision import clearance_groups, clearance_poses
@@ -21,12 +25,13 @@ from toolstudio.config import DEFAULT_RIG
 from toolstudio.fabricate import rules
 from toolstudio.fabricate.rules import BendPlan, BendRules
 from toolstudio.layout import Layout
+from toolstudio.optimize import chain as chain_module
 from toolstudio.optimize import toolstudio_variant
 from toolstudio.optimize.chain import Chain, random_chain
 from toolstudio.optimize.geometry_checks import ToolShape, penalties, start_and_contact
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
 from toolstudio.optimize.trajectory import random_trajectories
-from toolstudio.wire import Wire, random_wire, rasterize
+from toolstudio.wire import FAMILY_MIX, Wire, WireError, random_wire, rasterize
 
 RIG = DEFAULT_RIG
 RULES = BendRules.from_rig(RIG)
@@ -61,6 +66,173 @@ def test_the_bent_wire_is_the_reference_fillet_bit_for_bit() -> None:
         r, step = plan.rules.centre_radius, plan.rules.arc_step
         expected = ref.fillet(plan.points, plan.angles, plan.tangents, r, step)
         assert same_bits(plan.fillet(), expected)
+
+
+def _broken_plans(rng: np.random.Generator, n: int) -> list[BendPlan]:
+    """The optimiser's chains bent out of shape: moved off the mount, a corner pushed (tiny and
+    sharp bends, short straights, crossings), stretched (too long, outside the frame), more
+    than 8 pieces (numpy's pairwise sums), a NaN corner."""
+    plans = []
+    for i in range(n):
+        pts = random_chain(rng, RIG).points()
+        kind = i % 6
+        if kind == 0:
+            pts = pts + rng.normal(0.0, 0.01, 2)
+        elif kind == 1 and len(pts) > 2:
+            k = int(rng.integers(1, len(pts) - 1))
+            pts[k] += rng.normal(0.0, rng.choice([0.0005, 0.005, 0.05]), 2)
+        elif kind == 2:
+            pts = pts * rng.uniform(0.5, 3.0)
+        elif kind == 3:
+            pts = np.vstack([pts, pts[-1] + np.cumsum(rng.normal(0.0, 0.02, (8, 2)), axis=0)])
+        elif kind == 4:
+            pts[int(rng.integers(len(pts)))] = np.nan
+        else:  # back across itself
+            pts = np.vstack([pts, pts[len(pts) // 2] + rng.normal(0.0, 0.003, 2), [0.0, 0.01]])
+        plans.append(BendPlan(pts, RULES))
+    return plans
+
+
+def _outcome(f: Callable[[], Any]) -> Any:
+    """What `f` returns, or the type of what it raises."""
+    try:
+        return f()
+    except Exception as e:
+        return type(e)
+
+
+def test_a_plans_geometry_and_rules_are_the_references_bit_for_bit() -> None:
+    """Python floats and `obeys()`'s early exits: the same arrays, the same violations in the
+    same order with the same messages (or the same error, for a NaN corner or a one-point bent
+    wire), and `obeys()` true exactly where none is broken."""
+    rng = np.random.default_rng(5)
+    plans = _plans(rng, 240) + _broken_plans(rng, 360)
+    kinds: dict[str, int] = {}
+    obeyed = failed = 0
+    with np.errstate(invalid="ignore"):
+        for plan in plans:
+            want = ref.geometry(plan.points, RULES.centre_radius)
+            for name in ("segments", "angles", "tangents", "straights"):
+                assert same_bits(getattr(plan, name), np.array(getattr(want, name), dtype=float))
+            assert same_bits(np.float64(plan.developed_length), np.float64(want.developed_length))
+            bent = _outcome(lambda p=plan: ref.bent(p.points, RULES))
+            assert isinstance(bent, type) or same_bits(plan.fillet(), bent)
+            broken = _outcome(lambda p=plan: ref.violations(p.points, RULES))
+            got = _outcome(lambda p=plan: [(v.kind, v.index, v.message) for v in p.violations()])
+            assert got == broken
+            assert plan.obeys() == (broken == [])
+            obeyed += plan.obeys()
+            failed += isinstance(broken, type)
+            for kind, _, _ in [] if isinstance(broken, type) else broken:
+                kinds[kind] = kinds.get(kind, 0) + 1
+    every = {
+        "mount",
+        "tiny-bend",
+        "sharp-bend",
+        "short-straight",
+        "too-long",
+        "outside",
+        "crossing",
+    }
+    assert set(kinds) == every and min(kinds.values()) >= 20, kinds
+    assert obeyed >= 60 and failed >= 20
+
+
+def test_the_crossing_test_is_geoss_on_wires_monotone_or_not() -> None:
+    """The monotone shortcut: wires whose x (or y) only grows, collinear runs, a corner
+    repeated, a step back by one ulp, x that stands still, and wires that turn back."""
+    rng = np.random.default_rng(6)
+    wires = [random_chain(rng, RIG).wire(RIG).points for _ in range(100)]
+    for _ in range(600):
+        k = int(rng.integers(2, 30))
+        pts = rng.normal(size=(k, 2))
+        kind = int(rng.integers(6))
+        if kind in (0, 1):  # one coordinate monotone, the other anything
+            pts[:, kind] = np.sort(pts[:, kind]) * rng.choice([-1.0, 1.0])
+        elif kind == 2:  # collinear, forwards and sometimes back
+            pts = np.outer(np.cumsum(rng.choice([1.0, 1.0, -0.5], k)), rng.normal(size=2))
+        elif kind == 3 and k > 2:
+            j = int(rng.integers(1, k))
+            pts[:, 0] = np.sort(pts[:, 0])
+            pts[j] = pts[j - 1] if rng.random() < 0.5 else np.nextafter(pts[j - 1], -np.inf)
+        elif kind == 4:  # x never falls but stands still: up and down a vertical line
+            pts[:, 0] = np.sort(np.round(pts[:, 0]))
+        wires.append(pts)
+    simple = 0
+    for w in wires:
+        assert rules._crosses(w) == (not LineString(w).is_simple)
+        simple += not rules._crosses(w)
+    assert 100 < simple < len(wires) - 100
+
+
+def _chain_bits(c: Chain) -> bytes:
+    return np.array([len(c.lengths), c.heading, *c.lengths, *c.turns], dtype=float).tobytes()
+
+
+def _odd_chains(rng: np.random.Generator, n: int) -> list[Chain]:
+    """Chains no repair has seen: any heading, 1 to 9 pieces of 0.1 mm to 20 cm, any bends,
+    bends of exactly 0 and ± the limit, a NaN now and then."""
+    out = []
+    limit = RIG.tool.max_bend_angle
+    for i in range(n):
+        k = int(rng.integers(1, 10))
+        turns = rng.uniform(-3.5, 3.5, k - 1)
+        if k > 1 and i % 5 == 0:
+            turns[int(rng.integers(k - 1))] = rng.choice([0.0, -0.0, limit, -limit])
+        lengths = np.exp(rng.uniform(math.log(1e-4), math.log(0.2), k))
+        heading = float(rng.uniform(-7.0, 7.0)) if i % 37 else math.nan
+        out.append(Chain(heading, tuple(lengths.tolist()), tuple(turns.tolist())))
+    return out
+
+
+def _search(rng_seed: int, parents: list[Chain], wires: list[Wire]) -> list[bytes]:
+    """Everything the chain search makes, as bytes, and the draws' state after each."""
+    rng = np.random.default_rng(rng_seed)
+    out = []
+    for c in parents:
+        out.append(chain_module.repair(c, RIG) and _chain_bits(chain_module.repair(c, RIG)))
+        out.append(bytes([chain_module.fits(Chain(c.heading, c.lengths, c.turns), RIG)]))
+        out.append(Chain(c.heading, c.lengths, c.turns).points().tobytes())
+        out.append(_chain_bits(chain_module.mutate(c, rng, RIG)))
+    for w in wires:
+        try:
+            out.append(_chain_bits(chain_module.chain_from_wire(w, RIG)))
+        except WireError as e:
+            out.append(str(e).encode())
+        try:
+            w.check_fits(RIG)
+            out.append(b"fits")
+        except WireError as e:
+            out.append(str(e).encode())
+    for family in (*FAMILY_MIX, None):
+        for _ in range(20):
+            w = random_wire(rng, RIG, family)
+            out.append(w.family.encode() + w.points.tobytes())
+    for _ in range(40):
+        out.append(_chain_bits(chain_module.random_chain(rng, RIG)))
+    out.append(str(rng.bit_generator.state).encode())
+    return out
+
+
+def test_the_chain_search_draws_and_makes_the_references_chains(monkeypatch) -> None:
+    """`mutate`, `repair`, `fits`, `Chain.points`, `chain_from_wire`, `random_wire` (every
+    family), `check_fits` and `random_chain`, against the first implementation: the same
+    chains and wires to the bit, the same verdicts and messages, the same draws."""
+    rng = np.random.default_rng(8)
+    parents = [random_chain(rng, RIG) for _ in range(80)] + _odd_chains(rng, 140)
+    wires = [random_wire(rng, RIG) for _ in range(60)]
+    for _ in range(60):  # anywhere, off the mount, past the frame, a single point twice
+        k = int(rng.integers(2, 12))
+        pts = np.cumsum(rng.normal(size=(k, 2)) * 0.05, axis=0) * rng.choice([0.0, 1.0])
+        wires.append(Wire(pts + rng.choice([0.0, 0.02]) * rng.normal(size=2)))
+    with np.errstate(invalid="ignore"):
+        fast = _search(9, parents, wires)
+        with monkeypatch.context() as m:
+            ref.old_search(m)
+            slow = _search(9, parents, wires)
+    assert fast == slow
+    verdicts = [fast[i] for i in range(1, 4 * len(parents), 4)]
+    assert 50 < verdicts.count(b"\x01") < len(parents) - 50  # fits said both
 
 
 def test_a_plans_derived_arrays_cannot_be_changed_behind_its_cache() -> None:
@@ -157,6 +329,7 @@ def test_a_small_optimisation_gives_the_reference_answer(untrained_toolnet, monk
         m.setattr(toolstudio_variant, "rasterize", ref.rasterize)
         m.setattr(toolstudio_variant, "penalties", ref.penalties)
         m.setattr(toolstudio_variant._Search, "_penalties", ref.search_penalties)
+        ref.old_search(m)
         slow = run()
     assert fast[0] == slow[0]
     assert all(same_bits(a, b) for a, b in zip(fast[1], slow[1], strict=True))

@@ -13,6 +13,7 @@ and angled blades that smooth splines rarely make. `FAMILY_MIX` therefore draws 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,14 +48,14 @@ class Wire:
         pts = np.asarray(self.points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise WireError(f"a wire needs at least 2 points of (x, y); got shape {pts.shape}")
-        if not np.all(np.isfinite(pts)):
+        if not np.isfinite(pts).all():
             raise WireError("a wire has non-finite coordinates")
         object.__setattr__(self, "points", pts)
         if self.corners is not None:
             corners = np.asarray(self.corners, dtype=float)
             if corners.ndim != 2 or corners.shape[1] != 2 or len(corners) < 2:
                 raise WireError("a wire's corners must be at least two [x, y] pairs in metres")
-            if not np.all(np.isfinite(corners)):
+            if not np.isfinite(corners).all():
                 raise WireError("a wire's corners hold NaN or infinity; give finite metres")
             object.__setattr__(self, "corners", corners)
 
@@ -119,16 +120,32 @@ class Wire:
     def check_fits(self, rig: RigConfig) -> None:
         """Raise WireError unless the wire starts at the mount and stays in the tool frame."""
         tc = rig.tool
-        if np.linalg.norm(self.points[0]) > tc.mount_radius:
+        if starts_off_mount(self.points, tc.mount_radius):
             raise WireError(
                 f"wire starts {np.linalg.norm(self.points[0]) * 1000:.1f} mm from the mount; "
                 f"it must start within {tc.mount_radius * 1000:.0f} mm of the tool-frame origin"
             )
-        x, y = self.points[:, 0], self.points[:, 1]
-        if x.min() < tc.x_range[0] or x.max() > tc.x_range[1] or y.min() < tc.y_range[0] - 1e-9:
+        (x_min, y_min), (x_max, y_max) = self.points.min(axis=0), self.points.max(axis=0)
+        if x_min < tc.x_range[0] or x_max > tc.x_range[1] or y_min < tc.y_range[0] - 1e-9:
             raise WireError("wire leaves the tool frame (x_t, y_t ranges of the rig's [tool])")
-        if y.max() > tc.y_range[1]:
+        if y_max > tc.y_range[1]:
             raise WireError("wire leaves the tool frame beyond y_t max")
+
+
+def starts_off_mount(points: NDArray[np.float64], radius: float) -> bool:
+    """points[0] farther than `radius` from the mount (the tool-frame origin). A start at the
+    origin exactly (every random tool's and optimiser's chain's) needs no norm taken."""
+    x, y = points[0].tolist()
+    if x == 0.0 and y == 0.0:
+        return radius < 0.0
+    return bool(np.linalg.norm(points[0]) > radius)
+
+
+def pick(rng: np.random.Generator, options: tuple[float, ...]) -> float:
+    """`rng.choice(options)`, the same draw without its ≈12 µs of checks: numpy's
+    `Generator.choice` of a sequence, with replacement and no `p`, draws `rng.integers(n)`
+    (tests/test_geometry_exact.py compares the two)."""
+    return options[int(rng.integers(len(options)))]
 
 
 def resample_polyline(points: ArrayLike, spacing: float) -> NDArray[np.float64]:
@@ -194,14 +211,20 @@ FAMILY_MIX: dict[str, float] = {
 }
 
 
-def _turtle(lengths: ArrayLike, turns: ArrayLike, heading: float) -> NDArray[np.float64]:
-    """Polyline from the mount: straight pieces with signed turns (rad, CCW) between them."""
-    pts = [np.zeros(2)]
-    h = heading
-    for i, seg in enumerate(np.asarray(lengths, dtype=float)):
+def turtle(lengths: ArrayLike, turns: ArrayLike, heading: float) -> NDArray[np.float64]:
+    """Polyline from the mount: straight pieces with signed turns (rad, CCW) between them.
+
+    In Python floats, a piece at a time (a tool has a few: numpy's per-call cost would
+    dominate), the same IEEE operations in the same order as the numpy loop it replaced
+    (tests/test_geometry_exact.py compares the two bit for bit)."""
+    x, y, h = 0.0, 0.0, heading
+    pts = [(x, y)]
+    bends = np.asarray(turns, dtype=float).tolist()
+    for i, seg in enumerate(np.asarray(lengths, dtype=float).tolist()):
         if i > 0:
-            h += float(np.asarray(turns)[i - 1])
-        pts.append(pts[-1] + seg * np.array([-math.sin(h), math.cos(h)]))
+            h += bends[i - 1]
+        x, y = x + seg * -math.sin(h), y + seg * math.cos(h)
+        pts.append((x, y))
     return np.array(pts)
 
 
@@ -214,49 +237,62 @@ def _split(rng: np.random.Generator, total: float, n: int, min_piece: float) -> 
 def _family_points(family: str, rng: np.random.Generator, length: float, rig: RigConfig) -> NDArray:
     tc = rig.tool
     max_turn = tc.max_bend_angle
-    sign = rng.choice([-1.0, 1.0])
+    sign = pick(rng, (-1.0, 1.0))
     heading = rng.uniform(-0.6, 0.6)
     if family == "straight":
-        return _turtle([length], [], rng.uniform(-0.5, 0.5))
+        return turtle([length], [], rng.uniform(-0.5, 0.5))
     if family == "L":
         lengths = _split(rng, length, 2, tc.min_straight)
-        return _turtle(lengths, [sign * rng.uniform(math.radians(50), math.radians(110))], heading)
+        return turtle(lengths, [sign * rng.uniform(math.radians(50), math.radians(110))], heading)
     if family == "hook":
         shaft = rng.uniform(0.5, 0.8) * length
         rest = length - shaft
         if rng.random() < 0.5:  # J hook: one sharp bend back
-            return _turtle(
-                [shaft, rest], [sign * rng.uniform(math.radians(100), max_turn)], heading
-            )
+            return turtle([shaft, rest], [sign * rng.uniform(math.radians(100), max_turn)], heading)
         a, b = _split(rng, rest, 2, tc.min_straight)  # square hook: two bends of ≈ 90°
         turns = sign * rng.uniform(math.radians(70), math.radians(100), size=2)
-        return _turtle([shaft, a, b], turns, heading)
+        return turtle([shaft, a, b], turns, heading)
     if family == "S":
         lengths = _split(rng, length, 3, tc.min_straight)
         t1 = rng.uniform(math.radians(40), math.radians(110))
-        return _turtle(lengths, [sign * t1, -sign * rng.uniform(0.7, 1.3) * t1], heading)
+        return turtle(lengths, [sign * t1, -sign * rng.uniform(0.7, 1.3) * t1], heading)
     if family == "zigzag":
         n = int(rng.integers(3, 6))
         lengths = _split(rng, length, n, tc.min_straight)
-        turns = [
+        bends = [
             sign * (-1) ** i * rng.uniform(math.radians(40), math.radians(110))
             for i in range(n - 1)
         ]
-        return _turtle(lengths, turns, heading)
+        return turtle(lengths, bends, heading)
     if family == "spline":
         k = int(rng.integers(4, 7))
         ctrl = np.zeros((k, 2))
         ctrl[1:, 0] = rng.uniform(tc.x_range[0], tc.x_range[1], k - 1) * 0.6
         ctrl[1:, 1] = rng.uniform(tc.y_range[0] + 0.02, tc.y_range[1], k - 1)
-        degree = 3
-        knots = np.concatenate(
-            [np.zeros(degree), np.linspace(0, 1, k - degree + 1), np.ones(degree)]
-        )
-        curve = _bspline(knots, ctrl, degree, np.linspace(0, 1, 200))
+        curve = _spline_curve(ctrl)
         curve -= curve[0]
         seglen = np.linalg.norm(np.diff(curve, axis=0), axis=1).sum()
         return curve * (length / max(seglen, 1e-9))
     raise WireError(f"unknown tool family {family!r}; known: {', '.join(FAMILY_MIX)}")
+
+
+SPLINE_DEGREE = 3  # the spline family's: cubic, as the paper's
+
+
+@functools.cache
+def _spline_basis(k: int) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """The spline family's B-spline basis at its 200 samples, for k control points: it depends
+    on k alone, not on the random control points, so it is worked out once per k (read-only)."""
+    degree = SPLINE_DEGREE
+    knots = np.concatenate([np.zeros(degree), np.linspace(0, 1, k - degree + 1), np.ones(degree)])
+    ell, h = _bspline_basis(knots, degree, np.linspace(0, 1, 200))
+    ell.flags.writeable = h.flags.writeable = False
+    return ell, h
+
+
+def _spline_curve(ctrl: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The spline family's cubic B-spline of `ctrl` (clamped, uniform knots) at 200 samples."""
+    return _bspline_sum(ctrl, *_spline_basis(len(ctrl)), SPLINE_DEGREE)
 
 
 def _bspline(
@@ -268,8 +304,14 @@ def _bspline(
     importing scipy.interpolate costs ≈0.4 s of CPU in every collection worker (a tenth of a
     paper-sized collection). tests/test_geometry_and_wires.py compares the two.
     """
-    t, c, k = np.asarray(knots, dtype=float), np.asarray(ctrl, dtype=float), degree
-    x = np.asarray(x, dtype=float)
+    ell, h = _bspline_basis(np.asarray(knots, dtype=float), degree, np.asarray(x, dtype=float))
+    return _bspline_sum(np.asarray(ctrl, dtype=float), ell, h, degree)
+
+
+def _bspline_basis(
+    t: NDArray[np.float64], k: int, x: NDArray[np.float64]
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Each x's knot span ℓ and the k + 1 basis functions not zero there (de Boor)."""
     ell = np.clip(np.searchsorted(t, x, side="right") - 1, k, len(t) - k - 2)  # t[ℓ] ≤ x < t[ℓ+1]
     h = np.zeros((len(x), k + 1))
     h[:, 0] = 1.0
@@ -283,9 +325,17 @@ def _bspline(
                 w = hh[:, m - 1] / (xb - xa)
                 h[:, m - 1] = np.where(same, h[:, m - 1], h[:, m - 1] + w * (xb - x))
                 h[:, m] = np.where(same, 0.0, w * (x - xa))
-    out = np.zeros((len(x), c.shape[1]))
-    for a in range(k + 1):
-        out += c[ell - k + a] * h[:, a : a + 1]
+    return ell, h
+
+
+def _bspline_sum(
+    c: NDArray[np.float64], ell: NDArray[np.intp], h: NDArray[np.float64], k: int
+) -> NDArray[np.float64]:
+    """The curve at the x of `_bspline_basis`: its basis functions times their control points."""
+    terms = c[ell[:, None] + np.arange(-k, 1)] * h[:, :, None]  # control point ℓ − k + a
+    out = np.zeros((len(ell), c.shape[1]))
+    for a in range(k + 1):  # summed from 0 in SciPy's order
+        out += terms[:, a]
     return out
 
 

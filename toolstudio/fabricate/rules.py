@@ -19,9 +19,10 @@ Rules (decided here: the paper only names them):
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -31,7 +32,7 @@ from shapely.geometry import LineString
 
 from toolstudio.config import RigConfig
 from toolstudio.fabricate.errors import FabricationError
-from toolstudio.wire import Wire
+from toolstudio.wire import Wire, starts_off_mount
 
 Points = NDArray[np.float64]
 
@@ -53,8 +54,13 @@ class BendRules:
 
     @classmethod
     def from_rig(cls, rig: RigConfig, **overrides: float) -> BendRules:
+        """The rules of `rig`'s [tool]; the last rig's are kept (rigs are frozen): the
+        optimiser asks for them twice per candidate chain, ≈5 µs each time."""
+        last = _LAST_RULES[0]
+        if last is not None and last[0] is rig and cls is BendRules and not overrides:
+            return last[1]
         tc = rig.tool
-        return cls(
+        rules = cls(
             wire_diameter=tc.wire_diameter,
             min_bend_radius=tc.min_bend_radius,
             min_straight=tc.min_straight,
@@ -65,6 +71,9 @@ class BendRules:
             y_range=tc.y_range,
             **overrides,
         )
+        if cls is BendRules and not overrides:
+            _LAST_RULES[0] = (rig, rules)
+        return rules
 
     @property
     def centre_radius(self) -> float:
@@ -78,6 +87,9 @@ class BendRules:
                 d.pop(key)
             )
         return d
+
+
+_LAST_RULES: list[tuple[RigConfig, BendRules] | None] = [None]  # BendRules.from_rig's last
 
 
 @dataclass(frozen=True)
@@ -100,12 +112,47 @@ class Bend:
         }
 
 
-def _turns(points: Points) -> NDArray[np.float64]:
-    d = np.diff(points, axis=0)
-    a, b = d[:-1], d[1:]
-    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    dot = np.sum(a * b, axis=1)
-    return np.arctan2(cross, dot)
+@dataclass(frozen=True)
+class _Geometry:
+    """A plan's derived geometry in Python floats (the arrays of `BendPlan` are made of it).
+
+    A plan has a few corners, so numpy's per-call cost would dominate, and the optimiser
+    derives a plan for every candidate chain. The arithmetic is the numpy expressions' own, the
+    same IEEE operations in the same order (`np.sum` of fewer than 8 values adds from 0.0 left
+    to right; tests/test_geometry_exact.py compares with the numpy version kept in
+    tests/geometry_reference.py bit for bit); `arctan2` and `tan` stay numpy's, whose last bit
+    may differ from libm's on some CPUs.
+    """
+
+    xs: list[float]
+    ys: list[float]
+    segments: list[float]  # corner to corner
+    angles: list[float]  # signed bend at each interior corner [rad]
+    tangents: list[float]  # of each corner's arc; 0 at the two ends
+    straights: list[float]  # of each piece once the arcs are bent
+    developed_length: float
+
+
+def _geometry(points: Points, r: float) -> _Geometry:
+    xs, ys = points[:, 0].tolist(), points[:, 1].tolist()
+    dx = [b - a for a, b in itertools.pairwise(xs)]  # np.diff
+    dy = [b - a for a, b in itertools.pairwise(ys)]
+    segments = [math.sqrt(x * x + y * y) for x, y in zip(dx, dy, strict=True)]  # linalg.norm
+    pairs = list(zip(dx, dy, dx[1:], dy[1:], strict=False))  # piece k and piece k + 1
+    cross = [ax * by - ay * bx for ax, ay, bx, by in pairs]
+    dot = [0.0 + ax * bx + ay * by for ax, ay, bx, by in pairs]  # np.sum(a * b, axis=1)
+    angles: list[float] = np.arctan2(cross, dot).tolist()
+    arc_tangents = np.tan([abs(a) / 2 for a in angles]).tolist()
+    tangents = [0.0, *(r * v for v in arc_tangents), 0.0]
+    straights = [s - t0 - t1 for s, t0, t1 in zip(segments, tangents, tangents[1:], strict=False)]
+    arcs = _np_sum([r * abs(a) for a in angles])
+    return _Geometry(xs, ys, segments, angles, tangents, straights, _np_sum(straights) + arcs)
+
+
+def _np_sum(values: list[float]) -> float:
+    """`np.sum(values)`: numpy adds fewer than 8 values from 0.0 left to right, as `sum` does
+    (its pairwise summation starts at 8)."""
+    return sum(values, 0.0) if len(values) < 8 else float(np.sum(values))
 
 
 @dataclass(frozen=True)
@@ -122,11 +169,12 @@ class BendPlan:
         object.__setattr__(self, "points", pts)
 
     # -- geometry --------------------------------------------------------------------------------
-    @property
-    def segments(self) -> NDArray[np.float64]:
-        return self._cached(
-            "segments", lambda: np.linalg.norm(np.diff(self.points, axis=0), axis=1)
-        )
+    def _floats(self) -> _Geometry:
+        """The plan's geometry, derived once (the optimiser judges, bends and rasterises it)."""
+        cached = self.__dict__.get("_geometry")
+        if cached is None:
+            cached = self.__dict__["_geometry"] = _geometry(self.points, self.rules.centre_radius)
+        return cached
 
     def _cached(self, key: str, make: Callable[[], NDArray[np.float64]]) -> NDArray[np.float64]:
         """A derived array computed once per plan (read-only): the optimiser asks a plan for
@@ -139,37 +187,28 @@ class BendPlan:
         return cache[key]
 
     @property
+    def segments(self) -> NDArray[np.float64]:
+        return self._cached("segments", lambda: np.array(self._floats().segments))
+
+    @property
     def angles(self) -> NDArray[np.float64]:
         """Signed bend angle at each interior corner [rad]."""
-        return self._cached("angles", self._angles)
-
-    def _angles(self) -> NDArray[np.float64]:
-        return np.zeros(0) if len(self.points) < 3 else _turns(self.points)
+        return self._cached("angles", lambda: np.array(self._floats().angles, dtype=float))
 
     @property
     def tangents(self) -> NDArray[np.float64]:
         """Tangent length of each bend's arc; 0 for the two ends (n_points,)."""
-        return self._cached("tangents", self._tangents)
-
-    def _tangents(self) -> NDArray[np.float64]:
-        t = np.zeros(len(self.points))
-        t[1:-1] = self.rules.centre_radius * np.tan(np.abs(self.angles) / 2)
-        return t
+        return self._cached("tangents", lambda: np.array(self._floats().tangents))
 
     @property
     def straights(self) -> NDArray[np.float64]:
         """Length of straight wire of each piece once the arcs are bent."""
-        return self._cached("straights", self._straights)
-
-    def _straights(self) -> NDArray[np.float64]:
-        t = self.tangents
-        return self.segments - t[:-1] - t[1:]
+        return self._cached("straights", lambda: np.array(self._floats().straights))
 
     @property
     def developed_length(self) -> float:
         """The cut length: straights plus arcs."""
-        arcs = self.rules.centre_radius * np.abs(self.angles)
-        return float(self.straights.sum() + arcs.sum())
+        return self._floats().developed_length
 
     def bends(self) -> list[Bend]:
         r = self.rules.centre_radius
@@ -199,9 +238,8 @@ class BendPlan:
 
     def _bent(self) -> Points:
         r, step = self.rules.centre_radius, self.rules.arc_step
-        return self._cached(
-            "fillet", lambda: _fillet(self.points, self.angles, self.tangents, r, step)
-        )
+        g = self._floats()
+        return self._cached("fillet", lambda: _fillet(self.points, g.angles, g.tangents, r, step))
 
     def wire(self, family: str = "fabricated") -> Wire:
         """The bent wire as the simulator executes it, carrying its corners (so fabrication
@@ -226,50 +264,62 @@ class BendPlan:
     # -- rules -----------------------------------------------------------------------------------
     def violations(self) -> list[Violation]:
         """Every broken rule, the most fundamental first (the order repairs go in)."""
-        rules, out = self.rules, []
-        if np.linalg.norm(self.points[0]) > rules.mount_radius:
+        rules, g, tip = self.rules, self._floats(), len(self.points) - 1
+        out = []
+        if _off_mount(self.points, rules):
             out.append(Violation("mount", 0, "the wire does not start at the mount"))
-        angles = np.abs(self.angles)
-        for i in np.flatnonzero(angles < rules.min_bend_angle):
-            out.append(
-                Violation("tiny-bend", int(i) + 1, f"bend of {math.degrees(angles[i]):.1f}°")
+        bends = [abs(a) for a in g.angles]
+        out += [
+            Violation("tiny-bend", i + 1, f"bend of {math.degrees(a):.1f}°")
+            for i, a in enumerate(bends)
+            if _tiny(a, rules)
+        ]
+        limit = f"{math.degrees(rules.max_bend_angle):.0f}°"
+        out += [
+            Violation("sharp-bend", i + 1, f"bend of {math.degrees(a):.0f}° > {limit}")
+            for i, a in enumerate(bends)
+            if _sharp(a, rules)
+        ]
+        out += [
+            Violation(
+                "short-straight",
+                k,
+                f"straight {k + 1} is {g.straights[k] * 1000:.1f} mm "
+                f"< {rules.min_straight * 1000:.0f} mm",
             )
-        for i in np.flatnonzero(angles > rules.max_bend_angle + 1e-9):
-            out.append(
-                Violation(
-                    "sharp-bend",
-                    int(i) + 1,
-                    f"bend of {math.degrees(angles[i]):.0f}° > "
-                    f"{math.degrees(rules.max_bend_angle):.0f}°",
-                )
-            )
-        straights = self.straights
-        for k in np.argsort(straights):
-            if straights[k] < rules.min_straight - 1e-9:
-                out.append(
-                    Violation(
-                        "short-straight",
-                        int(k),
-                        f"straight {k + 1} is {straights[k] * 1000:.1f} mm "
-                        f"< {rules.min_straight * 1000:.0f} mm",
-                    )
-                )
-        if self.developed_length > rules.max_length + 1e-9:
+            for k in np.argsort(self.straights).tolist()
+            if _short(g.straights[k], rules)
+        ]
+        if _too_long(g.developed_length, rules):
             out.append(
                 Violation(
                     "too-long",
-                    len(self.points) - 1,
-                    f"wire of {self.developed_length * 1000:.0f} mm "
+                    tip,
+                    f"wire of {g.developed_length * 1000:.0f} mm "
                     f"> {rules.max_length * 1000:.0f} mm",
                 )
             )
         wire = self._bent()
         # Corners too: with overlapping arcs (negative straights) the fillet alone can look fine.
         if not (_inside(wire, rules) and _inside(self.points, rules)):
-            out.append(Violation("outside", len(self.points) - 1, "leaves the tool frame"))
-        if not LineString(wire).is_simple:
-            out.append(Violation("crossing", len(self.points) - 1, "crosses itself"))
+            out.append(Violation("outside", tip, "leaves the tool frame"))
+        if _crosses(wire):
+            out.append(Violation("crossing", tip, "crosses itself"))
         return out
+
+    def obeys(self) -> bool:
+        """The bent wire is a wire (two points or more) and `violations()` is empty; told
+        without their messages, the cheapest rule first, stopping at the first one broken (the
+        optimiser judges every candidate chain, and shapely's crossing test costs the most)."""
+        rules, g = self.rules, self._floats()
+        if any(_tiny(abs(a), rules) or _sharp(abs(a), rules) for a in g.angles):
+            return False
+        if any(_short(s, rules) for s in g.straights) or _too_long(g.developed_length, rules):
+            return False
+        if _off_mount(self.points, rules) or not _inside(self.points, rules):
+            return False
+        wire = self._bent()
+        return len(wire) >= 2 and _inside(wire, rules) and not _crosses(wire)
 
 
 def geometry_sha256(corners: ArrayLike, rules: BendRules) -> str:
@@ -290,7 +340,9 @@ class Violation:
     message: str
 
 
-def _fillet(pts: Points, angles: NDArray, t: NDArray, r: float, step: float) -> Points:
+def _fillet(
+    pts: Points, angles: Sequence[float], t: Sequence[float], r: float, step: float
+) -> Points:
     """`BendPlan.fillet`: each arc from its tangent point t1 on the incoming piece around the
     centre, `ceil(|α| / step)` chords. In Python floats, a bend at a time (a wire has a few
     bends: numpy's per-call cost would dominate), with the same IEEE operations in the same
@@ -314,18 +366,68 @@ def _fillet(pts: Points, angles: NDArray, t: NDArray, r: float, step: float) -> 
             phi = start + lin
             out.append((cx + r * math.cos(phi), cy + r * math.sin(phi)))
     out.append((xs[-1], ys[-1]))
-    return _dedupe(np.array(out))
+    return np.array([out[i] for i in _kept(out)])
 
 
 def _dedupe(points: Points, eps: float = 1e-9) -> Points:
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > eps])
-    return points[keep]
+    return points[_kept(points.tolist(), eps)]
+
+
+def _kept(points: Sequence[Sequence[float]], eps: float = 1e-9) -> list[int]:
+    """Indices of the points farther than `eps` from the point before them (the first always)."""
+    steps = [(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(points)]  # np.diff
+    far = (math.sqrt(dx * dx + dy * dy) > eps for dx, dy in steps)  # np.linalg.norm > eps
+    return [0, *(i for i, apart in enumerate(far, start=1) if apart)]
+
+
+# --- the rules, each once: `violations()` lists what breaks them, `obeys()` stops at the first --
+def _off_mount(points: Points, rules: BendRules) -> bool:
+    return starts_off_mount(points, rules.mount_radius)
+
+
+def _tiny(bend: float, rules: BendRules) -> bool:
+    """`bend` = |angle|: too small for a hand bender (and for the image) to make."""
+    return bend < rules.min_bend_angle
+
+
+def _sharp(bend: float, rules: BendRules) -> bool:
+    return bend > rules.max_bend_angle + 1e-9
+
+
+def _short(straight: float, rules: BendRules) -> bool:
+    return straight < rules.min_straight - 1e-9
+
+
+def _too_long(developed_length: float, rules: BendRules) -> bool:
+    return developed_length > rules.max_length + 1e-9
 
 
 def _inside(points: Points, rules: BendRules) -> bool:
+    """Every point in the tool frame (not where one is NaN, as its numpy min and max said)."""
     (x0, x1), (y0, y1) = rules.x_range, rules.y_range
-    x, y = points[:, 0], points[:, 1]
-    return bool(x.min() >= x0 and x.max() <= x1 and y.min() >= y0 - 1e-9 and y.max() <= y1)
+    y_lo = y0 - 1e-9
+    return all(x0 <= x <= x1 and y_lo <= y <= y1 for x, y in points.tolist())
+
+
+def _crosses(wire: Points) -> bool:
+    """A planar wire that crosses (or touches) itself; the costliest rule to check.
+
+    A wire whose x (or y) only ever increases (or only decreases) cannot: its non-adjacent
+    pieces have x ranges apart, and adjacent ones meet at their corner alone, which is what
+    GEOS's exact predicates find too (tests/test_geometry_exact.py compares). Nine wires in ten
+    the optimiser makes are such, and this test is ≈1 µs against GEOS's ≈8 µs.
+    """
+    xs, ys = wire[:, 0].tolist(), wire[:, 1].tolist()
+    if _monotone(xs) or _monotone(ys):
+        return False
+    return not shapely.is_simple(shapely.linestrings(wire))
+
+
+def _monotone(values: list[float]) -> bool:
+    """Strictly increasing or strictly decreasing, two values or more (False where a NaN is:
+    GEOS is then asked, and it refuses a one-point wire as it did)."""
+    steps = list(itertools.pairwise(values))
+    return bool(steps) and (all(a < b for a, b in steps) or all(a > b for a, b in steps))
 
 
 # --- repairs ------------------------------------------------------------------------------------
@@ -425,7 +527,7 @@ def _first_bad_length(plan: BendPlan, kind: str) -> float:
     else:
 
         def ok(p: Points) -> bool:
-            return LineString(BendPlan(p, plan.rules).fillet()).is_simple
+            return not _crosses(BendPlan(p, plan.rules).fillet())
 
     for _ in range(30):  # bisection: fillets change with the cut, so no closed form
         mid = (lo + hi) / 2

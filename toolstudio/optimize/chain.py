@@ -14,16 +14,17 @@ gradients, which is what keeps the tool one connected stroke.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from toolstudio.config import RigConfig
 from toolstudio.fabricate.rules import BendPlan, BendRules
-from toolstudio.wire import Wire, WireError
+from toolstudio.wire import Wire, WireError, pick, turtle
 
 MAX_PIECES = 6  # at most 5 bends: more is hard to bend by hand and rarely helps a push
 MIN_LENGTH = 0.06  # [m] shorter tools barely leave the link
@@ -42,13 +43,7 @@ class Chain:
     def points(self) -> NDArray[np.float64]:
         """The corner points, rounded to the µm wire.json keeps: the plan read back from a file
         is then this very plan, and its bent shape the same floats."""
-        pts = [np.zeros(2)]
-        h = self.heading
-        for i, seg in enumerate(self.lengths):
-            if i > 0:
-                h += self.turns[i - 1]
-            pts.append(pts[-1] + seg * np.array([-math.sin(h), math.cos(h)]))
-        return np.round(np.array(pts, dtype=np.float64), 6).astype(np.float64)
+        return np.round(turtle(self.lengths, self.turns, self.heading), 6)
 
     def plan(self, rig: RigConfig) -> BendPlan:
         """The bend plan for `rig`, made once per chain and rig: `fits` judges it, then the
@@ -73,17 +68,18 @@ def chain_from_wire(wire: Wire, rig: RigConfig, tolerance: float = 0.002) -> Cha
     """The chain closest to a polyline: corners by Douglas–Peucker, then the rules enforced."""
     pts = np.asarray(wire.points, dtype=np.float64)
     approx = cv2.approxPolyDP(pts.astype(np.float32).reshape(-1, 1, 2), tolerance, False)
-    v = approx.reshape(-1, 2).astype(np.float64)
-    v[0] = 0.0  # starts at the mount
-    seg = np.diff(v, axis=0)
-    lengths = np.linalg.norm(seg, axis=1)
-    keep = lengths > 1e-6
-    seg, lengths = seg[keep], lengths[keep]
-    if len(lengths) == 0:
+    v = approx.reshape(-1, 2).astype(np.float64).tolist()
+    v[0] = [0.0, 0.0]  # starts at the mount
+    # A few corners: Python floats, numpy's own arithmetic (np.diff, np.linalg.norm) op for op.
+    seg = [(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(v)]
+    lengths = [math.sqrt(dx * dx + dy * dy) for dx, dy in seg]
+    kept = [k for k, length in enumerate(lengths) if length > 1e-6]
+    if not kept:
         raise WireError("cannot make a chain of a wire with no length")
-    headings = np.arctan2(-seg[:, 0], seg[:, 1])
-    turns = np.angle(np.exp(1j * np.diff(headings)))
-    return repair(Chain(float(headings[0]), tuple(lengths), tuple(turns)), rig)
+    headings = np.arctan2([-seg[k][0] for k in kept], [seg[k][1] for k in kept])
+    turns = _wrapped(np.diff(headings)).tolist()
+    piece_lengths = tuple(lengths[k] for k in kept)
+    return repair(Chain(float(headings[0]), piece_lengths, tuple(turns)), rig)
 
 
 def repair(chain: Chain, rig: RigConfig) -> Chain:
@@ -91,8 +87,8 @@ def repair(chain: Chain, rig: RigConfig) -> Chain:
     rules; `fits` then judges the frame, crossings and what a repair could not mend."""
     tc = rig.tool
     rules = BendRules.from_rig(rig)
-    lengths, turns = list(chain.lengths), list(chain.turns)
-    turns = [float(np.clip(a, -tc.max_bend_angle, tc.max_bend_angle)) for a in turns]
+    lengths = list(chain.lengths)
+    turns = [_clip(a, -tc.max_bend_angle, tc.max_bend_angle) for a in chain.turns]
     for k in reversed(range(len(turns))):  # a bend under min_bend_angle is not bent at all
         if abs(turns[k]) < rules.min_bend_angle:
             lengths[k] += lengths.pop(k + 1)
@@ -103,9 +99,11 @@ def repair(chain: Chain, rig: RigConfig) -> Chain:
         del lengths[k + 1]
         del turns[k]
     # merge pieces too short for their straight between the arcs into a neighbour
+    r, straight = rules.centre_radius, rules.min_straight
+    tangents = [r * math.tan(abs(a) / 2) for a in turns]  # of each bend's arc, kept with turns
     i = 0
     while len(lengths) > 1 and i < len(lengths):
-        if lengths[i] < _piece_minimum(turns, i, rules) and len(lengths) > 1:
+        if lengths[i] < _piece_minimum(tangents, i, straight) and len(lengths) > 1:
             j = i - 1 if i > 0 else i  # bend index to drop
             if i > 0:
                 lengths[i - 1] += lengths[i]
@@ -113,35 +111,55 @@ def repair(chain: Chain, rig: RigConfig) -> Chain:
                 lengths[1] += lengths[0]
             del lengths[i]
             del turns[j]
+            del tangents[j]
             i = max(i - 1, 0)
         else:
             i += 1
-    lengths = [max(v, _piece_minimum(turns, k, rules)) for k, v in enumerate(lengths)]
+    minima = [_piece_minimum(tangents, k, straight) for k in range(len(lengths))]
+    lengths = [max(v, m) for v, m in zip(lengths, minima, strict=True)]
     total = sum(lengths)
     lo, hi = MIN_LENGTH, tc.max_length
     if total > hi or total < lo:
         scale = min(max(total, lo), hi) / total
-        lengths = [max(v * scale, _piece_minimum(turns, k, rules)) for k, v in enumerate(lengths)]
-    heading = float(np.angle(np.exp(1j * chain.heading)))
+        lengths = [max(v * scale, m) for v, m in zip(lengths, minima, strict=True)]
+    heading = float(_wrapped(chain.heading))
     return Chain(heading, tuple(float(v) for v in lengths), tuple(turns))
 
 
-def _piece_minimum(turns: list[float], k: int, rules: BendRules) -> float:
+def _wrapped(angle: ArrayLike) -> NDArray[np.float64]:
+    """`np.angle(np.exp(1j * angle))`, the angle in (−π, π]: `np.angle` is that `arctan2`
+    of a complex number's imaginary and real parts, less its checks (≈2 µs a call)."""
+    e = np.exp(1j * np.asarray(angle))
+    return np.arctan2(e.imag, e.real)
+
+
+def _clip(a: float, lo: float, hi: float) -> float:
+    """`float(np.clip(a, lo, hi))` of one float, without numpy's per-call cost: NaN stays
+    NaN, and a tie gives the bound (numpy's `a > lo ? a : lo`, then `a < hi ? a : hi`)."""
+    if a != a:
+        return float(a)
+    a = a if a > lo else lo
+    return float(a if a < hi else hi)
+
+
+def _piece_minimum(tangents: list[float], k: int, min_straight: float) -> float:
     """Corner-to-corner length piece k needs: `min_straight` plus the arcs' tangents at its ends
     (+1 µm, so rounding the corners to the µm never takes it below)."""
-    r = rules.centre_radius
-    ends = [turns[j] for j in (k - 1, k) if 0 <= j < len(turns)]
-    return rules.min_straight + sum(r * math.tan(abs(a) / 2) for a in ends) + 2e-6
+    return min_straight + sum(tangents[j] for j in (k - 1, k) if 0 <= j < len(tangents)) + 2e-6
 
 
 def fits(chain: Chain, rig: RigConfig) -> bool:
-    """A bend plan that breaks no rule of fabrication's and a wire inside the tool frame."""
+    """A bend plan that breaks no rule of fabrication's and a wire inside the tool frame.
+
+    `BendPlan.obeys`, stopping at the first rule broken: its `mount` and `outside` rules are
+    `Wire.check_fits`'s (on the bent wire, whose first point is the first corner), and a wire
+    outside them or not finite breaks them, so the bent wire needs no `Wire` made to be judged.
+    """
     try:
         plan = chain.plan(rig)
-        plan.wire().check_fits(rig)
-    except (WireError, ValueError):
+    except ValueError:
         return False
-    return not plan.violations()
+    return plan.obeys()
 
 
 def mutate(chain: Chain, rng: np.random.Generator, rig: RigConfig, tries: int = 20) -> Chain:
@@ -163,14 +181,27 @@ def mutate(chain: Chain, rng: np.random.Generator, rig: RigConfig, tries: int = 
             del lengths[k + 1]
             del turns[k]
         else:  # jitter everything a little
-            scale = rng.choice([0.3, 1.0])
-            heading += float(rng.normal(0.0, 0.15 * scale))
-            turns = [t + float(rng.normal(0.0, 0.3 * scale)) for t in turns]
-            lengths = [v * float(np.exp(rng.normal(0.0, 0.15 * scale))) for v in lengths]
+            heading, turns, lengths = _jitter(rng, heading, turns, lengths)
         child = repair(Chain(heading, tuple(lengths), tuple(turns)), rig)
         if child.length <= tc.max_length + 1e-9 and fits(child, rig):
             return child
     return chain
+
+
+def _jitter(
+    rng: np.random.Generator, heading: float, turns: list[float], lengths: list[float]
+) -> tuple[float, list[float], list[float]]:
+    """Every angle and length moved a little, at one of two scales. One draw of n normals is n
+    draws of one, in order (numpy's same loop), so each list takes a single draw."""
+    scale = pick(rng, (0.3, 1.0))
+    heading += float(rng.normal(0.0, 0.15 * scale))
+    steps = rng.normal(0.0, 0.3 * scale, len(turns)).tolist()
+    stretch = np.exp(rng.normal(0.0, 0.15 * scale, len(lengths))).tolist()
+    return (
+        heading,
+        [t + d for t, d in zip(turns, steps, strict=True)],
+        [v * f for v, f in zip(lengths, stretch, strict=True)],
+    )
 
 
 def random_chain(rng: np.random.Generator, rig: RigConfig) -> Chain:
