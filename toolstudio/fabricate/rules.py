@@ -376,8 +376,8 @@ def _dedupe(points: Points, eps: float = 1e-9) -> Points:
 def _kept(points: Sequence[Sequence[float]], eps: float = 1e-9) -> list[int]:
     """Indices of the points farther than `eps` from the point before them (the first always)."""
     steps = [(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(points)]  # np.diff
-    far = (math.sqrt(dx * dx + dy * dy) > eps for dx, dy in steps)  # np.linalg.norm > eps
-    return [0, *(i for i, apart in enumerate(far, start=1) if apart)]
+    far = [math.sqrt(dx * dx + dy * dy) > eps for dx, dy in steps]  # np.linalg.norm > eps
+    return [0, *itertools.compress(range(1, len(points)), far)]
 
 
 # --- the rules, each once: `violations()` lists what breaks them, `obeys()` stops at the first --

@@ -145,7 +145,12 @@ def _clip(a: float, lo: float, hi: float) -> float:
 def _piece_minimum(tangents: list[float], k: int, min_straight: float) -> float:
     """Corner-to-corner length piece k needs: `min_straight` plus the arcs' tangents at its ends
     (+1 µm, so rounding the corners to the µm never takes it below)."""
-    return min_straight + sum(tangents[j] for j in (k - 1, k) if 0 <= j < len(tangents)) + 2e-6
+    ends = 0  # summed from 0 as `sum` would, without a generator's cost (≈7 calls a repair)
+    if 0 < k <= len(tangents):
+        ends = ends + tangents[k - 1]
+    if k < len(tangents):
+        ends = ends + tangents[k]
+    return min_straight + ends + 2e-6
 
 
 def fits(chain: Chain, rig: RigConfig) -> bool:
