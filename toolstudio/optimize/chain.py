@@ -145,7 +145,7 @@ def _clip(a: float, lo: float, hi: float) -> float:
 def _piece_minimum(tangents: list[float], k: int, min_straight: float) -> float:
     """Corner-to-corner length piece k needs: `min_straight` plus the arcs' tangents at its ends
     (+1 µm, so rounding the corners to the µm never takes it below)."""
-    ends = 0  # summed from 0 as `sum` would, without a generator's cost (≈7 calls a repair)
+    ends: float = 0  # from the int 0, as `sum` adds, without a generator's cost (7 calls a repair)
     if 0 < k <= len(tangents):
         ends = ends + tangents[k - 1]
     if k < len(tangents):
