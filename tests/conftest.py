@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 
 import pytest
 import torch
 
 from toolstudio.model import ToolNet
+from toolstudio.optimize.trial_pool import TrialJob, TrialPool
 
 
 def _untrained_toolnet(seed: int = 0, joints: int = 2) -> ToolNet:
@@ -28,3 +30,24 @@ def untrained_toolnet() -> Callable[..., ToolNet]:
     """Builds a Tool-Net with fixed random weights, for tests that need a real model but no
     training: `untrained_toolnet(seed=0, joints=2)`."""
     return _untrained_toolnet
+
+
+class CountedPool(TrialPool):
+    """The real trial pool (its worker processes), with the jobs it was given kept: where a
+    test asks which trials ran in the workers."""
+
+    def __init__(self, workers: int = 2) -> None:
+        super().__init__(workers)
+        self.jobs: list[TrialJob] = []
+
+    def submit(self, job: TrialJob) -> Future:
+        self.jobs.append(job)
+        return super().submit(job)
+
+
+@pytest.fixture
+def counted_pool() -> Iterator[CountedPool]:
+    """Two workers, spawned by the first job (or `start`), ended after the test."""
+    pool = CountedPool(2)
+    yield pool
+    pool.close()

@@ -201,7 +201,7 @@ def test_physics_glitches_teach_nothing_but_a_flung_object_does(experience) -> N
 
 
 def test_a_cancel_starts_no_check_no_fine_tuning_and_no_round(
-    untrained_toolnet, problem: Problem
+    untrained_toolnet, problem: Problem, counted_pool
 ) -> None:
     cfg = OptimizeConfig(mode="both", batch=4, iters=1, starts=2, verify=2, rounds=3)
     res = closed_loop(
@@ -210,10 +210,13 @@ def test_a_cancel_starts_no_check_no_fine_tuning_and_no_round(
         cfg,
         LoopConfig(success_chamfer=-1.0),
         should_stop=lambda: True,
+        pool=counted_pool,
     )
     assert len(res.rounds) == 1 and res.rounds[0].fine_tune_loss is None
-    # Cancel means stop executing: the check's 2 candidates × 2 trials are not run either.
+    # Cancel means stop executing: the check's 2 candidates × 2 trials are not run either,
+    # here or in the trial pool's workers (never even spawned).
     assert res.solution.cancelled and res.executions == 0
+    assert counted_pool.jobs == [] and counted_pool.running() == 0
 
 
 def test_a_fixed_tool_image_has_nothing_to_execute_so_one_round(
@@ -237,3 +240,81 @@ def test_a_round_stopped_before_its_check_says_so() -> None:
     assert _round_line(1, 3, [42.0], 6, 0.1, 120) == (
         "round 2/3: checked answer ends at 42 px after 6 executed moves; fine-tuned on 120 samples"
     )
+
+
+TWO_TASKS = Layout.from_dict(
+    {
+        "name": "two",
+        "task": [
+            {"name": "a", "start": [-0.08, 0.38], "target": [0.08, 0.38]},
+            {"name": "b", "start": [0.10, 0.38], "target": [-0.04, 0.40]},
+        ],
+    }
+)
+
+
+def _loop_run(model, monkeypatch, pool) -> tuple[list, list, object]:
+    """Two rounds of the closed loop on two tasks: every move heard (image, move) in order,
+    the weights each fine-tuning left, and the result."""
+    from toolstudio.optimize import closed_loop as loop_module
+
+    tuned = []
+
+    def keep_weights(model, *args, **kwargs):
+        loss = fine_tune(model, *args, **kwargs)  # the real one
+        tuned.append({k: v.clone() for k, v in model.state_dict().items()})
+        return loss
+
+    monkeypatch.setattr(loop_module, "fine_tune", keep_weights)
+    heard: list = []
+    cfg = OptimizeConfig(mode="both", batch=4, iters=1, starts=2, verify=2, rounds=2, seed=3)
+    res = closed_loop(
+        model, Problem.from_layout(TWO_TASKS), cfg, LoopConfig(steps=3, success_chamfer=-1.0),
+        on_execution=lambda image, move: heard.append((image, move)), pool=pool,
+    )  # fmt: skip
+    return heard, tuned, res
+
+
+def _without_wall(doc):
+    """A result's JSON less its wall times (the one thing two identical runs differ in)."""
+    if isinstance(doc, dict):
+        return {k: _without_wall(v) for k, v in doc.items() if k != "wall_s"}
+    if isinstance(doc, list):
+        return [_without_wall(v) for v in doc]
+    return doc
+
+
+def test_the_check_over_the_trial_pool_teaches_the_loop_what_one_process_does(
+    untrained_toolnet, monkeypatch, counted_pool
+) -> None:
+    """Each round's check through the real pool's two workers: the same moves heard in the
+    same order (record by record, task by task, trial by trial), so the same experience, the
+    same fine-tuned weights, the same second round and answer as one trial after another here.
+    A move dropped or heard out of order changes the list compared first."""
+    counted_pool.start()  # the workers load beside the run here
+    here = _loop_run(untrained_toolnet(seed=4), monkeypatch, None)
+    pooled = _loop_run(untrained_toolnet(seed=4), monkeypatch, counted_pool)
+    # every trial of both rounds' checks ran in the workers, its moves sent back
+    assert sum(j.trials for j in counted_pool.jobs) == pooled[2].executions
+    assert counted_pool.jobs and all(j.record for j in counted_pool.jobs)
+    (heard, tuned, res), (p_heard, p_tuned, p_res) = here, pooled
+    per_round = 2 * (2 * VERIFY_TRIALS + 2 * FINALIST_TRIALS)  # trials, 2 tasks (a few infeasible)
+    assert res.executions == p_res.executions == 2 * per_round
+    assert len(heard) == len(p_heard) > per_round  # both rounds' moves
+    for (image, move), (p_image, p_move) in zip(heard, p_heard, strict=True):
+        np.testing.assert_array_equal(p_image, image)
+        assert p_move.events == move.events
+        np.testing.assert_array_equal(np.stack(p_move.thetas), np.stack(move.thetas))
+        np.testing.assert_array_equal(np.stack(p_move.images), np.stack(move.images))
+        np.testing.assert_array_equal(np.stack(p_move.positions), np.stack(move.positions))
+    assert len(tuned) == len(p_tuned) == 1  # after round 1, not after the last
+    for k, v in tuned[0].items():
+        torch.testing.assert_close(p_tuned[0][k], v, rtol=0, atol=0)
+    sol, p_sol = res.solution, p_res.solution
+    np.testing.assert_array_equal(p_sol.tool, sol.tool)
+    np.testing.assert_array_equal(p_sol.u, sol.u)
+    assert json.dumps(_without_wall(p_res.to_json())) == json.dumps(_without_wall(res.to_json()))
+    assert p_sol.stats["verified_trials"] == sol.stats["verified_trials"]
+    stats = json.dumps(_without_wall(sol.stats), default=str, sort_keys=True)
+    assert json.dumps(_without_wall(p_sol.stats), default=str, sort_keys=True) == stats
+    assert p_sol.history == sol.history

@@ -5,18 +5,23 @@ closes. Real optimiser, real pymunk, real worker processes; an untrained Tool-Ne
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import pytest
 
 from toolstudio.execute import Perturbation, Stream, execute_task
 from toolstudio.layout import Layout
+from toolstudio.optimize.check import CheckRun
 from toolstudio.optimize.final_pick import FINALIST_TRIALS, FINALISTS, VERIFY_TRIALS
 from toolstudio.optimize.trial_pool import TrialJob, TrialPool, run_jobs
+from toolstudio.rig.base import MoveRecord
 from toolstudio.run import AnswerSoFar, RunSettings, run_layout
 from toolstudio.run.progress import EARLY_ITERATION
 from toolstudio.studio.controller import StudioController
-from toolstudio.wire import random_wire
+from toolstudio.wire import Wire, random_wire, rasterize
 
 LAYOUT = Layout.from_dict(
     {"name": "early", "task": [{"name": "a", "start": [0.10, 0.38], "target": [-0.04, 0.40]}]}
@@ -29,7 +34,7 @@ def _trials(outcome: Any) -> list[list[float]]:
     return [t.confirmation_trials for t in outcome.result.tasks]
 
 
-def test_the_early_answer_arrives_while_the_round_goes_on(untrained_toolnet) -> None:
+def test_the_early_answer_arrives_while_the_round_goes_on(untrained_toolnet, counted_pool) -> None:
     """Iteration EARLY_ITERATION + 1 waits until the early answer is told: it arrives, made
     and confirmed (its rate over 10 trials), before the round's later iterations, so it runs
     beside the round, not after it (were it after, it would never come and this would fail).
@@ -48,14 +53,12 @@ def test_the_early_answer_arrives_while_the_round_goes_on(untrained_toolnet) -> 
         if state.iteration == EARLY_ITERATION + 1:
             told.wait(timeout=300)
 
-    pool = TrialPool(2)
-    try:
-        outcome = run_layout(
-            LAYOUT, RunSettings(**SMALL), model=untrained_toolnet(0), on_event=on_event,
-            on_iteration=on_iteration, pool=pool,
-        )  # fmt: skip
-    finally:
-        pool.close()
+    outcome = run_layout(
+        LAYOUT, RunSettings(**SMALL), model=untrained_toolnet(0), on_event=on_event,
+        on_iteration=on_iteration, pool=counted_pool,
+    )  # fmt: skip
+    # the round's own check (heard: its moves counted) ran in the workers, as the early one
+    assert {j.record for j in counted_pool.jobs if j.stream == Stream.CHECK} == {False, True}
     answers = [i for i, e in enumerate(events) if isinstance(e, AnswerSoFar)]
     assert answers and answers[0] < events.index(("iteration", EARLY_ITERATION + 2))
     early = events[answers[0]]
@@ -90,11 +93,50 @@ def test_a_pool_runs_the_trials_one_process_runs(tmp_path) -> None:
     )
     pool = c._pool
     assert pool is not None and pool.running() == 0  # nothing spawned before a run
+    moves_here: list[MoveRecord] = []
+    execute_task(
+        layout.rig, wire, th_s, th_e, task, trials=3, seed=4, stream=Stream.CONFIRM,
+        on_move=moves_here.append,
+    )  # fmt: skip
+    heard: list[tuple[int, MoveRecord]] = []
     try:
         pool.start()
         assert pool.running() == 2
         (pooled,) = run_jobs([job], pool)
+        # recorded, the same trials split 2 + 1 over the workers: each move sent back, heard
+        # in trial order (and recording changes no chamfer)
+        (recorded,) = run_jobs(
+            [replace(job, record=True)], pool, on_move=lambda *m: heard.append(m)
+        )
     finally:
         c.close()
-    assert pooled.tolist() == here.tolist()
+    assert pooled.tolist() == here.tolist() == recorded.tolist()
     assert pool.running() == 0 and pool.closed
+    assert len(heard) == len(moves_here) == 3
+    for (i, move), mine in zip(heard, moves_here, strict=True):
+        assert i == 0 and move.events == mine.events
+        np.testing.assert_array_equal(np.stack(move.images), np.stack(mine.images))
+        np.testing.assert_array_equal(np.stack(move.thetas), np.stack(mine.thetas))
+
+
+def test_a_heard_check_on_a_pool_whose_worker_died_says_so() -> None:
+    """A trial worker gone (killed, crashed) fails the check that needs it with the pool's
+    one error, as a confirmation does, instead of waiting forever for its moves."""
+    from toolstudio.optimize.problem import Problem
+
+    blade = Wire(np.array([[0.0, 0.0], [0.0, 0.2]]))
+    rec = SimpleNamespace(
+        member=SimpleNamespace(wire=blade, image=rasterize(blade, LAYOUT.rig)),
+        u=np.radians([[35.0, 0.0, -10.0, 0.0]]),
+    )
+    pool = TrialPool(1)  # one worker, so the check cannot go round the dead one
+    run = CheckRun(Problem.from_layout(LAYOUT), 5, lambda _i, _m: None, pool=pool)
+    try:
+        pool.start()
+        pool._procs[0].kill()
+        pool._procs[0].wait()
+        with pytest.raises(RuntimeError, match="a trial worker stopped"):
+            run.trials_of([rec, rec], 2)
+    finally:
+        pool.close()
+    assert pool.running() == 0 and run.executed == 0

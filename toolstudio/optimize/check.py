@@ -94,16 +94,18 @@ class CheckRun:
         self.on_execution = on_execution
         self.rig = simulator(self.world_rig, engine)
         self.engine = engine
-        # the trials spread over worker processes; only where no one hears the moves (an early
-        # check: nothing learns from it), since a move's frames stay in the worker
-        self.pool = pool if on_execution is None else None
+        # the trials spread over worker processes; a heard check's moves come back from them
+        # and are heard here in the order of `trials` (the closed loop learns the same samples)
+        self.pool = pool
         self.executed = 0
 
     def trials_of(self, recs: list[Any], trials: int, first: int = 0) -> list[TaskTrials]:
-        """`trials` of each record (as `trials`), over the pool where there is one."""
+        """`trials` of each record (as `trials`), over the pool where there is one; the moves
+        heard record by record, task by task, trial by trial either way."""
         if self.pool is None:
             return [self.trials(rec, trials, first) for rec in recs]
         n = recs[0].u.shape[-1] // 2 if recs else 0
+        per = self.problem.n_tasks
         jobs = [
             TrialJob(
                 self.world_rig,
@@ -117,13 +119,20 @@ class CheckRun:
                 Stream.CHECK,
                 first,
                 self.engine,
+                record=self.on_execution is not None,
             )
             for rec in recs
             for k, task in enumerate(self.problem.tasks)
         ]
-        flat = run_jobs(jobs, self.pool)
+        on_move: Callable[[int, Any], None] | None = None
+        if self.on_execution is not None:
+            on_execution = self.on_execution
+
+            def on_move(job: int, move: Any) -> None:
+                on_execution(recs[job // per].member.image, move)
+
+        flat = run_jobs(jobs, self.pool, on_move=on_move)
         self.executed += trials * len(jobs)
-        per = self.problem.n_tasks
         return [TaskTrials(tuple(flat[i * per : (i + 1) * per])) for i in range(len(recs))]
 
     def trials(self, rec: Any, trials: int, first: int = 0) -> TaskTrials:

@@ -51,6 +51,7 @@ from toolstudio.optimize.state import (
     PhaseName,
     RoundChecked,
 )
+from toolstudio.optimize.trial_pool import TrialPool
 from toolstudio.results import CHECK_SUCCESS_RATE, TaskCheck, task_checks
 from toolstudio.rig.base import MoveRecord
 from toolstudio.training.data import as_batch
@@ -231,6 +232,7 @@ def closed_loop(
     log: Callable[[str], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     progress: LoopCallback | None = None,
+    pool: TrialPool | None = None,
 ) -> LoopResult:
     """Up to `config.rounds` runs of the toolstudio variant, fine-tuning between them.
 
@@ -239,6 +241,8 @@ def closed_loop(
     starts neither a fine-tuning nor another round's executions (on a real rig, real pushes).
     `progress` hears each round's check (`RoundChecked`, before its fine-tuning: the best checked
     answer so far can be shown while the loop goes on) and each fine-tuning step (`Phase`).
+    `pool`: each round's check spread over its worker processes; their moves come back and are
+    learned in the order one process executes them, so every round is the same as without.
     """
     loop = loop or LoopConfig()
     if not config.strategy.closed_loop or config.verify <= 0:
@@ -247,7 +251,7 @@ def closed_loop(
             "toolstudio with --verify > 0"
         )
     rounds = _Rounds(
-        model, problem, config, loop, Experience(seed=config.seed), on_execution, progress
+        model, problem, config, loop, Experience(seed=config.seed), on_execution, progress, pool
     )
     for r in range(config.rounds):
         sol, last = rounds.run(
@@ -276,6 +280,7 @@ class _Rounds:
     experience: Experience
     on_execution: ExecutionCallback | None
     progress: LoopCallback | None = None
+    pool: TrialPool | None = None  # where each round's check runs its trials
     current: ToolNet = field(init=False)
     best: Solution | None = None  # the best checked answer of the rounds so far
     checked: list[Checked] = field(default_factory=list)
@@ -315,6 +320,7 @@ class _Rounds:
             on_execution=self.learn,
             seeds=sorted(self.checked, key=lambda c: c.chamfer)[: loop.seeds],
             should_stop=should_stop,
+            pool=self.pool,
         )
         self.checked += sol.checked
         sol.stats["loop_round"] = r

@@ -22,6 +22,7 @@ from toolstudio.optimize.closed_loop import closed_loop
 from toolstudio.optimize.once import optimize_once
 from toolstudio.optimize.problem import OptimizeConfig, Problem, Solution
 from toolstudio.optimize.state import ExecutionCallback, IterationCallback, LoopCallback
+from toolstudio.optimize.trial_pool import TrialPool
 from toolstudio.wire import Wire
 
 
@@ -38,6 +39,7 @@ def optimize(
     log: Callable[[str], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     progress: LoopCallback | None = None,
+    pool: TrialPool | None = None,
 ) -> Solution:
     """Run the optimisation phase; `tool` for mode trajectory, `trajectory` (T, 2n) for mode tool.
 
@@ -54,6 +56,8 @@ def optimize(
     (e.g. the studio's Cancel) is asked between chunks of candidates, between iterations and
     between rounds: the iteration in progress is discarded and the best so far is the answer.
     `progress` hears the closed loop's rounds and fine-tuning (`closed_loop`; nothing otherwise).
+    `pool` (toolstudio variant; the studio's `TrialPool`): each check's trials spread over its
+    workers, with the same chamfers and the same moves heard in the same order.
     """
     if config.strategy.closed_loop and config.rounds > 1 and config.verify > 0:
         return closed_loop(
@@ -67,6 +71,7 @@ def optimize(
             callback=callback,
             on_execution=on_execution,
             progress=progress,
+            pool=pool,
         ).solution
     return optimize_once(
         model,
@@ -78,4 +83,5 @@ def optimize(
         callback=callback,
         on_execution=on_execution,
         should_stop=should_stop,
+        pool=pool,
     )

@@ -22,6 +22,7 @@ from toolstudio.optimize.problem import (
 from toolstudio.optimize.rows import torch_threads
 from toolstudio.optimize.state import Checked, ExecutionCallback, IterationCallback
 from toolstudio.optimize.toolstudio_variant import run_toolstudio
+from toolstudio.optimize.trial_pool import TrialPool
 from toolstudio.wire import Wire
 
 
@@ -37,12 +38,14 @@ def optimize_once(
     on_execution: ExecutionCallback | None = None,
     seeds: list[Checked] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    pool: TrialPool | None = None,
 ) -> Solution:
     """One optimisation run (`optimize` without the closed loop's rounds).
 
     `seeds` (toolstudio variant): checked candidates of an earlier round to start from.
     `should_stop()` is asked between chunks and iterations after the initial scoring, which
-    always completes (it gives the first best).
+    always completes (it gives the first best). `pool` (toolstudio variant): the check's
+    trials spread over its workers (the same chamfers, the same moves heard in the same order).
     """
     if config.mode == "trajectory" and tool is None:
         raise OptimizeError("mode 'trajectory' needs a tool (--tool PNG or WIRE.json)")
@@ -64,8 +67,9 @@ def optimize_once(
     with torch_threads(config.cpu_threads(rows)):
         if wires:
             sol = run_toolstudio(
-                model, problem, config, tool, trajectory, callback, on_execution, seeds, should_stop
-            )
+                model, problem, config, tool, trajectory, callback, on_execution, seeds,
+                should_stop, pool,
+            )  # fmt: skip
         else:
             sol = run_paper(
                 model, problem, config, tool, trajectory, init_tools, callback, should_stop

@@ -118,13 +118,15 @@ def run_toolstudio(
     on_execution: ExecutionCallback | None = None,
     seeds: list[Checked] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    pool: Any = None,
 ) -> Solution:
     """The search (`_Search`): a first population, `cfg.iters` generations scored through the
-    model, then the final pick among the archive's best (executed in the simulator)."""
+    model, then the final pick among the archive's best (executed in the simulator; its trials
+    spread over `pool`, a `TrialPool`, where given: the same trials and moves heard)."""
     search = _Search.open(model, problem, cfg, trajectory)
     population = search.first_population(tool, list(seeds or [])[: search.pop_size])
     found = search.iterate(population, callback, should_stop)
-    return _solution(problem, cfg, found, on_execution)
+    return _solution(problem, cfg, found, on_execution, pool)
 
 
 @dataclass

@@ -6,13 +6,17 @@ Why the results are the same as one after another in one process: trial k of a t
 perturbation from (seed, stream, k) alone (`execute.execute_task`), and a simulated rig carries
 nothing from one trial to the next (each stages the scene afresh: `execute.run_trial`); so a
 task's trials split into ranges (`first_trial` on) give the very chamfers of one call
-(`tests/test_trial_pool.py`). The workers are fresh processes, not forks: the studio's process
-holds threads (viser, PyTorch) that a fork would copy mid-lock.
+(`tests/test_early_answer.py`). A job that records (`TrialJob.record`: the closed loop learns
+from the round-end check's moves) also sends back each feasible trial's move, and `run_jobs`
+hands them on in the order one process would have heard them (`tests/test_closed_loop.py`).
+The workers are fresh processes, not forks: the studio's process holds threads (viser,
+PyTorch) that a fork would copy mid-lock.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import pickle
 import queue
@@ -30,6 +34,7 @@ from numpy.typing import NDArray
 from toolstudio.config import RigConfig
 from toolstudio.execute import Perturbation, Stream, execute_task
 from toolstudio.layout import Task
+from toolstudio.rig.base import MoveRecord
 from toolstudio.wire import Wire
 
 TRIAL_WORKERS = 2  # the machine the studio is measured on has two cores
@@ -50,6 +55,7 @@ class TrialJob:
     stream: Stream
     first: int = 0
     engine: str = "pymunk"
+    record: bool = False  # send back each feasible trial's move (θ and s at every frame)
 
     def split(self, parts: int) -> list[TrialJob]:
         """The same trials in up to `parts` consecutive ranges (the first ones one longer)."""
@@ -63,11 +69,20 @@ class TrialJob:
         return out
 
 
+@dataclass(frozen=True)
+class JobResult:
+    """A job's d_chamfer per trial [px] and, where it records, its feasible trials' moves in
+    trial order (≈ 4.2 kB pickled per frame: 64×64 uint8 images, `benchmarks/pool_check.py`)."""
+
+    chamfers: NDArray[np.float64]
+    moves: tuple[MoveRecord, ...] = ()
+
+
 _rigs: dict[bytes, Any] = {}  # a worker's simulated rigs, one per (rig, engine)
 
 
-def run_job(job: TrialJob, rig: Any = None) -> NDArray[np.float64]:
-    """The job's d_chamfer per trial [px], on `rig` or the worker's own simulator."""
+def run_job(job: TrialJob, rig: Any = None) -> JobResult:
+    """The job's trials on `rig` or the worker's own simulator."""
     if rig is None:
         from toolstudio.rig.backends import simulator
 
@@ -75,12 +90,13 @@ def run_job(job: TrialJob, rig: Any = None) -> NDArray[np.float64]:
         rig = _rigs.get(key)
         if rig is None:
             rig = _rigs[key] = simulator(job.rig, job.engine)
+    moves: list[MoveRecord] = []
     ex = execute_task(
         job.rig, job.wire, job.theta_start, job.theta_end, job.task, trials=job.trials,
         seed=job.seed, perturbation=job.perturbation, rig=rig, first_trial=job.first,
-        stream=job.stream,
+        stream=job.stream, on_move=moves.append if job.record else None,
     )  # fmt: skip
-    return np.asarray(ex.chamfers, dtype=float)
+    return JobResult(np.asarray(ex.chamfers, dtype=float), tuple(moves))
 
 
 class TrialPool:
@@ -131,7 +147,7 @@ class TrialPool:
                 pickle.dump(job, proc.stdin)
                 proc.stdin.flush()
                 ok, value = pickle.load(proc.stdout)
-            except (OSError, EOFError, pickle.PickleError) as exc:
+            except Exception as exc:  # a lost or unreadable worker: never a future left waiting
                 fut.set_exception(RuntimeError(f"a trial worker stopped: {exc}"))
                 continue
             if ok:
@@ -181,26 +197,30 @@ def run_jobs(
     pool: TrialPool | None,
     on_job: Callable[[int, int], None] | None = None,
     rig: Any = None,
+    on_move: Callable[[int, MoveRecord], None] | None = None,
 ) -> list[NDArray[np.float64]]:
     """Each job's chamfers, in the order given: spread over `pool`'s workers (each job split
     in as many ranges), else one after another here. `on_job(done, total)` hears the trials
-    done so far, as each range ends. `rig`: the simulator to run them on here (no pool)."""
+    done so far, as each range ends. `rig`: the simulator to run them on here (no pool).
+    `on_move(i, move)` hears each move job i recorded (`TrialJob.record`) in the order one
+    process would: job by job, trial by trial, whichever worker ran which range; it is called
+    here, in the caller's thread, as each range arrives."""
     total, done = sum(j.trials for j in jobs), 0
+    parts: list[list[Callable[[], JobResult]]]  # each job's ranges, to wait for in order
     if pool is None:
-        out = []
-        for job in jobs:
-            out.append(run_job(job, rig))
-            done += job.trials
-            if on_job is not None:
-                on_job(done, total)
-        return out
-    parts = [[pool.submit(p) for p in job.split(pool.workers)] for job in jobs]
+        parts = [[functools.partial(run_job, job, rig)] for job in jobs]
+    else:  # every range submitted before the first is waited for
+        parts = [[pool.submit(p).result for p in job.split(pool.workers)] for job in jobs]
     results = []
-    for job_parts in parts:
+    for i, job_parts in enumerate(parts):
         pieces = []
-        for fut in job_parts:
-            pieces.append(fut.result())
-            done += len(pieces[-1])
+        for part in job_parts:
+            piece = part()
+            pieces.append(piece.chamfers)
+            if on_move is not None:
+                for move in piece.moves:
+                    on_move(i, move)
+            done += len(piece.chamfers)
             if on_job is not None:
                 on_job(done, total)
         results.append(np.concatenate(pieces))
@@ -208,7 +228,7 @@ def run_jobs(
 
 
 def _serve() -> None:
-    """A worker: jobs from stdin, (ok, chamfers or the exception) to stdout, until stdin ends;
+    """A worker: jobs from stdin, (ok, `JobResult` or the exception) to stdout, until stdin ends;
     anything else the job prints goes to stderr, not into the answers. What a trial imports
     on first use is loaded first, before any job waits for it (the hand-bent wire's bend
     rules bring trimesh: 1.4 s, more under load)."""
@@ -232,4 +252,8 @@ def _serve() -> None:
 
 
 if __name__ == "__main__":
-    _serve()
+    # this module's own names, not __main__'s: a reply pickled as `__main__.JobResult` would
+    # not load in the caller, whose __main__ is another program
+    from toolstudio.optimize.trial_pool import _serve as serve
+
+    serve()

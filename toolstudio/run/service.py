@@ -189,8 +189,8 @@ def run_layout(
         screen: the layout's reach screen where the caller has it (`screen_reach`). A task out
         of reach refuses the layout at once (`_refuse`) unless `refuse_out_of_reach` is False
         (the evaluation, which scores every method on it). pool: worker processes for the
-        simulator trials of the confirmations and of round 1's early answer (the studio's; the
-        same trials as without).
+        simulator trials of the confirmations, of round 1's early answer and of each round's
+        check (the studio's; the same trials, and the same moves learned, as without).
     """
     settings = settings or RunSettings()
     if out is not None:
@@ -356,7 +356,9 @@ class _Run:
         is cancelled or interrupted."""
         answer: Solution | None = None
         try:
-            answer = optimize(self.model, self.problem, self.config, callback=callback, **given)
+            answer = optimize(
+                self.model, self.problem, self.config, callback=callback, pool=self.pool, **given
+            )
         finally:
             if self.kept is not None:
                 self.kept.save(self.config, cancelled=answer is None or answer.cancelled)
