@@ -18,6 +18,8 @@ settings and shipped model (loaded at start-up, as `toolstudio studio` does) and
 them; the app draws them on its next redraw) and to the first checked answer, made and
 confirmed (`first_checked_s`: the closed loop's `AnswerSoFar`, or the run's verdict when round 1
 ends it), with the run's whole time and verdict; medians of `--repeats`, with the load average.
+Per run, for each round: when its check's last move was heard (`round_checked_s`: the round's
+answer picked) and how long that check took after its last iteration (`check_s`).
 
     nice python benchmarks/studio.py --anytime [--layouts studio layouts/push-lateral.toml]
         [--settle S]
@@ -45,6 +47,7 @@ import torch
 from toolstudio.layout import Layout
 from toolstudio.model import ToolNet
 from toolstudio.optimize.optimizer import OptimizeConfig, Problem, optimize
+from toolstudio.optimize.state import PhaseName
 from toolstudio.studio.app import StudioApp
 from toolstudio.studio.controller import StudioController
 
@@ -126,26 +129,42 @@ def bench(b: int, iters: int) -> dict:
 
 
 def _press(c: StudioController) -> dict:
-    """One Optimize: when the first candidates and the first checked answer arrived."""
+    """One Optimize: when the first candidates and the first checked answer arrived, and for
+    each round when its iterations ended and its check's last move was heard (the round's
+    answer picked: `round_checked_s`; its check took `check_s`)."""
     seen: dict[str, float] = {}
+    iterated: dict[int, float] = {}  # round → its last iteration's end
+    checked: dict[int, float] = {}  # round → its check's last move heard
+    last: list[object] = [None, None]  # the iteration and phase last seen (each notice, once)
     t0 = time.perf_counter()
 
     def watch(topic: str) -> None:
-        p = c.progress
-        if topic == "progress" and p.candidates is not None:
-            seen.setdefault("candidates", time.perf_counter() - t0)
-        if topic == "progress" and p.answer is not None:
-            seen.setdefault("checked", time.perf_counter() - t0)
+        p, now = c.progress, time.perf_counter() - t0
+        if topic != "progress":
+            return
+        if p.candidates is not None:
+            seen.setdefault("candidates", now)
+        if p.answer is not None:
+            seen.setdefault("checked", now)
+        if p.phase is None and (p.round, p.iteration) != last[0]:
+            iterated[p.round], last[0] = now, (p.round, p.iteration)
+        if p.phase is not None and p.phase is not last[1]:
+            last[1] = p.phase
+            if p.phase.name == PhaseName.CHECKING:
+                checked[p.phase.round] = now
 
     with c.observing(watch):
         run = c.optimize()
     total = time.perf_counter() - t0
+    rounds = sorted(checked)
     return {
         "first_candidates_s": seen.get("candidates"),
         "first_checked_s": seen.get("checked", total),  # round 1 ended the run: its verdict
         "total_s": total,
         "verdict": str(run.verdict),
         "rounds": len(run.result.extra.get("stats", {}).get("loop", {}).get("rounds", [1])),
+        "round_checked_s": [checked[r] for r in rounds],
+        "check_s": [checked[r] - iterated.get(r, checked[r]) for r in rounds],
     }
 
 
@@ -172,10 +191,14 @@ def anytime(layout: str, repeats: int, settle: float = 0.0) -> dict:
         "layout": layout,
         "settle_s": settle,
         **{k: round(statistics.median(p[k] for p in presses), 2) for k in keys},
-        "runs": [
-            {k: round(v, 2) if isinstance(v, float) else v for k, v in p.items()} for p in presses
-        ],
+        "runs": [{k: _rounded(v) for k, v in p.items()} for p in presses],
     }
+
+
+def _rounded(v: object) -> object:
+    if isinstance(v, list):
+        return [_rounded(x) for x in v]
+    return round(v, 2) if isinstance(v, float) else v
 
 
 def main() -> None:

@@ -199,8 +199,9 @@ def run_jobs(
     rig: Any = None,
     on_move: Callable[[int, MoveRecord], None] | None = None,
 ) -> list[NDArray[np.float64]]:
-    """Each job's chamfers, in the order given: spread over `pool`'s workers (each job split
-    in as many ranges), else one after another here. `on_job(done, total)` hears the trials
+    """Each job's chamfers, in the order given: spread over `pool`'s workers (a job split in
+    ranges only where there are fewer jobs than workers: each range costs a round trip, a
+    target image and a tool built, ≈ 10 ms, as much as a trial), else one after another here. `on_job(done, total)` hears the trials
     done so far, as each range ends. `rig`: the simulator to run them on here (no pool).
     `on_move(i, move)` hears each move job i recorded (`TrialJob.record`) in the order one
     process would: job by job, trial by trial, whichever worker ran which range; it is called
@@ -210,7 +211,8 @@ def run_jobs(
     if pool is None:
         parts = [[functools.partial(run_job, job, rig)] for job in jobs]
     else:  # every range submitted before the first is waited for
-        parts = [[pool.submit(p).result for p in job.split(pool.workers)] for job in jobs]
+        ranges = -(-pool.workers // max(1, len(jobs)))  # a job split only to fill idle workers
+        parts = [[pool.submit(p).result for p in job.split(ranges)] for job in jobs]
     results = []
     for i, job_parts in enumerate(parts):
         pieces = []
