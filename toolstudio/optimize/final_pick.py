@@ -47,8 +47,8 @@ def final_pick(
     trials as an evaluation does costs `FINALISTS` × `FINALIST_TRIALS` executions per task and
     keeps the closed loop from stopping on a lucky draw.
 
-    `pool`: where no one hears the executions, the trials spread over its workers (the same
-    trials, the same pick). Returns (record, executions, the record's check per task or None, every checked candidate
+    `pool`: the trials spread over its workers (the same trials, the same pick, and the same
+    moves heard in the same order: `check.CheckRun.trials_of`). Returns (record, executions, the record's check per task or None, every checked candidate
     with its summed executed d_chamfer).
     """
     ranked = sorted(archive.values(), key=lambda r: r.score)
