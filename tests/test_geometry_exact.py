@@ -482,3 +482,41 @@ def test_without_a_compiler_numpy_screens_with_the_same_answers(tmp_path, monkey
     plain = penalties(shape, u, xy, True, 0.003, 1.0), wire_geometry.rasterize(shape.wire, RIG)
     assert all(same_bits(a, b) for a, b in zip(compiled[0], plain[0], strict=True))
     assert same_bits(compiled[1], plain[1])
+
+
+def test_a_screen_of_one_shape_is_its_rows_of_a_screen_of_many() -> None:
+    """One shape's screen (its own kept table, a new wire's starts) gives the bits of its rows
+    in a screen of many shapes (their wires in one table), the shape's table screened twice."""
+    rng = np.random.default_rng(11)
+    shapes = [*_shapes(rng), ToolShape(RIG)]  # wires, tool images and no tool at all
+    u = random_trajectories(rng, RIG, (len(shapes), 12))
+    xy = rng.uniform([-0.15, 0.25], [0.15, 0.45], size=(len(shapes), 2))
+    floors = np.full(len(shapes), 0.003), np.where(rng.random(len(shapes)) < 0.5, 0.0, -np.inf)
+    for fl in (floors, None):
+        many = geometry_checks.sweep_groups(shapes, u, xy, floors=fl)
+        for _ in range(2):
+            for k, s in enumerate(shapes):
+                one_fl = None if fl is None else (fl[0][k : k + 1], fl[1][k : k + 1])
+                one = geometry_checks.sweep_groups([s], u[k : k + 1], xy[k : k + 1], floors=one_fl)
+                assert same_bits(one[0][0], many[0][k]) and same_bits(one[1][0], many[1][k])
+
+
+def test_drawn_trajectories_are_the_limits_uniform_draws_per_rig() -> None:
+    """`random_trajectories` draws what `rng.uniform` of the tiled limits draws, for each rig
+    its own limits (kept per rig, read-only), and `clip_to_limits` clips to them."""
+    from dataclasses import replace
+
+    from toolstudio.optimize.trajectory import clip_to_limits
+
+    narrow = replace(RIG, arm=replace(RIG.arm, theta_min=(-0.5, -0.25), theta_max=(0.5, 0.25)))
+    for rig in (RIG, narrow, RIG, narrow):
+        lo, hi = np.tile(rig.arm.theta_min, 2), np.tile(rig.arm.theta_max, 2)
+        want = np.random.default_rng(5).uniform(lo, hi, size=(3, 7, 4))
+        got = random_trajectories(np.random.default_rng(5), rig, (3, 7))
+        assert same_bits(got, want)
+        wide = np.random.default_rng(6).uniform(-4.0, 4.0, size=(9, 4))
+        assert same_bits(clip_to_limits(rig, wide), np.clip(wide, lo, hi))
+    from toolstudio.optimize import trajectory
+
+    with pytest.raises(ValueError):
+        trajectory._bounds(RIG)[0][0] = 0.0

@@ -32,6 +32,7 @@ class ToolShape:
         self.wire = wire
         self._pixels: NDArray[np.float64] | None = None
         self._reach: float | None = None
+        self._table: tuple[wire_geometry.Clouds, int] | None = None
         if wire is None and image is not None:
             rows, cols = np.nonzero(np.asarray(image) > 0)
             frame = tool_frame(rig)
@@ -46,6 +47,16 @@ class ToolShape:
             q = self.wire.points if self.wire is not None else np.zeros((1, 2))
             self._reach = float(np.sqrt((q * q).sum(axis=1)).max())
         return self._reach
+
+    def table(self) -> tuple[wire_geometry.Clouds, int]:
+        """Its wire alone as `clearance_rows`'s table, and its slot there (−1: no wire); kept,
+        since a new wire's 48 starts per task are screened against it alone (`penalties`)."""
+        if self._table is None:
+            if self.wire is None:
+                self._table = wire_geometry.clouds([], []), -1
+            else:
+                self._table = wire_geometry.clouds([self.wire.points], [self.reach]), 0
+        return self._table
 
     def clearance(self, thetas: NDArray, xy: NDArray) -> NDArray[np.float64]:
         """(N,) gap [m] between the object at xy and arm + tool at each pose (N, n)."""
@@ -126,6 +137,23 @@ def _gaps(
     """`clearance_groups` of the shapes' wires (G, N) at poses (G, N, n): the compiled loop
     where it runs (the same bits), else numpy's."""
     rig, (g, n_poses) = shapes[0].rig, poses.shape[:2]
+    if g == 1:  # one shape's screen: its own table, kept
+        table, slot = shapes[0].table()
+        rows = np.full(n_poses, slot, np.int32)
+    else:
+        table, rows = _table(shapes, n_poses)
+    p = np.repeat(np.asarray(xy, dtype=float), n_poses, axis=0)
+    fl = None if floor is None else floor.reshape(-1)
+    out = wire_geometry.clearance_rows(rig, table, rows, poses.reshape(g * n_poses, -1), p, fl)
+    if out is None:
+        return clearance_groups(rig, [sh.wire for sh in shapes], poses, xy, floor)
+    return out.reshape(g, n_poses)
+
+
+def _table(
+    shapes: Sequence[ToolShape], n_poses: int
+) -> tuple[wire_geometry.Clouds, NDArray[np.int32]]:
+    """The shapes' distinct wires as one table, and each of the G × `n_poses` rows' slot."""
     distinct: dict[int, Wire] = {}  # a member's shape is repeated for each of its tasks
     reach: list[float] = []
     for sh in shapes:
@@ -135,14 +163,7 @@ def _gaps(
     slot = {key: k for k, key in enumerate(distinct)}
     table = wire_geometry.clouds([w.points for w in distinct.values()], reach)
     wire = np.array([-1 if sh.wire is None else slot[id(sh)] for sh in shapes], np.int32)
-    p = np.repeat(np.asarray(xy, dtype=float), n_poses, axis=0)
-    fl = None if floor is None else floor.reshape(-1)
-    out = wire_geometry.clearance_rows(
-        rig, table, np.repeat(wire, n_poses), poses.reshape(g * n_poses, -1), p, fl
-    )
-    if out is None:
-        return clearance_groups(rig, [sh.wire for sh in shapes], poses, xy, floor)
-    return out.reshape(g, n_poses)
+    return table, np.repeat(wire, n_poses)
 
 
 def penalties(

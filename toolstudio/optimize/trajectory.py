@@ -35,17 +35,31 @@ def trajectory_step(
     return torch.clamp(u - gamma * step, u_min, u_max)
 
 
+_BOUNDS: dict[int, tuple[RigConfig, np.ndarray, np.ndarray]] = {}  # by id, as rigs go
+
+
+def _bounds(rig: RigConfig) -> tuple[np.ndarray, np.ndarray]:
+    """u's lower and upper limits (2n,) as float64 arrays, made once per rig (read-only): the
+    toolstudio variant draws starts for every new wire, ≈ 10 µs of `np.tile` each time."""
+    known = _BOUNDS.get(id(rig))
+    if known is None or known[0] is not rig:
+        if len(_BOUNDS) >= 16:  # the rigs of a test session: keep a few
+            _BOUNDS.clear()
+        lo, hi = np.tile(rig.arm.theta_min, 2), np.tile(rig.arm.theta_max, 2)
+        lo.flags.writeable = hi.flags.writeable = False
+        known = _BOUNDS[id(rig)] = rig, lo, hi
+    return known[1], known[2]
+
+
 def random_trajectories(
     rng: np.random.Generator, rig: RigConfig, shape: tuple[int, ...]
 ) -> np.ndarray:
     """Uniform random u inside the limits, shape (*shape, 2n) [rad] (the paper's step (b))."""
-    lo = np.tile(rig.arm.theta_min, 2)
-    hi = np.tile(rig.arm.theta_max, 2)
+    lo, hi = _bounds(rig)
     return rng.uniform(lo, hi, size=(*shape, lo.size))
 
 
 def clip_to_limits(rig: RigConfig, u: np.ndarray) -> np.ndarray:
     """u as float64 exactly inside the limits (float32 rounding can overshoot a limit by 1e-8)."""
-    lo = np.tile(rig.arm.theta_min, 2)
-    hi = np.tile(rig.arm.theta_max, 2)
+    lo, hi = _bounds(rig)
     return np.clip(np.asarray(u, dtype=np.float64), lo, hi)

@@ -22,6 +22,7 @@ tests/test_geometry_exact.py checks it on every 4 × 4 pattern, and the rasters)
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import functools
 import subprocess
 import threading
@@ -98,6 +99,13 @@ class Clouds:
     points: NDArray[np.float64]
     offsets: NDArray[np.int32]
     reach: NDArray[np.float64]
+    # the three arrays' addresses, read once: `ndarray.ctypes.data` costs ≈ 3 µs a read, and a
+    # wire's table is screened every generation it survives
+    at: tuple[int, int, int] = dataclasses.field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        at = (self.points.ctypes.data, self.offsets.ctypes.data, self.reach.ctypes.data)
+        object.__setattr__(self, "at", at)
 
 
 def clouds(points: Sequence[NDArray[np.float64]], reach: Sequence[float]) -> Clouds:
@@ -116,6 +124,8 @@ class _Arm:
     lengths: NDArray[np.float64]
     radii: NDArray[np.float64]  # link, wire, object, SURE
     base: tuple[float, float]
+    lengths_at: int
+    radii_at: int
 
 
 _ARMS: dict[int, _Arm] = {}  # by id: hashing a rig costs more than a screen of 48 starts
@@ -129,7 +139,8 @@ def _arm(rig: RigConfig) -> _Arm:
         lengths = np.ascontiguousarray(rig.arm.link_lengths, dtype=np.float64)
         radii = np.array([rig.arm.link_radius, rig.tool.wire_diameter / 2, rig.object.radius, SURE])
         base = float(rig.arm.base[0]), float(rig.arm.base[1])
-        known = _ARMS[id(rig)] = _Arm(rig, lengths, radii, base)
+        at = lengths.ctypes.data, radii.ctypes.data
+        known = _ARMS[id(rig)] = _Arm(rig, lengths, radii, base, *at)
     return known
 
 
@@ -150,25 +161,30 @@ def clearance_rows(
     thetas = np.ascontiguousarray(thetas, dtype=np.float64)
     rows, n = thetas.shape
     phi = np.cumsum(thetas, axis=-1)  # as joint_positions and _wire_gaps compute them
-    sin_phi, cos_phi = np.sin(phi), np.cos(phi)
+    trig = np.empty((2, rows, n))  # sin φ, cos φ in one buffer: one address to read, not two
+    np.sin(phi, out=trig[0])
+    np.cos(phi, out=trig[1])
+    trig_at = trig.ctypes.data
+    sin_at, cos_at = trig_at, trig_at + 8 * rows * n
     turn = thetas.sum(axis=1)  # the wire's angle: φ's last column where it has the same bits
     if np.array_equal(turn.view(np.int64), phi[:, -1].view(np.int64)):
-        cs, stride = (cos_phi, sin_phi), (n, n - 1)  # (array, stride, first element)
+        # the wire's cosines and sines: φ's, from their first row's last element
+        c_at, s_at, stride = cos_at + 8 * (n - 1), sin_at + 8 * (n - 1), n
+        keep: tuple = ()
     else:
-        cs, stride = (np.cos(turn), np.sin(turn)), (1, 0)
+        keep = np.cos(turn), np.sin(turn)
+        c_at, s_at, stride = keep[0].ctypes.data, keep[1].ctypes.data, 1
     arm = _arm(rig)
     p = np.ascontiguousarray(p, dtype=np.float64)
     wire = np.ascontiguousarray(wire, dtype=np.int32)
     fl = None if floor is None else np.ascontiguousarray(floor, dtype=np.float64)
     out = np.empty(rows)
-    arrays = (p, sin_phi, cos_phi, *cs, wire, table.points, table.offsets, table.reach)
-    ptrs = [a.ctypes.data for a in arrays]
-    ptrs[3] += 8 * stride[1]  # the wire's cosines and sines from their first row's element
-    ptrs[4] += 8 * stride[1]
     lib.ts_clearance(
-        rows, n, arm.lengths.ctypes.data, *arm.base, *ptrs[:5], stride[0], *ptrs[5:],
-        None if fl is None else fl.ctypes.data, arm.radii.ctypes.data, out.ctypes.data,
+        rows, n, arm.lengths_at, *arm.base, p.ctypes.data, sin_at, cos_at, c_at, s_at, stride,
+        wire.ctypes.data, *table.at, None if fl is None else fl.ctypes.data, arm.radii_at,
+        out.ctypes.data,
     )  # fmt: skip
+    del keep  # alive until the call returned
     return out
 
 
