@@ -10,11 +10,23 @@ cost is that memory one batch freed stays in the process for the next (tens of M
 Measured and not kept: flushing denormals to zero (no difference: this model's activations and
 gradients stay far from the subnormal range), channels-last, other chunk sizes (docs/optimizer.md).
 `torch.compile` of the step is `compiled.py`'s, opt-in.
+
+Why the collector's objects are frozen during the toolstudio variant's generations
+(`collector_paused`): each generation makes and drops thousands of small objects (chains, bend
+plans, wires), so CPython's cyclic collector runs often, and each of its full passes walks every
+object the process holds (≈290,000 after torch's import; more in the studio) though none of them
+is garbage made by the run. `gc.freeze()` leaves those out of its passes while the run makes its
+own; the run's objects are still collected as usual. Measured on the 2-core CPU machine, the
+24 × 50 run: 2.24 → 1.91 thread-CPU s (medians of 5 alternated, load 0.7–1.1). The answers are
+the same bits: the collector frees memory and decides nothing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import gc
+from collections.abc import Iterator
 
 from toolstudio.training.allocator import keep_freed_memory
 
@@ -23,3 +35,13 @@ from toolstudio.training.allocator import keep_freed_memory
 def allocator_kept() -> bool:
     """glibc's thresholds fixed for this process (once); False where there is no glibc."""
     return keep_freed_memory()
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """The objects alive at entry left out of the cyclic collector's passes until exit."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()

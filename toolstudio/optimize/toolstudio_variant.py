@@ -30,6 +30,7 @@ from toolstudio.optimize.final_pick import FINALIST_TRIALS as FINALIST_TRIALS  #
 from toolstudio.optimize.final_pick import VERIFY_TRIALS as VERIFY_TRIALS  # re-exported
 from toolstudio.optimize.final_pick import final_pick
 from toolstudio.optimize.geometry_checks import ToolShape, penalties, penalty_groups
+from toolstudio.optimize.hotpath import collector_paused
 from toolstudio.optimize.objective import Objective, frozen_eval
 from toolstudio.optimize.problem import OptimizeConfig, OptimizeError, Problem, Solution
 from toolstudio.optimize.rows import StopRequested, check_stop, stop_between_chunks
@@ -275,7 +276,7 @@ class _Search:
         """Score the population `cfg.iters` + 1 times, breeding the next between (modes tool,
         both); a stop or the callback's True ends it, marked cancelled."""
         found, best = _Found(), None
-        with frozen_eval(self.model):
+        with frozen_eval(self.model), collector_paused():
             for it in range(self.cfg.iters + 1):
                 try:  # a stop between chunks discards this iteration (never the initial scoring)
                     with stop_between_chunks(should_stop if it > 0 else None):
