@@ -27,7 +27,10 @@ def fillet(pts: NDArray, angles: NDArray, t: NDArray, r: float, step: float) -> 
     """`BendPlan.fillet`'s first loop: a bend at a time, in numpy."""
     out = [pts[0]]
     for i in range(1, len(pts) - 1):
-        u1 = (pts[i] - pts[i - 1]) / max(np.linalg.norm(pts[i] - pts[i - 1]), 1e-12)
+        d = pts[i] - pts[i - 1]
+        # √(dx² + dy²) as np.linalg.norm gave it on AVX2 machines; not norm itself, whose BLAS
+        # dot fuses the multiply-add on AVX-512 machines (a last bit off there).
+        u1 = d / max(float(np.sqrt(np.sum(d * d))), 1e-12)
         a = float(angles[i - 1])
         t1 = pts[i] - t[i] * u1
         normal = np.array([-u1[1], u1[0]]) * math.copysign(1.0, a)

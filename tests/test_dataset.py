@@ -223,8 +223,10 @@ def test_open_quietly_opens_clean_and_truncated_files_without_warnings(
 
 # The content hash of the `small` fixture (seed 3, 3 tools, SMALL). A change here means a
 # collection no longer reproduces the datasets collected before it (the hashes in models' and
-# exports' metadata): change it only on purpose, and say so.
-SMALL_CONTENT_HASH = "c42696df8cc2c60109abdba1c090b14ac63d076b6c9b078083d82bfd439517c5"
+# exports' metadata): change it only on purpose, and say so. Changed on 2026-12-24, on purpose:
+# the distance transform became exact and the same on every CPU (`imaging.distance_to_white`);
+# the hash before it (c42696df…) held on AVX2 machines only, through Intel IPP's AVX2 code path.
+SMALL_CONTENT_HASH = "daba044b6334c188564934a81e3d696326b114dd6c5359a517a20e60d13f8adf"
 
 
 def _records(*tools: list[tuple[bytes, bytes]]):

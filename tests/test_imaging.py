@@ -56,6 +56,40 @@ def test_blur_matches_brute_force_and_is_one_on_the_object() -> None:
     assert blur(s, c_blur=1.0)[0, 31] < blur(s)[0, 31]  # larger C_blur blurs less
 
 
+def exact_distance_to_white(s: np.ndarray) -> np.ndarray:
+    """√ of the integer squared distance, rounded once: the same bits on every machine."""
+    rows, cols = np.nonzero(s)
+    r, c = np.mgrid[: s.shape[0], : s.shape[1]]
+    squared = ((r[..., None] - rows) ** 2 + (c[..., None] - cols) ** 2).min(axis=-1)
+    return np.sqrt(squared.astype(np.float64)).astype(np.float32)
+
+
+def test_distances_are_exact_to_the_bit_whatever_the_cpu() -> None:
+    """A seeded collection must give the same dataset on any machine: its changed / unchanged
+    decisions and the verdicts' chamfer distances all rest on these distances. Intel IPP's
+    transform, which OpenCV calls by default on x86, is off in the last bits, differently on
+    each CPU (every image here differs under it)."""
+    import cv2
+
+    rng = np.random.default_rng(7)
+    for i in range(60):
+        s = np.zeros((64, 64), np.uint8)
+        if i % 3 == 0:
+            centre = tuple(int(v) for v in rng.integers(0, 64, 2))
+            cv2.circle(s, centre, int(rng.integers(1, 25)), 1, -1)
+        elif i % 3 == 1:
+            s = (rng.random((64, 64)) < rng.uniform(0.002, 0.05)).astype(np.uint8)
+        else:
+            line = rng.integers(0, 64, (5, 1, 2)).astype(np.int32)
+            cv2.polylines(s, [line], False, 1, int(rng.integers(1, 4)))
+        s[rng.integers(64), rng.integers(64)] = 1
+        ipp = cv2.ipp.useIPP()
+        got = distance_to_white(s)
+        assert cv2.ipp.useIPP() == ipp  # the caller's switch is left as it was
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, exact_distance_to_white(s))
+
+
 def test_empty_images_have_defined_finite_results() -> None:
     empty = np.zeros((64, 64), np.uint8)
     one = empty.copy()

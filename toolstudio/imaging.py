@@ -30,12 +30,18 @@ Image = NDArray[np.uint8]  # H×W, values 0/1
 
 # --- distances ----------------------------------------------------------------------------------
 def distance_to_white(s: NDArray) -> NDArray[np.float32]:
-    """Euclidean distance of every pixel to the nearest white (non-zero) pixel of s, in px.
+    """Euclidean distance of every pixel to the nearest white (non-zero) pixel of s, in px:
+    the exact distance, √ of the integer squared distance rounded once to float32, the same on
+    every CPU.
 
-    OpenCV's SIMD paths make the result depend on the input buffer's memory alignment in the
-    last float bits; the input is therefore copied to a 64-byte aligned buffer, so the same
-    image gives the same distances in every process (collection is identical for any number
-    of workers).
+    Why OpenCV's own transform and not the Intel IPP one OpenCV calls by default on x86: IPP's
+    result is off in the last float bits, and differently on each of its code paths (SSE4.2,
+    AVX2, AVX-512: a seeded collection got three different content hashes on machines that
+    differed only in their CPU). OpenCV's own precise transform is exact (it equals
+    `scipy.ndimage.distance_transform_edt` rounded to float32) and faster on these 64 × 64
+    images (≈ 30 µs against 47). IPP is turned off for this call on the calling thread only
+    (OpenCV keeps the switch per thread). The buffers stay 64-byte aligned, as IPP's SIMD
+    paths once made the bits depend on alignment.
     """
     s = np.asarray(s)
     if not s.any():
@@ -43,7 +49,12 @@ def distance_to_white(s: NDArray) -> NDArray[np.float32]:
     zero_at_white = _aligned(s.shape, np.uint8)
     np.equal(s, 0, out=zero_at_white, casting="unsafe")
     out = _aligned(s.shape, np.float32)
-    return cv2.distanceTransform(zero_at_white, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=out)
+    ipp = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)
+    try:
+        return cv2.distanceTransform(zero_at_white, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=out)
+    finally:
+        cv2.ipp.setUseIPP(ipp)
 
 
 def _aligned(shape: tuple[int, ...], dtype: type, alignment: int = 64) -> NDArray:
