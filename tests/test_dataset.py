@@ -249,3 +249,44 @@ def test_the_content_hash_frames_each_record_by_kind_and_length() -> None:
 
 def test_a_seeded_collection_has_the_content_hash_it_always_had(small: Path) -> None:
     assert Dataset.open(small).content_hash() == SMALL_CONTENT_HASH
+
+
+def _other_cpu_paths() -> dict[str, str]:
+    """Environment that makes this machine take other code paths in the libraries a collection
+    runs through, as another CPU would: Intel IPP's SSE4.2 path (OpenCV's default on x86 is the
+    best the CPU has), OpenCV's and numpy's SIMD dispatch above their baselines turned off."""
+    env = {
+        "OPENCV_IPP": "sse42",
+        "OPENCV_CPU_DISABLE": "AVX512F,AVX512-SKX,AVX512-CLX,AVX512-ICL,AVX512-COMMON,AVX2,FMA3",
+        "OPENCV_LOG_LEVEL": "ERROR",
+    }
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:  # another numpy layout: its SIMD stays on
+        return env
+    found = [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
+    if found:
+        env["NPY_DISABLE_CPU_FEATURES"] = " ".join(found)
+    return env
+
+
+def test_a_seeded_collection_is_the_same_on_other_cpu_code_paths(tmp_path: Path) -> None:
+    """The hash above must hold on every machine, not only the one it was pinned on: under IPP
+    the distance transform's last bits depended on the CPU's code path, and so did the hash."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "other.tsd"
+    script = (
+        "import sys; from pathlib import Path\n"
+        "from toolstudio.data.collect import CollectConfig\n"
+        "from toolstudio.data.session import collect_dataset\n"
+        f"cfg = CollectConfig(C_changed={SMALL.C_changed}, C_unchanged={SMALL.C_unchanged}, "
+        f"C_seq={SMALL.C_seq}, max_attempts={SMALL.max_attempts})\n"
+        f"collect_dataset(Path(sys.argv[1]), tools={TOOLS}, seed=3, cfg=cfg, workers=1, "
+        "progress=False)\n"
+    )
+    env = os.environ | _other_cpu_paths()
+    subprocess.run([sys.executable, "-c", script, str(out)], env=env, check=True, timeout=300)
+    assert Dataset.open(out).content_hash() == SMALL_CONTENT_HASH
