@@ -254,11 +254,13 @@ def test_a_seeded_collection_has_the_content_hash_it_always_had(small: Path) -> 
 def _other_cpu_paths() -> dict[str, str]:
     """Environment that makes this machine take other code paths in the libraries a collection
     runs through, as another CPU would: Intel IPP's SSE4.2 path (OpenCV's default on x86 is the
-    best the CPU has), OpenCV's and numpy's SIMD dispatch above their baselines turned off."""
+    best the CPU has), OpenCV's and numpy's SIMD dispatch above their baselines turned off,
+    OpenBLAS's oldest x86-64 kernels."""
     env = {
         "OPENCV_IPP": "sse42",
         "OPENCV_CPU_DISABLE": "AVX512F,AVX512-SKX,AVX512-CLX,AVX512-ICL,AVX512-COMMON,AVX2,FMA3",
         "OPENCV_LOG_LEVEL": "ERROR",
+        "OPENBLAS_CORETYPE": "Prescott",  # OpenBLAS's SSE3 kernels, no fused multiply-add
     }
     try:
         from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__

@@ -69,3 +69,18 @@ def test_collector_paused_restores_on_exception() -> None:
         assert gc.get_freeze_count() > 0
         raise KeyError("x")
     assert gc.get_freeze_count() == 0
+
+
+def test_a_freeze_the_host_made_is_left_as_it_was() -> None:
+    """`gc.unfreeze` thaws everything frozen: a program that froze its objects itself (before
+    forking workers, say) must find them frozen after a search."""
+    held = [object() for _ in range(10)]
+    gc.freeze()
+    try:
+        host = gc.get_freeze_count()
+        with collector_paused():
+            assert gc.get_freeze_count() == host
+        assert gc.get_freeze_count() == host
+    finally:
+        gc.unfreeze()
+    del held

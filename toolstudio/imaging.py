@@ -50,8 +50,8 @@ def distance_to_white(s: NDArray) -> NDArray[np.float32]:
     np.equal(s, 0, out=zero_at_white, casting="unsafe")
     out = _aligned(s.shape, np.float32)
     ipp = cv2.ipp.useIPP()
-    cv2.ipp.setUseIPP(False)
     try:
+        cv2.ipp.setUseIPP(False)
         return cv2.distanceTransform(zero_at_white, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=out)
     finally:
         cv2.ipp.setUseIPP(ipp)

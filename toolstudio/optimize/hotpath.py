@@ -39,7 +39,12 @@ def allocator_kept() -> bool:
 
 @contextlib.contextmanager
 def collector_paused() -> Iterator[None]:
-    """The objects alive at entry left out of the cyclic collector's passes until exit."""
+    """The objects alive at entry left out of the cyclic collector's passes until exit; nothing
+    done where something is frozen already (`gc.unfreeze` would thaw what a host program froze
+    for itself, e.g. before forking, or what a concurrent search froze)."""
+    if gc.get_freeze_count():
+        yield
+        return
     gc.freeze()
     try:
         yield

@@ -123,37 +123,50 @@ class TrialPool:
                 raise RuntimeError("the trial pool is closed")
             if self._procs:
                 return
-            env = os.environ | {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
             for i in range(self.workers):
-                proc = subprocess.Popen(
-                    [sys.executable, "-m", __name__], stdin=subprocess.PIPE,
-                    stdout=subprocess.PIPE, env=env,
-                )  # fmt: skip
+                self._procs.append(_spawn())
                 feeder = threading.Thread(
-                    target=self._feed, args=(proc,), name=f"trial-pool-{i}", daemon=True
+                    target=self._feed, args=(i,), name=f"trial-pool-{i}", daemon=True
                 )
                 feeder.start()
-                self._procs.append(proc)
                 self._feeders.append(feeder)
 
-    def _feed(self, proc: subprocess.Popen) -> None:
-        """Hand jobs to one worker, one at a time, and its answers to their futures."""
-        assert proc.stdin is not None and proc.stdout is not None
+    def _feed(self, slot: int) -> None:
+        """Hand jobs to one worker, one at a time, and its answers to their futures.
+
+        A worker whose stream broke (it died, or a reply could not be read: an unpickler that
+        fails leaves the rest of that reply in the pipe, so every later read would fail on it)
+        fails the job it had, and is replaced by a fresh one for the next job: a studio's later
+        checks do not fail, or queue behind a jammed pipe, for one lost worker."""
         while (item := self._jobs.get()) is not None:
             job, fut = item
             if not fut.set_running_or_notify_cancel():
                 continue
+            proc = self._procs[slot]
+            assert proc.stdin is not None and proc.stdout is not None
             try:
                 pickle.dump(job, proc.stdin)
                 proc.stdin.flush()
                 ok, value = pickle.load(proc.stdout)
-            except Exception as exc:  # a lost or unreadable worker: never a future left waiting
+            except Exception as exc:
+                replaced = self._replace(slot)  # before the caller hears of it
                 fut.set_exception(RuntimeError(f"a trial worker stopped: {exc}"))
+                if not replaced:
+                    return
                 continue
             if ok:
                 fut.set_result(value)
             else:
                 fut.set_exception(value)
+
+    def _replace(self, slot: int) -> bool:
+        """The worker in `slot` ended and a fresh one started in its place (not once closed)."""
+        _end(self._procs[slot], kill=True)
+        with self._lock:
+            if self.closed:
+                return False
+            self._procs[slot] = _spawn()
+        return True
 
     def submit(self, job: TrialJob) -> Future:
         self.start()
@@ -182,14 +195,29 @@ class TrialPool:
         for feeder in self._feeders:
             feeder.join()
         for proc in procs:
-            assert proc.stdin is not None
+            _end(proc)
+
+
+def _spawn() -> subprocess.Popen:
+    env = os.environ | {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    return subprocess.Popen(
+        [sys.executable, "-m", __name__], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env
+    )
+
+
+def _end(proc: subprocess.Popen, kill: bool = False) -> None:
+    """The worker told to end (its input closed), killed if it does not within 10 s."""
+    if kill:
+        proc.kill()
+    for pipe in (proc.stdin, proc.stdout):
+        if pipe is not None:
             with contextlib.suppress(OSError):
-                proc.stdin.close()  # the worker's end of input: it exits
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+                pipe.close()  # stdin's end: the worker exits
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def run_jobs(
@@ -208,24 +236,32 @@ def run_jobs(
     here, in the caller's thread, as each range arrives."""
     total, done = sum(j.trials for j in jobs), 0
     parts: list[list[Callable[[], JobResult]]]  # each job's ranges, to wait for in order
+    futures: list[Future] = []  # cancelled if the wait ends early
     if pool is None:
         parts = [[functools.partial(run_job, job, rig)] for job in jobs]
     else:  # every range submitted before the first is waited for
         ranges = -(-pool.workers // max(1, len(jobs)))  # a job split only to fill idle workers
-        parts = [[pool.submit(p).result for p in job.split(ranges)] for job in jobs]
+        submitted = [[pool.submit(p) for p in job.split(ranges)] for job in jobs]
+        futures = [f for job_futures in submitted for f in job_futures]
+        parts = [[f.result for f in job_futures] for job_futures in submitted]
     results = []
-    for i, job_parts in enumerate(parts):
-        pieces = []
-        for part in job_parts:
-            piece = part()
-            pieces.append(piece.chamfers)
-            if on_move is not None:
-                for move in piece.moves:
-                    on_move(i, move)
-            done += len(piece.chamfers)
-            if on_job is not None:
-                on_job(done, total)
-        results.append(np.concatenate(pieces))
+    try:
+        for i, job_parts in enumerate(parts):
+            pieces = []
+            for part in job_parts:
+                piece = part()
+                pieces.append(piece.chamfers)
+                if on_move is not None:
+                    for move in piece.moves:
+                        on_move(i, move)
+                done += len(piece.chamfers)
+                if on_job is not None:
+                    on_job(done, total)
+            results.append(np.concatenate(pieces))
+    except BaseException:  # a failed range, a listener's error, Ctrl-C: the rest not run
+        for f in futures:
+            f.cancel()
+        raise
     return results
 
 
@@ -248,9 +284,19 @@ def _serve() -> None:
         try:
             reply: tuple[bool, Any] = (True, run_job(job))
         except Exception as exc:  # the caller's future raises it
-            reply = (False, exc)
+            reply = (False, readable_error(exc))
         pickle.dump(reply, answers)
         answers.flush()
+
+
+def readable_error(exc: BaseException) -> BaseException:
+    """`exc`, or a RuntimeError naming it where the caller could not unpickle it (an exception
+    whose `__init__` needs more than its message, or of a class only the worker has)."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception:
+        return RuntimeError(f"{type(exc).__module__}.{type(exc).__qualname__}: {exc}")
+    return exc
 
 
 if __name__ == "__main__":
