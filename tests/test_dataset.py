@@ -279,16 +279,17 @@ def test_a_seeded_collection_is_the_same_on_other_cpu_code_paths(tmp_path: Path)
     import subprocess
     import sys
 
-    out = tmp_path / "other.tsd"
+    out, cfg = tmp_path / "other.tsd", tmp_path / "cfg.pickle"
+    cfg.write_bytes(pickle.dumps(SMALL))  # the fixture's very settings
     script = (
-        "import sys; from pathlib import Path\n"
-        "from toolstudio.data.collect import CollectConfig\n"
+        "import pickle, sys; from pathlib import Path\n"
         "from toolstudio.data.session import collect_dataset\n"
-        f"cfg = CollectConfig(C_changed={SMALL.C_changed}, C_unchanged={SMALL.C_unchanged}, "
-        f"C_seq={SMALL.C_seq}, max_attempts={SMALL.max_attempts})\n"
+        "cfg = pickle.loads(Path(sys.argv[2]).read_bytes())\n"
         f"collect_dataset(Path(sys.argv[1]), tools={TOOLS}, seed=3, cfg=cfg, workers=1, "
         "progress=False)\n"
     )
     env = os.environ | _other_cpu_paths()
-    subprocess.run([sys.executable, "-c", script, str(out)], env=env, check=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-c", script, str(out), str(cfg)], env=env, check=True, timeout=300
+    )
     assert Dataset.open(out).content_hash() == SMALL_CONTENT_HASH

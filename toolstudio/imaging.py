@@ -40,8 +40,8 @@ def distance_to_white(s: NDArray) -> NDArray[np.float32]:
     differed only in their CPU). OpenCV's own precise transform is exact (it equals
     `scipy.ndimage.distance_transform_edt` rounded to float32) and faster on these 64 × 64
     images (≈ 30 µs against 47). IPP is turned off for this call on the calling thread only
-    (OpenCV keeps the switch per thread). The buffers stay 64-byte aligned, as IPP's SIMD
-    paths once made the bits depend on alignment.
+    (OpenCV keeps the switch per thread). The buffers stay 64-byte aligned as before: the
+    buffers' alignment once changed the last bits (with IPP on), and it costs nothing to keep.
     """
     s = np.asarray(s)
     if not s.any():
